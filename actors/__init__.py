@@ -1,0 +1,1 @@
+"""Actors: sample episodes under the current policy and the baseline policy."""

@@ -1,0 +1,316 @@
+"""Typed configuration: named presets, TOML files and `section.field=value` overrides.
+
+A run is fully described by a :class:`Config` (problem, model, training). Presets are complete
+configurations; every field can be overridden from a TOML file or the command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+
+@dataclass
+class ProblemConfig:
+    """The instance distribution a policy is trained on."""
+
+    kind: str = "cvrp"
+    """`sdvrp` (split deliveries allowed) or `cvrp`."""
+    num_customers: int = 20
+    """Customers per instance (the depot comes on top)."""
+    demand_low: int = 1
+    """Smallest customer demand, in integer units."""
+    demand_high: int = 9
+    """Largest customer demand, in integer units (inclusive)."""
+    capacity: int = 30
+    """Vehicle capacity in the same units; the model sees demand / capacity."""
+    source: str = "uniform"
+    """`uniform`: depot and customers uniform in the unit square."""
+
+    @property
+    def split(self) -> bool:
+        return self.kind == "sdvrp"
+
+
+@dataclass
+class ModelConfig:
+    """The Attention Model (Kool et al. 2019) with pluggable encoder heads."""
+
+    embed_dim: int = 128
+    """d_h, the width of every node embedding."""
+    encoder_layers: int = 3
+    """Number of encoder layers (MHA + skip + norm + FF + skip + norm)."""
+    classical_heads: int = 8
+    """Classical dot-product heads per encoder layer."""
+    quantum_heads: int = 0
+    """Quantum (4-qubit circuit) heads per encoder layer."""
+    ff_hidden: int = 512
+    """Hidden width of the encoder's feed-forward sublayer."""
+    decoder_heads: int = 8
+    """Heads of the decoder's glimpse attention (always classical)."""
+    normalization: str = "batch"
+    """`batch` (as in the paper), `instance` or `layer`."""
+    tanh_clip: float = 10.0
+    """Logits are `clip * tanh(compat)`."""
+    dynamic_demand: bool | None = None
+    """Project the remaining demand into the decoder's keys/values (Kool's SDVRP model); None: on for SDVRP."""
+    orientation: str = "QK"
+    """CNOT orientation of the quantum heads: QK (default), KK, KQ or QQ."""
+
+
+@dataclass
+class TrainConfig:
+    """REINFORCE with a (greedy-rollout) baseline."""
+
+    epochs: int = 100
+    """Number of epochs."""
+    batches_per_epoch: int = 2500
+    """Gradient steps per epoch."""
+    batch_size: int = 512
+    """Episodes per gradient step."""
+    lr: float = 1e-4
+    """Initial Adam learning rate."""
+    lr_schedule: str = "constant"
+    """`constant` or `paper` (exponential decay for `lr_decay_epochs` epochs, then constant)."""
+    lr_decay: float = 1.0
+    """Per-epoch decay factor of the `paper` schedule."""
+    lr_decay_epochs: int = 90
+    """Epochs over which the `paper` schedule decays."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip."""
+    baseline: str = "ttest"
+    """`ttest` (rollout, paired one-sided t-test), `paper` (rollout, win-rate rule) or `exponential`."""
+    warmup_epochs: int = 1
+    """Epochs of exponential-baseline warm-up before the rollout baseline takes over (0: none)."""
+    exp_beta: float = 0.8
+    """Smoothing of the exponential baseline."""
+    ttest_alpha: float = 0.05
+    """Significance of the t-test baseline rule."""
+    ttest_size: int = 10000
+    """Size of the held evaluation set of the t-test rule."""
+    val_size: int = 1000
+    """Size of the fixed greedy evaluation set reported each epoch."""
+    seed: int = 1234
+    """Seeds the data stream, the model initialisation and the sampling."""
+    threads: int = 0
+    """torch intra-op threads for this process (0: all cores)."""
+    max_policy_lag: int = 4
+    """Distributed mode: rollout batches older than this many versions are dropped."""
+
+
+@dataclass
+class Config:
+    """A complete run configuration."""
+
+    preset: str = "kool-cvrp20"
+    problem: ProblemConfig = field(default_factory=ProblemConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self) -> Config:
+        """Raise ConfigError naming the first bad value."""
+        p, m, t = self.problem, self.model, self.train
+        checks: list[tuple[bool, str]] = [
+            (p.kind in ("sdvrp", "cvrp"), f"problem.kind must be sdvrp or cvrp, got {p.kind!r}"),
+            (p.num_customers >= 1, f"problem.num_customers must be >= 1, got {p.num_customers}"),
+            (1 <= p.demand_low <= p.demand_high, "problem.demand_low/high must satisfy 1 <= low <= high"),
+            (p.capacity >= 1, f"problem.capacity must be >= 1, got {p.capacity}"),
+            (p.split or p.demand_high <= p.capacity, "cvrp: problem.demand_high must not exceed capacity"),
+            (p.source in ("uniform",), f"problem.source unknown: {p.source!r}"),
+            (m.embed_dim >= 8, "model.embed_dim must be >= 8"),
+            (m.encoder_layers >= 0, "model.encoder_layers must be >= 0"),
+            (m.classical_heads >= 0 and m.quantum_heads >= 0, "model heads must be >= 0"),
+            (m.classical_heads + m.quantum_heads >= 1, "model needs at least one encoder head"),
+            (m.classical_heads + m.quantum_heads <= m.embed_dim, "more heads than embedding dimensions"),
+            (1 <= m.decoder_heads <= m.embed_dim, "model.decoder_heads out of range"),
+            (m.ff_hidden >= 1, "model.ff_hidden must be >= 1"),
+            (m.normalization in ("batch", "instance", "layer"), f"model.normalization: {m.normalization!r}"),
+            (m.tanh_clip > 0, "model.tanh_clip must be > 0"),
+            (m.orientation in ("QK", "KK", "KQ", "QQ"), f"model.orientation: {m.orientation!r}"),
+            (t.epochs >= 0 and t.batches_per_epoch >= 1, "train.epochs >= 0 and batches_per_epoch >= 1"),
+            (t.batch_size >= 2, "train.batch_size must be >= 2"),
+            (t.lr > 0 and math.isfinite(t.lr), f"train.lr must be positive, got {t.lr}"),
+            (t.lr_schedule in ("constant", "paper"), f"train.lr_schedule: {t.lr_schedule!r}"),
+            (0 < t.lr_decay <= 1, "train.lr_decay must be in (0, 1]"),
+            (t.grad_clip > 0, "train.grad_clip must be > 0"),
+            (t.baseline in ("ttest", "paper", "exponential"), f"train.baseline: {t.baseline!r}"),
+            (t.warmup_epochs >= 0, "train.warmup_epochs must be >= 0"),
+            (0 <= t.exp_beta < 1, "train.exp_beta must be in [0, 1)"),
+            (0 < t.ttest_alpha < 1, "train.ttest_alpha must be in (0, 1)"),
+            (t.ttest_size >= 2 and t.val_size >= 1, "train.ttest_size >= 2 and val_size >= 1"),
+            (t.max_policy_lag >= 0, "train.max_policy_lag must be >= 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(msg)
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        return dump_toml(self.to_dict())
+
+    def model_hash(self) -> str:
+        """A short hash of what fixes the parameter shapes (problem kind and model)."""
+        text = dump_toml({"kind": self.problem.kind, "model": dataclasses.asdict(self.model)})
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    @property
+    def dynamic_demand(self) -> bool:
+        d = self.model.dynamic_demand
+        return self.problem.split if d is None else bool(d)
+
+
+def _kool(kind: str, n: int) -> dict[str, Any]:
+    cap = {20: 30, 50: 40, 100: 50}[n]
+    return {
+        "problem": {"kind": kind, "num_customers": n, "demand_low": 1, "demand_high": 9, "capacity": cap},
+        "model": {"classical_heads": 8, "quantum_heads": 0, "ff_hidden": 512, "decoder_heads": 8},
+        "train": {"epochs": 100, "batches_per_epoch": 2500, "batch_size": 512, "lr": 1e-4,
+                  "lr_schedule": "constant", "baseline": "ttest", "warmup_epochs": 1},
+    }
+
+
+_PAPER: dict[str, Any] = {
+    # 14 suppliers, demand k/10 with k uniform in 1..23 (capacity 10 units = 1).
+    "problem": {"kind": "sdvrp", "num_customers": 14, "demand_low": 1, "demand_high": 23, "capacity": 10},
+    "model": {"classical_heads": 0, "quantum_heads": 6, "ff_hidden": 128, "decoder_heads": 6},
+    "train": {"epochs": 600, "batches_per_epoch": 100, "batch_size": 128, "lr": 2.0**-11,
+              "lr_schedule": "paper", "lr_decay": 0.99, "lr_decay_epochs": 90, "baseline": "paper",
+              "warmup_epochs": 1, "ttest_size": 2000, "val_size": 512},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": _PAPER,
+    "paper-classical": {**_PAPER, "model": {**_PAPER["model"], "classical_heads": 8, "quantum_heads": 0}},
+    **{f"kool-{k}{n}": _kool(k, n) for k in ("cvrp", "sdvrp") for n in (20, 50, 100)},
+}
+
+
+def _apply(target: Any, values: dict[str, Any], where: str) -> None:
+    names = {f.name: f for f in dataclasses.fields(target)}
+    for key, value in values.items():
+        if key not in names:
+            raise ConfigError(f"unknown config field {where}{key}")
+        current = getattr(target, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config field {where}{key} is a section, got {value!r}")
+            _apply(current, value, f"{where}{key}.")
+        else:
+            setattr(target, key, _coerce(value, names[key].type, f"{where}{key}"))
+
+
+def _coerce(value: Any, typ: Any, name: str) -> Any:
+    t = str(typ)
+    try:
+        if t.startswith("bool"):
+            if isinstance(value, str):
+                if value.lower() in ("none", "auto") and "None" in t:
+                    return None
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                return value.lower() in ("true", "1")
+            if value is None and "None" in t:
+                return None
+            return bool(value)
+        if t == "int":
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if t == "float":
+            out = float(value)
+            if not math.isfinite(out):
+                raise ValueError(value)
+            return out
+        if t == "str":
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"bad value for {name}: {value!r} (expected {t})") from None
+    return value
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`train.lr=1e-3` -> {"train": {"lr": "1e-3"}}."""
+    if "=" not in text:
+        raise ConfigError(f"override must look like section.field=value, got {text!r}")
+    key, value = text.split("=", 1)
+    parts = key.strip().split(".")
+    out: dict[str, Any] = {}
+    node = out
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value.strip()
+    return out
+
+
+def load_config(
+    preset: str | None = None,
+    file: str | Path | None = None,
+    overrides: list[str] | None = None,
+) -> Config:
+    """Build a configuration: a preset, then a TOML file, then `section.field=value` overrides."""
+    cfg = Config()
+    if file is not None:
+        try:
+            data = tomllib.loads(Path(file).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {file}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {file} is not valid TOML: {exc}") from None
+        preset = preset or data.get("preset")
+    name = preset or cfg.preset
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r} (known: {', '.join(sorted(PRESETS))})")
+    cfg.preset = name
+    _apply(cfg, PRESETS[name], "")
+    if file is not None:
+        _apply(cfg, {k: v for k, v in data.items() if k != "preset"}, "")
+    for text in overrides or []:
+        _apply(cfg, parse_override(text), "")
+    return cfg.validate()
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    cfg = Config()
+    _apply(cfg, data, "")
+    return cfg.validate()
+
+
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    """A small TOML writer for flat sections of scalars (all our configs need)."""
+    lines: list[str] = []
+    tables: list[tuple[str, dict[str, Any]]] = []
+    for key, value in data.items():
+        if isinstance(value, dict):
+            tables.append((key, value))
+        elif value is None:
+            continue  # TOML has no null: absent means the default (auto)
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in tables:
+        name = f"{prefix}{key}"
+        lines.append("")
+        lines.append(f"[{name}]")
+        lines.append(dump_toml(value, prefix=f"{name}.").strip("\n"))
+    return "\n".join(lines).strip("\n") + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {value!r} as TOML")

@@ -1,0 +1,44 @@
+"""User-facing errors: one clear line and exit code 2 at the entry points."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+log = logging.getLogger(__name__)
+
+EXIT_USAGE = 2
+
+
+class QrouteError(Exception):
+    """An error caused by the user's input (file, config value, checkpoint); printed as one line."""
+
+
+class InstanceError(QrouteError):
+    """A malformed or inconsistent instance file."""
+
+
+class ConfigError(QrouteError):
+    """An unknown preset or a bad configuration value."""
+
+
+class CheckpointError(QrouteError):
+    """A missing or corrupt checkpoint."""
+
+
+class InfeasibleSolution(QrouteError):
+    """A solution that violates the problem's constraints."""
+
+
+def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
+    """Run an entry point, turning QrouteError into one line on stderr and exit code 2."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return main(argv)
+    except QrouteError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

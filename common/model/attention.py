@@ -1,0 +1,139 @@
+"""Encoder multi-head attention with pluggable compatibility heads.
+
+A head type maps node embeddings h [B, N, d] to per-head query/key factors (q [B, M, N, F],
+k [B, M, N, F], scale) whose product ``scale * q @ k^T`` is the compatibility u[b, m, i, j] of
+query node i with key node j. The classical head's factors are the projected queries and keys;
+the quantum head's are the Pauli features of its key/query states (common.quantum.analytic).
+Masking, softmax, values and the output projection are shared, so any mix of head types sits
+in one layer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from common.quantum.analytic import compatibility_factors
+
+
+class ClassicalCompat(nn.Module):
+    """Dot-product heads: u_ij = q_i . k_j / sqrt(d_k)."""
+
+    def __init__(self, embed_dim: int, num_heads: int, key_dim: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.key_dim = key_dim
+        self.proj = nn.Linear(embed_dim, 2 * num_heads * key_dim, bias=False)
+
+    def factors(self, h: Tensor) -> tuple[Tensor, Tensor, float]:
+        b, n, _ = h.shape
+        q, k = self.proj(h).view(b, n, 2, self.num_heads, self.key_dim).permute(2, 0, 3, 1, 4)
+        return q, k, 1.0 / math.sqrt(self.key_dim)
+
+
+class QuantumCompat(nn.Module):
+    """4-qubit circuit heads: u_ij = w1 <S1.S3> + w2 <S2.S4> for key j, query i (DESIGN.md)."""
+
+    def __init__(self, embed_dim: int, num_heads: int, orientation: str = "QK") -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.orientation = orientation
+        # Key angles (t1, t2, a) and query angles (p1, p2, b) per head: linear, no bias.
+        self.angles = nn.Linear(embed_dim, num_heads * 6, bias=False)
+        nn.init.normal_(self.angles.weight, std=1.5 / math.sqrt(embed_dim))
+        # Per-head observable weights, large enough that the softmax is not flat at start
+        # (each <S.S> lies in [-3/4, 1/4]); random signs.
+        sign = torch.where(torch.rand(num_heads, 2) < 0.5, -1.0, 1.0)
+        self.obs_weights = nn.Parameter(sign * (3.0 + 3.0 * torch.rand(num_heads, 2)))
+
+    def head_angles(self, h: Tensor) -> tuple[Tensor, Tensor]:
+        """Key and query angles [B, M, N, 3]."""
+        b, n, _ = h.shape
+        a = self.angles(h).view(b, n, self.num_heads, 2, 3).permute(3, 0, 2, 1, 4)
+        return a[0], a[1]
+
+    def factors(self, h: Tensor) -> tuple[Tensor, Tensor, float]:
+        key, query = self.head_angles(h)
+        q, k = compatibility_factors(key, query, self.obs_weights[None], self.orientation)
+        return q, k, 1.0
+
+
+class MultiHeadAttention(nn.Module):
+    """MHA over all nodes with `num_classical` dot-product and `num_quantum` circuit heads."""
+
+    def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, orientation: str = "QK") -> None:
+        super().__init__()
+        m = num_classical + num_quantum
+        self.value_dim = embed_dim // m
+        self.heads = nn.ModuleList()
+        if num_classical:
+            self.heads.append(ClassicalCompat(embed_dim, num_classical, embed_dim // m))
+        if num_quantum:
+            self.heads.append(QuantumCompat(embed_dim, num_quantum, orientation))
+        self.num_heads = m
+        self.values = nn.Linear(embed_dim, m * self.value_dim, bias=False)
+        self.out = nn.Linear(m * self.value_dim, embed_dim, bias=False)
+
+    def _values(self, h: Tensor) -> Tensor:
+        b, n, _ = h.shape
+        return self.values(h).view(b, n, self.num_heads, self.value_dim).transpose(1, 2)
+
+    def forward(self, h: Tensor) -> Tensor:
+        v = self._values(h)
+        outs, start = [], 0
+        for head in self.heads:
+            q, k, scale = head.factors(h)
+            vm = v[:, start:start + head.num_heads]
+            outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
+            start += head.num_heads
+        o = torch.cat(outs, 1) if len(outs) > 1 else outs[0]
+        b, _, n, _ = o.shape
+        return self.out(o.transpose(1, 2).reshape(b, n, -1))
+
+    def compatibility(self, h: Tensor) -> Tensor:
+        """[B, M, N, N] compatibilities of every head (classical heads first), for inspection."""
+        mats = []
+        for head in self.heads:
+            q, k, scale = head.factors(h)
+            mats.append(scale * q @ k.transpose(-1, -2))
+        return torch.cat(mats, 1)
+
+
+class Normalization(nn.Module):
+    def __init__(self, embed_dim: int, kind: str) -> None:
+        super().__init__()
+        self.kind = kind
+        if kind == "batch":
+            self.norm: nn.Module = nn.BatchNorm1d(embed_dim, affine=True)
+        elif kind == "instance":
+            self.norm = nn.InstanceNorm1d(embed_dim, affine=True)
+        elif kind == "layer":
+            self.norm = nn.LayerNorm(embed_dim)
+        else:
+            raise ValueError(f"unknown normalization {kind!r}")
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.kind == "batch":
+            return self.norm(x.reshape(-1, x.shape[-1])).view(x.shape)
+        if self.kind == "instance":
+            return self.norm(x.transpose(1, 2)).transpose(1, 2)
+        return self.norm(x)
+
+
+class EncoderLayer(nn.Module):
+    """h <- norm(h + MHA(h)); h <- norm(h + FF(h))."""
+
+    def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, ff_hidden: int,
+                 normalization: str, orientation: str) -> None:
+        super().__init__()
+        self.mha = MultiHeadAttention(embed_dim, num_classical, num_quantum, orientation)
+        self.norm1 = Normalization(embed_dim, normalization)
+        self.ff = nn.Sequential(nn.Linear(embed_dim, ff_hidden), nn.ReLU(), nn.Linear(ff_hidden, embed_dim))
+        self.norm2 = Normalization(embed_dim, normalization)
+
+    def forward(self, h: Tensor) -> Tensor:
+        h = self.norm1(h + self.mha(h))
+        return self.norm2(h + self.ff(h))

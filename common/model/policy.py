@@ -1,0 +1,234 @@
+"""The Attention Model policy (Kool, van Hoof & Welling 2019) with pluggable encoder heads.
+
+The policy only maps instances to actions and log-likelihoods; the algorithm lives in learner/.
+
+Decoding runs the env step by step (greedy or sampling). Evaluating *given* actions (teacher
+forcing) needs no loop through the model: the env is replayed first (cheap), which fixes every
+step's current node, load, remaining demand and mask, and then the decoder runs on all steps at
+once as one batched attention. That is what makes the learner's REINFORCE step fast, and it is
+also what the distributed learner does with the actors' routes. Both paths share `_step_logits`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from common.config import Config
+from common.model.attention import EncoderLayer
+from common.vrp.env import Instances, VRPState, replay
+
+
+@dataclass
+class Rollout:
+    """actions [B, T] (0-padded after the return), log_likelihood [B] (sum of log p), cost [B]."""
+
+    actions: Tensor
+    log_likelihood: Tensor
+    cost: Tensor
+
+
+@dataclass
+class DecoderCache:
+    """Per-instance decoder inputs computed once from the embeddings h [B, N, d]."""
+
+    fixed: Tensor  # [B, 1, H * dk] projection of the mean embedding
+    step_h: Tensor  # [B, N, H * dk] projection of each node as the current node
+    glimpse_k: Tensor  # [B, H, N, dk]
+    glimpse_v: Tensor  # [B, H, N, dk]
+    logit_k: Tensor  # [B, N, d]
+
+
+def max_steps(inst: Instances) -> int:
+    """An upper bound on episode length: each customer visit finishes a customer or empties the
+    vehicle (at most ceil(total / capacity) times), and depot visits alternate with them."""
+    total = (inst.demand.sum(-1) / inst.capacity).max().item()
+    return int(2 * (inst.num_nodes - 1 + math.ceil(total)) + 2)
+
+
+class AttentionModel(nn.Module):
+    def __init__(self, cfg: Config) -> None:
+        super().__init__()
+        m = cfg.model
+        d = m.embed_dim
+        self.embed_dim = d
+        self.decoder_heads = m.decoder_heads
+        self.key_dim = d // m.decoder_heads
+        self.tanh_clip = m.tanh_clip
+        self.dynamic = cfg.dynamic_demand
+        self.embed_depot = nn.Linear(2, d)
+        self.embed_node = nn.Linear(3, d)
+        self.layers = nn.ModuleList(
+            EncoderLayer(d, m.classical_heads, m.quantum_heads, m.ff_hidden, m.normalization, m.orientation)
+            for _ in range(m.encoder_layers)
+        )
+        hk = self.decoder_heads * self.key_dim
+        # The glimpse query has H * dk dims (= d unless d is not a multiple of H).
+        self.project_fixed = nn.Linear(d, hk, bias=False)
+        self.project_step = nn.Linear(d + 1, hk, bias=False)  # [current node embedding, load left]
+        self.project_nodes = nn.Linear(d, 2 * hk + d, bias=False)  # glimpse keys, values, logit keys
+        self.project_dynamic = nn.Linear(1, 2 * hk + d, bias=False) if self.dynamic else None
+        self.project_out = nn.Linear(hk, d, bias=False)
+
+    # ----------------------------------------------------------------------------- encoder
+    def encode(self, inst: Instances) -> Tensor:
+        """h [B, N, d]: embeddings of the depot (node 0) and the customers [x, y, demand/capacity]."""
+        depot = self.embed_depot(inst.locs[:, :1])
+        nodes = self.embed_node(torch.cat([inst.locs[:, 1:], inst.scaled_demand[:, 1:, None]], -1))
+        h = torch.cat([depot, nodes], 1)
+        for layer in self.layers:
+            h = layer(h)
+        return h
+
+    @torch.no_grad()
+    def calibrate_norms(self, inst: Instances) -> None:
+        """Set batch-norm running statistics to the exact statistics of `inst` (train-mode pass).
+
+        Eval-mode decoding (greedy baseline, validation, evaluation) uses running statistics; with
+        momentum 0.1 they lag the weights early in training. The learner recalibrates them at each
+        epoch end on a fixed batch, so eval-mode routes reflect the current weights.
+        """
+        norms = [m for m in self.modules() if isinstance(m, nn.BatchNorm1d)]
+        if not norms:
+            return
+        was = self.training
+        saved = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average: one pass gives the batch's exact statistics
+        self.train()
+        self.encode(inst)
+        for m, mom in zip(norms, saved):
+            m.momentum = mom
+        self.train(was)
+
+    def precompute(self, h: Tensor) -> DecoderCache:
+        b, n, d = h.shape
+        hk = self.decoder_heads * self.key_dim
+        gk, gv, lk = self.project_nodes(h).split([hk, hk, d], -1)
+        w_h = self.project_step.weight[:, :d]
+
+        def heads(x: Tensor) -> Tensor:  # contiguous, so that no step copies it again
+            return x.reshape(b, n, self.decoder_heads, self.key_dim).transpose(1, 2).contiguous()
+
+        return DecoderCache(
+            fixed=self.project_fixed(h.mean(1))[:, None],
+            step_h=h @ w_h.t(),
+            glimpse_k=heads(gk),
+            glimpse_v=heads(gv),
+            logit_k=lk.contiguous(),
+        )
+
+    # ----------------------------------------------------------------------------- decoder
+    def _step_logits(self, c: DecoderCache, current: Tensor, load: Tensor, remaining: Tensor,
+                     feasible: Tensor) -> Tensor:
+        """Masked logits [B, T, N] for T decoder steps at once.
+
+        current [B, T] (long), load [B, T] and remaining [B, T, N] scaled by capacity, feasible [B, T, N].
+        """
+        b, t = current.shape
+        d, nh, dk = self.embed_dim, self.decoder_heads, self.key_dim
+        w_load = self.project_step.weight[:, d]
+        cur_h = c.step_h.gather(1, current[:, :, None].expand(-1, -1, nh * dk))
+        query = c.fixed + cur_h + load[:, :, None] * w_load  # [B, T, H * dk]
+        qh = query.view(b, t, nh, dk).transpose(1, 2)  # [B, H, T, dk]
+        compat = qh @ c.glimpse_k.transpose(-1, -2)  # [B, H, T, N]
+        if self.project_dynamic is not None:
+            wk, wv, wl = self.project_dynamic.weight[:, 0].split([nh * dk, nh * dk, d])
+            # keys k_j + rem_j * wk: the dynamic part of q . k is (q . wk) * rem_j (linear).
+            compat = compat + (qh @ wk.view(nh, dk, 1)) * remaining[:, None]
+        compat = compat / math.sqrt(dk)
+        compat = compat.masked_fill(~feasible[:, None], float("-inf"))
+        attn = torch.softmax(compat, -1)
+        glimpse = attn @ c.glimpse_v  # [B, H, T, dk]
+        if self.project_dynamic is not None:
+            glimpse = glimpse + (attn * remaining[:, None]).sum(-1, keepdim=True) * wv.view(nh, 1, dk)
+        g = self.project_out(glimpse.transpose(1, 2).reshape(b, t, nh * dk))  # [B, T, d]
+        logits = g @ c.logit_k.transpose(-1, -2)  # [B, T, N]
+        if self.project_dynamic is not None:
+            logits = logits + (g @ wl)[:, :, None] * remaining
+        logits = self.tanh_clip * torch.tanh(logits / math.sqrt(d))
+        return logits.masked_fill(~feasible, float("-inf"))
+
+    def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
+               h: Tensor | None = None) -> Rollout:
+        """Construct routes step by step. mode: `greedy` or `sample`."""
+        if mode not in ("greedy", "sample"):
+            raise ValueError(f"decode mode must be greedy or sample, got {mode!r}")
+        if h is None:
+            h = self.encode(inst)
+        cache = self.precompute(h)
+        state = VRPState.initialize(inst)
+        cap = inst.capacity[:, None]
+        actions, logps = [], []
+        limit = max_steps(inst)
+        while not state.all_finished():
+            if state.steps >= limit:
+                raise RuntimeError("decoder exceeded the episode-length bound (env bug)")
+            feas = state.feasible()
+            logits = self._step_logits(
+                cache, state.current[:, None], (state.load_left[:, None] / cap),
+                (state.remaining / cap)[:, None], feas[:, None],
+            )[:, 0]
+            logp = torch.log_softmax(logits, -1)
+            if mode == "greedy":
+                a = logp.argmax(-1)
+            else:
+                a = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(1)
+            actions.append(a)
+            logps.append(logp.gather(1, a[:, None]).squeeze(1))
+            state = state.update(a)
+        acts = torch.stack(actions, 1)
+        return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost())
+
+    def evaluate(self, inst: Instances, actions: Tensor, h: Tensor | None = None) -> Tensor:
+        """Log-likelihood [B] of given action sequences [B, T] (teacher forcing, all steps at once).
+
+        Invalid sequences get -inf.
+        """
+        traj = replay(inst, actions)
+        if h is None:
+            h = self.encode(inst)
+        cache = self.precompute(h)
+        cap = inst.capacity[:, None]
+        logits = self._step_logits(cache, traj.current, traj.load_left / cap,
+                                   traj.remaining / cap[:, :, None], traj.feasible)
+        logp = torch.log_softmax(logits, -1).gather(2, actions[:, :, None]).squeeze(2)
+        ll = logp.sum(1)
+        return torch.where(traj.valid, ll, torch.full_like(ll, float("-inf")))
+
+    @torch.no_grad()
+    def best_of(self, inst: Instances, k: int, generator: torch.Generator | None = None,
+                chunk: int = 4096) -> Rollout:
+        """Best of k sampled routes per instance (lowest cost); log_likelihood of the chosen one."""
+        best: Rollout | None = None
+        per = max(1, chunk // max(1, inst.batch_size))
+        done = 0
+        while done < k:
+            r = min(per, k - done)
+            rep = inst.repeat(r)
+            out = self.decode(rep, "sample", generator)
+            cost = out.cost.view(inst.batch_size, r)
+            idx = cost.argmin(1)
+            rows = torch.arange(inst.batch_size) * r + idx
+            cand = Rollout(out.actions[rows], out.log_likelihood[rows], cost.min(1).values)
+            best = cand if best is None else _better(best, cand)
+            done += r
+        assert best is not None
+        return best
+
+
+def _better(a: Rollout, b: Rollout) -> Rollout:
+    t = max(a.actions.shape[1], b.actions.shape[1])
+    aa = F.pad(a.actions, (0, t - a.actions.shape[1]))
+    ba = F.pad(b.actions, (0, t - b.actions.shape[1]))
+    take_b = b.cost < a.cost
+    return Rollout(
+        torch.where(take_b[:, None], ba, aa),
+        torch.where(take_b, b.log_likelihood, a.log_likelihood),
+        torch.where(take_b, b.cost, a.cost),
+    )

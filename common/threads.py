@@ -1,0 +1,19 @@
+"""Per-process thread budgets so that several roles on one machine do not oversubscribe the cores."""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+
+def set_threads(n: int | None = None) -> int:
+    """Set torch's intra-op threads (default: all cores) and one inter-op thread; return the count."""
+    cores = os.cpu_count() or 1
+    n = cores if n is None or n <= 0 else min(n, cores)
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set once in this process
+        pass
+    return n

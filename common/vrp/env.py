@@ -1,0 +1,192 @@
+"""Batched SDVRP / CVRP environment in torch: one implementation, a `split` switch.
+
+Conventions (DESIGN.md): node 0 is the depot, actions are node indices, the route starts and
+ends at the depot. Demands are kept in integer units (as float tensors) so that deliveries are
+exact; the model sees them divided by the capacity (capacity 1).
+
+Split-delivery step: visiting node i delivers ``min(remaining_i, load_left)``; the load resets to
+the full capacity at the depot. Feasible moves (the mask) exclude: the current node; nodes with
+no remaining demand; every customer when the load is 0; the depot right after the depot unless
+all demand is served; and for CVRP (no split) a customer whose demand exceeds the load left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class Instances:
+    """A batch of instances.
+
+    locs:     [B, N, 2] coordinates (normalised for the model, N = n + 1 with the depot at 0)
+    demand:   [B, N]    demand in integer units, 0 at the depot
+    capacity: [B]       vehicle capacity in the same units
+    split:    whether split deliveries are allowed (SDVRP) or not (CVRP)
+    """
+
+    locs: Tensor
+    demand: Tensor
+    capacity: Tensor
+    split: bool
+
+    @property
+    def batch_size(self) -> int:
+        return self.locs.shape[0]
+
+    @property
+    def num_nodes(self) -> int:
+        return self.locs.shape[1]
+
+    @property
+    def scaled_demand(self) -> Tensor:
+        """[B, N] demand / capacity: what the model sees."""
+        return self.demand / self.capacity[:, None]
+
+    def to(self, device: torch.device | str) -> Instances:
+        return replace(self, locs=self.locs.to(device), demand=self.demand.to(device),
+                       capacity=self.capacity.to(device))
+
+    def index(self, idx: Tensor | slice) -> Instances:
+        return replace(self, locs=self.locs[idx], demand=self.demand[idx], capacity=self.capacity[idx])
+
+    def repeat(self, k: int) -> Instances:
+        """Each instance k times in a row (for best-of-k sampling): [B] -> [B * k]."""
+        return replace(self, locs=self.locs.repeat_interleave(k, 0),
+                       demand=self.demand.repeat_interleave(k, 0),
+                       capacity=self.capacity.repeat_interleave(k, 0))
+
+
+@dataclass(frozen=True)
+class VRPState:
+    """The state of a batch of episodes; `update` returns a new state.
+
+    remaining: [B, N] demand still to collect (units); exactly 0 once served
+    load_left: [B]    capacity left on the vehicle (units)
+    current:   [B]    node the vehicle is at (long)
+    length:    [B]    distance travelled so far (in `locs` units)
+    steps:     number of actions taken
+    """
+
+    inst: Instances
+    remaining: Tensor
+    load_left: Tensor
+    current: Tensor
+    length: Tensor
+    steps: int
+
+    @staticmethod
+    def initialize(inst: Instances) -> VRPState:
+        b = inst.batch_size
+        dev = inst.locs.device
+        return VRPState(
+            inst=inst,
+            remaining=inst.demand.clone(),
+            load_left=inst.capacity.clone(),
+            current=torch.zeros(b, dtype=torch.long, device=dev),
+            length=torch.zeros(b, dtype=inst.locs.dtype, device=dev),
+            steps=0,
+        )
+
+    def update(self, action: Tensor) -> VRPState:
+        """Take `action` [B] (node indices); returns the next state."""
+        inst = self.inst
+        idx = action[:, None]
+        rem_sel = self.remaining.gather(1, idx).squeeze(1)
+        delivered = torch.minimum(rem_sel, self.load_left)  # 0 at the depot
+        remaining = self.remaining.scatter(1, idx, (rem_sel - delivered)[:, None])
+        at_depot = action == 0
+        load_left = torch.where(at_depot, inst.capacity, self.load_left - delivered)
+        cur = inst.locs.gather(1, self.current[:, None, None].expand(-1, 1, 2)).squeeze(1)
+        nxt = inst.locs.gather(1, idx[:, :, None].expand(-1, 1, 2)).squeeze(1)
+        length = self.length + (nxt - cur).norm(dim=-1)
+        return VRPState(inst, remaining, load_left, action, length, self.steps + 1)
+
+    def all_served(self) -> Tensor:
+        """[B] bool: no demand left anywhere."""
+        return (self.remaining > 0).sum(-1) == 0
+
+    def finished(self) -> Tensor:
+        """[B] bool: all demand served and back at the depot."""
+        return self.all_served() & (self.current == 0)
+
+    def all_finished(self) -> bool:
+        return bool(self.finished().all())
+
+    def feasible(self) -> Tensor:
+        """[B, N] bool mask of allowed next nodes (True = allowed)."""
+        return feasible_mask(self.remaining, self.load_left, self.current, self.inst.split)
+
+    def cost(self) -> Tensor:
+        """[B] tour length; valid once finished (the return to the depot is an action)."""
+        return self.length
+
+
+def feasible_mask(remaining: Tensor, load_left: Tensor, current: Tensor, split: bool) -> Tensor:
+    """Allowed next nodes for any leading shape: remaining [..., N], load_left [...], current [...]."""
+    load = load_left[..., None]
+    ok = (remaining > 0) & (load > 0)
+    if not split:
+        ok = ok & (remaining <= load)
+    ok = ok.scatter(-1, current[..., None], False)
+    all_served = (remaining > 0).sum(-1) == 0
+    depot_ok = (current != 0) | all_served
+    ok[..., 0] = depot_ok
+    return ok
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """What the decoder saw at every step of given routes, for teacher-forced evaluation.
+
+    current:   [B, T]    node before step t (0 at t = 0)
+    load_left: [B, T]    load before step t (units)
+    remaining: [B, T, N] remaining demand before step t (units)
+    feasible:  [B, T, N] mask before step t
+    cost:      [B]       tour length of the routes
+    valid:     [B]       whether every action was allowed and the episode finished
+    """
+
+    current: Tensor
+    load_left: Tensor
+    remaining: Tensor
+    feasible: Tensor
+    cost: Tensor
+    valid: Tensor
+
+
+def replay(inst: Instances, actions: Tensor) -> Trajectory:
+    """Replay action sequences [B, T] through the env, recording every step's decoder inputs."""
+    state = VRPState.initialize(inst)
+    cur, load, rem, feas = [], [], [], []
+    valid = torch.ones(inst.batch_size, dtype=torch.bool, device=actions.device)
+    for t in range(actions.shape[1]):
+        mask = state.feasible()
+        a = actions[:, t]
+        valid &= mask.gather(1, a[:, None]).squeeze(1)
+        cur.append(state.current)
+        load.append(state.load_left)
+        rem.append(state.remaining)
+        feas.append(mask)
+        state = state.update(a)
+    valid &= state.finished()
+    return Trajectory(
+        current=torch.stack(cur, 1),
+        load_left=torch.stack(load, 1),
+        remaining=torch.stack(rem, 1),
+        feasible=torch.stack(feas, 1),
+        cost=state.length,
+        valid=valid,
+    )
+
+
+def tour_length(locs: Tensor, actions: Tensor) -> Tensor:
+    """[B] length of depot -> actions... -> depot (padding zeros cost nothing)."""
+    b = locs.shape[0]
+    zero = torch.zeros(b, 1, dtype=actions.dtype, device=actions.device)
+    seq = torch.cat([zero, actions, zero], 1)
+    pts = locs.gather(1, seq[:, :, None].expand(-1, -1, 2))
+    return (pts[:, 1:] - pts[:, :-1]).norm(dim=-1).sum(-1)

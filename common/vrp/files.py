@@ -1,0 +1,153 @@
+"""VRPLIB instance files (read with `vrplib`) and VRPLIB `.sol` solutions.
+
+Costs are reported in the file's own units and rounding convention (CVRPLIB and DIMACS: each
+edge's Euclidean length rounded to the nearest integer); the model sees coordinates normalised
+into the unit square.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import vrplib
+
+from common.errors import InstanceError
+from common.vrp.env import Instances
+from common.vrp.validate import actions_to_routes, check_solution
+
+
+@dataclass
+class FileInstance:
+    """One instance in its file's units. Node 0 is the depot (the file's node 1)."""
+
+    name: str
+    coords: np.ndarray  # [N, 2]
+    demand: np.ndarray  # [N] integer units, 0 at the depot
+    capacity: int
+    split: bool
+    round_distances: bool = True
+    path: Path | None = None
+
+    @property
+    def num_customers(self) -> int:
+        return len(self.demand) - 1
+
+    def normalised(self) -> tuple[np.ndarray, float]:
+        """Coordinates shifted and scaled into the unit square (aspect kept), and the scale."""
+        lo = self.coords.min(0)
+        span = float((self.coords.max(0) - lo).max()) or 1.0
+        return (self.coords - lo) / span, span
+
+    def to_instances(self) -> Instances:
+        locs, _ = self.normalised()
+        return Instances(
+            locs=torch.tensor(locs, dtype=torch.float32)[None],
+            demand=torch.tensor(self.demand, dtype=torch.float32)[None],
+            capacity=torch.tensor([float(self.capacity)]),
+            split=self.split,
+        )
+
+    def cost(self, actions: list[int]) -> float:
+        """Validated cost of an action sequence, in the file's units and rounding."""
+        return check_solution(self.coords, self.demand, self.capacity, actions, self.split,
+                              self.round_distances)
+
+
+def read_instance(path: str | Path, split: bool | None = None, round_distances: bool | None = None
+                  ) -> FileInstance:
+    """Read a VRPLIB file; `split` defaults to TYPE == SDVRP. Raises InstanceError on bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise InstanceError(f"{path}: no such instance file")
+    try:
+        data = vrplib.read_instance(path, compute_edge_weights=False)
+    except Exception as exc:  # vrplib raises many kinds on malformed text
+        raise InstanceError(f"{path}: cannot parse VRPLIB instance ({type(exc).__name__}: {exc})") from None
+    name = str(data.get("name", path.stem))
+    kind = str(data.get("type", "CVRP")).upper()
+    is_split = kind == "SDVRP" if split is None else split
+    ewt = str(data.get("edge_weight_type", "EUC_2D")).upper()
+    if ewt not in ("EUC_2D", "EXACT_2D", "FLOAT_2D"):
+        raise InstanceError(f"{path}: EDGE_WEIGHT_TYPE {ewt} not supported (the policy needs 2-D coordinates)")
+    for key in ("node_coord", "demand", "capacity"):
+        if key not in data:
+            raise InstanceError(f"{path}: missing {key.upper()} section")
+    if "depot" not in data or len(np.atleast_1d(data["depot"])) == 0:
+        raise InstanceError(f"{path}: missing DEPOT_SECTION")
+    coords = np.asarray(data["node_coord"], dtype=float)
+    demand = np.asarray(data["demand"], dtype=float).reshape(-1)
+    depots = np.atleast_1d(np.asarray(data["depot"])).astype(int)
+    dim = int(data.get("dimension", len(coords)))
+    if coords.ndim != 2 or coords.shape[1] != 2:
+        raise InstanceError(f"{path}: NODE_COORD_SECTION must have two coordinates per node")
+    if len(coords) != dim or len(demand) != dim:
+        raise InstanceError(
+            f"{path}: DIMENSION is {dim} but there are {len(coords)} coordinates and {len(demand)} demands"
+        )
+    if len(depots) != 1 or depots[0] != 0:
+        raise InstanceError(f"{path}: exactly one depot, node 1, is supported (got {(depots + 1).tolist()})")
+    if not np.all(np.isfinite(coords)):
+        raise InstanceError(f"{path}: non-finite coordinates")
+    if not np.all(np.isfinite(demand)):
+        raise InstanceError(f"{path}: NaN or infinite demand")
+    if np.any(demand < 0):
+        raise InstanceError(f"{path}: negative demand at node {int(np.argmax(demand < 0)) + 1}")
+    if np.any(demand != np.round(demand)):
+        raise InstanceError(f"{path}: demands must be integers")
+    if demand[0] != 0:
+        raise InstanceError(f"{path}: the depot has demand {demand[0]:g}, expected 0")
+    try:
+        capacity = float(data["capacity"])
+    except (TypeError, ValueError):
+        raise InstanceError(f"{path}: CAPACITY is not a number") from None
+    if not math.isfinite(capacity) or capacity <= 0 or capacity != round(capacity):
+        raise InstanceError(f"{path}: CAPACITY must be a positive integer, got {data['capacity']}")
+    if not is_split and demand.max() > capacity:
+        raise InstanceError(
+            f"{path}: CVRP demand {demand.max():g} at node {int(demand.argmax()) + 1} exceeds capacity {capacity:g}"
+        )
+    if len(demand) < 2 or demand[1:].sum() == 0:
+        raise InstanceError(f"{path}: no customer demand")
+    rounding = (ewt == "EUC_2D") if round_distances is None else round_distances
+    return FileInstance(name, coords, demand.astype(np.int64), int(capacity), is_split, rounding, path)
+
+
+def write_solution(path: str | Path, actions: list[int], cost: float, extra: dict | None = None) -> Path:
+    """Write a VRPLIB `.sol` (customers numbered as in CVRPLIB's files: file node id minus one).
+
+    Written to a temporary file and renamed, so an existing file is never left half-written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    routes = actions_to_routes(actions)
+    data: dict = {"Cost": _fmt_cost(cost)}
+    data.update(extra or {})
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        vrplib.write_solution(tmp, routes, data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_solution(path: str | Path) -> tuple[list[list[int]], float | None]:
+    """Routes (internal customer indices) and the stated cost of a `.sol` file."""
+    try:
+        sol = vrplib.read_solution(path)
+    except Exception as exc:
+        raise InstanceError(f"{path}: cannot parse solution ({type(exc).__name__}: {exc})") from None
+    cost = sol.get("cost")
+    return [list(map(int, r)) for r in sol["routes"]], (float(cost) if cost is not None else None)
+
+
+def _fmt_cost(cost: float) -> int | float:
+    return int(cost) if float(cost).is_integer() else round(float(cost), 6)

@@ -1,0 +1,1 @@
+"""Entry points that compose the roles: local runs, evaluation, experiments."""

@@ -1,0 +1,200 @@
+"""Evaluate a trained policy on instance files or a preset's random instances.
+
+    python -m launch.eval --checkpoint runs/RUN --instances ../shared/data/instances/CVRP/A \\
+        --decode greedy|sample:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
+
+Writes one VRPLIB `.sol` per instance (validated, re-readable by vrplib) and `summary.csv` /
+`summary.json`: cost (file units and rounding), the reference cost and its source, the gap, and
+the time per instance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.config import PRESETS, load_config
+from common.errors import ConfigError, InstanceError, run_main
+from common.model.policy import AttentionModel, Rollout
+from common.threads import set_threads
+from common.vrp import generate, stream_seed
+from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
+from common.vrp.reference import solve_pyvrp
+from common.vrp.validate import check_solution, routes_to_actions
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalRow:
+    name: str
+    n: int
+    cost: float
+    reference: float | None
+    reference_source: str
+    gap_pct: float | None
+    time_s: float
+
+
+def parse_decode(text: str) -> tuple[str, int]:
+    if text == "greedy":
+        return "greedy", 1
+    if text.startswith("sample:"):
+        try:
+            k = int(text.split(":", 1)[1])
+        except ValueError:
+            k = 0
+        if k >= 1:
+            return "sample", k
+    raise ConfigError(f"--decode must be greedy or sample:K with K >= 1, got {text!r}")
+
+
+def load_instances(spec: str, split: bool | None, num: int, seed: int) -> list[FileInstance]:
+    """A .vrp file, a folder of them (recursively), or a preset name (random instances)."""
+    path = Path(spec)
+    if path.is_file():
+        return [read_instance(path, split)]
+    if path.is_dir():
+        files = sorted(path.rglob("*.vrp"))
+        if not files:
+            raise InstanceError(f"{path}: no .vrp files")
+        return [read_instance(f, split) for f in files]
+    if spec in PRESETS:
+        cfg = load_config(spec)
+        inst = generate(cfg.problem, num, stream_seed(seed, 99))
+        out = []
+        for i in range(num):
+            out.append(FileInstance(
+                name=f"{spec}-{i:05d}", coords=inst.locs[i].double().numpy(),
+                demand=inst.demand[i].numpy().astype(np.int64), capacity=int(cfg.problem.capacity),
+                split=cfg.problem.split, round_distances=False))
+        return out
+    raise InstanceError(f"--instances {spec!r} is neither a file, a folder nor a preset")
+
+
+def bks_table(path: Path | None) -> dict[str, float]:
+    """Best-known values from a bks.csv above the instance (DIMACS SDVRP sets)."""
+    for parent in ([path.parent, *path.parents] if path else []):
+        f = parent / "bks.csv"
+        if f.is_file():
+            with f.open() as fh:
+                return {r["instance"]: float(r["best_dimacs2022"]) for r in csv.DictReader(fh)}
+    return {}
+
+
+def file_reference(fi: FileInstance) -> tuple[float | None, str]:
+    """The shipped `.sol` (re-costed by the validator) or the BKS table, where one exists."""
+    if fi.path is not None:
+        sol = fi.path.with_suffix(".sol")
+        if sol.is_file():
+            routes, stated = read_solution(sol)
+            try:
+                cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(routes), fi.split,
+                                      fi.round_distances)
+                note = "" if stated is None or abs(stated - cost) < 1e-6 else f", file states {stated:g}"
+                return cost, f"{sol.name} (re-costed{note})"
+            except Exception as exc:  # a defective reference file: say so, fall back to its stated cost
+                return stated, f"{sol.name} (stated; invalid: {exc})"
+        table = bks_table(fi.path)
+        if fi.name in table:
+            return table[fi.name], "bks.csv best_dimacs2022 (upper bound)"
+    return None, ""
+
+
+@torch.no_grad()
+def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int) -> list[int]:
+    inst = fi.to_instances()
+    if mode == "greedy":
+        roll: Rollout = policy.decode(inst, "greedy")
+    else:
+        # Ranked by the normalised (unrounded) length, proportional to the file's unrounded length.
+        roll = policy.best_of(inst, k, torch.Generator().manual_seed(seed))
+    return [int(a) for a in roll.actions[0].tolist()]
+
+
+def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
+             reference: str, pyvrp_time: float, seed: int = 0) -> list[EvalRow]:
+    rows = []
+    out.mkdir(parents=True, exist_ok=True)
+    for fi in instances:
+        t0 = time.perf_counter()
+        actions = solve(policy, fi, mode, k, seed)
+        dt = time.perf_counter() - t0
+        cost = fi.cost(actions)  # the validator: raises on an infeasible route
+        ref, src = (None, "")
+        if reference == "pyvrp":
+            r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed)
+            ref, src = r.cost, r.source
+        elif reference == "auto":
+            ref, src = file_reference(fi)
+        write_solution(out / f"{fi.name}.sol", actions, cost)
+        gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
+        rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt))
+    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference})
+    return rows
+
+
+def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
+    with (out / "summary.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s"])
+        for r in rows:
+            w.writerow([r.name, r.n, f"{r.cost:.6g}", "" if r.reference is None else f"{r.reference:.6g}",
+                        r.reference_source, "" if r.gap_pct is None else f"{r.gap_pct:.3f}", f"{r.time_s:.4f}"])
+    gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
+    summary = {
+        **meta,
+        "instances": len(rows),
+        "mean_cost": float(np.mean([r.cost for r in rows])) if rows else None,
+        "mean_gap_pct": float(np.mean(gaps)) if gaps else None,
+        "mean_time_s": float(np.mean([r.time_s for r in rows])) if rows else None,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def print_table(rows: list[EvalRow]) -> None:
+    print(f"{'instance':<24}{'n':>5}{'cost':>12}{'reference':>12}{'gap %':>9}{'time s':>9}")
+    for r in rows:
+        ref = "" if r.reference is None else f"{r.reference:.6g}"
+        gap = "" if r.gap_pct is None else f"{r.gap_pct:.2f}"
+        print(f"{r.name:<24}{r.n:>5}{r.cost:>12.6g}{ref:>12}{gap:>9}{r.time_s:>9.3f}")
+    gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
+    print(f"mean cost {np.mean([r.cost for r in rows]):.6g}" + (f", mean gap {np.mean(gaps):.2f} %" if gaps else ""))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from learner.trainer import policy_from_checkpoint
+
+    ap = argparse.ArgumentParser(prog="python -m launch.eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="checkpoint file or run folder")
+    ap.add_argument("--instances", required=True, help=".vrp file, folder of .vrp files, or preset name")
+    ap.add_argument("--decode", default="greedy", help="greedy or sample:K")
+    ap.add_argument("--out", required=True, help="output folder for .sol files and the summary")
+    ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],
+                    help="auto: shipped .sol / bks.csv; pyvrp: solve with PyVRP")
+    ap.add_argument("--pyvrp-time", type=float, default=2.0, help="PyVRP time limit per instance (s)")
+    ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args(argv)
+    set_threads(a.threads)
+    mode, k = parse_decode(a.decode)
+    policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+    instances = load_instances(a.instances, None, a.num, a.seed)
+    rows = evaluate(policy, instances, mode, k, Path(a.out), a.reference, a.pyvrp_time, a.seed)
+    print_table(rows)
+    print(f"results in {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

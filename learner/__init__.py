@@ -1,0 +1,1 @@
+"""The learner: REINFORCE updates with a rollout baseline, checkpoints, weight publication."""

@@ -1,0 +1,110 @@
+"""Baseline rules on constructed sequences, and the baselines' state round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from common.model.policy import AttentionModel
+from common.vrp import generate
+from learner.baselines import ExponentialBaseline, RolloutBaseline, WarmupBaseline, paper_rule, ttest_rule
+from learner.reinforce import learning_rate, reinforce_loss
+from tests.conftest import small_config
+
+
+def run_paper_rule(shares: list[float]) -> list[int]:
+    updates, consecutive = [], 0
+    for e, s in enumerate(shares):
+        up, consecutive = paper_rule(s, consecutive)
+        if up:
+            updates.append(e)
+    return updates
+
+
+def test_paper_rule_ten_consecutive_epochs_above_half() -> None:
+    assert run_paper_rule([0.55] * 9) == []
+    assert run_paper_rule([0.55] * 10) == [9]
+    assert run_paper_rule([0.55] * 20) == [9, 19]  # the streak restarts after an update
+    assert run_paper_rule([0.55] * 5 + [0.5] + [0.55] * 9) == []  # 50 % exactly breaks the streak
+
+
+def test_paper_rule_any_epoch_above_seventy_percent() -> None:
+    assert run_paper_rule([0.2, 0.71, 0.3]) == [1]
+    assert run_paper_rule([0.7]) == []
+
+
+def test_ttest_rule_on_synthetic_costs() -> None:
+    rng = np.random.default_rng(0)
+    base = rng.normal(10, 1, 2000)
+    better = base - 0.05 + rng.normal(0, 0.2, 2000)
+    same = base + rng.normal(0, 0.2, 2000)
+    worse = base + 0.05 + rng.normal(0, 0.2, 2000)
+    up, p = ttest_rule(better, base)
+    assert up and p < 1e-6
+    assert not ttest_rule(worse, base)[0]
+    hits = sum(ttest_rule(base + rng.normal(0, 0.2, 2000), base)[0] for _ in range(200))
+    assert hits <= 25  # false positive rate near alpha = 5 % under the null
+    assert not ttest_rule(same[:2], base[:2] - 1)[0]
+
+
+def test_exponential_and_warmup_blend() -> None:
+    e = ExponentialBaseline(0.8)
+    inst = None
+    v1 = e.eval(inst, torch.tensor([1.0, 3.0]))  # type: ignore[arg-type]
+    v2 = e.eval(inst, torch.tensor([5.0, 5.0]))  # type: ignore[arg-type]
+    assert torch.allclose(v1, torch.tensor([2.0, 2.0]))
+    assert torch.allclose(v2, torch.tensor([0.8 * 2 + 0.2 * 5] * 2))
+
+
+def test_rollout_baseline_updates_and_state_round_trip(monkeypatch) -> None:
+    cfg = small_config("kool-cvrp20")
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg)
+    drawn: list[int] = []
+
+    def held(k: int):
+        drawn.append(k)
+        return generate(cfg.problem, 64, 100 + k)
+
+    bl = WarmupBaseline(RolloutBaseline(policy, "ttest", held), 1, 0.8)
+    inst = generate(cfg.problem, 16, 1)
+    cost = torch.rand(16) * 10
+    # Warm-up epoch: the exponential baseline only (alpha 0).
+    assert torch.allclose(bl.eval(inst, cost), torch.full((16,), float(cost.mean())))
+    # The candidate equals the baseline: zero mean difference, never an update.
+    assert not bl.epoch_end(policy, 0)
+    assert bl.updates == 0 and bl.alpha == 1.0 and drawn == [0]
+    # A different candidate: the decision is exactly the t-test on the held set's greedy costs.
+    cand = AttentionModel(cfg)
+    held0 = generate(cfg.problem, 64, 100)
+    expect, _ = ttest_rule(bl.inner.greedy_costs(cand, held0).numpy(),
+                           bl.inner.greedy_costs(bl.inner.policy, held0).numpy())
+    assert bl.epoch_end(cand, 1) == expect
+    # Forced update: weights copied, the held set drawn afresh.
+    monkeypatch.setattr("learner.baselines.ttest_rule", lambda c, b, a=0.05: (True, 0.0))
+    assert bl.epoch_end(cand, 2)
+    n = bl.updates
+    for a, b in zip(bl.inner.policy.state_dict().values(), cand.state_dict().values()):
+        assert torch.equal(a, b)
+    bl.epoch_end(cand, 3)
+    assert drawn[-1] == n
+    # With alpha 1 the rollout baseline answers and counts wins.
+    out = bl.eval(inst, torch.zeros(16))
+    assert torch.allclose(out, bl.inner.greedy_costs(bl.inner.policy, inst)) and bl.win_share() == 1.0
+    state = bl.state_dict()
+    other = WarmupBaseline(RolloutBaseline(AttentionModel(cfg), "ttest", held), 1, 0.8)
+    other.load_state_dict(state)
+    a = bl.inner.greedy_costs(bl.inner.policy, held0)
+    b = other.inner.greedy_costs(other.inner.policy, held0)
+    assert torch.equal(a, b) and other.updates == bl.updates and other.alpha == 1.0
+
+
+def test_reinforce_loss_and_schedule() -> None:
+    ll = torch.tensor([-1.0, -2.0], requires_grad=True)
+    loss = reinforce_loss(torch.tensor([3.0, 1.0]), torch.tensor([2.0, 2.0]), ll)
+    loss.backward()
+    assert loss.item() == (1 * -1 + -1 * -2) / 2
+    assert torch.allclose(ll.grad, torch.tensor([0.5, -0.5]))
+    cfg = small_config("paper").train
+    assert learning_rate(cfg, 0) == cfg.lr
+    assert learning_rate(cfg, 90) == learning_rate(cfg, 500) == cfg.lr * cfg.lr_decay**90

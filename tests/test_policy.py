@@ -1,0 +1,60 @@
+"""The Attention Model: sampling and teacher-forced evaluation agree; decode modes behave."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from common.model.policy import AttentionModel
+from common.vrp import generate, replay
+from tests.conftest import small_config
+
+
+@pytest.mark.parametrize("preset", ["kool-cvrp20", "kool-sdvrp20", "paper", "paper-classical"])
+@pytest.mark.parametrize("norm", ["batch", "instance", "layer"])
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_sampled_log_likelihood_equals_evaluation(preset: str, norm: str, mode: str) -> None:
+    """The actor's log p (step by step) equals the learner's (teacher forcing) for the same weights."""
+    cfg = small_config(preset)
+    cfg.model.normalization = norm
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg).double()
+    getattr(policy, mode)()
+    inst = generate(cfg.problem, 24, 5)
+    inst = type(inst)(inst.locs.double(), inst.demand.double(), inst.capacity.double(), inst.split)
+    with torch.no_grad():
+        out = policy.decode(inst, "sample", torch.Generator().manual_seed(1))
+        ll = policy.evaluate(inst, out.actions)
+    assert torch.isfinite(ll).all()
+    assert torch.allclose(out.log_likelihood, ll, atol=1e-9)
+    traj = replay(inst, out.actions)
+    assert traj.valid.all() and torch.allclose(traj.cost, out.cost)
+
+
+def test_evaluate_gradient_flows_and_invalid_routes_get_minus_inf() -> None:
+    cfg = small_config("kool-cvrp20")
+    policy = AttentionModel(cfg)
+    inst = generate(cfg.problem, 8, 0)
+    with torch.no_grad():
+        out = policy.decode(inst, "sample", torch.Generator().manual_seed(0))
+    ll = policy.evaluate(inst, out.actions)
+    ll.sum().backward()
+    assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)
+    bad = out.actions.clone()
+    bad[:, 0] = 0  # depot first while demand remains
+    assert torch.isinf(policy.evaluate(inst, bad)).all()
+
+
+def test_greedy_is_deterministic_and_best_of_k_is_no_worse_than_its_samples() -> None:
+    cfg = small_config("kool-cvrp20")
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 10, 3)
+    with torch.no_grad():
+        a = policy.decode(inst, "greedy")
+        b = policy.decode(inst, "greedy")
+        assert torch.equal(a.actions, b.actions)
+        best = policy.best_of(inst, 16, torch.Generator().manual_seed(2))
+        again = policy.decode(inst.repeat(16), "sample", torch.Generator().manual_seed(2))
+    assert torch.allclose(best.cost, again.cost.view(10, 16).min(1).values)
+    assert torch.allclose(replay(inst, best.actions).cost, best.cost)
