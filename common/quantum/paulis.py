@@ -112,3 +112,14 @@ def entangler_rules() -> list[tuple[int, int, float]]:
         assert abs(coef.imag) < 1e-12 and abs(abs(coef.real) - 1) < 1e-12
         rules.append((p, 4 * qidx[0] + qidx[1], float(np.sign(coef.real))))
     return rules
+
+
+def _rx_half_pi_y_sign() -> float:
+    """RX(pi/2)^dag Z RX(pi/2) = s Y: a Z readout after RX(pi/2) measures s * Y."""
+    u = np.cos(np.pi / 4) * I2 - 1j * np.sin(np.pi / 4) * X
+    ((idx, coef),) = decompose(u.conj().T @ Z @ u, 1).items()
+    assert idx == (2,) and abs(abs(coef) - 1) < 1e-12
+    return float(coef.real)
+
+
+RX_HALF_PI_Y_SIGN = _rx_half_pi_y_sign()
