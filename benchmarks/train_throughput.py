@@ -68,7 +68,8 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
             lens.append(roll.actions.shape[1])
     mb, mt = statistics.median(t_bl), statistics.median(t_tr)
     res.update(train_bs=bs, train_steps=steps, train_step_s_median=mt, bl_rollout_s_median=mb,
-               train_incl_bl_inst_s=bs / (mt + mb), train_only_inst_s=bs / mt, decode_len_median=statistics.median(lens))
+               train_incl_bl_inst_s=bs / (mt + mb), train_only_inst_s=bs / mt,
+               decode_len_median=statistics.median(lens))
     if not skip_infer:
         policy.eval()
         data = generate(cfg.problem, infer, 99)
