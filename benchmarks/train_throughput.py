@@ -30,7 +30,7 @@ from common.config import load_config  # noqa: E402
 from common.model.policy import AttentionModel  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate  # noqa: E402
-from learner.reinforce import reinforce_loss  # noqa: E402
+from learner.trainer import reinforce_step  # noqa: E402
 
 
 def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer: int, infer_bs: int, reps: int,
@@ -44,32 +44,21 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
     gen = torch.Generator().manual_seed(0)
     res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "threads": torch.get_num_threads(),
                  "torch": torch.__version__, "params": sum(p.numel() for p in policy.parameters())}
-    t_bl, t_tr, lens = [], [], []
+    t_bl, t_tr = [], []
     for i in range(warmup + steps):
         inst = generate(cfg.problem, bs, 1000 + i)
         t0 = time.perf_counter()
         with torch.inference_mode():
             bl = bl_policy.decode(inst, "greedy").cost
         t1 = time.perf_counter()
-        policy.train()
-        h = policy.encode(inst)
-        with torch.no_grad():
-            roll = policy.decode(inst, "sample", gen, h=h.detach())
-        ll = policy.evaluate(inst, roll.actions, h=h)
-        loss = reinforce_loss(roll.cost, bl, ll)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
+        reinforce_step(policy, opt, inst, lambda _inst, _cost, bl=bl: bl, gen, 1.0)  # the trainer's own step
         t2 = time.perf_counter()
         if i >= warmup:
             t_bl.append(t1 - t0)
             t_tr.append(t2 - t1)
-            lens.append(roll.actions.shape[1])
     mb, mt = statistics.median(t_bl), statistics.median(t_tr)
     res.update(train_bs=bs, train_steps=steps, train_step_s_median=mt, bl_rollout_s_median=mb,
-               train_incl_bl_inst_s=bs / (mt + mb), train_only_inst_s=bs / mt,
-               decode_len_median=statistics.median(lens))
+               train_incl_bl_inst_s=bs / (mt + mb), train_only_inst_s=bs / mt)
     if not skip_infer:
         policy.eval()
         data = generate(cfg.problem, infer, 99)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,6 +58,24 @@ class StepStats:
     grad_norm: float
 
 
+def reinforce_step(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances,
+                   baseline: Callable[[Instances, torch.Tensor], torch.Tensor], sampler: torch.Generator,
+                   grad_clip: float) -> StepStats:
+    """One REINFORCE update; `baseline(inst, sampled_cost)` gives the baseline costs."""
+    policy.train()
+    h = policy.encode(inst)
+    with torch.no_grad():
+        roll = policy.decode(inst, "sample", sampler, h=h.detach())
+    bl = baseline(inst, roll.cost)
+    ll = policy.evaluate(inst, roll.actions, h=h)
+    loss = reinforce_loss(roll.cost, bl, ll)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    gn = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
+    optimizer.step()
+    return StepStats(float(roll.cost.mean()), float(bl.mean()), loss.item(), float(gn))
+
+
 @dataclass
 class Trainer:
     cfg: Config
@@ -83,20 +102,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ one step
     def step(self, inst: Instances) -> StepStats:
-        p = self.policy
-        p.train()
-        h = p.encode(inst)
-        with torch.no_grad():
-            roll = p.decode(inst, "sample", self.sampler, h=h.detach())
-        bl = self.baseline.eval(inst, roll.cost)
-        ll = p.evaluate(inst, roll.actions, h=h)
-        loss = reinforce_loss(roll.cost, bl, ll)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_(p.parameters(), self.cfg.train.grad_clip)
-        self.optimizer.step()
+        s = reinforce_step(self.policy, self.optimizer, inst, self.baseline.eval, self.sampler,
+                           self.cfg.train.grad_clip)
         self.version += 1
-        return StepStats(float(roll.cost.mean()), float(bl.mean()), loss.item(), float(gn))
+        return s
 
     def batch(self, epoch: int, b: int) -> Instances:
         return generate(self.cfg.problem, self.cfg.train.batch_size, stream_seed(self.cfg.train.seed, DATA, epoch, b))

@@ -181,7 +181,7 @@ def estimate_spin_dots(dists: dict[str, Distribution], pairs: tuple[tuple[int, i
         total, var = 0.0, 0.0
         for basis in BASES:
             m, se = dists[basis].parity_mean([a, b])
-            total += _sign(basis) ** 2 * m  # each of the two qubits carries the basis sign
+            total += m  # both qubits carry the same basis-rotation sign: the product's is +1
             var += se * se
         vals.append(total / 4)
         ses.append(np.sqrt(var) / 4)
