@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/python -m launch.local --actors 0 --preset paper --epochs 3 --batches 20 --batch-size 128
+	$(BIN)/python -m launch.local --actors 2 --preset paper --epochs 3 --batches 20 --batch-size 128
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

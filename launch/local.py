@@ -1,24 +1,39 @@
 """Start a training run on this machine.
 
-    python -m launch.local --actors 0 [--preset P] [--epochs E] [--set section.field=value ...]
+    python -m launch.local --actors N [--preset P] [--epochs E] [--set section.field=value ...]
 
 `--actors 0` (or `--serial`) runs the learner with an in-process actor: one process, no network.
-The distributed mode (`--actors N` with N >= 1, Zenoh on loopback) is not built yet.
+`--actors N` (N >= 1) starts the learner and N actor processes talking Zenoh on 127.0.0.1
+(multicast scouting off), prints each epoch as the learner finishes it, restarts actors that die
+(bounded), and ends by itself when the epochs are done. Ctrl-C / SIGTERM: the learner writes a
+final checkpoint, every child stops, exit 0. `--resume RUN` continues a run in either mode.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import logging
+import os
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import PRESETS, load_config
-from common.errors import ConfigError, run_main
-from common.threads import set_threads
+import zenoh
 
-log = logging.getLogger(__name__)
+from common.config import PRESETS, load_config
+from common.errors import ConfigError, QrouteError, run_main
+from common.threads import set_threads
+from common.wire import keys
+from common.wire.session import free_port, open_session
+
+log = logging.getLogger("launch.local")
+
+
+class RunFailed(QrouteError):
+    """A role of a distributed run died or never appeared."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,8 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-id", default=None)
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", default=None, metavar="RUN", help="continue a run (its id or folder)")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads per process (0: the cores shared among the processes)")
     ap.add_argument("--no-progress", action="store_true")
+    g = ap.add_argument_group("distributed mode (--actors >= 1)")
+    g.add_argument("--port", type=int, default=0, help="the learner's loopback port (0: a free one)")
+    g.add_argument("--max-restarts", type=int, default=3, help="restarts per actor before giving up on it")
+    g.add_argument("--startup-timeout", type=float, default=120.0, help="seconds for each role to appear")
+    g.add_argument("--actor-arg", action="append", default=[], metavar="ARG", help="extra argument for actors")
+    g.add_argument("--learner-arg", action="append", default=[], metavar="ARG", help="extra argument for the learner")
     return ap
 
 
@@ -46,14 +68,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.actors < 0:
         raise ConfigError("--actors must be >= 0")
-    if a.actors > 0 and not a.serial:
-        raise ConfigError("distributed mode (--actors >= 1) is not available yet; use --actors 0")
-    set_threads(a.threads)
     overrides = list(a.overrides)
     for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
                       (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
         if flag is not None:
             overrides.append(f"{key}={flag}")
+    if a.actors > 0 and not a.serial:
+        return run_distributed(a, overrides)
+    set_threads(a.threads)
     progress = not a.no_progress
     if a.resume:
         run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
@@ -74,6 +96,143 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"done: epoch {last['epoch']}, version {last['version']}, val cost {last['val_cost']:.4f}")
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/)")
     return 0
+
+
+def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
+    """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
+    from launch.supervisor import Child, python_module, wait_port
+
+    if a.max_restarts < 0:
+        raise ConfigError("--max-restarts must be >= 0")
+    if a.resume:
+        run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
+        if not (run_dir / "checkpoints").is_dir():
+            raise ConfigError(f"no run to resume at {run_dir}")
+        run_id, runs_dir = run_dir.name, run_dir.parent
+    else:
+        cfg = load_config(a.preset, a.config, overrides)  # a bad value fails here, before any process starts
+        run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
+        runs_dir = Path(a.runs_dir)
+        run_dir = runs_dir / run_id
+        if (run_dir / "checkpoints").exists():
+            raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
+    port = a.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    threads = a.threads or max(1, (os.cpu_count() or 1) // (a.actors + 1))
+    logs = run_dir / "logs"
+    learner_args = ["--run-id", run_id, "--runs-dir", str(runs_dir), "--listen", endpoint, "--threads", str(threads)]
+    if a.resume:
+        learner_args.append("--resume")
+        if a.epochs is not None:
+            learner_args += ["--epochs", str(a.epochs)]
+    else:
+        learner_args += (["--preset", a.preset] if a.preset else []) + (["--config", a.config] if a.config else [])
+        for o in overrides:
+            learner_args += ["--set", o]
+    learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log")
+    actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
+                                           "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
+                                           "--stats", str(run_dir / "actors" / f"a{i}.json"), *a.actor_arg),
+                    logs / f"a{i}.log") for i in range(a.actors)]
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    print(f"run folder: {run_dir} (logs in {logs})")
+    print(f"learner on {endpoint}, {a.actors} actor(s), {threads} torch thread(s) per process")
+    try:
+        learner.start()
+        if not wait_port(port, a.startup_timeout, learner):
+            raise RunFailed(f"the learner did not start listening on {endpoint} "
+                            f"(exit code {learner.poll()}): {learner.last_line()}")
+        with open_session(connect=[endpoint]) as session:
+            alive: set[str] = set()
+            sub = session.liveliness().declare_subscriber(
+                f"{keys.ROOT}/{run_id}/alive/**",
+                lambda s: (alive.add if s.kind == zenoh.SampleKind.PUT else alive.discard)(str(s.key_expr)),
+                history=True)
+            learner_key = keys.alive(run_id, "learner", "0")
+            _wait_role(lambda: learner_key in alive, learner, a.startup_timeout, "the learner")
+            for c in actors:
+                c.start()
+            for c in actors:
+                key = keys.alive(run_id, "actor", c.name)
+                _wait_role(lambda key=key: key in alive, c, a.startup_timeout, f"actor {c.name}")
+            rc = _supervise(learner, actors, a.max_restarts, stop, run_dir)
+            sub.undeclare()
+    finally:
+        if learner.running:
+            log.info("stopping the learner (it writes a final checkpoint)")
+            learner.stop(timeout=120.0)
+        for c in actors:
+            c.stop(timeout=10.0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
+    return rc
+
+
+def _wait_role(present: object, child: object, timeout: float, what: str) -> None:
+    from launch.supervisor import Child
+
+    assert isinstance(child, Child) and callable(present)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if present():
+            return
+        if not child.running:
+            raise RunFailed(f"{what} exited with code {child.poll()} before joining: {child.last_line()}")
+        time.sleep(0.05)
+    raise RunFailed(f"{what} did not appear on Zenoh within {timeout:.0f} s (log: {child.log_path})")
+
+
+def _supervise(learner: object, actors: list, max_restarts: int, stop: threading.Event, run_dir: Path) -> int:
+    from launch.supervisor import Child
+
+    assert isinstance(learner, Child)
+    printed = 0
+    while True:
+        printed = _print_epochs(run_dir / "metrics.csv", printed)
+        if stop.is_set():
+            log.info("interrupted: stopping the run")
+            learner.stop(timeout=120.0)
+            _print_epochs(run_dir / "metrics.csv", printed)
+            return 0
+        rc = learner.poll()
+        if rc is not None:
+            _print_epochs(run_dir / "metrics.csv", printed)
+            if rc == 0:
+                return 0
+            raise RunFailed(f"the learner died (exit code {rc}); its last checkpoint in {run_dir / 'checkpoints'} "
+                            f"is intact: continue with --resume {run_dir.name}. Last log line: {learner.last_line()}")
+        for c in actors:
+            code = c.poll()
+            if code is None or c.proc is None:
+                continue
+            c.exits.append(code)
+            c.proc = None
+            if code == 0:  # a clean stop: the learner left, or --max-batches
+                log.info("actor %s stopped", c.name)
+            elif c.starts <= max_restarts:
+                log.warning("actor %s exited with code %s: restarting it (%d/%d)", c.name, code, c.starts, max_restarts)
+                c.start()
+            else:
+                log.error("actor %s exited with code %s %d times: giving up on it", c.name, code, c.starts)
+                c.gave_up = True
+        if actors and all(c.gave_up for c in actors):
+            learner.stop(timeout=120.0)
+            raise RunFailed("every actor failed repeatedly; the learner was stopped (see the actors' logs)")
+        time.sleep(0.2)
+
+
+def _print_epochs(path: Path, printed: int) -> int:
+    if not path.exists():
+        return printed
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows[printed:]:
+        print(f"epoch {r['epoch']}: version {r['version']}, cost {float(r['cost']):.4f}, "
+              f"val cost {float(r['val_cost']):.4f}, {float(r['instances_per_s']):.0f} inst/s, "
+              f"dropped {r.get('dropped_batches', 0)}", flush=True)
+    return max(printed, len(rows))
 
 
 if __name__ == "__main__":

@@ -49,7 +49,22 @@ def ttest_rule(candidate: np.ndarray, baseline: np.ndarray, alpha: float = 0.05)
 
 class Baseline:
     def eval(self, inst: Instances, cost: Tensor) -> Tensor:
+        """Baseline costs for sampled episodes of `inst` with costs `cost` (computing any rollout)."""
+        return self.from_rollout(inst, cost, None)
+
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+        """As `eval`, with the greedy rollout costs of the current baseline policy already computed
+        elsewhere (an actor), or None to compute them here."""
         raise NotImplementedError
+
+    @property
+    def needs_rollout(self) -> bool:
+        """Whether the baseline currently uses the greedy rollout of a frozen policy."""
+        return False
+
+    def frozen_policy(self) -> AttentionModel | None:
+        """The frozen baseline policy whose greedy rollouts actors compute, if any."""
+        return None
 
     def epoch_end(self, policy: AttentionModel, epoch: int) -> bool:
         return False
@@ -75,7 +90,7 @@ class ExponentialBaseline(Baseline):
         self.beta = beta
         self.value: float | None = None
 
-    def eval(self, inst: Instances, cost: Tensor) -> Tensor:
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
         m = float(cost.mean())
         self.value = m if self.value is None else self.beta * self.value + (1 - self.beta) * m
         return torch.full_like(cost, self.value)
@@ -121,8 +136,15 @@ class RolloutBaseline(Baseline):
         policy.train(was)
         return out
 
-    def eval(self, inst: Instances, cost: Tensor) -> Tensor:
-        bl = self.greedy_costs(self.policy, inst)
+    @property
+    def needs_rollout(self) -> bool:
+        return True
+
+    def frozen_policy(self) -> AttentionModel | None:
+        return self.policy
+
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+        bl = self.greedy_costs(self.policy, inst) if rollout_cost is None else rollout_cost
         self.wins += int((cost < bl).sum())
         self.episodes += cost.numel()
         return bl
@@ -188,13 +210,20 @@ class WarmupBaseline(Baseline):
         self.epochs = max(1, epochs)
         self.alpha = 0.0
 
-    def eval(self, inst: Instances, cost: Tensor) -> Tensor:
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
         if self.alpha >= 1.0:
-            return self.inner.eval(inst, cost)
+            return self.inner.from_rollout(inst, cost, rollout_cost)
         e = self.exp.eval(inst, cost)
         if self.alpha == 0.0:
             return e
-        return self.alpha * self.inner.eval(inst, cost) + (1 - self.alpha) * e
+        return self.alpha * self.inner.from_rollout(inst, cost, rollout_cost) + (1 - self.alpha) * e
+
+    @property
+    def needs_rollout(self) -> bool:
+        return self.alpha > 0.0 and self.inner.needs_rollout
+
+    def frozen_policy(self) -> AttentionModel | None:
+        return self.inner.frozen_policy()
 
     def epoch_end(self, policy: AttentionModel, epoch: int) -> bool:
         updated = self.inner.epoch_end(policy, epoch)

@@ -23,14 +23,16 @@ from common.config import Config, config_from_dict
 from common.model.policy import AttentionModel
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances
+from common.wire.messages import RolloutBatch
 from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, WarmupBaseline
 from learner.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from learner.reinforce import learning_rate, reinforce_loss
+from learner.reinforce import importance_weights, learning_rate, reinforce_loss
 
 log = logging.getLogger(__name__)
 
 METRICS = ["epoch", "version", "cost", "baseline_cost", "win_rate", "loss", "lr", "grad_norm",
-           "baseline_updates", "val_cost", "instances_per_s", "epoch_s"]
+           "baseline_updates", "val_cost", "instances_per_s", "epoch_s", "importance", "policy_lag",
+           "accepted_batches", "dropped_batches"]
 
 # Seed-stream tags (the data of epoch e, batch b is stream_seed(seed, TAG, e, b)).
 DATA, VAL, HELD, INIT, CALIB = 0, 1, 2, 3, 4
@@ -56,24 +58,39 @@ class StepStats:
     baseline_cost: float
     loss: float
     grad_norm: float
+    importance: float = 1.0
+    lag: int = 0
+
+
+def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances, actions: torch.Tensor,
+           cost: torch.Tensor, baseline_cost: torch.Tensor, grad_clip: float, h: torch.Tensor | None = None,
+           behaviour_ll: torch.Tensor | None = None) -> StepStats:
+    """The learner's update: the routes' log-likelihood under the current weights (teacher forcing,
+    all steps at once), REINFORCE against the baseline costs, truncated importance weights when the
+    routes came from an older policy version (`behaviour_ll`), gradient clipping, one Adam step."""
+    policy.train()
+    ll = policy.evaluate(inst, actions, h=h)
+    weight = None if behaviour_ll is None else importance_weights(ll, behaviour_ll)
+    loss = reinforce_loss(cost, baseline_cost, ll, weight)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    gn = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
+    optimizer.step()
+    return StepStats(float(cost.mean()), float(baseline_cost.mean()), loss.item(), float(gn),
+                     1.0 if weight is None else float(weight.mean()))
 
 
 def reinforce_step(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances,
                    baseline: Callable[[Instances, torch.Tensor], torch.Tensor], sampler: torch.Generator,
                    grad_clip: float) -> StepStats:
-    """One REINFORCE update; `baseline(inst, sampled_cost)` gives the baseline costs."""
+    """One serial REINFORCE step (the in-process actor and the learner in one): encode once with
+    gradients, sample routes from the detached embeddings, `baseline(inst, sampled_cost)`, update."""
     policy.train()
     h = policy.encode(inst)
     with torch.no_grad():
         roll = policy.decode(inst, "sample", sampler, h=h.detach())
     bl = baseline(inst, roll.cost)
-    ll = policy.evaluate(inst, roll.actions, h=h)
-    loss = reinforce_loss(roll.cost, bl, ll)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    gn = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
-    optimizer.step()
-    return StepStats(float(roll.cost.mean()), float(bl.mean()), loss.item(), float(gn))
+    return update(policy, optimizer, inst, roll.actions, roll.cost, bl, grad_clip, h=h)
 
 
 @dataclass
@@ -87,6 +104,10 @@ class Trainer:
     sampler: torch.Generator = field(init=False)
     epoch: int = 0
     version: int = 0
+    epoch_steps: int = 0
+    recomputed_baselines: int = 0
+    baseline_updated: bool = False
+    extra_state: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         torch.manual_seed(stream_seed(self.cfg.train.seed, INIT))
@@ -119,56 +140,96 @@ class Trainer:
         return float(torch.cat(costs).mean())
 
     # ------------------------------------------------------------------ epochs
-    def train_epoch(self) -> dict[str, Any]:
-        t = self.cfg.train
-        e = self.epoch
-        lr = learning_rate(t, e)
+    def apply(self, batch: RolloutBatch) -> StepStats:
+        """The learner's update from an actor's rollout batch (distributed mode).
+
+        The actor's baseline costs are used when they come from the current baseline policy;
+        otherwise (the baseline was updated since) the learner recomputes them."""
+        use = batch.baseline_cost if batch.baseline_version == self.baseline.updates else None
+        if self.baseline.needs_rollout and use is None:
+            self.recomputed_baselines += 1
+        bl = self.baseline.from_rollout(batch.inst, batch.cost, use)
+        s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
+                   behaviour_ll=batch.log_likelihood)
+        s.lag = self.version - batch.policy_version
+        self.version += 1
+        self.epoch_steps += 1
+        return s
+
+    def begin_epoch(self) -> float:
+        lr = learning_rate(self.cfg.train, self.epoch)
         for g in self.optimizer.param_groups:
             g["lr"] = lr
-        t0 = time.perf_counter()
-        stats: list[StepStats] = []
-        bar = tqdm(range(t.batches_per_epoch), desc=f"epoch {e}", disable=not self.progress, leave=False)
-        for b in bar:
-            s = self.step(self.batch(e, b))
-            stats.append(s)
-            bar.set_postfix(cost=f"{s.cost:.3f}", bl=f"{s.baseline_cost:.3f}")
-        train_s = time.perf_counter() - t0
+        self._epoch_t0 = time.perf_counter()
+        self._epoch_stats = []
+        self._epoch_episodes = 0
+        return lr
+
+    def record(self, s: StepStats, episodes: int) -> None:
+        self._epoch_stats.append(s)
+        self._epoch_episodes += episodes
+
+    def end_epoch(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Epoch bookkeeping: norms recalibrated, the baseline rule, validation, one metrics row."""
+        stats = self._epoch_stats
+        train_s = time.perf_counter() - self._epoch_t0
         win = self.baseline.win_share()
         self.policy.calibrate_norms(self.calib_set)
-        self.baseline.epoch_end(self.policy, e)
+        self.baseline_updated = self.baseline.epoch_end(self.policy, self.epoch)
         val = self.validate()
-        n = len(stats)
+        n = max(1, len(stats))
         row = {
-            "epoch": e,
+            "epoch": self.epoch,
             "version": self.version,
             "cost": sum(s.cost for s in stats) / n,
             "baseline_cost": sum(s.baseline_cost for s in stats) / n,
             "win_rate": win,
             "loss": sum(s.loss for s in stats) / n,
-            "lr": lr,
+            "lr": learning_rate(self.cfg.train, self.epoch),
             "grad_norm": sum(s.grad_norm for s in stats) / n,
             "baseline_updates": self.baseline.updates,
             "val_cost": val,
-            "instances_per_s": n * t.batch_size / train_s,
-            "epoch_s": time.perf_counter() - t0,
+            "instances_per_s": self._epoch_episodes / train_s,
+            "epoch_s": time.perf_counter() - self._epoch_t0,
+            "importance": sum(s.importance for s in stats) / n,
+            "policy_lag": sum(s.lag for s in stats) / n,
+            "accepted_batches": len(stats),
+            "dropped_batches": 0,
+            **(extra or {}),
         }
         self.epoch += 1
+        self.epoch_steps = 0
+        self._append_metrics(row)
+        self.save()
+        log.info("epoch %d: cost %.4f baseline %.4f val %.4f (%.0f inst/s)", row["epoch"], row["cost"],
+                 row["baseline_cost"], row["val_cost"], row["instances_per_s"])
         return row
+
+    def train_epoch(self) -> dict[str, Any]:
+        """One serial epoch: the in-process actor samples each batch, the learner updates."""
+        t = self.cfg.train
+        self.begin_epoch()
+        bar = tqdm(range(t.batches_per_epoch), desc=f"epoch {self.epoch}", disable=not self.progress, leave=False)
+        for b in bar:
+            s = self.step(self.batch(self.epoch, b))
+            self.record(s, t.batch_size)
+            bar.set_postfix(cost=f"{s.cost:.3f}", bl=f"{s.baseline_cost:.3f}")
+        return self.end_epoch()
 
     def run(self, epochs: int | None = None) -> list[dict[str, Any]]:
         """Train until `epochs` epochs are done in total (default: the config's), checkpointing each."""
         total = self.cfg.train.epochs if epochs is None else epochs
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.toml").write_text(self.cfg.to_toml())
+        self.write_config()
         rows = []
         while self.epoch < total:
-            row = self.train_epoch()
-            self._append_metrics(row)
-            self.save()
-            log.info("epoch %d: cost %.4f baseline %.4f val %.4f (%.0f inst/s)", row["epoch"], row["cost"],
-                     row["baseline_cost"], row["val_cost"], row["instances_per_s"])
-            rows.append(row)
+            rows.append(self.train_epoch())
         return rows
+
+    def write_config(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        path = self.run_dir / "config.toml"
+        if not path.exists():
+            path.write_text(self.cfg.to_toml())
 
     def _append_metrics(self, row: dict[str, Any]) -> None:
         path = self.run_dir / "metrics.csv"
@@ -187,8 +248,10 @@ class Trainer:
             "baseline": self.baseline.state_dict(),
             "rng": {"sampler": self.sampler.get_state(), "torch": torch.get_rng_state()},
             "epoch": self.epoch,
+            "epoch_steps": self.epoch_steps,
             "version": self.version,
             "config": self.cfg.to_dict(),
+            "extra": self.extra_state,
         }
 
     def save(self) -> Path:
@@ -202,6 +265,8 @@ class Trainer:
         torch.set_rng_state(state["rng"]["torch"])
         self.epoch = int(state["epoch"])
         self.version = int(state["version"])
+        self.epoch_steps = int(state.get("epoch_steps", 0))
+        self.extra_state = dict(state.get("extra", {}))
         self._truncate_metrics(self.epoch)
 
     def _truncate_metrics(self, epoch: int) -> None:

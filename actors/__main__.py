@@ -1,0 +1,85 @@
+"""The actor role: sample episodes under the learner's newest policy and its baseline policy.
+
+    python -m actors --run-id RUN --actor-id a0 [--connect tcp/127.0.0.1:7447]
+                     [--preset P] [--config FILE] [--set section.field=value ...]
+
+Without --preset/--config/--set the actor adopts the configuration the learner publishes with its
+weights; with them, its model must match the learner's (checked by hash). It stops when the
+learner goes away, on SIGTERM, or after --max-batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.config import PRESETS, load_config
+from common.errors import ConfigError, run_main
+from common.process import die_with_parent
+from common.threads import set_threads
+from common.wire.keys import check_chunk
+from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
+
+log = logging.getLogger("actors")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m actors", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run-id", required=True)
+    ap.add_argument("--actor-id", default=f"a{os.getpid()}")
+    ap.add_argument("--incarnation", type=int, default=None,
+                    help="restart counter (default: from the pid and clock, unique per start)")
+    ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--max-inflight", type=int, default=1, help="unacknowledged batches before waiting")
+    ap.add_argument("--max-batches", type=int, default=None, help="stop after this many batches")
+    ap.add_argument("--weights-every", type=int, default=1, help="load new weights at most every K batches")
+    ap.add_argument("--join-timeout", type=float, default=60.0, help="seconds to wait for the learner's weights")
+    ap.add_argument("--stats", default=None, help="write the actor's counters as JSON here on exit")
+    add_zenoh_args(ap)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from actors.worker import Actor, ActorOptions
+
+    a = build_parser().parse_args(argv)
+    die_with_parent()
+    check_chunk(a.run_id, "run id")
+    check_chunk(a.actor_id, "actor id")
+    for name in ("max_inflight", "weights_every"):
+        if getattr(a, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1")
+    if a.join_timeout <= 0:
+        raise ConfigError("--join-timeout must be > 0")
+    set_threads(a.threads)
+    cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
+    if not a.connect:
+        a.connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    incarnation = a.incarnation if a.incarnation is not None else (os.getpid() << 20) ^ int.from_bytes(os.urandom(3))
+    opts = ActorOptions(a.run_id, a.actor_id, incarnation, a.max_inflight, join_timeout=a.join_timeout,
+                        max_batches=a.max_batches, weights_every=a.weights_every)
+    with session_from_args(a) as session:
+        actor = Actor(session, opts, cfg)
+
+        def on_signal(signum: int, frame: object) -> None:
+            actor.stop.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        try:
+            rc = actor.run()
+        finally:
+            if a.stats:
+                actor.write_stats(Path(a.stats))
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

@@ -1,0 +1,228 @@
+"""An actor: samples episodes under the newest policy it has and greedy-rolls the baseline policy.
+
+Weights arrive on the run's weights key (and, at start, from a query to it); the actor loads a
+version only when it is newer than the one it holds, and a policy only when the learner's model
+hash matches its own configuration. It sends one :class:`RolloutBatch` per `batch_size`
+instances, numbered 0, 1, 2, ... within its incarnation, and keeps at most `max_inflight` batches
+that the learner has not acknowledged yet (acknowledgements come on the run's acks key),
+so actors never run far ahead of the learner on a small machine. It stops when the learner's
+liveliness token goes away, on SIGTERM, or after `max_batches`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import zenoh
+
+from common.config import Config, config_from_dict
+from common.errors import ConfigError
+from common.model.policy import AttentionModel
+from common.vrp import generate, stream_seed
+from common.wire import keys
+from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
+
+log = logging.getLogger(__name__)
+
+ACTOR_DATA, ACTOR_SAMPLE = 10, 11  # seed-stream tags
+
+
+@dataclass
+class ActorOptions:
+    run_id: str
+    actor_id: str
+    incarnation: int = 0
+    max_inflight: int = 1
+    ack_timeout: float = 10.0
+    join_timeout: float = 60.0
+    max_batches: int | None = None
+    weights_every: int = 1  # load new weights at most every this many batches (forces lag when > 1)
+
+
+class Actor:
+    def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None) -> None:
+        self.session = session
+        self.o = opts
+        self.cfg = cfg
+        self.policy: AttentionModel | None = None
+        self.baseline: AttentionModel | None = None
+        self.version = -1
+        self.baseline_version = -1
+        self.baseline_needed = False
+        self.acked = -1
+        self.sent = 0
+        self.loads = 0
+        self.stop = threading.Event()
+        self.learner_seen = False
+        self._lock = threading.Lock()
+        self._pending: dict[str, WeightsMessage] = {}
+        self._source = f"{opts.actor_id}:{opts.incarnation}"
+        self._num = zlib.crc32(opts.actor_id.encode())
+
+    # ------------------------------------------------------------------ callbacks (zenoh threads)
+    def _offer(self, payload: bytes) -> None:
+        try:
+            msg = WeightsMessage.decode(payload)
+        except WireError as exc:
+            log.warning("ignored a bad weights message: %s", exc)
+            return
+        with self._lock:
+            cur = self._pending.get(msg.kind)
+            held = self.version if msg.kind == "policy" else self.baseline_version
+            if msg.version > held and (cur is None or msg.version > cur.version):
+                self._pending[msg.kind] = msg
+            elif msg.kind == "policy":
+                self.baseline_needed = msg.baseline_needed if msg.version >= self.version else self.baseline_needed
+
+    def _on_weights(self, sample: zenoh.Sample) -> None:
+        self._offer(sample.payload.to_bytes())
+
+    def _on_acks(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = AckMessage.decode(sample.payload.to_bytes())
+        except WireError as exc:
+            log.warning("ignored a bad acknowledgement message: %s", exc)
+            return
+        seq = msg.acks.get(self._source)
+        if seq is not None:
+            self.acked = max(self.acked, seq)
+
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.learner_seen = True
+        elif self.learner_seen:
+            log.info("the learner left: stopping")
+            self.stop.set()
+
+    # ------------------------------------------------------------------ weights
+    def _fetch(self, key: str) -> None:
+        for reply in self.session.get(key, timeout=2.0):
+            if reply.ok is not None:
+                self._offer(reply.ok.payload.to_bytes())
+
+    def _model(self, msg: WeightsMessage) -> AttentionModel:
+        if self.cfg is None:
+            if msg.config is None:
+                raise ConfigError("the learner's weights carry no configuration; start the actor with --preset")
+            self.cfg = config_from_dict(msg.config)
+        if self.cfg.model_hash() != msg.config_hash:
+            raise ConfigError(f"model mismatch: this actor's config hash {self.cfg.model_hash()} != the learner's "
+                              f"{msg.config_hash} (start the actor with the learner's preset and overrides)")
+        return AttentionModel(self.cfg)
+
+    def apply_pending(self) -> bool:
+        """Load any newer weights received; True when the policy changed."""
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        changed = False
+        for kind in ("policy", "baseline"):
+            msg = pending.get(kind)
+            if msg is None:
+                continue
+            if kind == "policy":
+                if self.policy is None:
+                    self.policy = self._model(msg)
+                self.policy.load_state_dict(msg.state)
+                self.version = msg.version
+                self.baseline_needed = msg.baseline_needed
+                changed = True
+                self.loads += 1
+            else:
+                if self.baseline is None:
+                    self.baseline = self._model(msg).eval()
+                self.baseline.load_state_dict(msg.state)
+                self.baseline_version = msg.version
+        return changed
+
+    # ------------------------------------------------------------------ one batch
+    @torch.no_grad()
+    def rollout(self, seq: int, sampler: torch.Generator) -> RolloutBatch:
+        assert self.policy is not None and self.cfg is not None
+        seed = stream_seed(self.cfg.train.seed, ACTOR_DATA, self._num, self.o.incarnation, seq)
+        inst = generate(self.cfg.problem, self.cfg.train.batch_size, seed)
+        self.policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
+        roll = self.policy.decode(inst, "sample", sampler)
+        bl_cost, bl_version = None, None
+        if self.baseline_needed and self.baseline is not None:
+            bl_cost = self.baseline.decode(inst, "greedy").cost
+            bl_version = self.baseline_version
+        return RolloutBatch(self.o.actor_id, self.o.incarnation, seq, self.version, bl_version, inst, roll.actions,
+                            roll.cost, roll.log_likelihood, bl_cost, seed)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> int:
+        o, s = self.o, self.session
+        token = s.liveliness().declare_token(keys.alive(o.run_id, "actor", o.actor_id))
+        subs = [s.declare_subscriber(keys.weights(o.run_id), self._on_weights),
+                s.declare_subscriber(keys.baseline(o.run_id), self._on_weights),
+                s.declare_subscriber(keys.acks(o.run_id), self._on_acks),
+                s.liveliness().declare_subscriber(keys.alive(o.run_id, "learner"), self._on_learner, history=True)]
+        pub = s.declare_publisher(keys.rollouts(o.run_id, o.actor_id))
+        try:
+            if not self._join():
+                raise ConfigError(f"no weights from a learner of run {o.run_id!r} within {o.join_timeout:.0f} s "
+                                  "(is the learner running, and --connect pointing at it?)")
+            self.apply_pending()
+            log.info("actor %s (incarnation %d) joined at policy version %d", o.actor_id, o.incarnation, self.version)
+            sampler = torch.Generator().manual_seed(stream_seed(self.cfg.train.seed if self.cfg else 0, ACTOR_SAMPLE,
+                                                                self._num, o.incarnation))
+            seq = 0
+            while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
+                if not self._wait_credit(seq):  # first: the acknowledgement follows the newer weights
+                    break
+                if seq % o.weights_every == 0:
+                    self.apply_pending()
+                batch = self.rollout(seq, sampler)
+                pub.put(batch.encode())
+                seq += 1
+                self.sent = seq
+        finally:
+            pub.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            token.undeclare()
+        log.info("actor %s stopped after %d batches (%d weight loads, last version %d)", o.actor_id, self.sent,
+                 self.loads, self.version)
+        return 0
+
+    def _join(self) -> bool:
+        end = time.monotonic() + self.o.join_timeout
+        while time.monotonic() < end and not self.stop.is_set():
+            self._fetch(keys.weights(self.o.run_id))
+            with self._lock:
+                have = "policy" in self._pending
+            if have:
+                self._fetch(keys.baseline(self.o.run_id))
+                return True
+            time.sleep(0.2)
+        return False
+
+    def _wait_credit(self, seq: int) -> bool:
+        """Block while `max_inflight` batches are unacknowledged (at most `ack_timeout` s)."""
+        end = time.monotonic() + self.o.ack_timeout
+        while seq - self.acked - 1 >= self.o.max_inflight:
+            if self.stop.is_set():
+                return False
+            if time.monotonic() > end:
+                log.info("no acknowledgement for %.0f s: sending anyway", self.o.ack_timeout)
+                break
+            time.sleep(0.002)
+        return True
+
+    def stats(self) -> dict[str, Any]:
+        return {"actor": self.o.actor_id, "incarnation": self.o.incarnation, "sent": self.sent,
+                "loads": self.loads, "version": self.version}
+
+    def write_stats(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.stats()))
+        tmp.replace(path)

@@ -1,0 +1,24 @@
+"""Process hygiene for roles started by `launch.local`: stop when the launcher dies."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+
+ENV = "QROUTE_PARENT_PID"
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """If started by launch.local (QROUTE_PARENT_PID set), get SIGTERM when the launcher dies,
+    even by `kill -9`; exit at once if it is already gone. Linux only; a no-op elsewhere."""
+    parent = os.environ.get(ENV)
+    if not parent:
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != parent:
+        os.kill(os.getpid(), signal.SIGTERM)

@@ -1,0 +1,60 @@
+"""Every Zenoh key expression of a run, in one place (DESIGN.md "Transport").
+
+    qroute/<run>/weights               policy weights (latest version; also answered as a query)
+    qroute/<run>/baseline              baseline-policy weights (same message type)
+    qroute/<run>/rollouts/<actor>      rollout batches of one actor
+    qroute/<run>/acks                  the learner's acknowledgements of rollout batches
+    qroute/<run>/qpu/jobs              circuit jobs for the QPU gateway (query/reply)
+    qroute/<run>/alive/<role>/<id>     liveliness tokens
+"""
+
+from __future__ import annotations
+
+import re
+
+from common.errors import ConfigError
+
+ROOT = "qroute"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+ROLES = ("learner", "actor", "gateway")
+
+
+def check_chunk(value: str, what: str) -> str:
+    """A run id or actor id must be one plain key chunk (no '/', '*', '$', '?', '#', spaces)."""
+    if not _CHUNK.match(value):
+        raise ConfigError(f"{what} {value!r} may only hold letters, digits, '_', '.', '-'")
+    return value
+
+
+def weights(run: str) -> str:
+    return f"{ROOT}/{check_chunk(run, 'run id')}/weights"
+
+
+def baseline(run: str) -> str:
+    return f"{ROOT}/{check_chunk(run, 'run id')}/baseline"
+
+
+def acks(run: str) -> str:
+    return f"{ROOT}/{check_chunk(run, 'run id')}/acks"
+
+
+def rollouts(run: str, actor: str | None = None) -> str:
+    """One actor's rollout key, or (actor None) the expression matching all actors."""
+    tail = "*" if actor is None else check_chunk(actor, "actor id")
+    return f"{ROOT}/{check_chunk(run, 'run id')}/rollouts/{tail}"
+
+
+def qpu_jobs(run: str) -> str:
+    return f"{ROOT}/{check_chunk(run, 'run id')}/qpu/jobs"
+
+
+def alive(run: str, role: str, ident: str | None = None) -> str:
+    """A role's liveliness token key, or (ident None) the expression matching all of that role."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+    tail = "*" if ident is None else check_chunk(ident, f"{role} id")
+    return f"{ROOT}/{check_chunk(run, 'run id')}/alive/{role}/{tail}"
+
+
+def last_chunk(key: str) -> str:
+    return str(key).rsplit("/", 1)[-1]

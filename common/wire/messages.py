@@ -1,0 +1,246 @@
+"""Messages between roles: msgpack maps with a schema version, tensors as raw little-endian bytes.
+
+Never pickle. Every decoder checks types, shapes and ranges and raises :class:`WireError` (one
+line naming the problem) on anything malformed, so a garbled payload is logged and dropped by the
+receiver instead of crashing it.
+
+- :class:`WeightsMessage`: a policy's `state_dict` as safetensors bytes plus a header (kind
+  `policy` or `baseline`, version, config hash, baseline version, whether actors must roll out the
+  baseline, and the run's configuration so that an actor started by hand can adopt it).
+- :class:`AckMessage`: the learner's acknowledgements `{actor:incarnation: last sequence number
+  handled}` after each batch, which actors use for flow control.
+- :class:`RolloutBatch`: the instances an actor sampled, the routes, costs, baseline costs, the
+  actor's log-likelihoods, the policy and baseline versions, the actor id, its incarnation and a
+  sequence number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from torch import Tensor
+
+from common.errors import QrouteError
+from common.vrp.env import Instances
+
+SCHEMA = 1
+_DTYPES = {"f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dtype("<f8")),
+           "i64": (torch.int64, np.dtype("<i8")), "i32": (torch.int32, np.dtype("<i4")),
+           "i16": (torch.int16, np.dtype("<i2")), "u8": (torch.uint8, np.dtype("u1"))}
+_BY_TORCH = {t: name for name, (t, _) in _DTYPES.items()}
+MAX_ELEMENTS = 1 << 26
+
+
+class WireError(QrouteError):
+    """A message that cannot be decoded or fails its checks."""
+
+
+# ---------------------------------------------------------------------------- tensors
+def pack_tensor(t: Tensor) -> dict[str, Any]:
+    t = t.detach().cpu().contiguous()
+    if t.dtype not in _BY_TORCH:
+        raise TypeError(f"no wire dtype for {t.dtype}")
+    name = _BY_TORCH[t.dtype]
+    return {"dtype": name, "shape": list(t.shape), "data": t.numpy().astype(_DTYPES[name][1], copy=False).tobytes()}
+
+
+def unpack_tensor(obj: Any, what: str) -> Tensor:
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise WireError(f"{what}: not a tensor record")
+    name, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if name not in _DTYPES:
+        raise WireError(f"{what}: unknown dtype {name!r}")
+    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape) or len(shape) > 6:
+        raise WireError(f"{what}: bad shape {shape!r}")
+    if not isinstance(data, bytes):
+        raise WireError(f"{what}: data is not bytes")
+    count = math.prod(shape)
+    if count > MAX_ELEMENTS:
+        raise WireError(f"{what}: {count} elements is too many")
+    np_dtype = _DTYPES[name][1]
+    if len(data) != count * np_dtype.itemsize:
+        raise WireError(f"{what}: {len(data)} bytes for shape {shape} of {name}")
+    arr = np.frombuffer(data, dtype=np_dtype).reshape(shape)
+    return torch.from_numpy(arr.copy())
+
+
+def _unpack_map(payload: bytes, kind: str) -> dict[str, Any]:
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types for garbage
+        raise WireError(f"{kind}: not msgpack ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise WireError(f"{kind}: not a map")
+    if obj.get("schema") != SCHEMA:
+        raise WireError(f"{kind}: schema {obj.get('schema')!r}, expected {SCHEMA}")
+    if obj.get("type") != kind:
+        raise WireError(f"expected a {kind} message, got {obj.get('type')!r}")
+    return obj
+
+
+def _field(obj: dict[str, Any], name: str, typ: type | tuple[type, ...], kind: str) -> Any:
+    if name not in obj:
+        raise WireError(f"{kind}: missing field {name!r}")
+    value = obj[name]
+    if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+        raise WireError(f"{kind}: field {name!r} has type {type(value).__name__}")
+    return value
+
+
+# ---------------------------------------------------------------------------- weights
+@dataclass
+class WeightsMessage:
+    kind: str  # "policy" or "baseline"
+    version: int
+    config_hash: str
+    baseline_version: int
+    state: dict[str, Tensor]
+    baseline_needed: bool = True
+    config: dict[str, Any] | None = None  # the learner's run configuration (actors may adopt it)
+
+    def encode(self) -> bytes:
+        header = {"schema": SCHEMA, "type": "weights", "kind": self.kind, "version": self.version,
+                  "config_hash": self.config_hash, "baseline_version": self.baseline_version,
+                  "baseline_needed": self.baseline_needed,
+                  "config": None if self.config is None else json.dumps(self.config),
+                  "tensors": st_save({k: v.detach().cpu().contiguous() for k, v in self.state.items()})}
+        return msgpack.packb(header, use_bin_type=True)
+
+    @staticmethod
+    def peek(payload: bytes) -> tuple[str, int]:
+        """(kind, version) without loading the tensors."""
+        m = WeightsMessage.decode(payload, load=False)
+        return m.kind, m.version
+
+    @classmethod
+    def decode(cls, payload: bytes, load: bool = True) -> WeightsMessage:
+        k = "weights"
+        obj = _unpack_map(payload, k)
+        kind = _field(obj, "kind", str, k)
+        if kind not in ("policy", "baseline"):
+            raise WireError(f"weights: kind {kind!r}")
+        version = _field(obj, "version", int, k)
+        bversion = _field(obj, "baseline_version", int, k)
+        if version < 0 or bversion < 0:
+            raise WireError("weights: negative version")
+        config = obj.get("config")
+        if config is not None:
+            try:
+                config = json.loads(config)
+            except (TypeError, ValueError):
+                raise WireError("weights: config is not JSON") from None
+            if not isinstance(config, dict):
+                raise WireError("weights: config is not a map")
+        blob = _field(obj, "tensors", bytes, k)
+        state: dict[str, Tensor] = {}
+        if load:
+            try:
+                state = st_load(blob)
+            except Exception as exc:
+                raise WireError(f"weights: bad safetensors payload ({type(exc).__name__})") from None
+        return cls(kind, version, _field(obj, "config_hash", str, k), bversion, state,
+                   bool(_field(obj, "baseline_needed", bool, k)), config)
+
+
+@dataclass
+class AckMessage:
+    version: int
+    acks: dict[str, int]
+
+    def encode(self) -> bytes:
+        return msgpack.packb({"schema": SCHEMA, "type": "acks", "version": self.version, "acks": self.acks},
+                             use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> AckMessage:
+        obj = _unpack_map(payload, "acks")
+        acks = _field(obj, "acks", dict, "acks")
+        if not all(isinstance(a, str) and isinstance(s, int) for a, s in acks.items()):
+            raise WireError("acks: must map actor keys to sequence numbers")
+        return cls(_field(obj, "version", int, "acks"), acks)
+
+
+# ---------------------------------------------------------------------------- rollouts
+@dataclass
+class RolloutBatch:
+    actor: str
+    incarnation: int
+    seq: int
+    policy_version: int
+    baseline_version: int | None  # None: no baseline rollout in this batch
+    inst: Instances
+    actions: Tensor  # [B, T] long
+    cost: Tensor  # [B]
+    log_likelihood: Tensor  # [B] under the actor's policy version
+    baseline_cost: Tensor | None  # [B] greedy cost of the baseline policy, or None
+    data_seed: int = -1
+
+    @property
+    def source(self) -> tuple[str, int]:
+        """The actor incarnation that produced the batch (sequence numbers count per source)."""
+        return self.actor, self.incarnation
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.cost.shape[0])
+
+    def encode(self) -> bytes:
+        msg = {"schema": SCHEMA, "type": "rollout", "actor": self.actor, "incarnation": self.incarnation,
+               "seq": self.seq, "policy_version": self.policy_version, "baseline_version": self.baseline_version,
+               "data_seed": self.data_seed, "split": self.inst.split,
+               "locs": pack_tensor(self.inst.locs.float()), "demand": pack_tensor(self.inst.demand.to(torch.int32)),
+               "capacity": pack_tensor(self.inst.capacity.to(torch.int32)),
+               "actions": pack_tensor(self.actions.to(torch.int16 if self.inst.num_nodes < 32000 else torch.int32)),
+               "cost": pack_tensor(self.cost.float()), "log_likelihood": pack_tensor(self.log_likelihood.float()),
+               "baseline_cost": None if self.baseline_cost is None else pack_tensor(self.baseline_cost.float())}
+        return msgpack.packb(msg, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> RolloutBatch:
+        k = "rollout"
+        obj = _unpack_map(payload, k)
+        actor = _field(obj, "actor", str, k)
+        inc = _field(obj, "incarnation", int, k)
+        seq = _field(obj, "seq", int, k)
+        pv = _field(obj, "policy_version", int, k)
+        bv = obj.get("baseline_version")
+        if bv is not None and (not isinstance(bv, int) or isinstance(bv, bool) or bv < 0):
+            raise WireError("rollout: bad baseline_version")
+        if seq < 0 or pv < 0:
+            raise WireError("rollout: negative seq or policy_version")
+        split = _field(obj, "split", bool, k)
+        locs = unpack_tensor(obj.get("locs"), "rollout.locs").float()
+        demand = unpack_tensor(obj.get("demand"), "rollout.demand").float()
+        capacity = unpack_tensor(obj.get("capacity"), "rollout.capacity").float()
+        actions = unpack_tensor(obj.get("actions"), "rollout.actions").long()
+        cost = unpack_tensor(obj.get("cost"), "rollout.cost")
+        ll = unpack_tensor(obj.get("log_likelihood"), "rollout.log_likelihood")
+        bl = None if obj.get("baseline_cost") is None else unpack_tensor(obj["baseline_cost"], "rollout.baseline_cost")
+        if locs.dim() != 3 or locs.shape[2] != 2 or locs.shape[0] == 0 or locs.shape[1] < 2:
+            raise WireError(f"rollout: locs shape {list(locs.shape)}")
+        b, n = locs.shape[:2]
+        checks = [
+            (demand.shape == (b, n), "demand shape"), (capacity.shape == (b,), "capacity shape"),
+            (actions.dim() == 2 and actions.shape[0] == b, "actions shape"),
+            (cost.shape == (b,) and ll.shape == (b,), "cost / log_likelihood shape"),
+            (bl is None or bl.shape == (b,), "baseline_cost shape"),
+            ((bl is None) == (bv is None), "baseline_cost without baseline_version or the reverse"),
+            (bool(torch.isfinite(locs).all()) and bool(torch.isfinite(cost).all()), "non-finite locs or cost"),
+            (bool((demand >= 0).all()) and bool((demand[:, 0] == 0).all()), "negative demand or depot demand"),
+            (bool((capacity > 0).all()), "non-positive capacity"),
+            (actions.numel() == 0 or (int(actions.min()) >= 0 and int(actions.max()) < n), "action out of range"),
+            (bool((ll <= 1e-4).all()), "positive log-likelihood"),
+        ]
+        for ok, what in checks:
+            if not ok:
+                raise WireError(f"rollout: {what}")
+        inst = Instances(locs, demand, capacity, split)
+        return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, int(obj.get("data_seed", -1)))

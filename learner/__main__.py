@@ -1,0 +1,106 @@
+"""The learner role: REINFORCE updates from the actors' rollout batches, weights published over Zenoh.
+
+    python -m learner --run-id RUN [--preset P] [--config FILE] [--set section.field=value ...]
+                      [--listen tcp/127.0.0.1:7447] [--connect ENDPOINT] [--resume]
+
+It ends by itself when the configured epochs are done; SIGTERM or Ctrl-C writes a final
+checkpoint and exits 0. Files: runs/<run>/ (config.toml, metrics.csv, checkpoints/, learner_stats.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.config import PRESETS, load_config
+from common.errors import ConfigError, run_main
+from common.process import die_with_parent
+from common.threads import set_threads
+from common.wire.keys import check_chunk
+from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
+
+log = logging.getLogger("learner")
+
+
+def add_config_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
+    ap.add_argument("--config", default=None, help="TOML file with [problem], [model], [train] sections")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=None)
+
+
+def config_overrides(a: argparse.Namespace) -> list[str]:
+    out = list(a.overrides)
+    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
+                      (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
+        if flag is not None:
+            out.append(f"{key}={flag}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m learner", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run-id", required=True)
+    ap.add_argument("--runs-dir", default="runs")
+    ap.add_argument("--resume", action="store_true", help="continue the run from its newest checkpoint")
+    add_config_args(ap)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--publish-every", type=int, default=1, help="publish weights every K versions")
+    ap.add_argument("--checkpoint-every", type=int, default=100, help="checkpoint every K versions")
+    ap.add_argument("--progress", action="store_true", help="a progress bar per epoch")
+    add_zenoh_args(ap)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from learner.distributed import DistributedLearner
+    from learner.trainer import Trainer
+
+    a = build_parser().parse_args(argv)
+    die_with_parent()
+    run_id = check_chunk(a.run_id, "run id")
+    for name in ("publish_every", "checkpoint_every"):
+        if getattr(a, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1")
+    set_threads(a.threads)
+    run_dir = Path(a.runs_dir) / run_id
+    if a.resume:
+        extra = {"epochs": a.epochs} if a.epochs is not None else None
+        trainer = Trainer.resume(run_dir, False, extra)
+        log.info("resumed %s at epoch %d (+%d steps), version %d", run_dir, trainer.epoch, trainer.epoch_steps,
+                 trainer.version)
+    else:
+        if (run_dir / "checkpoints").exists():
+            raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
+        trainer = Trainer(load_config(a.preset, a.config, config_overrides(a)), run_dir, a.progress)
+    if not a.listen:
+        a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    with session_from_args(a) as session:
+        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every)
+
+        def on_signal(signum: int, frame: object) -> None:
+            log.info("signal %d: stopping after the current update", signum)
+            learner.stop.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        log.info("learner of run %s: version %d, listening on %s", run_id, trainer.version,
+                 a.listen or "a loopback port")
+        rows = learner.run()
+        learner.write_stats(run_dir / "learner_stats.json")
+    c = learner.counters
+    log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, %d garbled",
+             trainer.epoch, trainer.version, c.accepted, c.stale, c.duplicates, c.garbled)
+    if rows:
+        print(f"done: epoch {rows[-1]['epoch']}, version {rows[-1]['version']}, val cost {rows[-1]['val_cost']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

@@ -1,0 +1,216 @@
+"""The distributed actor-learner: real processes, real Zenoh on 127.0.0.1 (multicast scouting off)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import torch
+import zenoh
+
+from actors.worker import Actor, ActorOptions
+from common.config import config_from_dict
+from common.wire import keys
+from common.wire.messages import RolloutBatch, WeightsMessage
+from common.wire.session import free_port, open_session
+from learner.checkpoint import latest_checkpoint, load_checkpoint
+from learner.trainer import Trainer
+from tests.test_wire import _batch
+
+SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
+         "--set", "model.encoder_layers=2", "--set", "model.classical_heads=4", "--set", "model.decoder_heads=4",
+         "--set", "train.val_size=256", "--set", "train.ttest_size=256", "--set", "train.lr=3e-4"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _launch(tmp: Path, run: str, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "launch.local", "--runs-dir", str(tmp), "--run-id", run, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+
+
+def _pids(*needles: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if all(n in cmd for n in needles):
+            out.append(int(d.name))
+    return out
+
+
+def _wait(pred, timeout: float = 120.0) -> None:  # a bound against hangs, not a timing assertion
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.1)
+
+
+def _metrics(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _check_counting(run_dir: Path) -> dict:
+    stats = json.loads((run_dir / "learner_stats.json").read_text())
+    assert sum(stats["received"].values()) == stats["accepted"] + stats["dropped_stale"]
+    assert stats["duplicates"] == 0
+    for src, seqs in stats["seen"].items():
+        assert len(seqs) == len(set(seqs)) == stats["received"][src]
+    return stats
+
+
+def test_two_actor_run_trains_and_counts_every_batch_once(tmp_path: Path) -> None:
+    """4 epochs x 15 batches x 64 instances, 2 actors. Measured 2026-12-13: val cost 13.9 -> 9.9."""
+    p = _launch(tmp_path, "two", "--actors", "2", "--epochs", "4", "--batches", "15", *SMALL)
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out
+    run = tmp_path / "two"
+    rows = _metrics(run)
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
+    untrained = Trainer(config_from_dict(tomllib.loads((run / "config.toml").read_text())), tmp_path / "x",
+                        False).validate()  # the same seed: the learner's initial weights and validation set
+    assert float(rows[-1]["val_cost"]) < 0.8 * untrained, (untrained, rows)
+    stats = _check_counting(run)
+    assert stats["accepted"] == 60 and stats["version"] == 60
+    sent = {f"{s['actor']}:{s['incarnation']}": s["sent"]
+            for s in (json.loads(f.read_text()) for f in (run / "actors").glob("*.json"))}
+    assert set(stats["received"]) <= set(sent) and len(sent) == 2
+    for src, seqs in stats["seen"].items():
+        assert max(seqs) < sent[src]  # nothing received that was never sent
+    assert "epoch 3:" in out
+    assert not _pids("--run-id two")  # no orphans
+
+
+def test_late_joiner_gets_current_weights_at_once_across_ports(tmp_path: Path) -> None:
+    """A learner on one loopback port; a hand-started actor session listening on another port and
+    connecting to it; a second actor joins after 6 versions and gets version 6 from its first query."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    learner = subprocess.Popen([sys.executable, "-m", "learner", "--run-id", "late", "--runs-dir", str(tmp_path),
+                                "--listen", endpoint, "--epochs", "1", "--batches", "50", *SMALL[:2], *SMALL[2:]],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+        early = subprocess.run([sys.executable, "-m", "actors", "--run-id", "late", "--actor-id", "early",
+                                "--connect", endpoint, "--max-batches", "6"], capture_output=True, text=True,
+                               env=ENV, timeout=300)
+        assert early.returncode == 0, early.stdout + early.stderr
+        with open_session(listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint]) as s:
+            late = Actor(s, ActorOptions("late", "late", 1, join_timeout=30))
+            versions: list[int] = []
+
+            def seen() -> bool:
+                late._fetch(keys.weights("late"))
+                versions.append(late._pending["policy"].version if "policy" in late._pending else -1)
+                return versions[-1] == 6
+
+            _wait(seen, 60)  # the first query already answers once the learner has handled the 6 batches
+            assert late.apply_pending() and late.version == 6 and late.cfg is not None
+            assert late.cfg.model.embed_dim == 32  # adopted the learner's configuration
+    finally:
+        learner.send_signal(signal.SIGTERM)
+        out, _ = learner.communicate(timeout=120)
+    assert learner.returncode == 0, out
+    assert "actor early joined" in out and "actor early left" in out
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "late" / "checkpoints"))
+    assert ck["version"] == 6 and ck["epoch_steps"] == 6  # the final checkpoint on SIGTERM, mid-epoch
+
+
+def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path) -> None:
+    port = free_port()
+    p = _launch(tmp_path, "kill", "--actors", "2", "--epochs", "3", "--batches", "20", "--port", str(port), *SMALL)
+    versions: list[int] = []
+    with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as s:
+        sub = s.declare_subscriber(keys.weights("kill"),
+                                   lambda m: versions.append(WeightsMessage.peek(m.payload.to_bytes())[1]))
+        _wait(lambda: bool(versions) and max(versions) >= 8, 300)
+        victim = _pids("-m actors", "--run-id kill", "--actor-id a0")
+        assert len(victim) == 1
+        os.kill(victim[0], signal.SIGKILL)
+        _wait(lambda: len(_pids("-m actors", "--run-id kill", "--actor-id a0")) == 1
+              and _pids("-m actors", "--run-id kill", "--actor-id a0") != victim, 60)
+        sub.undeclare()
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out
+    run = tmp_path / "kill"
+    stats = _check_counting(run)
+    assert stats["accepted"] == 60 and stats["version"] == 60  # the learner kept stepping to the end
+    assert len([k for k in stats["received"] if k.startswith("a0:")]) == 2  # two incarnations of a0
+    log = (run / "logs" / "learner.log").read_text()
+    assert log.count("actor a0 joined") == 2 and "actor a0 left" in log
+    assert "restarting it" in out
+
+
+def test_killed_learner_resumes_with_its_counters_and_optimizer(tmp_path: Path) -> None:
+    p = _launch(tmp_path, "res", "--actors", "1", "--epochs", "2", "--batches", "20",
+                "--learner-arg=--checkpoint-every", "--learner-arg=5", *SMALL)
+    ckdir = tmp_path / "res" / "checkpoints"
+
+    def checkpointed() -> bool:
+        ck = latest_checkpoint(ckdir) if ckdir.exists() else None
+        return ck is not None and load_checkpoint(ck)["version"] >= 10
+    _wait(checkpointed, 300)
+    victim = _pids("-m learner", "--run-id res")
+    assert len(victim) == 1
+    os.kill(victim[0], signal.SIGKILL)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 2 and "the learner died" in out and "--resume res" in out, out
+    _wait(lambda: not _pids("--run-id res"), 30)  # the actor stopped too
+    saved = load_checkpoint(latest_checkpoint(ckdir))
+    v0 = saved["version"]
+    assert v0 >= 10
+
+    p = _launch(tmp_path, "ignored", "--actors", "1", "--resume", str(tmp_path / "res"), "--no-progress")
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out
+    log = (tmp_path / "res" / "logs" / "learner.log").read_text()
+    assert f"version {v0}" in log.split("resumed")[1].splitlines()[0]
+    final = load_checkpoint(latest_checkpoint(ckdir))
+    assert final["version"] == 40 and final["epoch"] == 2
+    steps = {int(s["step"]) for s in final["optimizer"]["state"].values()}
+    assert steps == {40}  # Adam's step count continued from the checkpoint, not from zero
+    assert final["extra"]["learner"]["accepted"] == 40  # the counters continued too
+    assert [int(r["epoch"]) for r in _metrics(tmp_path / "res")] == [0, 1]
+    assert saved["baseline"].keys() == final["baseline"].keys()
+
+
+def test_stale_and_garbled_batches_are_dropped_and_counted(tmp_path: Path) -> None:
+    """An actor that loads new weights only every 6 batches, max_policy_lag 2: stale batches are
+    dropped; garbage on the rollout key is logged and dropped; the learner finishes regardless."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    learner = subprocess.Popen([sys.executable, "-m", "learner", "--run-id", "st", "--runs-dir", str(tmp_path),
+                                "--listen", endpoint, "--epochs", "1", "--batches", "12", *SMALL,
+                                "--set", "train.max_policy_lag=2"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    good = _batch(split=True)  # a paper-sized SDVRP batch: the wrong problem for this run
+    garbage = [b"", b"\xff" * 10, b"not msgpack at all", RolloutBatch.encode(good)[:-7],
+               RolloutBatch("x", 1, 0, 0, None, good.inst, good.actions, good.cost, good.log_likelihood,
+                            None).encode()]  # wrong problem size for this run
+    with open_session(connect=[endpoint]) as s:
+        _wait(lambda: any(r.ok is not None for r in s.get(keys.weights("st"), timeout=1.0)), 120)
+        for g in garbage:
+            s.put(keys.rollouts("st", "x"), g)
+        actor = subprocess.run([sys.executable, "-m", "actors", "--run-id", "st", "--actor-id", "lag",
+                                "--connect", endpoint, "--weights-every", "6"], capture_output=True, text=True,
+                               env=ENV, timeout=600)
+    out, _ = learner.communicate(timeout=120)
+    assert learner.returncode == 0 and actor.returncode == 0, out + actor.stderr
+    stats = _check_counting(tmp_path / "st")
+    assert stats["garbled"] == len(garbage)
+    assert stats["dropped_stale"] > 0 and stats["accepted"] == 12
+    assert out.count("dropped a garbled rollout payload") == len(garbage)
+    rows = _metrics(tmp_path / "st")
+    assert int(rows[0]["dropped_batches"]) == stats["dropped_stale"] + len(garbage)
+    assert 0 < float(rows[0]["importance"]) <= 1.0
+    assert zenoh is not None and torch is not None
