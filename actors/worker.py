@@ -58,8 +58,10 @@ class Actor:
         self.baseline_version = -1
         self.baseline_needed = False
         self.acked = -1
+        self.acked_version = -1  # the learner's version when it last acknowledged one of our batches
         self.sent = 0
         self.loads = 0
+        self.timing = {"wait_s": 0.0, "load_s": 0.0, "rollout_s": 0.0, "send_s": 0.0}
         self.stop = threading.Event()
         self.learner_seen = False
         self._lock = threading.Lock()
@@ -93,7 +95,9 @@ class Actor:
             return
         seq = msg.acks.get(self._source)
         if seq is not None:
-            self.acked = max(self.acked, seq)
+            with self._lock:
+                self.acked = max(self.acked, seq)
+                self.acked_version = max(self.acked_version, msg.version)
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -176,12 +180,19 @@ class Actor:
                                                                 self._num, o.incarnation))
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
+                t0 = time.perf_counter()
                 if not self._wait_credit(seq):  # first: the acknowledgement follows the newer weights
                     break
+                t1 = time.perf_counter()
                 if seq % o.weights_every == 0:
                     self.apply_pending()
+                t2 = time.perf_counter()
                 batch = self.rollout(seq, sampler)
+                t3 = time.perf_counter()
                 pub.put(batch.encode())
+                t4 = time.perf_counter()
+                for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
+                    self.timing[k] += dt
                 seq += 1
                 self.sent = seq
         finally:
@@ -215,11 +226,20 @@ class Actor:
                 log.info("no acknowledgement for %.0f s: sending anyway", self.o.ack_timeout)
                 break
             time.sleep(0.002)
+        # The weights of the acknowledging version were published before the ack, but a large
+        # payload can be delivered a moment after a small one: wait for them (bounded).
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and not self.stop.is_set():
+            with self._lock:
+                newest = max(self.version, self._pending["policy"].version if "policy" in self._pending else -1)
+                if newest >= self.acked_version:
+                    break
+            time.sleep(0.001)
         return True
 
     def stats(self) -> dict[str, Any]:
         return {"actor": self.o.actor_id, "incarnation": self.o.incarnation, "sent": self.sent,
-                "loads": self.loads, "version": self.version}
+                "loads": self.loads, "version": self.version, "timing": self.timing}
 
     def write_stats(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

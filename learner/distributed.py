@@ -73,6 +73,7 @@ class DistributedLearner:
         self._inbox: queue.Queue[bytes] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()
         self._latest: dict[str, bytes] = {}
+        self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
         self._restore(trainer.extra_state.get("learner", {}))
 
     # ------------------------------------------------------------------ state in checkpoints
@@ -185,33 +186,44 @@ class DistributedLearner:
             self.publish("policy")
             self.publish("baseline")
             fresh_epoch = True  # the epoch's clock starts with its first batch, not while actors start
+            start = None
             last_ckpt = t.version
             while t.epoch < total and not self.stop.is_set():
                 try:
                     payload = self._inbox.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                start = start or time.perf_counter()
                 if fresh_epoch:
                     t.begin_epoch()
                     fresh_epoch = False
+                t0 = time.perf_counter()
                 outcome = self.handle(payload)
-                if outcome in ("accepted", "stale"):
+                t1 = time.perf_counter()
+                self.timing["update_s"] += t1 - t0
+                if outcome == "accepted" and t.version % self.publish_every == 0:
+                    self.publish("policy")
+                    self.timing["publish_s"] += time.perf_counter() - t1
+                if outcome in ("accepted", "stale"):  # after the weights: an acknowledged actor has them
                     self.session.put(keys.acks(self.run_id), AckMessage(t.version, dict(self.acks)).encode())
                 if outcome != "accepted":
                     continue
-                if t.version % self.publish_every == 0:
-                    self.publish("policy")
                 if t.epoch_steps >= t.cfg.train.batches_per_epoch:
+                    # The version does not change here: actors keep sampling while the epoch ends.
+                    t2 = time.perf_counter()
                     self._snapshot()
                     rows.append(t.end_epoch(self._epoch_extra()))
+                    self.timing["epoch_end_s"] += time.perf_counter() - t2
                     last_ckpt = t.version
                     if t.baseline_updated:
                         self.publish("baseline")
-                    self.publish("policy")  # baseline_needed may have changed with the warm-up
+                    self.publish("policy")  # recalibrated norms; baseline_needed may change with the warm-up
                     fresh_epoch = True
                 elif t.version - last_ckpt >= self.checkpoint_every:
                     self.checkpoint()
                     last_ckpt = t.version
+            if start is not None:
+                self.timing["wall_s"] = time.perf_counter() - start
             if t.version != last_ckpt or self.stop.is_set():
                 self.checkpoint()
         finally:
@@ -229,7 +241,7 @@ class DistributedLearner:
 
     def write_stats(self, path: Path) -> None:
         data = {**self.counters.to_dict(), "version": self.t.version, "epoch": self.t.epoch,
-                "recomputed_baselines": self.t.recomputed_baselines,
+                "recomputed_baselines": self.t.recomputed_baselines, "timing": dict(self.timing),
                 "seen": {k: sorted(v) for k, v in self.seen.items()}}
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(data, indent=1))
