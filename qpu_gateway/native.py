@@ -1,0 +1,185 @@
+"""Compile the logical layout programs to a chip's native gates on its real qubits (no quilc).
+
+Native gate set (Rigetti): RX(+-pi/2), RZ(theta), MEASURE, and on each edge whichever
+two-qubit gate the ISA offers there, CZ or XY(theta).
+
+- Single-qubit gates between two-qubit gates are multiplied into one 2x2 unitary per qubit and
+  emitted as `RZ(lam) RX(-pi/2) RZ(-theta) RX(pi/2) RZ(phi)` (time order) from its ZYZ Euler
+  angles U ~ RZ(phi) RY(theta) RZ(lam), using RY(theta) = RX(pi/2) RZ(-theta) RX(-pi/2)
+  (conjugating Z by RX(pi/2) gives -Y). Diagonal unitaries become one RZ.
+- CNOT(c, t) = H_t CZ(c, t) H_t.
+- On an XY-only edge, CZ is built from two XY(pi/2): with XY(theta) = exp(i theta/4 (XX + YY)),
+  X_b XY(theta) X_b = exp(i theta/4 (XX - YY)), so K = X_b XY(pi/2) X_b XY(pi/2) = exp(i pi/4 XX);
+  (H x H) K (H x H) = exp(i pi/4 ZZ), and exp(i pi/4 ZZ) (RZ(pi/2) x RZ(pi/2)) = e^{-i pi/4} CZ.
+  The tests check every identity numerically and the compiled programs' wavefunctions.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pyquil import Program
+from pyquil.gates import CZ, MEASURE, RX, RZ, XY
+from pyquil.quilbase import Declare, Gate
+
+from common.errors import ConfigError
+from qpu_gateway.topology import Chip
+
+_I = np.eye(2, dtype=complex)
+_H = np.array([[1, 1], [1, -1]], dtype=complex) / math.sqrt(2)
+_X = np.array([[0, 1], [1, 0]], dtype=complex)
+
+
+def rx(t: float) -> np.ndarray:
+    c, s = math.cos(t / 2), math.sin(t / 2)
+    return np.array([[c, -1j * s], [-1j * s, c]])
+
+
+def ry(t: float) -> np.ndarray:
+    c, s = math.cos(t / 2), math.sin(t / 2)
+    return np.array([[c, -s], [s, c]], dtype=complex)
+
+
+def rz(t: float) -> np.ndarray:
+    return np.diag([cmath.exp(-0.5j * t), cmath.exp(0.5j * t)])
+
+
+ONE_QUBIT = {"RX": lambda p: rx(p[0]), "RY": lambda p: ry(p[0]), "RZ": lambda p: rz(p[0]), "H": lambda p: _H,
+             "X": lambda p: _X, "I": lambda p: _I}
+
+
+def zyz(u: np.ndarray) -> tuple[float, float, float]:
+    """(phi, theta, lam) with u = e^{i g} RZ(phi) RY(theta) RZ(lam)."""
+    v = u / cmath.sqrt(np.linalg.det(u))
+    theta = 2 * math.atan2(abs(v[1, 0]), abs(v[0, 0]))
+    if abs(v[0, 0]) < 1e-12:
+        s, d = 0.0, 2 * cmath.phase(v[1, 0])
+    elif abs(v[1, 0]) < 1e-12:
+        s, d = 2 * cmath.phase(v[1, 1]), 0.0
+    else:
+        s, d = 2 * cmath.phase(v[1, 1]), 2 * cmath.phase(v[1, 0])
+    return (s + d) / 2, theta, (s - d) / 2
+
+
+def _wrap(t: float) -> float:
+    return (t + math.pi) % (2 * math.pi) - math.pi
+
+
+def native_1q(u: np.ndarray, q: int, tol: float = 1e-10) -> list[Gate]:
+    """RZ/RX(+-pi/2) gates (time order) equal to u up to a global phase."""
+    phi, theta, lam = zyz(u)
+    if abs(_wrap(theta)) < tol:
+        t = _wrap(phi + lam)
+        return [] if abs(t) < tol else [RZ(t, q)]
+    out = []
+    if abs(_wrap(lam)) > tol:
+        out.append(RZ(_wrap(lam), q))
+    out += [RX(-math.pi / 2, q), RZ(_wrap(-theta), q), RX(math.pi / 2, q)]
+    if abs(_wrap(phi)) > tol:
+        out.append(RZ(_wrap(phi), q))
+    return out
+
+
+@dataclass
+class NativeProgram:
+    program: Program
+    qubits: tuple[int, ...]  # physical qubits in the order of the logical qubits
+    two_qubit: dict[str, int] = field(default_factory=dict)  # CZ / XY counts
+    one_qubit: int = 0
+
+
+def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measure: bool = True,
+                   ro_offset: int = 0, declare: bool = True, ro_size: int | None = None) -> NativeProgram:
+    """`logical` (RX, RY, RZ, H, X, CNOT on qubits 0..k-1) on the physical `qubits` of `chip`."""
+    pend: dict[int, np.ndarray] = {}
+    out = Program()
+    counts: dict[str, int] = {"CZ": 0, "XY": 0}
+    n1 = 0
+
+    def one(q: int, m: np.ndarray) -> None:
+        pend[q] = m @ pend.get(q, _I)
+
+    def flush(q: int) -> None:
+        nonlocal n1
+        m = pend.pop(q, None)
+        if m is not None:
+            gates = native_1q(m, q)
+            n1 += len(gates)
+            for g in gates:
+                out.inst(g)
+
+    def cz(a: int, b: int) -> None:
+        gates = chip.edge_gates(a, b)
+        if not gates:
+            raise ConfigError(f"no coupler between qubits {a} and {b} on {chip.name}")
+        flush(a)
+        flush(b)
+        if "CZ" in gates:
+            out.inst(CZ(a, b))
+            counts["CZ"] += 1
+            return
+        one(a, rz(math.pi / 2))
+        one(b, rz(math.pi / 2))
+        one(a, _H)
+        one(b, _H)
+        flush(a)
+        flush(b)
+        out.inst(XY(math.pi / 2, a, b))
+        one(b, _X)
+        flush(b)
+        out.inst(XY(math.pi / 2, a, b))
+        one(b, _X)
+        one(a, _H)
+        one(b, _H)
+        counts["XY"] += 2
+
+    for ins in logical.instructions:
+        if isinstance(ins, Declare):
+            continue
+        if not isinstance(ins, Gate):
+            raise ValueError(f"cannot compile {ins}")
+        qs = [qubits[int(q.index)] for q in ins.qubits]
+        params = [float(complex(p).real) for p in ins.params]
+        if ins.name in ONE_QUBIT:
+            one(qs[0], ONE_QUBIT[ins.name](params))
+        elif ins.name == "CNOT":
+            c, t = qs
+            one(t, _H)
+            cz(c, t)
+            one(t, _H)
+        elif ins.name == "CZ":
+            cz(*qs)
+        else:
+            raise ValueError(f"no native rule for {ins.name}")
+    for q in list(pend):
+        flush(q)
+    if measure:
+        size = ro_size if ro_size is not None else ro_offset + len(qubits)
+        if declare:
+            out = Program(Declare("ro", "BIT", size)) + out
+        for k, q in enumerate(qubits):
+            out.inst(MEASURE(q, ("ro", ro_offset + k)))
+    return NativeProgram(out, tuple(qubits), counts, n1)
+
+
+def check_native(program: Program, chip: Chip) -> None:
+    """Raise ValueError unless every gate is native and every two-qubit gate sits on an edge offering it."""
+    for ins in program.instructions:
+        if not isinstance(ins, Gate):
+            continue
+        qs = [int(q.index) for q in ins.qubits]
+        if any(q not in chip.qubits for q in qs):
+            raise ValueError(f"{ins} uses a qubit that is not usable on {chip.name}")
+        if ins.name == "RX":
+            if not any(abs(complex(ins.params[0]).real - s * math.pi / 2) < 1e-9 for s in (1, -1)):
+                raise ValueError(f"{ins}: RX only at +-pi/2")
+        elif ins.name == "RZ":
+            pass
+        elif ins.name in ("CZ", "XY"):
+            if ins.name not in chip.edge_gates(*qs):
+                raise ValueError(f"{ins}: edge {qs} does not offer {ins.name}")
+        else:
+            raise ValueError(f"{ins}: not a native gate")
