@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import random
 
@@ -149,3 +150,207 @@ def test_check_native_rejects_foreign_gates_and_edges() -> None:
                 Program(RX(math.pi / 2, 10))):
         with pytest.raises(ValueError):
             check_native(bad, chip)
+
+
+# ----------------------------------------------------------------------------- service (in process)
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+
+import msgpack  # noqa: E402
+import torch  # noqa: E402
+
+from common.quantum.analytic import pair_expectations  # noqa: E402
+from common.wire import keys  # noqa: E402
+from common.wire.messages import QpuJob, QpuReply  # noqa: E402
+from common.wire.session import free_port, open_session  # noqa: E402
+from qpu_gateway.backends import Noise, make_backend  # noqa: E402
+from qpu_gateway.calibration import calibrate_readout  # noqa: E402
+from qpu_gateway.jobs import exact_values  # noqa: E402
+from qpu_gateway.service import Gateway  # noqa: E402
+
+
+def _job(layout: str, orientation: str = "QK", heads: int = 2, nodes: int = 3, shots: int = 3000, seed: int = 0,
+         job_id: str = "j", deadline_ms: float = 1e6) -> QpuJob:
+    g = torch.Generator().manual_seed(seed)
+    return QpuJob(job_id, layout, orientation, shots, deadline_ms, torch.rand(heads, nodes, 3, generator=g) * 6 - 3,
+                  torch.rand(heads, nodes, 3, generator=g) * 6 - 3)
+
+
+def _run(gw: Gateway, *jobs: QpuJob) -> list[QpuReply]:
+    pend = [gw.submit(j) for j in jobs]
+    gw.process([gw._queue.get() for _ in jobs])
+    return [p.reply for p in pend]
+
+
+def test_exact_values_are_pair_expectations_per_query_and_key() -> None:
+    job = _job("4q", "KQ", shots=0)
+    v = exact_values(job)
+    for h, i, j in itertools.product(range(2), range(3), range(3)):
+        ref = pair_expectations(job.keys[h, j], job.queries[h, i], "KQ")
+        assert torch.allclose(v[h, i, j], ref, atol=1e-12)
+    (r,) = _run(Gateway(load_chip("aspen-8"), make_backend("exact")), job)
+    assert r.ok and torch.allclose(r.values, v) and r.stats["calls"] == 0
+
+
+@pytest.mark.parametrize("layout,orientation", [("line6", "QK"), ("4q", "QK"), ("4q", "KK"), ("factorized", "QK"),
+                                                ("factorized", "QQ")])
+def test_sampled_estimates_within_four_standard_errors(layout: str, orientation: str) -> None:
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", seed=3))
+    job = _job(layout, orientation)
+    (r,) = _run(gw, job)
+    assert r.ok, r.error
+    z = (r.values - exact_values(job)).abs() / r.stderr.clamp(min=1e-12)
+    assert float(z.max()) < 4.5 and float(r.stderr.max()) < 0.05
+    per_call = gw.packing(layout).count
+    assert r.stats["calls"] == -(-r.stats["circuits"] // per_call)
+
+
+def test_pyquil_backend_runs_native_programs_on_pyqvm() -> None:
+    gw = Gateway(load_chip("aspen-8"), make_backend("pyquil", target="pyqvm"))
+    job = _job("factorized", heads=1, nodes=1, shots=100)  # PyQVM re-runs the program per shot: keep it small
+    (r,) = _run(gw, job)
+    assert r.ok and r.backend == "pyquil (pyqvm)"
+    z = (r.values - exact_values(job)).abs() / r.stderr.clamp(min=1e-12)
+    assert float(z.max()) < 4.5
+
+
+def test_readout_mitigation_reduces_the_error_of_a_noisy_backend() -> None:
+    chip = load_chip("aspen-8")
+    noisy = Noise(p01=0.04, p10=0.12)
+    job = _job("4q", shots=20000, heads=2, nodes=3)
+    errs = {}
+    for mitigate in (False, True):
+        backend = make_backend("sampled", Noise(noisy.p01, noisy.p10, symmetrize=mitigate), seed=5)
+        corr = calibrate_readout(backend, chip, 20000) if mitigate else None
+        if corr is not None:
+            assert all(abs(e - 0.08) < 0.01 for e in corr.eps.values())
+        (r,) = _run(Gateway(chip, backend, correction=corr), job)
+        errs[mitigate] = float((r.values - exact_values(job)).abs().mean())
+    assert errs[True] < 0.5 * errs[False], errs
+
+
+def test_deadline_passed_gets_a_timeout_error() -> None:
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled"))
+    p = gw.submit(_job("factorized", deadline_ms=1.0))
+    time.sleep(0.01)
+    gw.process([gw._queue.get()])
+    assert not p.reply.ok and p.reply.error.startswith("timeout")
+
+
+# ----------------------------------------------------------------------------- service over Zenoh
+def _gateway(tmp_path, *args: str) -> tuple[subprocess.Popen[str], str]:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    p = subprocess.Popen([sys.executable, "-m", "qpu_gateway", "--run-id", "gw", "--listen", endpoint, *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return p, endpoint
+
+
+def _wait_alive(s, timeout: float = 60) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if list(s.liveliness().get(keys.alive("gw", "gateway"), timeout=1.0)):
+            return
+        time.sleep(0.1)
+    raise AssertionError("the gateway did not come up")
+
+
+def _ask(s, payload: bytes, timeout: float = 60) -> QpuReply:
+    for r in s.get(keys.qpu_jobs("gw"), payload=payload, timeout=timeout):
+        if r.ok is not None:
+            return QpuReply.decode(r.ok.payload.to_bytes())
+    raise AssertionError("no reply")
+
+
+def _stop(p: subprocess.Popen[str]) -> str:
+    p.terminate()
+    out, _ = p.communicate(timeout=60)
+    return out
+
+
+def test_four_concurrent_clients_are_answered_from_shared_calls(tmp_path) -> None:
+    p, endpoint = _gateway(tmp_path, "--window-ms", "400", "--backend", "sampled")
+    try:
+        replies: dict[int, QpuReply] = {}
+        jobs = {k: _job("factorized", heads=1, nodes=2, seed=k, job_id=f"c{k}") for k in range(4)}
+        with open_session(connect=[endpoint]) as first:
+            _wait_alive(first)
+        barrier = threading.Barrier(4)
+
+        def client(k: int) -> None:
+            with open_session(connect=[endpoint]) as s:
+                time.sleep(0.3)
+                barrier.wait()
+                replies[k] = _ask(s, jobs[k].encode())
+        threads = [threading.Thread(target=client, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert len(replies) == 4
+        for k, r in replies.items():
+            assert r.ok and r.job_id == f"c{k}", r.error
+            z = (r.values - exact_values(jobs[k])).abs() / r.stderr.clamp(min=1e-12)
+            assert float(z.max()) < 4.5
+        # 4 jobs x 16 circuits = 64 circuits on 15 edges: 5 shared calls instead of 4 x 2 = 8
+        assert {r.stats["batch_jobs"] for r in replies.values()} == {4}
+        assert {r.stats["batch_calls"] for r in replies.values()} == {5}
+        assert all(r.stats["shared_calls"] >= 1 for r in replies.values())
+    finally:
+        _stop(p)
+
+
+def test_busy_replies_when_the_queue_is_full(tmp_path) -> None:
+    p, endpoint = _gateway(tmp_path, "--window-ms", "1500", "--max-queue", "2", "--max-batch", "2")
+    try:
+        with open_session(connect=[endpoint]) as s:
+            _wait_alive(s)
+            slow = [_job("line6", heads=2, nodes=3, shots=100, job_id=f"b{k}") for k in range(6)]  # ~1 s each
+            handles = [s.get(keys.qpu_jobs("gw"), payload=j.encode(), timeout=60) for j in slow]
+            replies = [QpuReply.decode(next(iter(h)).ok.payload.to_bytes()) for h in handles]
+        busy = [r for r in replies if not r.ok and r.error.startswith("busy")]
+        ok = [r for r in replies if r.ok]
+        assert busy and ok and len(busy) + len(ok) == 6
+    finally:
+        _stop(p)
+
+
+def test_fuzzed_jobs_get_errors_while_valid_jobs_are_served(tmp_path) -> None:
+    p, endpoint = _gateway(tmp_path, "--window-ms", "1", "--backend", "exact")
+    rng = random.Random(0)
+    good = msgpack.unpackb(_job("4q", heads=1, nodes=2, shots=0).encode(), raw=False)
+    mutations = [("layout", "5q"), ("orientation", "XX"), ("shots", -1), ("shots", 10**9), ("deadline_ms", 0),
+                 ("deadline_ms", "soon"), ("job_id", ""), ("keys", {"dtype": "f64", "shape": [1, 2, 4],
+                                                                   "data": b"\x00" * 64}),
+                 ("queries", {"dtype": "f64", "shape": [1, 1, 3], "data": b"\x00" * 24}), ("schema", 7),
+                 ("keys", None), ("type", "rollout")]
+    try:
+        with open_session(connect=[endpoint]) as s:
+            _wait_alive(s)
+            errors = served = 0
+            for k in range(1000):
+                if k % 50 == 0:
+                    r = _ask(s, _job("4q", heads=1, nodes=2, shots=0, job_id=f"ok{k}").encode())
+                    assert r.ok and r.job_id == f"ok{k}"
+                    served += 1
+                kind = k % 3
+                if kind == 0:
+                    payload = rng.randbytes(rng.randrange(0, 200))
+                elif kind == 1:
+                    f, v = mutations[k % len(mutations)]
+                    payload = msgpack.packb({**good, f: v, "job_id": f"bad{k}"} if f != "job_id" else {**good, f: v},
+                                            use_bin_type=True)
+                else:
+                    enc = _job("4q", heads=1, nodes=2, shots=0).encode()
+                    payload = enc[: rng.randrange(0, len(enc))]
+                r = _ask(s, payload)
+                assert not r.ok and r.error.startswith("bad job"), r
+                errors += 1
+            assert errors == 1000 and served == 20
+            stats = json.loads(next(iter(s.get(keys.qpu_stats("gw"), timeout=5))).ok.payload.to_bytes())
+            assert stats["errors"] == 1000 and stats["answered"] == 20
+    finally:
+        out = _stop(p)
+    assert "Traceback" not in out

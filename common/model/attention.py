@@ -11,6 +11,7 @@ in one layer.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -48,6 +49,10 @@ class QuantumCompat(nn.Module):
         # (each <S.S> lies in [-3/4, 1/4]); random signs.
         sign = torch.where(torch.rand(num_heads, 2) < 0.5, -1.0, 1.0)
         self.obs_weights = nn.Parameter(sign * (3.0 + 3.0 * torch.rand(num_heads, 2)))
+        # Hardware-in-the-loop: a callable mapping a batch's key / query angles [B, M, N, 3] to
+        # expectation values [B, M, N(query), N(key), 2] (e.g. through the QPU gateway). None:
+        # the exact analytic path.
+        self.expectations: Callable[[Tensor, Tensor], Tensor] | None = None
 
     def head_angles(self, h: Tensor) -> tuple[Tensor, Tensor]:
         """Key and query angles [B, M, N, 3]."""
@@ -59,6 +64,13 @@ class QuantumCompat(nn.Module):
         key, query = self.head_angles(h)
         q, k = compatibility_factors(key, query, self.obs_weights[None], self.orientation)
         return q, k, 1.0
+
+    def external_compatibility(self, h: Tensor) -> Tensor:
+        """u [B, M, N, N] = w1 e1 + w2 e2 from `self.expectations` (hardware-in-the-loop)."""
+        assert self.expectations is not None
+        key, query = self.head_angles(h)
+        e = self.expectations(key, query).to(h.dtype)
+        return (e * self.obs_weights[None, :, None, None, :]).sum(-1)
 
 
 class MultiHeadAttention(nn.Module):
@@ -85,9 +97,12 @@ class MultiHeadAttention(nn.Module):
         v = self._values(h)
         outs, start = [], 0
         for head in self.heads:
-            q, k, scale = head.factors(h)
             vm = v[:, start:start + head.num_heads]
-            outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
+            if isinstance(head, QuantumCompat) and head.expectations is not None:
+                outs.append(torch.softmax(head.external_compatibility(h), -1) @ vm)
+            else:
+                q, k, scale = head.factors(h)
+                outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
             start += head.num_heads
         o = torch.cat(outs, 1) if len(outs) > 1 else outs[0]
         b, _, n, _ = o.shape

@@ -5,6 +5,7 @@
     qroute/<run>/rollouts/<actor>      rollout batches of one actor
     qroute/<run>/acks                  the learner's acknowledgements of rollout batches
     qroute/<run>/qpu/jobs              circuit jobs for the QPU gateway (query/reply)
+    qroute/<run>/qpu/stats             the gateway's counters (query/reply, JSON)
     qroute/<run>/alive/<role>/<id>     liveliness tokens
 """
 
@@ -46,6 +47,10 @@ def rollouts(run: str, actor: str | None = None) -> str:
 
 def qpu_jobs(run: str) -> str:
     return f"{ROOT}/{check_chunk(run, 'run id')}/qpu/jobs"
+
+
+def qpu_stats(run: str) -> str:
+    return f"{ROOT}/{check_chunk(run, 'run id')}/qpu/stats"
 
 
 def alive(run: str, role: str, ident: str | None = None) -> str:

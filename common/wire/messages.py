@@ -244,3 +244,91 @@ class RolloutBatch:
                 raise WireError(f"rollout: {what}")
         inst = Instances(locs, demand, capacity, split)
         return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, int(obj.get("data_seed", -1)))
+
+
+# ---------------------------------------------------------------------------- QPU gateway
+QPU_LAYOUTS = ("4q", "line6", "factorized")
+QPU_ORIENTATIONS = ("QK", "KK", "KQ", "QQ")
+MAX_QPU_HEADS, MAX_QPU_NODES, MAX_QPU_SHOTS = 64, 64, 1_000_000
+
+
+@dataclass
+class QpuJob:
+    """One layer's quantum heads for one instance: key and query angles [H, n, 3] (theta1, theta2, alpha
+    / phi1, phi2, beta). The reply's values[h, i, j] are (<S1.S3>, <S2.S4>) for query i and key j,
+    i.e. `pair_expectations(keys[h, j], queries[h, i])`."""
+
+    job_id: str
+    layout: str
+    orientation: str
+    shots: int  # 0: exact values (the `exact` backend only)
+    deadline_ms: float  # relative to receipt at the gateway
+    keys: Tensor
+    queries: Tensor
+
+    def encode(self) -> bytes:
+        return msgpack.packb({"schema": SCHEMA, "type": "qpu_job", "job_id": self.job_id, "layout": self.layout,
+                              "orientation": self.orientation, "shots": self.shots, "deadline_ms": self.deadline_ms,
+                              "keys": pack_tensor(self.keys.double()), "queries": pack_tensor(self.queries.double())},
+                             use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> QpuJob:
+        k = "qpu_job"
+        obj = _unpack_map(payload, k)
+        job_id = _field(obj, "job_id", str, k)
+        if not 0 < len(job_id) <= 128:
+            raise WireError("qpu_job: job_id must have 1..128 characters")
+        layout = _field(obj, "layout", str, k)
+        if layout not in QPU_LAYOUTS:
+            raise WireError(f"qpu_job: layout {layout!r} (one of {', '.join(QPU_LAYOUTS)})")
+        orientation = _field(obj, "orientation", str, k)
+        if orientation not in QPU_ORIENTATIONS:
+            raise WireError(f"qpu_job: orientation {orientation!r} (one of {', '.join(QPU_ORIENTATIONS)})")
+        shots = _field(obj, "shots", int, k)
+        if not 0 <= shots <= MAX_QPU_SHOTS:
+            raise WireError(f"qpu_job: shots {shots} out of range 0..{MAX_QPU_SHOTS}")
+        deadline = obj.get("deadline_ms")
+        if isinstance(deadline, bool) or not isinstance(deadline, int | float) or not 0 < deadline <= 3.6e6:
+            raise WireError("qpu_job: deadline_ms must be a number in (0, 3.6e6]")
+        keys = unpack_tensor(obj.get("keys"), "qpu_job.keys")
+        queries = unpack_tensor(obj.get("queries"), "qpu_job.queries")
+        for name, t in (("keys", keys), ("queries", queries)):
+            if t.dim() != 3 or t.shape[2] != 3 or not (1 <= t.shape[0] <= MAX_QPU_HEADS) \
+                    or not (1 <= t.shape[1] <= MAX_QPU_NODES):
+                raise WireError(f"qpu_job: {name} shape {list(t.shape)}, expected [heads<={MAX_QPU_HEADS}, "
+                                f"nodes<={MAX_QPU_NODES}, 3]")
+            if not t.is_floating_point() or not bool(torch.isfinite(t).all()):
+                raise WireError(f"qpu_job: {name} must be finite floats")
+        if keys.shape != queries.shape:
+            raise WireError(f"qpu_job: keys {list(keys.shape)} and queries {list(queries.shape)} differ")
+        return cls(job_id, layout, orientation, shots, float(deadline), keys.double(), queries.double())
+
+
+@dataclass
+class QpuReply:
+    job_id: str
+    ok: bool
+    error: str = ""
+    values: Tensor | None = None  # [H, n, n, 2]
+    stderr: Tensor | None = None  # [H, n, n, 2]
+    backend: str = ""
+    stats: dict[str, Any] | None = None  # circuits, settings, shots, calls, shared_calls, utilisation, ...
+
+    def encode(self) -> bytes:
+        obj: dict[str, Any] = {"schema": SCHEMA, "type": "qpu_reply", "job_id": self.job_id, "ok": self.ok,
+                               "error": self.error, "backend": self.backend, "stats": self.stats or {}}
+        if self.values is not None and self.stderr is not None:
+            obj["values"] = pack_tensor(self.values.double())
+            obj["stderr"] = pack_tensor(self.stderr.double())
+        return msgpack.packb(obj, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> QpuReply:
+        k = "qpu_reply"
+        obj = _unpack_map(payload, k)
+        ok = _field(obj, "ok", bool, k)
+        values = unpack_tensor(obj["values"], "qpu_reply.values") if ok else None
+        stderr = unpack_tensor(obj["stderr"], "qpu_reply.stderr") if ok else None
+        return cls(_field(obj, "job_id", str, k), ok, str(obj.get("error", "")), values, stderr,
+                   str(obj.get("backend", "")), dict(obj.get("stats") or {}))

@@ -1,0 +1,84 @@
+"""The QPU gateway service: actors' quantum-head circuit jobs, packed onto a chip, run, answered.
+
+    python -m qpu_gateway --run-id RUN [--chip aspen-8|square:7x12|line:N|FILE] [--backend sampled]
+                          [--target pyqvm|QPU-NAME] [--window-ms 5] [--rounds 1] [--listen ENDPOINT]
+
+Backends: `exact` (closed form), `sampled` (exact probabilities + shots, optional noise),
+`pyquil` (pyquil's QuantumComputer: `--target pyqvm` offline, or a QCS QPU name with credentials).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+from collections.abc import Sequence
+
+from common.errors import ConfigError, run_main
+from common.process import die_with_parent
+from common.threads import set_threads
+from common.wire.keys import check_chunk
+from common.wire.session import add_zenoh_args, session_from_args
+
+log = logging.getLogger("qpu_gateway")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m qpu_gateway", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run-id", required=True)
+    ap.add_argument("--chip", default="aspen-8", help="aspen-8, square:RxC, line:N, or an ISA/JSON/edge-list file")
+    ap.add_argument("--backend", default="sampled", choices=("exact", "sampled", "pyquil"))
+    ap.add_argument("--target", default="pyqvm", help="pyquil backend: pyqvm, or a QCS QPU name")
+    ap.add_argument("--window-ms", type=float, default=5.0, help="batching window")
+    ap.add_argument("--max-batch", type=int, default=64, help="jobs per batch at most")
+    ap.add_argument("--max-queue", type=int, default=256, help="queued jobs before 'busy' replies")
+    ap.add_argument("--rounds", type=int, default=1, help="rounds per call (active RESET between rounds)")
+    ap.add_argument("--readout-p01", type=float, default=0.0, help="sampled: P(read 1 | 0)")
+    ap.add_argument("--readout-p10", type=float, default=0.0, help="sampled: P(read 0 | 1)")
+    ap.add_argument("--depolarizing", type=float, default=0.0, help="sampled: depolarising error per 2q gate")
+    ap.add_argument("--mitigate-readout", action="store_true",
+                    help="symmetrised readout + calibrated correction of parity means")
+    ap.add_argument("--calibration-shots", type=int, default=20000)
+    ap.add_argument("--seed", type=int, default=0)
+    add_zenoh_args(ap)
+    return ap
+
+
+def make_gateway(a: argparse.Namespace):  # -> Gateway
+    from qpu_gateway.backends import Noise, make_backend
+    from qpu_gateway.calibration import calibrate_readout
+    from qpu_gateway.service import Gateway
+    from qpu_gateway.topology import load_chip
+
+    for name in ("window_ms", "max_batch", "max_queue", "rounds", "calibration_shots"):
+        if getattr(a, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
+    chip = load_chip(a.chip)
+    noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout)
+    backend = make_backend(a.backend, noise, a.seed, a.target)
+    correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
+    return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    die_with_parent()
+    run_id = check_chunk(a.run_id, "run id")
+    set_threads(1)
+    gw = make_gateway(a)
+    log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
+    with session_from_args(a) as session:
+        def on_signal(signum: int, frame: object) -> None:
+            gw.stop.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        gw.serve(session, run_id)
+    c = gw.counters.to_dict()
+    log.info("stopped: %d jobs answered, %d errors, %d busy, %d timeouts, %d calls, %d circuits, %d shots",
+             c["answered"], c["errors"], c["busy"], c["timeouts"], c["calls"], c["circuits"], c["shots"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

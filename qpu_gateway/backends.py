@@ -1,0 +1,218 @@
+"""Backends behind one interface: run one packed call, return one distribution per slot.
+
+A call (:class:`Call`) is one program for the chip: up to `rounds` rounds, each filling the packer's
+disjoint placements with one circuit each, in the chip's native gates on its real qubits, rounds
+separated by an active RESET. Every slot's readout lands in its own `ro` bits.
+
+- `exact`: no circuits run; jobs are answered from the closed form (the gateway handles it).
+- `sampled`: each slot's exact probabilities (pyquil's wavefunction simulator on the native
+  program), multinomial shots, optional depolarising noise (per two-qubit gate, folded into a global
+  depolarising channel of the slot) and readout error (p(0->1), p(1->0) per qubit), optionally
+  symmetrised (X before readout on half the shots) for readout-error mitigation.
+- `pyquil`: pyquil's QuantumComputer path. On a simulator target (`pyqvm`) each slot runs on its
+  own small PyQVM (placements are independent, and a PyQVM cannot hold the whole chip); on a QCS
+  target (e.g. `Aspen-M-3`, with the user's QCS credentials) the whole call's program runs in one
+  `qc.run`, the same code with a different target name.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from functools import cache
+
+import numpy as np
+from pyquil import Program
+from pyquil.gates import MEASURE, RESET
+from pyquil.quilatom import Qubit
+from pyquil.quilbase import Declare, Gate
+
+from common.errors import ConfigError
+from common.quantum.circuits import Distribution, counts_distribution, wavefunction
+from qpu_gateway.native import NativeProgram, compile_native
+from qpu_gateway.topology import Chip
+
+
+@dataclass
+class Slot:
+    round: int
+    placement: tuple[int, ...]
+    native: NativeProgram
+    ro_offset: int
+
+
+@dataclass
+class Call:
+    layout: str
+    slots: list[Slot] = field(default_factory=list)
+
+    @property
+    def ro_size(self) -> int:
+        return sum(len(s.placement) for s in self.slots)
+
+    def program(self, shots: int) -> Program:
+        """The whole call as one native program on the chip's qubits (the QCS path)."""
+        p = Program(Declare("ro", "BIT", self.ro_size))
+        rounds = sorted({s.round for s in self.slots})
+        for r in rounds:
+            if r > 0:
+                p += RESET()
+            for s in self.slots:
+                if s.round == r:
+                    for ins in s.native.program.instructions:
+                        if isinstance(ins, Gate):
+                            p += ins
+                    for k, q in enumerate(s.placement):
+                        p += MEASURE(q, ("ro", s.ro_offset + k))
+        p.wrap_in_numshots_loop(shots)
+        return p
+
+
+def build_call(layout: str, programs: list[Program], placements: list[tuple[int, ...]], chip: Chip) -> Call:
+    """Fill the placements round by round with `programs` (logical circuits on qubits 0..k-1)."""
+    call = Call(layout)
+    offset = 0
+    for n, prog in enumerate(programs):
+        r, p = divmod(n, len(placements))
+        plc = placements[p]
+        nat = compile_native(prog, plc, chip, measure=False)
+        call.slots.append(Slot(r, plc, nat, offset))
+        offset += len(plc)
+    return call
+
+
+def _relabelled(slot: Slot) -> Program:
+    m = {q: i for i, q in enumerate(slot.placement)}
+    p = Program()
+    for ins in slot.native.program.instructions:
+        if isinstance(ins, Gate):
+            p += Gate(ins.name, ins.params, [Qubit(m[int(q.index)]) for q in ins.qubits])
+    return p
+
+
+@cache
+def _bit_table(k: int) -> np.ndarray:
+    return np.array(list(itertools.product((0, 1), repeat=k)), dtype=np.int64)
+
+
+def slot_probabilities(slot: Slot) -> np.ndarray:
+    """Exact outcome probabilities [2^k] of a slot's native program (bit 0 = its first qubit)."""
+    k = len(slot.placement)
+    p = np.abs(wavefunction(_relabelled(slot), k)) ** 2
+    return p / p.sum()
+
+
+class Backend:
+    name = "base"
+    runs_circuits = True
+
+    def run(self, call: Call, shots: int) -> list[Distribution]:
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        return self.name
+
+
+class ExactBackend(Backend):
+    name = "exact"
+    runs_circuits = False
+
+    def run(self, call: Call, shots: int) -> list[Distribution]:
+        out = []
+        for s in call.slots:
+            k = len(s.placement)
+            out.append(Distribution(_bit_table(k), slot_probabilities(s), None))
+        return out
+
+
+@dataclass
+class Noise:
+    p01: float = 0.0  # readout: P(read 1 | 0)
+    p10: float = 0.0  # readout: P(read 0 | 1)
+    depolarizing: float = 0.0  # per two-qubit gate
+    symmetrize: bool = False  # X before readout on half the shots (readout-error mitigation)
+
+    def check(self) -> Noise:
+        for name in ("p01", "p10", "depolarizing"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 0.5:
+                raise ConfigError(f"noise {name} = {v} must be in [0, 0.5)")
+        return self
+
+
+class SampledBackend(Backend):
+    name = "sampled"
+
+    def __init__(self, noise: Noise | None = None, seed: int = 0) -> None:
+        self.noise = (noise or Noise()).check()
+        self.rng = np.random.default_rng(seed)
+
+    def describe(self) -> str:
+        n = self.noise
+        return (f"sampled (readout p01={n.p01}, p10={n.p10}, depolarizing {n.depolarizing}/2q gate"
+                f"{', symmetrised' if n.symmetrize else ''})")
+
+    def run(self, call: Call, shots: int) -> list[Distribution]:
+        return [self._sample(s, shots) for s in call.slots]
+
+    def _sample(self, slot: Slot, shots: int) -> Distribution:
+        n = self.noise
+        k = len(slot.placement)
+        p = slot_probabilities(slot)
+        if n.depolarizing > 0:
+            g = sum(slot.native.two_qubit.values())
+            keep = (1 - n.depolarizing) ** g
+            p = keep * p + (1 - keep) / p.size
+        outcomes = self.rng.choice(p.size, size=shots, p=p)
+        bits = _bit_table(k)[outcomes]
+        if n.p01 or n.p10:
+            flip_mask = np.zeros_like(bits)
+            if n.symmetrize:
+                flip_mask[: shots // 2] = 1  # X before readout on half the shots, undone after
+            physical = bits ^ flip_mask
+            u = self.rng.random(bits.shape)
+            err = np.where(physical == 1, u < n.p10, u < n.p01)
+            bits = (physical ^ err) ^ flip_mask
+        return counts_distribution(bits)
+
+
+class PyquilBackend(Backend):
+    """pyquil's QuantumComputer: `pyqvm` (offline simulator) or a QCS QPU name (credentials needed)."""
+
+    name = "pyquil"
+
+    def __init__(self, target: str = "pyqvm") -> None:
+        self.target = target
+        self._qcs = None
+
+    def describe(self) -> str:
+        return f"pyquil ({self.target})"
+
+    def run(self, call: Call, shots: int) -> list[Distribution]:
+        from pyquil import get_qc
+
+        if self.target != "pyqvm":  # a real QPU: the whole packed program in one call
+            if self._qcs is None:
+                self._qcs = get_qc(self.target)
+            bits = self._qcs.run(call.program(shots)).get_register_map()["ro"]
+            return [counts_distribution(bits[:, s.ro_offset:s.ro_offset + len(s.placement)]) for s in call.slots]
+        out = []
+        for s in call.slots:
+            k = len(s.placement)
+            qc = get_qc(f"{k}q-pyqvm")
+            p = Program(Declare("ro", "BIT", k)) + _relabelled(s)
+            for i in range(k):
+                p += MEASURE(i, ("ro", i))
+            p.wrap_in_numshots_loop(shots)
+            out.append(counts_distribution(qc.run(p).get_register_map()["ro"]))
+        return out
+
+
+def make_backend(name: str, noise: Noise | None = None, seed: int = 0, target: str = "pyqvm") -> Backend:
+    if name == "exact":
+        return ExactBackend()
+    if name == "sampled":
+        return SampledBackend(noise, seed)
+    if name == "pyquil":
+        return PyquilBackend(target)
+    raise ConfigError(f"unknown backend {name!r} (exact, sampled or pyquil)")
