@@ -20,6 +20,7 @@ from pathlib import Path
 from common.config import PRESETS, load_config
 from common.errors import ConfigError, run_main
 from common.process import die_with_parent
+from common.quantum.remote import GatewayClient, add_qpu_args
 from common.threads import set_threads
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
@@ -42,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--weights-every", type=int, default=1, help="load new weights at most every K batches")
     ap.add_argument("--join-timeout", type=float, default=60.0, help="seconds to wait for the learner's weights")
     ap.add_argument("--stats", default=None, help="write the actor's counters as JSON here on exit")
+    add_qpu_args(ap)
     add_zenoh_args(ap)
     return ap
 
@@ -66,7 +68,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     opts = ActorOptions(a.run_id, a.actor_id, incarnation, a.max_inflight, join_timeout=a.join_timeout,
                         max_batches=a.max_batches, weights_every=a.weights_every)
     with session_from_args(a) as session:
-        actor = Actor(session, opts, cfg)
+        gateway = None
+        if a.qpu_gateway:
+            orientation = cfg.model.orientation if cfg is not None else "QK"
+            gateway = GatewayClient(session, check_chunk(a.qpu_gateway, "run id"), a.qpu_layout, orientation,
+                                    a.qpu_shots)
+            log.info("quantum heads through the QPU gateway of run %s (%s, %d shots)", a.qpu_gateway, a.qpu_layout,
+                     a.qpu_shots)
+        actor = Actor(session, opts, cfg, gateway)
 
         def on_signal(signum: int, frame: object) -> None:
             actor.stop.set()

@@ -26,6 +26,7 @@ import zenoh
 from common.config import Config, config_from_dict
 from common.errors import ConfigError
 from common.model.policy import AttentionModel
+from common.quantum.remote import GatewayClient, attach_gateway
 from common.vrp import generate, stream_seed
 from common.wire import keys
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
@@ -48,8 +49,10 @@ class ActorOptions:
 
 
 class Actor:
-    def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None) -> None:
+    def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
+                 gateway: GatewayClient | None = None) -> None:
         self.session = session
+        self.gateway = gateway
         self.o = opts
         self.cfg = cfg
         self.policy: AttentionModel | None = None
@@ -134,6 +137,9 @@ class Actor:
             if kind == "policy":
                 if self.policy is None:
                     self.policy = self._model(msg)
+                    if self.gateway is not None and self.cfg is not None:
+                        self.gateway.orientation = self.cfg.model.orientation
+                    attach_gateway(self.policy, self.gateway)
                 self.policy.load_state_dict(msg.state)
                 self.version = msg.version
                 self.baseline_needed = msg.baseline_needed
@@ -142,6 +148,7 @@ class Actor:
             else:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
+                    attach_gateway(self.baseline, self.gateway)
                 self.baseline.load_state_dict(msg.state)
                 self.baseline_version = msg.version
         return changed

@@ -11,6 +11,7 @@ the time per instance.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import logging
@@ -25,11 +26,13 @@ import torch
 from common.config import PRESETS, load_config
 from common.errors import ConfigError, InstanceError, run_main
 from common.model.policy import AttentionModel, Rollout
+from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import generate, stream_seed
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.reference import solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
+from common.wire.session import add_zenoh_args, session_from_args
 
 log = logging.getLogger(__name__)
 
@@ -185,12 +188,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
+    add_qpu_args(ap)
+    add_zenoh_args(ap)
     a = ap.parse_args(argv)
     set_threads(a.threads)
     mode, k = parse_decode(a.decode)
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
     instances = load_instances(a.instances, None, a.num, a.seed)
-    rows = evaluate(policy, instances, mode, k, Path(a.out), a.reference, a.pyvrp_time, a.seed)
+    with contextlib.ExitStack() as stack:
+        if a.qpu_gateway:
+            if not cfg.model.quantum_heads:
+                raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
+            session = stack.enter_context(session_from_args(a))
+            client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots)
+            attach_gateway(policy, client)
+            print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
+                  f"{a.qpu_shots} shots)")
+        rows = evaluate(policy, instances, mode, k, Path(a.out), a.reference, a.pyvrp_time, a.seed)
     print_table(rows)
     print(f"results in {a.out}")
     return 0

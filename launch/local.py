@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-restarts", type=int, default=3, help="restarts per actor before giving up on it")
     g.add_argument("--startup-timeout", type=float, default=120.0, help="seconds for each role to appear")
     g.add_argument("--actor-arg", action="append", default=[], metavar="ARG", help="extra argument for actors")
+    g.add_argument("--gateway", action="store_true",
+                   help="also start the QPU gateway; actors evaluate their quantum heads through it")
+    g.add_argument("--gateway-arg", action="append", default=[], metavar="ARG", help="extra argument for the gateway")
     g.add_argument("--learner-arg", action="append", default=[], metavar="ARG", help="extra argument for the learner")
     return ap
 
@@ -130,14 +133,18 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         for o in overrides:
             learner_args += ["--set", o]
     learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log")
+    gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, *a.gateway_arg),
+                    logs / "gateway.log") if a.gateway else None
+    qpu_args = ["--qpu-gateway", run_id] if a.gateway else []
     actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
                                            "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
-                                           "--stats", str(run_dir / "actors" / f"a{i}.json"), *a.actor_arg),
+                                           "--stats", str(run_dir / "actors" / f"a{i}.json"), *qpu_args, *a.actor_arg),
                     logs / f"a{i}.log") for i in range(a.actors)]
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {run_dir} (logs in {logs})")
-    print(f"learner on {endpoint}, {a.actors} actor(s), {threads} torch thread(s) per process")
+    print(f"learner on {endpoint}, {a.actors} actor(s){' + QPU gateway' if a.gateway else ''}, "
+          f"{threads} torch thread(s) per process")
     try:
         learner.start()
         if not wait_port(port, a.startup_timeout, learner):
@@ -151,6 +158,10 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
                 history=True)
             learner_key = keys.alive(run_id, "learner", "0")
             _wait_role(lambda: learner_key in alive, learner, a.startup_timeout, "the learner")
+            if gateway is not None:
+                gateway.start()
+                gw_key = keys.alive(run_id, "gateway", "0")
+                _wait_role(lambda: gw_key in alive, gateway, a.startup_timeout, "the QPU gateway")
             for c in actors:
                 c.start()
             for c in actors:
@@ -164,6 +175,8 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
             learner.stop(timeout=120.0)
         for c in actors:
             c.stop(timeout=10.0)
+        if gateway is not None:
+            gateway.stop(timeout=10.0)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")

@@ -354,3 +354,45 @@ def test_fuzzed_jobs_get_errors_while_valid_jobs_are_served(tmp_path) -> None:
     finally:
         out = _stop(p)
     assert "Traceback" not in out
+
+
+# ----------------------------------------------------------------------------- hardware in the loop
+def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
+    """Exact backend: the gateway path gives the analytic compatibilities, so the same routes."""
+    from common.model.policy import AttentionModel
+    from common.quantum.remote import GatewayClient, attach_gateway
+    from common.vrp import generate
+    from tests.conftest import small_config
+
+    cfg = small_config("paper")
+    policy = AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 3, 11)
+    with torch.no_grad():
+        ref = policy.decode(inst, "greedy")
+    port = free_port()
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact"), window_ms=5.0)
+    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, \
+            open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
+        t = threading.Thread(target=gw.serve, args=(gs, "hil"), daemon=True)
+        t.start()
+        time.sleep(0.3)
+        client = GatewayClient(cs, "hil", "4q", cfg.model.orientation, 0)
+        assert attach_gateway(policy, client) == cfg.model.encoder_layers
+        with torch.no_grad():
+            out = policy.decode(inst, "greedy")
+        gw.stop.set()
+        t.join(10)
+    assert torch.equal(out.actions, ref.actions) and torch.allclose(out.cost, ref.cost)
+    assert len(client.history) == 3 * cfg.model.encoder_layers  # one job per instance and layer
+    assert all(h["calls"] == 0 and h["backend"] == "exact" for h in client.history)
+
+
+def test_hardware_episode_call_counts(tmp_path, capsys) -> None:
+    """The paper's episode: 450 pair circuits; line6 needs 180 calls (paper: 270, with the vanishing
+    Y setting skipped), factorized 24 calls (two rounds per call)."""
+    from launch.hardware_episode import main
+
+    assert main(["--train-epochs", "1", "--runs-dir", str(tmp_path), "--shots", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "450 pair circuits" in out and "calls: 180;" in out and "calls: 24;" in out
+    assert "900 runs" in out and "720 circuit runs" in out

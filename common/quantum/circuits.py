@@ -16,6 +16,7 @@ Bit order: `bits[:, k]` is the k-th qubit of the program's qubit list.
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass
 from functools import cache
 
@@ -27,6 +28,10 @@ from pyquil.simulation import NumpyWavefunctionSimulator
 from common.quantum.analytic import coupling_matrices, feature_support
 from common.quantum.paulis import ORIENTATIONS, RX_HALF_PI_Y_SIGN
 from common.quantum.statevector import LINE6_CNOTS, LINE6_OBSERVABLES
+
+# pyquil 4.22 marks its NumPy simulators deprecated in favour of v5's; they are what v4 offers offline.
+warnings.filterwarnings("ignore", message="Call to deprecated", module=r"pyquil\..*")
+warnings.filterwarnings("ignore", message="Call to deprecated", module=__name__)
 
 LAYOUTS = ("4q", "line6", "factorized")
 BASES = "XYZ"

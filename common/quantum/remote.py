@@ -85,3 +85,11 @@ def attach_gateway(policy: torch.nn.Module, client: GatewayClient | None) -> int
                 m.expectations = run
             n += 1
     return n
+
+
+def add_qpu_args(ap: Any) -> None:
+    g = ap.add_argument_group("hardware-in-the-loop (QPU gateway)")
+    g.add_argument("--qpu-gateway", default=None, metavar="RUN_ID",
+                   help="evaluate the quantum heads on the QPU gateway serving this run id")
+    g.add_argument("--qpu-layout", default="line6", choices=("line6", "4q", "factorized"))
+    g.add_argument("--qpu-shots", type=int, default=500)

@@ -1,0 +1,143 @@
+"""The paper's hardware experiment: one 5-node SDVRP episode with the encoder's quantum heads on a chip.
+
+    python -m launch.hardware_episode [--checkpoint RUN_OR_CKPT] [--layout line6 factorized]
+                                      [--backend sampled|pyquil|exact] [--shots 500] [--chip aspen-8]
+
+A depot and 4 suppliers whose demands (0.6, 0.5, 0.4, 0.3 of a truck) need two depot visits; a
+`paper`-style model (3 encoder layers x 6 quantum heads); every head of every layer evaluated by a
+QPU gateway (started here, on loopback Zenoh) with `--shots` shots per circuit. For each layout it
+prints the circuits (pair circuits as the paper counts them: heads x layers x nodes^2, 450 here),
+the measurement settings and circuit runs, the calls, the wall time, the route chosen, and
+whether it equals the route of the exact (analytic) heads. Without --checkpoint it first trains
+a `paper` model on 4-supplier instances for `--train-epochs` short epochs and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from common.config import load_config
+from common.errors import ConfigError, run_main
+from common.quantum.remote import GatewayClient, attach_gateway
+from common.threads import set_threads
+from common.vrp.env import Instances
+from common.vrp.validate import actions_to_routes
+from common.wire.session import free_port, open_session
+
+log = logging.getLogger("launch.hardware_episode")
+
+LOCS = [[0.5, 0.5], [0.1, 0.2], [0.9, 0.3], [0.8, 0.85], [0.2, 0.8]]
+DEMAND = [0, 6, 5, 4, 3]  # tenths of the capacity (10 units): 1.8 trucks in total
+ROUNDS = {"line6": 1, "4q": 1, "factorized": 2}
+
+
+def episode_instance() -> Instances:
+    return Instances(torch.tensor([LOCS]), torch.tensor([DEMAND], dtype=torch.float32), torch.tensor([10.0]), True)
+
+
+def get_policy(a: argparse.Namespace, run_dir: Path):  # -> AttentionModel
+    from learner.trainer import Trainer, policy_from_checkpoint
+
+    if a.checkpoint:
+        policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+        if cfg.model.quantum_heads == 0:
+            raise ConfigError(f"{a.checkpoint} has no quantum encoder heads")
+        return policy, f"checkpoint {a.checkpoint}"
+    cfg = load_config("paper", overrides=["problem.num_customers=4", f"train.epochs={a.train_epochs}",
+                                          "train.batches_per_epoch=25", "train.val_size=256", "train.ttest_size=512"])
+    t = Trainer(cfg, run_dir, progress=False)
+    rows = t.run()
+    t.policy.eval()
+    return t.policy, (f"a `paper` model trained here for {a.train_epochs} epochs x 25 batches x 128 on 4-supplier "
+                      f"instances (val cost {rows[-1]['val_cost']:.3f})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m launch.hardware_episode", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--layout", nargs="+", default=["line6", "factorized"], choices=("line6", "4q", "factorized"))
+    ap.add_argument("--backend", default="sampled", choices=("exact", "sampled", "pyquil"))
+    ap.add_argument("--target", default="pyqvm")
+    ap.add_argument("--chip", default="aspen-8")
+    ap.add_argument("--shots", type=int, default=500)
+    ap.add_argument("--rounds", type=int, default=None, help="rounds per call (default: 1 line6/4q, 2 factorized)")
+    ap.add_argument("--train-epochs", type=int, default=3)
+    ap.add_argument("--runs-dir", default="runs")
+    ap.add_argument("--seed", type=int, default=0)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from qpu_gateway.backends import make_backend
+    from qpu_gateway.service import Gateway
+    from qpu_gateway.topology import load_chip
+
+    a = build_parser().parse_args(argv)
+    if a.shots < 1 and a.backend != "exact":
+        raise ConfigError("--shots must be >= 1")
+    set_threads(2)
+    torch.manual_seed(a.seed)
+    chip = load_chip(a.chip)
+    policy, origin = get_policy(a, Path(a.runs_dir) / f"hardware-{time.strftime('%Y%m%d-%H%M%S')}")
+    policy.eval()
+    inst = episode_instance()
+    with torch.no_grad():
+        exact = policy.decode(inst, "greedy")
+    exact_route = actions_to_routes(exact.actions[0].tolist())
+    print(f"model: {origin}")
+    print(f"instance: depot + 4 suppliers, demands {[d / 10 for d in DEMAND[1:]]} (capacity 1)")
+    print(f"exact heads: route {exact_route}, cost {float(exact.cost[0]):.4f}")
+    from common.model.attention import QuantumCompat
+
+    qheads = [m for m in policy.modules() if isinstance(m, QuantumCompat)]
+    layers, heads, orientation = len(qheads), qheads[0].num_heads, qheads[0].orientation
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    shots = 0 if a.backend == "exact" else a.shots
+    for layout in a.layout:
+        rounds = a.rounds or ROUNDS[layout]
+        gw = Gateway(chip, make_backend(a.backend, seed=a.seed, target=a.target), window_ms=2.0, rounds=rounds)
+        with open_session(listen=[endpoint]) as gs, open_session(connect=[endpoint]) as cs:
+            worker = threading.Thread(target=gw.serve, args=(gs, "hardware"), daemon=True)
+            worker.start()
+            time.sleep(0.3)
+            client = GatewayClient(cs, "hardware", layout, orientation, shots)
+            attach_gateway(policy, client)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                hw = policy.decode(inst, "greedy")
+            wall = time.perf_counter() - t0
+            attach_gateway(policy, None)
+            gw.stop.set()
+            worker.join(timeout=30)
+        route = actions_to_routes(hw.actions[0].tolist())
+        st = client.history
+        runs = sum(s["circuits"] for s in st)
+        calls = sum(s["calls"] for s in st)
+        n = inst.num_nodes
+        pair_circuits = layers * heads * n * n
+        settings = st[0]["settings"] if st else {}
+        print(f"{layout} on {chip.name} ({gw.backend.describe()}, {shots} shots, {rounds} round(s)/call, "
+              f"{gw.packing(layout).count} placements/call):")
+        if layout == "factorized":
+            print(f"  circuits: {layers * heads * n * 2} state circuits ({layers} layers x {heads} heads x {n} nodes x "
+                  f"key+query) instead of {pair_circuits} pair circuits; settings per state {settings}; "
+                  f"{runs} circuit runs")
+        else:
+            print(f"  circuits: {pair_circuits} pair circuits ({layers} layers x {heads} heads x {n}x{n}); settings "
+                  f"per circuit {settings.get('pair')} of 3 (the others vanish for this orientation); {runs} runs")
+        print(f"  calls: {calls}; wall time {wall:.1f} s")
+        print(f"  route {route}, cost {float(hw.cost[0]):.4f}; "
+              f"{'equals' if route == exact_route else 'DIFFERS from'} the exact heads' route")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))
