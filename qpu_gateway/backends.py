@@ -29,7 +29,8 @@ from pyquil.quilbase import Declare, Gate
 
 from common.errors import ConfigError
 from common.quantum.circuits import Distribution, counts_distribution, wavefunction
-from qpu_gateway.native import NativeProgram, compile_native
+from common.quantum.statevector import Statevector
+from qpu_gateway.native import NativeProgram, compile_native, xy_matrix
 from qpu_gateway.topology import Chip
 
 
@@ -96,7 +97,30 @@ def _bit_table(k: int) -> np.ndarray:
 
 
 def slot_probabilities(slot: Slot) -> np.ndarray:
-    """Exact outcome probabilities [2^k] of a slot's native program (bit 0 = its first qubit)."""
+    """Exact outcome probabilities [2^k] of a slot's native program (bit 0 = its first qubit),
+    gate by gate with the NumPy statevector (pyquil's simulator gives the same, tested, at ~5x the
+    cost: its per-gate deprecation wrappers dominate)."""
+    k = len(slot.placement)
+    pos = {q: i + 1 for i, q in enumerate(slot.placement)}
+    sv = Statevector(k)
+    for name, t, qubits in slot.native.ops:
+        qs = [pos[q] for q in qubits]
+        if name == "RZ":
+            sv.rz(qs[0], t)
+        elif name == "RX":
+            sv.rx(qs[0], t)
+        elif name == "CZ":
+            sv.cz(*qs)
+        elif name == "XY":
+            sv.apply(xy_matrix(t), qs)
+        else:
+            raise ValueError(f"not a native gate: {name}")
+    p = np.abs(sv.psi) ** 2
+    return p / p.sum()
+
+
+def slot_probabilities_pyquil(slot: Slot) -> np.ndarray:
+    """The same from pyquil's wavefunction simulator (the reference in tests)."""
     k = len(slot.placement)
     p = np.abs(wavefunction(_relabelled(slot), k)) ** 2
     return p / p.sum()

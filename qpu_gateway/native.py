@@ -47,6 +47,12 @@ def rz(t: float) -> np.ndarray:
     return np.diag([cmath.exp(-0.5j * t), cmath.exp(0.5j * t)])
 
 
+def xy_matrix(t: float) -> np.ndarray:
+    """Quil's XY(theta) = exp(i theta/4 (XX + YY)) on (a, b), basis |ab> = 00, 01, 10, 11."""
+    c, s = math.cos(t / 2), math.sin(t / 2)
+    return np.array([[1, 0, 0, 0], [0, c, 1j * s, 0], [0, 1j * s, c, 0], [0, 0, 0, 1]])
+
+
 ONE_QUBIT = {"RX": lambda p: rx(p[0]), "RY": lambda p: ry(p[0]), "RZ": lambda p: rz(p[0]), "H": lambda p: _H,
              "X": lambda p: _X, "I": lambda p: _I}
 
@@ -68,19 +74,24 @@ def _wrap(t: float) -> float:
     return (t + math.pi) % (2 * math.pi) - math.pi
 
 
-def native_1q(u: np.ndarray, q: int, tol: float = 1e-10) -> list[Gate]:
-    """RZ/RX(+-pi/2) gates (time order) equal to u up to a global phase."""
+def native_1q_ops(u: np.ndarray, tol: float = 1e-10) -> list[tuple[str, float]]:
+    """(name, angle) of the RZ/RX(+-pi/2) gates (time order) equal to u up to a global phase."""
     phi, theta, lam = zyz(u)
     if abs(_wrap(theta)) < tol:
         t = _wrap(phi + lam)
-        return [] if abs(t) < tol else [RZ(t, q)]
+        return [] if abs(t) < tol else [("RZ", t)]
     out = []
     if abs(_wrap(lam)) > tol:
-        out.append(RZ(_wrap(lam), q))
-    out += [RX(-math.pi / 2, q), RZ(_wrap(-theta), q), RX(math.pi / 2, q)]
+        out.append(("RZ", _wrap(lam)))
+    out += [("RX", -math.pi / 2), ("RZ", _wrap(-theta)), ("RX", math.pi / 2)]
     if abs(_wrap(phi)) > tol:
-        out.append(RZ(_wrap(phi), q))
+        out.append(("RZ", _wrap(phi)))
     return out
+
+
+def native_1q(u: np.ndarray, q: int, tol: float = 1e-10) -> list[Gate]:
+    """RZ/RX(+-pi/2) gates (time order) equal to u up to a global phase."""
+    return [(RZ if name == "RZ" else RX)(t, q) for name, t in native_1q_ops(u, tol)]
 
 
 @dataclass
@@ -89,6 +100,7 @@ class NativeProgram:
     qubits: tuple[int, ...]  # physical qubits in the order of the logical qubits
     two_qubit: dict[str, int] = field(default_factory=dict)  # CZ / XY counts
     one_qubit: int = 0
+    ops: list[tuple[str, float, tuple[int, ...]]] = field(default_factory=list)  # the gates as plain tuples
 
 
 def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measure: bool = True,
@@ -97,6 +109,7 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
     pend: dict[int, np.ndarray] = {}
     out = Program()
     counts: dict[str, int] = {"CZ": 0, "XY": 0}
+    ops: list[tuple[str, float, tuple[int, ...]]] = []
     n1 = 0
 
     def one(q: int, m: np.ndarray) -> None:
@@ -106,10 +119,10 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
         nonlocal n1
         m = pend.pop(q, None)
         if m is not None:
-            gates = native_1q(m, q)
-            n1 += len(gates)
-            for g in gates:
-                out.inst(g)
+            for name, t in native_1q_ops(m):
+                out.inst((RZ if name == "RZ" else RX)(t, q))
+                ops.append((name, t, (q,)))
+                n1 += 1
 
     def cz(a: int, b: int) -> None:
         gates = chip.edge_gates(a, b)
@@ -119,6 +132,7 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
         flush(b)
         if "CZ" in gates:
             out.inst(CZ(a, b))
+            ops.append(("CZ", 0.0, (a, b)))
             counts["CZ"] += 1
             return
         one(a, rz(math.pi / 2))
@@ -128,9 +142,11 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
         flush(a)
         flush(b)
         out.inst(XY(math.pi / 2, a, b))
+        ops.append(("XY", math.pi / 2, (a, b)))
         one(b, _X)
         flush(b)
         out.inst(XY(math.pi / 2, a, b))
+        ops.append(("XY", math.pi / 2, (a, b)))
         one(b, _X)
         one(a, _H)
         one(b, _H)
@@ -162,7 +178,7 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
             out = Program(Declare("ro", "BIT", size)) + out
         for k, q in enumerate(qubits):
             out.inst(MEASURE(q, ("ro", ro_offset + k)))
-    return NativeProgram(out, tuple(qubits), counts, n1)
+    return NativeProgram(out, tuple(qubits), counts, n1, ops)
 
 
 def check_native(program: Program, chip: Chip) -> None:

@@ -15,7 +15,8 @@ from pyquil.quilbase import Gate
 
 from common.errors import ConfigError
 from common.quantum.circuits import pair_program_4q, pair_program_line6, state_program, wavefunction
-from qpu_gateway.native import _H, _X, check_native, compile_native, native_1q, rx, ry, rz, zyz
+from qpu_gateway.backends import Slot, slot_probabilities, slot_probabilities_pyquil
+from qpu_gateway.native import _H, _X, check_native, compile_native, native_1q, rx, ry, rz, xy_matrix, zyz
 from qpu_gateway.packing import SIZES, pack, placements
 from qpu_gateway.topology import Chip, from_user, line, load_chip, square_lattice
 
@@ -96,9 +97,10 @@ def test_native_identities() -> None:
             m = {"RZ": rz, "RX": rx}[g.name](complex(g.params[0]).real) @ m
         assert abs(abs(np.trace(m.conj().T @ u)) - 2) < 1e-9
     # CZ from two XY(pi/2) (see qpu_gateway.native)
-    def xy(t: float) -> np.ndarray:
-        c, s = math.cos(t / 2), math.sin(t / 2)
-        return np.array([[1, 0, 0, 0], [0, c, 1j * s, 0], [0, 1j * s, c, 0], [0, 0, 0, 1]])
+    from pyquil.simulation.matrices import XY as pyquil_xy
+
+    xy = xy_matrix
+    assert np.allclose(xy_matrix(0.7), pyquil_xy(0.7))
     i2 = np.eye(2)
     xb = np.kron(i2, _X)
     hh = np.kron(_H, _H)
@@ -136,6 +138,8 @@ def test_native_programs_equal_the_logical_circuits(chip_name: str) -> None:
                 a = wavefunction(logical, k)
                 b = _physical_wavefunction(nat.program, plc)
                 assert abs(abs(np.vdot(a, b)) - 1) < 1e-9, (layout, plc, basis)
+                slot = Slot(0, plc, nat, 0)  # the sampled backend's own simulation agrees with pyquil's
+                assert np.allclose(slot_probabilities(slot), slot_probabilities_pyquil(slot), atol=1e-12)
     if chip_name == "aspen-8":  # an XY-only edge is compiled with XY gates and no CZ on it
         plc = (14, 15, 2, 1, 16, 17)
         nat = compile_native(pair_program_line6([0.1, 0.2, 0.3], [0.4, 0.5, 0.6]), plc, chip)

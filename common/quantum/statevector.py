@@ -19,6 +19,10 @@ class Statevector:
         self.psi = np.zeros(2**n, dtype=complex)
         self.psi[0] = 1.0
 
+    def apply(self, gate: np.ndarray, qubits: Sequence[int]) -> None:
+        """Apply a 2^k x 2^k matrix to the given (1-based) qubits, the first the most significant."""
+        self._apply(gate, qubits)
+
     def _apply(self, gate: np.ndarray, qubits: Sequence[int]) -> None:
         k = len(qubits)
         t = self.psi.reshape([2] * self.n)
