@@ -1,0 +1,136 @@
+"""Route cost against shots and against noise, with the encoder's quantum heads on the QPU gateway.
+
+    python -m launch.qpu_study [--instances 6] [--shots 50 100 200 500 1000 2000 5000]
+                               [--noise 0 0.005 0.01 0.02 0.05] [--layout factorized] [--out runs/qpu-study]
+
+A fixed set of 5-node SDVRP instances (the paper distribution with 4 suppliers) and one
+`paper`-style model (from --checkpoint, or trained here briefly as in launch.hardware_episode).
+Each configuration decodes every instance greedily with its heads evaluated by an in-process
+gateway on Aspen-8 (sampled backend): first with noiseless sampling at each shot count, then at
+`--noise-shots` shots with depolarising error p per two-qubit gate and readout error p (both
+directions). Writes study.csv (one row per configuration: mean cost, gap to the exact heads, share
+of routes equal to the exact heads' routes) and study.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from common.config import load_config
+from common.errors import run_main
+from common.quantum.remote import GatewayClient, attach_gateway
+from common.threads import set_threads
+from common.vrp import generate
+from common.wire.session import free_port, open_session
+
+
+def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, rounds: int):  # -> Rollout
+    from qpu_gateway.service import Gateway
+
+    port = free_port()
+    gw = Gateway(chip, backend, window_ms=5.0, rounds=rounds)
+    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
+        t = threading.Thread(target=gw.serve, args=(gs, "study"), daemon=True)
+        t.start()
+        time.sleep(0.2)
+        attach_gateway(policy, GatewayClient(cs, "study", layout, "QK", shots))
+        try:
+            with torch.no_grad():
+                out = policy.decode(inst, "greedy")
+        finally:
+            attach_gateway(policy, None)
+            gw.stop.set()
+            t.join(30)
+    return out, gw.counters.calls
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from launch.hardware_episode import get_policy
+    from qpu_gateway.backends import Noise, make_backend
+    from qpu_gateway.topology import load_chip
+
+    ap = argparse.ArgumentParser(prog="python -m launch.qpu_study", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--train-epochs", type=int, default=3)
+    ap.add_argument("--instances", type=int, default=6)
+    ap.add_argument("--shots", type=int, nargs="+", default=[50, 100, 200, 500, 1000, 2000, 5000])
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.005, 0.01, 0.02, 0.05])
+    ap.add_argument("--noise-shots", type=int, default=500)
+    ap.add_argument("--layout", default="factorized", choices=("line6", "4q", "factorized"))
+    ap.add_argument("--out", default="runs/qpu-study")
+    ap.add_argument("--runs-dir", default="runs")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    set_threads(2)
+    torch.manual_seed(a.seed)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    policy, origin = get_policy(a, out / "model")
+    policy.eval()
+    inst = generate(load_config("paper", overrides=["problem.num_customers=4"]).problem, a.instances, 777)
+    with torch.no_grad():
+        exact = policy.decode(inst, "greedy")
+    chip = load_chip("aspen-8")
+    rounds = 2 if a.layout == "factorized" else 1
+    rows = []
+    configs = [("shots", s, 0.0) for s in a.shots] + [("noise", a.noise_shots, p) for p in a.noise]
+    print(f"model: {origin}; {a.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}")
+    for study, shots, p in configs:
+        backend = make_backend("sampled", Noise(p01=p, p10=p, depolarizing=p), seed=a.seed)
+        t0 = time.perf_counter()
+        hw, calls = decode_with_gateway(policy, inst, chip, backend, a.layout, shots, rounds)
+        same = sum(torch.equal(hw.actions[i][hw.actions[i] > 0], exact.actions[i][exact.actions[i] > 0])
+                   for i in range(a.instances))
+        row = {"study": study, "shots": shots, "noise": p, "mean_cost": float(hw.cost.mean()),
+               "exact_cost": float(exact.cost.mean()),
+               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / a.instances,
+               "calls": calls, "wall_s": time.perf_counter() - t0}
+        rows.append(row)
+        print(f"{study:5s} shots {shots:5d} noise {p:.3f}: cost {row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), "
+              f"{same}/{a.instances} routes as exact, {calls} calls, {row['wall_s']:.0f} s", flush=True)
+    with (out / "study.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot(rows, out / "study.png", a)
+    print(f"wrote {out / 'study.csv'} and {out / 'study.png'}")
+    return 0
+
+
+def plot(rows: list[dict], path: Path, a: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    for ax, study, x in ((axes[0], "shots", "shots"), (axes[1], "noise", "noise")):
+        rs = [r for r in rows if r["study"] == study]
+        ax.plot([r[x] for r in rs], [r["gap_pct"] for r in rs], "o-", label="gap to exact heads (%)")
+        ax2 = ax.twinx()
+        ax2.plot([r[x] for r in rs], [100 * r["same_route"] for r in rs], "s--", color="tab:orange",
+                 label="routes equal to exact (%)")
+        ax2.set_ylim(0, 105)
+        ax.set_xlabel("shots per circuit" if study == "shots" else
+                      f"depolarising and readout error p ({a.noise_shots} shots)")
+        if study == "shots":
+            ax.set_xscale("log")
+        ax.set_ylabel("mean cost gap (%)")
+        ax2.set_ylabel("routes equal to the exact heads' (%)")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"{a.layout} heads on Aspen-8, noiseless sampling")
+    axes[1].set_title("noise")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))
