@@ -314,3 +314,24 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def add_config_args(ap: Any) -> None:
+    """The command-line options every entry point shares for choosing and overriding a config."""
+    ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
+    ap.add_argument("--config", default=None, help="TOML file with [problem], [model], [train] sections")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=None)
+
+
+def overrides_from_args(a: Any) -> list[str]:
+    """`--set` values plus the shortcut flags (--epochs, --batches, --batch-size, --seed)."""
+    out = list(a.overrides)
+    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
+                      (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
+        if flag is not None:
+            out.append(f"{key}={flag}")
+    return out

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import PRESETS, load_config
+from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, QrouteError, run_main
 from common.threads import set_threads
 from common.wire import keys
@@ -40,13 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m launch.local", description=__doc__.split("\n\n")[0])
     ap.add_argument("--actors", type=int, default=0, help="number of actor processes (0: serial)")
     ap.add_argument("--serial", action="store_true", help="same as --actors 0")
-    ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
-    ap.add_argument("--config", default=None, help="TOML file with [problem], [model], [train] sections")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
-    ap.add_argument("--batch-size", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=None)
+    add_config_args(ap)
     ap.add_argument("--run-id", default=None)
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", default=None, metavar="RUN", help="continue a run (its id or folder)")
@@ -71,11 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.actors < 0:
         raise ConfigError("--actors must be >= 0")
-    overrides = list(a.overrides)
-    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
-                      (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
-        if flag is not None:
-            overrides.append(f"{key}={flag}")
+    overrides = overrides_from_args(a)
     if a.actors > 0 and not a.serial:
         return run_distributed(a, overrides)
     set_threads(a.threads)

@@ -15,7 +15,7 @@ import signal
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import PRESETS, load_config
+from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, run_main
 from common.process import die_with_parent
 from common.threads import set_threads
@@ -23,25 +23,6 @@ from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
 log = logging.getLogger("learner")
-
-
-def add_config_args(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
-    ap.add_argument("--config", default=None, help="TOML file with [problem], [model], [train] sections")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
-    ap.add_argument("--batch-size", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=None)
-
-
-def config_overrides(a: argparse.Namespace) -> list[str]:
-    out = list(a.overrides)
-    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
-                      (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
-        if flag is not None:
-            out.append(f"{key}={flag}")
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
-        trainer = Trainer(load_config(a.preset, a.config, config_overrides(a)), run_dir, a.progress)
+        trainer = Trainer(load_config(a.preset, a.config, overrides_from_args(a)), run_dir, a.progress)
     if not a.listen:
         a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
     with session_from_args(a) as session:
