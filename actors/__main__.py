@@ -21,6 +21,7 @@ from common.config import PRESETS, load_config
 from common.errors import ConfigError, run_main
 from common.process import die_with_parent
 from common.quantum.remote import GatewayClient, add_qpu_args
+from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
@@ -43,7 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--weights-every", type=int, default=1, help="load new weights at most every K batches")
     ap.add_argument("--join-timeout", type=float, default=60.0, help="seconds to wait for the learner's weights")
     ap.add_argument("--stats", default=None, help="write the actor's counters as JSON here on exit")
+    ap.add_argument("--runs-dir", default="runs", help="where the run's folder is (for the Rerun recording)")
+    ap.add_argument("--route-every", type=int, default=10, help="log the latest sampled route every K batches")
     add_qpu_args(ap)
+    add_rerun_args(ap)
     add_zenoh_args(ap)
     return ap
 
@@ -76,6 +80,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.info("quantum heads through the QPU gateway of run %s (%s, %d shots)", a.qpu_gateway, a.qpu_layout,
                      a.qpu_shots)
         actor = Actor(session, opts, cfg, gateway)
+        actor.recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id,
+                                        a.rerun_url)
+        actor.route_every = max(1, a.route_every)
 
         def on_signal(signum: int, frame: object) -> None:
             actor.stop.set()
@@ -85,6 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             rc = actor.run()
         finally:
+            actor.recorder.close()
             if a.stats:
                 actor.write_stats(Path(a.stats))
     return rc

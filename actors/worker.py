@@ -27,6 +27,7 @@ from common.config import Config, config_from_dict
 from common.errors import ConfigError
 from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayClient, attach_gateway
+from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
 from common.wire import keys
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
@@ -53,6 +54,8 @@ class Actor:
                  gateway: GatewayClient | None = None) -> None:
         self.session = session
         self.gateway = gateway
+        self.recorder = Recorder(None, f"actor-{opts.actor_id}")
+        self.route_every = 10
         self.o = opts
         self.cfg = cfg
         self.policy: AttentionModel | None = None
@@ -200,6 +203,10 @@ class Actor:
                 t4 = time.perf_counter()
                 for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
                     self.timing[k] += dt
+                if seq % self.route_every == 0:
+                    i = batch.inst
+                    self.recorder.route(f"actors/{o.actor_id}/route", i.locs[0], i.demand[0], float(i.capacity[0]),
+                                        batch.actions[0], float(batch.cost[0]), batch.policy_version, i.split)
                 seq += 1
                 self.sent = seq
         finally:

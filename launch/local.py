@@ -25,6 +25,7 @@ import zenoh
 
 from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, QrouteError, run_main
+from common.rerun_log import open_recording
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.session import free_port, open_session
@@ -47,6 +48,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=0,
                     help="torch threads per process (0: the cores shared among the processes)")
     ap.add_argument("--no-progress", action="store_true")
+    r = ap.add_argument_group("rerun (default: runs/<run>/recording*.rrd)")
+    m = r.add_mutually_exclusive_group()
+    m.add_argument("--viewer", action="store_true", help="spawn the native Rerun viewer and stream to it")
+    m.add_argument("--serve", action="store_true", help="serve the web viewer (bound to --rerun-bind)")
+    m.add_argument("--rerun-connect", default=None, metavar="URL", help="stream to a viewer you already run")
+    m.add_argument("--no-rerun", action="store_true", help="log nothing to Rerun")
+    r.add_argument("--rerun-bind", default="127.0.0.1", help="address the served viewer binds to")
+    r.add_argument("--web-port", type=int, default=9090, help="--serve: web viewer port")
     g = ap.add_argument_group("distributed mode (--actors >= 1)")
     g.add_argument("--port", type=int, default=0, help="the learner's loopback port (0: a free one)")
     g.add_argument("--max-restarts", type=int, default=3, help="restarts per actor before giving up on it")
@@ -60,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from learner.trainer import Trainer
+    from learner.trainer import Trainer, trainer_attention_paths
 
     a = build_parser().parse_args(argv)
     if a.actors < 0:
@@ -83,7 +92,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
         trainer = Trainer(cfg, run_dir, progress)
     print(f"run folder: {run_dir}")
-    rows = trainer.run()
+    viewer, mode, url = start_viewer(a)
+    trainer.recorder = open_recording(run_dir.name, "learner", mode, run_dir, url, send_blueprint=True,
+                                      attention=trainer_attention_paths(trainer))
+    try:
+        rows = trainer.run()
+    finally:
+        trainer.recorder.close()
+    if viewer is not None and a.serve:
+        print("the web viewer keeps serving; Ctrl-C to stop it")
+        try:
+            viewer.proc.wait() if viewer.proc is not None else None
+        except KeyboardInterrupt:
+            viewer.stop()
     if rows:
         last = rows[-1]
         print(f"done: epoch {last['epoch']}, version {last['version']}, val cost {last['val_cost']:.4f}")
@@ -122,13 +143,18 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         learner_args += (["--preset", a.preset] if a.preset else []) + (["--config", a.config] if a.config else [])
         for o in overrides:
             learner_args += ["--set", o]
+    viewer, mode, url = start_viewer(a)
+    rerun_args = ["--rerun", mode] + (["--rerun-url", url] if url else [])
+    learner_args += rerun_args
     learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log")
-    gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, *a.gateway_arg),
+    gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
+                                             str(runs_dir), *rerun_args, *a.gateway_arg),
                     logs / "gateway.log") if a.gateway else None
     qpu_args = ["--qpu-gateway", run_id] if a.gateway else []
     actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
                                            "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
-                                           "--stats", str(run_dir / "actors" / f"a{i}.json"), *qpu_args, *a.actor_arg),
+                                           "--stats", str(run_dir / "actors" / f"a{i}.json"),
+                                           "--runs-dir", str(runs_dir), *rerun_args, *qpu_args, *a.actor_arg),
                     logs / f"a{i}.log") for i in range(a.actors)]
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -167,10 +193,47 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
             c.stop(timeout=10.0)
         if gateway is not None:
             gateway.stop(timeout=10.0)
+        if viewer is not None and a.serve:
+            print("the web viewer keeps serving; Ctrl-C to stop it")
+            try:
+                if viewer.proc is not None:
+                    viewer.proc.wait()
+            except KeyboardInterrupt:
+                viewer.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
     return rc
+
+
+def start_viewer(a: argparse.Namespace) -> tuple[object | None, str, str | None]:
+    """(viewer process or None, rerun mode for the roles, gRPC URL) for the launcher's flags."""
+    from launch.supervisor import Child, wait_port
+
+    if a.no_rerun:
+        return None, "none", None
+    if a.rerun_connect:
+        return None, "connect", a.rerun_connect
+    if not (a.viewer or a.serve):
+        return None, "save", None
+    import rerun_cli
+
+    binary = str(Path(rerun_cli.__file__).parent / "rerun")
+    port = free_port()
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if a.serve:
+        argv = [binary, "--serve-web", "--bind", a.rerun_bind, "--port", str(port), "--web-viewer-port",
+                str(a.web_port), "--hide-welcome-screen"]
+        url = f"rerun+http://{'127.0.0.1' if a.rerun_bind in ('0.0.0.0', '::') else a.rerun_bind}:{port}/proxy"
+    else:
+        argv = [binary, "--port", str(port), "--hide-welcome-screen", "--expect-data-soon"]
+    viewer = Child("viewer", argv, Path(a.runs_dir) / "viewer.log")
+    viewer.start()
+    if not wait_port(port, 30.0, viewer):
+        raise RunFailed(f"the Rerun viewer did not start (see {viewer.log_path}): {viewer.last_line()}")
+    if a.serve:
+        print(f"web viewer: http://{a.rerun_bind}:{a.web_port}/?url={url}")
+    return viewer, "connect", url
 
 
 def _wait_role(present: object, child: object, timeout: float, what: str) -> None:

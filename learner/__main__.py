@@ -18,6 +18,7 @@ from pathlib import Path
 from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, run_main
 from common.process import die_with_parent
+from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
@@ -35,13 +36,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--publish-every", type=int, default=1, help="publish weights every K versions")
     ap.add_argument("--checkpoint-every", type=int, default=100, help="checkpoint every K versions")
     ap.add_argument("--progress", action="store_true", help="a progress bar per epoch")
+    add_rerun_args(ap)
     add_zenoh_args(ap)
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from learner.distributed import DistributedLearner
-    from learner.trainer import Trainer
+    from learner.trainer import Trainer, trainer_attention_paths
 
     a = build_parser().parse_args(argv)
     die_with_parent()
@@ -62,6 +64,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         trainer = Trainer(load_config(a.preset, a.config, overrides_from_args(a)), run_dir, a.progress)
     if not a.listen:
         a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    trainer.recorder = open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
+                                      attention=trainer_attention_paths(trainer))
     with session_from_args(a) as session:
         learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every)
 
@@ -73,8 +77,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGINT, on_signal)
         log.info("learner of run %s: version %d, listening on %s", run_id, trainer.version,
                  a.listen or "a loopback port")
-        rows = learner.run()
+        try:
+            rows = learner.run()
+        finally:
+            trainer.recorder.close()
         learner.write_stats(run_dir / "learner_stats.json")
+        if rows:
+            trainer.write_plots()
     c = learner.counters
     log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, %d garbled",
              trainer.epoch, trainer.version, c.accepted, c.stale, c.duplicates, c.garbled)

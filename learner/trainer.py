@@ -21,6 +21,8 @@ from tqdm import tqdm
 
 from common.config import Config, config_from_dict
 from common.model.policy import AttentionModel
+from common.plots import plot_curves, plot_routes
+from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances
 from common.wire.messages import RolloutBatch
@@ -108,6 +110,7 @@ class Trainer:
     recomputed_baselines: int = 0
     baseline_updated: bool = False
     extra_state: dict[str, Any] = field(default_factory=dict)
+    recorder: Recorder = field(default_factory=Recorder)
 
     def __post_init__(self) -> None:
         torch.manual_seed(stream_seed(self.cfg.train.seed, INIT))
@@ -120,6 +123,7 @@ class Trainer:
         self.policy.calibrate_norms(self.calib_set)
         self.baseline = build_baseline(self.cfg, self.policy)
         self.run_dir = Path(self.run_dir)
+        self.show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))  # routes shown each epoch
 
     # ------------------------------------------------------------------ one step
     def step(self, inst: Instances) -> StepStats:
@@ -168,6 +172,9 @@ class Trainer:
     def record(self, s: StepStats, episodes: int) -> None:
         self._epoch_stats.append(s)
         self._epoch_episodes += episodes
+        self.recorder.scalars("train/step", {"cost": s.cost, "baseline_cost": s.baseline_cost, "loss": s.loss,
+                                             "grad_norm": s.grad_norm, "importance": s.importance,
+                                             "policy_lag": s.lag}, self.version)
 
     def end_epoch(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         """Epoch bookkeeping: norms recalibrated, the baseline rule, validation, one metrics row."""
@@ -197,6 +204,7 @@ class Trainer:
             "dropped_batches": 0,
             **(extra or {}),
         }
+        self.log_epoch(row)
         self.epoch += 1
         self.epoch_steps = 0
         self._append_metrics(row)
@@ -204,6 +212,39 @@ class Trainer:
         log.info("epoch %d: cost %.4f baseline %.4f val %.4f (%.0f inst/s)", row["epoch"], row["cost"],
                  row["baseline_cost"], row["val_cost"], row["instances_per_s"])
         return row
+
+    @torch.no_grad()
+    def log_epoch(self, row: dict[str, Any]) -> None:
+        """Rerun: the epoch's curves, the greedy routes of the shown instances, attention of the first."""
+        r = self.recorder
+        if not r.enabled:
+            return
+        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version")}, self.version)
+        self.policy.eval()
+        out = self.policy.decode(self.show, "greedy")
+        for i in range(self.show.batch_size):
+            r.route(f"routes/{i}", self.show.locs[i], self.show.demand[i], float(self.show.capacity[i]),
+                    out.actions[i], float(out.cost[i]), self.version, self.show.split)
+        self.last_shown = out
+        h = self.policy.encode_start(self.show.index(slice(0, 1)))
+        for k, layer in enumerate(self.policy.layers):
+            mha = layer.mha
+            kinds = [("quantum" if type(hd).__name__ == "QuantumCompat" else "classical")
+                     for hd in mha.heads for _ in range(hd.num_heads)]
+            r.attention(k, torch.softmax(mha.compatibility(h), -1)[0], kinds, self.version)
+            h = layer(h)
+        self.policy.train()
+
+    def write_plots(self) -> None:
+        """curves.png and routes.png in the run folder (matplotlib)."""
+        plot_curves(self.run_dir)
+        self.policy.eval()
+        with torch.no_grad():
+            out = self.policy.decode(self.show, "greedy")
+        self.policy.train()
+        s = self.show
+        plot_routes(self.run_dir / "routes.png", s.locs, s.demand, s.capacity, out.actions, out.cost, s.split,
+                    f"{self.run_dir.name}: greedy routes after epoch {self.epoch}, version {self.version}")
 
     def train_epoch(self) -> dict[str, Any]:
         """One serial epoch: the in-process actor samples each batch, the learner updates."""
@@ -223,6 +264,8 @@ class Trainer:
         rows = []
         while self.epoch < total:
             rows.append(self.train_epoch())
+        if rows:
+            self.write_plots()
         return rows
 
     def write_config(self) -> None:
@@ -294,6 +337,16 @@ class Trainer:
         trainer = cls(config_from_dict(data), run_dir, progress)
         trainer.load_state_dict(state)
         return trainer
+
+
+def trainer_attention_paths(t: Trainer) -> list[str]:
+    """The `attention/...` entity paths the trainer logs (for the viewer's blueprint)."""
+    out = []
+    for k, layer in enumerate(t.policy.layers):
+        kinds = [("quantum" if type(hd).__name__ == "QuantumCompat" else "classical")
+                 for hd in layer.mha.heads for _ in range(hd.num_heads)]
+        out += [f"layer{k}/{h:02d}-{kind}" for h, kind in enumerate(kinds)]
+    return out
 
 
 def policy_from_checkpoint(path: str | Path) -> tuple[AttentionModel, Config, dict[str, Any]]:

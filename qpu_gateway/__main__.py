@@ -13,9 +13,11 @@ import argparse
 import logging
 import signal
 from collections.abc import Sequence
+from pathlib import Path
 
 from common.errors import ConfigError, run_main
 from common.process import die_with_parent
+from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
 from common.wire.keys import check_chunk
 from common.wire.session import add_zenoh_args, session_from_args
@@ -40,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="symmetrised readout + calibrated correction of parity means")
     ap.add_argument("--calibration-shots", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--runs-dir", default="runs", help="where the run's folder is (for the Rerun recording)")
+    add_rerun_args(ap)
     add_zenoh_args(ap)
     return ap
 
@@ -67,13 +71,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(1)
     gw = make_gateway(a)
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
+    gw.recorder = open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url)
+    gw.log_chip()
     with session_from_args(a) as session:
         def on_signal(signum: int, frame: object) -> None:
             gw.stop.set()
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
-        gw.serve(session, run_id)
+        try:
+            gw.serve(session, run_id)
+        finally:
+            gw.recorder.close()
     c = gw.counters.to_dict()
     log.info("stopped: %d jobs answered, %d errors, %d busy, %d timeouts, %d calls, %d circuits, %d shots",
              c["answered"], c["errors"], c["busy"], c["timeouts"], c["calls"], c["circuits"], c["shots"])

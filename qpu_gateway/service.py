@@ -24,12 +24,13 @@ import torch
 import zenoh
 
 from common.quantum.circuits import Distribution
+from common.rerun_log import Recorder
 from common.wire import keys
 from common.wire.messages import QpuJob, QpuReply, WireError
 from qpu_gateway.backends import Backend, Call, build_call
 from qpu_gateway.jobs import Task, estimate, exact_values, expand, settings_per_circuit
 from qpu_gateway.packing import Packing, pack
-from qpu_gateway.topology import Chip
+from qpu_gateway.topology import Chip, chip_coords
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +105,23 @@ class Gateway:
         self._queue: queue.Queue[Pending] = queue.Queue(maxsize=max_queue)
         self._lock = threading.Lock()
         self.stop = threading.Event()
+        self.recorder = Recorder(None, "gateway")
+        self._logged = 0
+
+    def log_chip(self) -> None:
+        """Rerun: the chip's qubits and couplers with the placements of every layout."""
+        if not self.recorder.enabled:
+            return
+        placements = {lay: self.packing(lay).placements for lay in ("line6", "4q", "factorized")}
+        self.recorder.chip(sorted(self.chip.qubits), self.chip.edges, chip_coords(self.chip), placements)
+
+    def _log_stats(self, latency_ms: float) -> None:
+        c = self.counters.to_dict()
+        self._logged += 1
+        self.recorder.scalars("qpu/stats", {"queue_depth": c["queue_depth"], "utilisation": c["utilisation"],
+                                            "calls": c["calls"], "shots": c["shots"], "circuits": c["circuits"],
+                                            "latency_ms": latency_ms, "busy_replies": c["busy"],
+                                            "timeouts": c["timeouts"]}, None)
 
     def packing(self, layout: str) -> Packing:
         if layout not in self.packings:
@@ -187,6 +205,7 @@ class Gateway:
                                                                backend=self.backend.name), p)
             with self._lock:
                 self.counters.busy_s += time.monotonic() - t0
+            self._log_stats(1e3 * (time.monotonic() - min(p.received for p in batch)))
 
     def process(self, batch: list[Pending]) -> None:
         now = time.monotonic()

@@ -136,6 +136,25 @@ def from_user(path: str | Path) -> Chip:
     return Chip(path.stem, frozenset(qubits), edges)
 
 
+def chip_coords(chip: Chip) -> dict[int, tuple[float, float]]:
+    """2D positions for drawing: Aspen octagons (qubit 10 r + k on ring r), lattices on their grid,
+    anything else on a circle."""
+    import math
+
+    qs = sorted(chip.qubits)
+    if chip.name.lower().startswith("aspen"):
+        # ring r's qubits 1, 2 couple to ring r+1's 6, 5: put them on facing sides
+        return {q: (3.0 * (q // 10) + math.cos(-(q % 10 - 1.5) * math.pi / 4),
+                    math.sin(-(q % 10 - 1.5) * math.pi / 4)) for q in qs}
+    if chip.name.startswith("square-"):
+        cols = int(chip.name.split("x")[1])
+        return {q: (float(q % cols), -float(q // cols)) for q in qs}
+    if chip.name.startswith("line-"):
+        return {q: (float(q), 0.0) for q in qs}
+    n = max(1, len(qs))
+    return {q: (math.cos(2 * math.pi * k / n) * n / 6, math.sin(2 * math.pi * k / n) * n / 6) for k, q in enumerate(qs)}
+
+
 def load_chip(spec: str) -> Chip:
     """`aspen-8` (the shared ISA), `square:RxC`, `line:N`, or a path to an ISA / JSON / edge list."""
     s = spec.strip()

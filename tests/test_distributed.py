@@ -12,16 +12,19 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import torch
 import zenoh
 
 from actors.worker import Actor, ActorOptions
 from common.config import config_from_dict
+from common.rerun_log import read_recording
 from common.wire import keys
 from common.wire.messages import RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import latest_checkpoint, load_checkpoint
 from learner.trainer import Trainer
+from tests.test_rerun import check_curves
 from tests.test_wire import _batch
 
 SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
@@ -90,6 +93,23 @@ def test_two_actor_run_trains_and_counts_every_batch_once(tmp_path: Path) -> Non
         assert max(seqs) < sent[src]  # nothing received that was never sent
     assert "epoch 3:" in out
     assert not _pids("--run-id two")  # no orphans
+    # one recording id across processes: the learner's curves equal metrics.csv; each actor's
+    # latest sampled route is a set of depot-to-depot strips over its instance's nodes
+    check_curves(run, read_recording(run / "recording.rrd"))
+    for k in ("a0", "a1"):
+        rec = read_recording(run / f"recording-actor-{k}.rrd")
+        depot = np.array(rec[f"/actors/{k}/route/depot"]["Points2D:positions"][-1][0])
+        nodes = np.array(rec[f"/actors/{k}/route/customers"]["Points2D:positions"][-1])
+        strips = rec[f"/actors/{k}/route/trips"]["LineStrips2D:strips"][-1]
+        visited = set()
+        for strip in strips:
+            strip = np.array(strip)
+            assert np.allclose(strip[0], depot) and np.allclose(strip[-1], depot)
+            for pt in strip[1:-1]:
+                match = np.flatnonzero(np.abs(nodes - pt).max(1) < 1e-6)
+                assert len(match) == 1
+                visited.add(int(match[0]))
+        assert visited == set(range(len(nodes)))  # every customer served
 
 
 def test_late_joiner_gets_current_weights_at_once_across_ports(tmp_path: Path) -> None:

@@ -75,11 +75,15 @@ class AttentionModel(nn.Module):
         self.project_out = nn.Linear(hk, d, bias=False)
 
     # ----------------------------------------------------------------------------- encoder
-    def encode(self, inst: Instances) -> Tensor:
-        """h [B, N, d]: embeddings of the depot (node 0) and the customers [x, y, demand/capacity]."""
+    def encode_start(self, inst: Instances) -> Tensor:
+        """The initial embeddings [B, N, d] (before the encoder layers)."""
         depot = self.embed_depot(inst.locs[:, :1])
         nodes = self.embed_node(torch.cat([inst.locs[:, 1:], inst.scaled_demand[:, 1:, None]], -1))
-        h = torch.cat([depot, nodes], 1)
+        return torch.cat([depot, nodes], 1)
+
+    def encode(self, inst: Instances) -> Tensor:
+        """h [B, N, d]: embeddings of the depot (node 0) and the customers [x, y, demand/capacity]."""
+        h = self.encode_start(inst)
         for layer in self.layers:
             h = layer(h)
         return h

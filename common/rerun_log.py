@@ -1,0 +1,242 @@
+"""Rerun logging: one recording per run, shared by every process (DESIGN.md "Rerun").
+
+Every process opens a stream with application id `qroute` and recording id = the run id, so the
+viewer merges what the learner, the actors and the gateway log. Library code gets a
+:class:`Recorder` (which wraps an explicit `rr.RecordingStream`, or nothing: then every call is a
+no-op); only entry points choose the sink with :func:`open_recording`:
+
+- `save` (default): `runs/<run>/recording.rrd` for the learner (or the serial trainer),
+  `recording-<role>.rrd` for the other processes; `rerun runs/<run>/recording*.rrd` shows them as
+  one recording;
+- `connect`: stream to a running viewer or server at a gRPC URL (`launch.local --viewer` spawns
+  the native viewer, `--serve` starts the web viewer bound to 127.0.0.1, and every process
+  connects to it);
+- `none`: log nothing.
+
+Entities: `train/*` and `train/step/*` scalars on the `policy_version` timeline (plus wall time),
+`routes/<instance>` (depot, customers sized by demand, each visit's delivery, one strip per trip,
+the cost as a label), `actors/<id>/route`, `attention/<layer>/<head>` images, `qpu/*` scalars and
+`qpu/chip` (qubits, couplers, current placements).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import torch
+
+from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+APP = "qroute"
+MODES = ("save", "connect", "none")
+TRIP_COLORS = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                        [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
+                       dtype=np.uint8)
+
+
+def blueprint(attention: list[str] | None = None) -> rrb.Blueprint:
+    """Curves on the left, routes and attention (one small view per head) in the middle, the
+    gateway on the right."""
+    heads = [rrb.Spatial2DView(origin=f"/attention/{p}", name=p) for p in (attention or [])]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.TimeSeriesView(origin="/train", name="training (per epoch)",
+                                            contents=["/train/**", "- /train/step/**"]),
+                         rrb.TimeSeriesView(origin="/train/step", name="training (per update)")),
+            rrb.Vertical(rrb.Spatial2DView(origin="/routes", name="greedy routes (evaluation set)"),
+                         rrb.Spatial2DView(origin="/actors", name="actors' latest sampled routes"),
+                         rrb.Grid(*heads, name="attention") if heads else
+                         rrb.Spatial2DView(origin="/attention", name="attention")),
+            rrb.Vertical(rrb.TimeSeriesView(origin="/qpu/stats", name="QPU gateway"),
+                         rrb.Spatial2DView(origin="/qpu/chip", name="chip and placements")),
+            column_shares=[2, 3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    def __init__(self, rec: rr.RecordingStream | None = None, role: str = "learner") -> None:
+        self.rec = rec
+        self.role = role
+        self.t0 = time.time()
+        self.seconds = 0.0  # time spent logging (for the overhead figure)
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None
+
+    def _time(self, version: int | None) -> None:
+        assert self.rec is not None
+        if version is not None:
+            self.rec.set_time("policy_version", sequence=int(version))
+        self.rec.set_time("wall_time", duration=time.time() - self.t0)
+
+    def scalars(self, prefix: str, values: dict[str, Any], version: int | None) -> None:
+        if self.rec is None:
+            return
+        t = time.perf_counter()
+        self._time(version)
+        for k, v in values.items():
+            if v is None:
+                continue
+            f = float(v)
+            if np.isfinite(f):
+                self.rec.log(f"{prefix}/{k}", rr.Scalars(f))
+        self.seconds += time.perf_counter() - t
+
+    def route(self, path: str, locs: torch.Tensor, demand: torch.Tensor, capacity: float, actions: torch.Tensor,
+              cost: float, version: int | None, split: bool = True) -> None:
+        """One instance's route: depot, customers sized by demand, deliveries per visit, strips per trip."""
+        if self.rec is None:
+            return
+        t = time.perf_counter()
+        self._time(version)
+        xy = locs.detach().cpu().numpy().astype(np.float32)
+        dem = demand.detach().cpu().numpy().astype(np.float64) / float(capacity)
+        trips = route_trips([int(a) for a in actions.tolist()])
+        self.rec.log(f"{path}/depot", rr.Points2D(xy[:1], radii=0.025, colors=[[0, 0, 0]], labels=["depot"]))
+        self.rec.log(f"{path}/customers", rr.Points2D(xy[1:], radii=0.008 + 0.02 * np.sqrt(dem[1:]),
+                                                      colors=[[120, 120, 120]],
+                                                      labels=[f"{i}: {dem[i]:.2f}" for i in range(1, len(xy))]))
+        strips = [xy[[0, *trip, 0]] for trip in trips]
+        self.rec.log(f"{path}/trips", rr.LineStrips2D(strips, colors=TRIP_COLORS[np.arange(len(strips)) % 10],
+                                                      labels=[f"trip {k + 1}" for k in range(len(strips))]))
+        visits, amounts = deliveries(trips, dem, split)
+        if visits:
+            pos = xy[[v for v, _ in visits]]
+            self.rec.log(f"{path}/deliveries", rr.Points2D(pos, radii=0.006, colors=TRIP_COLORS[[k % 10 for _, k in
+                                                                                               visits]],
+                                                           labels=[f"{a:.2f}" for a in amounts]))
+        self.rec.log(f"{path}/cost", rr.TextDocument(f"cost {cost:.4f}, {len(trips)} trips"))
+        self.seconds += time.perf_counter() - t
+
+    def attention(self, layer: int, mats: torch.Tensor, kinds: list[str], version: int | None) -> None:
+        """mats [M, N, N] attention weights of one instance; one image per head."""
+        if self.rec is None:
+            return
+        t = time.perf_counter()
+        self._time(version)
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"]
+        for h in range(mats.shape[0]):
+            m = mats[h].detach().cpu().numpy()
+            rgb = (cmap(m / max(1e-9, float(m.max())))[..., :3] * 255).astype(np.uint8)
+            self.rec.log(f"attention/layer{layer}/{h:02d}-{kinds[h]}", rr.Image(rgb))
+        self.seconds += time.perf_counter() - t
+
+    def chip(self, qubits: list[int], edges: list[tuple[int, int]], coords: dict[int, tuple[float, float]],
+             placements: dict[str, list[tuple[int, ...]]]) -> None:
+        if self.rec is None:
+            return
+        pos = np.array([coords[q] for q in qubits], dtype=np.float32)
+        self.rec.log("qpu/chip/qubits", rr.Points2D(pos, radii=0.12, labels=[str(q) for q in qubits],
+                                                    colors=[[90, 90, 90]]), static=True)
+        self.rec.log("qpu/chip/couplers", rr.LineStrips2D([[coords[a], coords[b]] for a, b in edges],
+                                                          colors=[[200, 200, 200]]), static=True)
+        for layout, plcs in placements.items():
+            strips = [[coords[q] for q in (*p, p[0])] if layout == "4q" else [coords[q] for q in p] for p in plcs]
+            self.rec.log(f"qpu/chip/placements/{layout}",
+                         rr.LineStrips2D(strips, radii=0.05, colors=TRIP_COLORS[np.arange(len(strips)) % 10]),
+                         static=True)
+
+    def text(self, path: str, body: str) -> None:
+        if self.rec is not None:
+            self.rec.log(path, rr.TextLog(body))
+
+    def close(self) -> None:
+        if self.rec is not None:
+            try:
+                self.rec.flush()
+                self.rec.disconnect()
+            except Exception as exc:  # a viewer that went away must not fail the run
+                log.warning("rerun: %s", exc)
+            self.rec = None
+
+
+def route_trips(actions: list[int]) -> list[list[int]]:
+    trips, cur = [], []
+    for a in actions:
+        if a == 0:
+            if cur:
+                trips.append(cur)
+            cur = []
+        else:
+            cur.append(a)
+    if cur:
+        trips.append(cur)
+    return trips
+
+
+def deliveries(trips: list[list[int]], demand: np.ndarray, split: bool) -> tuple[list[tuple[int, int]], list[float]]:
+    """(customer, trip) per visit and the amount delivered there (capacity 1, split rule)."""
+    left = demand.copy()
+    visits, amounts = [], []
+    for k, trip in enumerate(trips):
+        load = 1.0
+        for c in trip:
+            d = min(left[c], load) if split else left[c]
+            left[c] -= d
+            load -= d
+            visits.append((c, k))
+            amounts.append(float(d))
+    return visits, amounts
+
+
+def attention_paths(layers: int, kinds: list[str]) -> list[str]:
+    return [f"layer{k}/{h:02d}-{kind}" for k in range(layers) for h, kind in enumerate(kinds)]
+
+
+def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Path | None = None,
+                   url: str | None = None, send_blueprint: bool = False,
+                   attention: list[str] | None = None) -> Recorder:
+    """The process's part of the run's recording (see the module doc)."""
+    if mode not in MODES:
+        raise ConfigError(f"--rerun must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "none":
+        return Recorder(None, role)
+    rec = rr.RecordingStream(APP, recording_id=run_id)
+    if mode == "save":
+        if run_dir is None:
+            raise ConfigError("rerun: saving needs the run folder")
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        name = "recording.rrd" if role == "learner" else f"recording-{role}.rrd"
+        rec.save(str(Path(run_dir) / name), default_blueprint=blueprint(attention) if send_blueprint else None)
+    else:
+        if not url:
+            raise ConfigError("--rerun connect needs --rerun-url (e.g. rerun+http://127.0.0.1:9876/proxy)")
+        rec.connect_grpc(url, default_blueprint=blueprint(attention) if send_blueprint else None)
+    return Recorder(rec, role)
+
+
+def add_rerun_args(ap: Any) -> None:
+    g = ap.add_argument_group("rerun")
+    g.add_argument("--rerun", default="save", choices=MODES, help="save (default) to the run folder, connect, none")
+    g.add_argument("--rerun-url", default=None, help="gRPC URL of a viewer/server for --rerun connect")
+
+
+# ----------------------------------------------------------------------------- reading back
+def read_recording(path: str | Path) -> dict[str, dict[str, list[Any]]]:
+    """{entity path: {column: values}} of an .rrd file (Rerun's own reader), time columns included
+    as integers (policy_version) where present."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[str, list[Any]]] = {}
+    store = RrdReader(str(path)).store()
+    for ch in store.stream().to_chunks():
+        rb = ch.to_record_batch()
+        cols = out.setdefault(str(ch.entity_path), {})
+        for name in rb.schema.names:
+            if name in ("log_time", "wall_time") or name.startswith("rerun.controls"):
+                continue
+            cols.setdefault(name, []).extend(rb.column(name).to_pylist())
+    return out
