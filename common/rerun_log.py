@@ -43,18 +43,17 @@ TRIP_COLORS = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39,
 
 
 def blueprint(attention: list[str] | None = None) -> rrb.Blueprint:
-    """Curves on the left, routes and attention (one small view per head) in the middle, the
-    gateway on the right."""
-    heads = [rrb.Spatial2DView(origin=f"/attention/{p}", name=p) for p in (attention or [])]
+    """Curves on the left, routes and attention (heads side by side, layers stacked) in the middle,
+    the gateway on the right. The same for every process, so any file of a run can carry it."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.TimeSeriesView(origin="/train", name="training (per epoch)",
                                             contents=["/train/**", "- /train/step/**"]),
                          rrb.TimeSeriesView(origin="/train/step", name="training (per update)")),
-            rrb.Vertical(rrb.Spatial2DView(origin="/routes", name="greedy routes (evaluation set)"),
+            rrb.Vertical(rrb.Grid(*[rrb.Spatial2DView(origin=f"/routes/{i}", name=f"greedy route {i}")
+                                    for i in range(4)], name="greedy routes (evaluation set)"),
                          rrb.Spatial2DView(origin="/actors", name="actors' latest sampled routes"),
-                         rrb.Grid(*heads, name="attention") if heads else
-                         rrb.Spatial2DView(origin="/attention", name="attention")),
+                         rrb.Spatial2DView(origin="/attention", name="attention (rows: layers, columns: heads)")),
             rrb.Vertical(rrb.TimeSeriesView(origin="/qpu/stats", name="QPU gateway"),
                          rrb.Spatial2DView(origin="/qpu/chip", name="chip and placements")),
             column_shares=[2, 3, 2],
@@ -105,7 +104,7 @@ class Recorder:
         trips = route_trips([int(a) for a in actions.tolist()])
         self.rec.log(f"{path}/depot", rr.Points2D(xy[:1], radii=0.025, colors=[[0, 0, 0]], labels=["depot"]))
         self.rec.log(f"{path}/customers", rr.Points2D(xy[1:], radii=0.008 + 0.02 * np.sqrt(dem[1:]),
-                                                      colors=[[120, 120, 120]],
+                                                      colors=[[120, 120, 120]], show_labels=False,
                                                       labels=[f"{i}: {dem[i]:.2f}" for i in range(1, len(xy))]))
         strips = [xy[[0, *trip, 0]] for trip in trips]
         self.rec.log(f"{path}/trips", rr.LineStrips2D(strips, colors=TRIP_COLORS[np.arange(len(strips)) % 10],
@@ -128,10 +127,12 @@ class Recorder:
         import matplotlib
 
         cmap = matplotlib.colormaps["viridis"]
+        n = mats.shape[-1]
         for h in range(mats.shape[0]):
             m = mats[h].detach().cpu().numpy()
             rgb = (cmap(m / max(1e-9, float(m.max())))[..., :3] * 255).astype(np.uint8)
-            self.rec.log(f"attention/layer{layer}/{h:02d}-{kinds[h]}", rr.Image(rgb))
+            path = f"attention/layer{layer}/{h:02d}-{kinds[h]}"
+            self.rec.log(path, rr.Image(rgb), rr.Transform3D(translation=[h * (n + 2), layer * (n + 2), 0]))
         self.seconds += time.perf_counter() - t
 
     def chip(self, qubits: list[int], edges: list[tuple[int, int]], coords: dict[int, tuple[float, float]],
@@ -197,7 +198,7 @@ def attention_paths(layers: int, kinds: list[str]) -> list[str]:
 
 
 def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Path | None = None,
-                   url: str | None = None, send_blueprint: bool = False,
+                   url: str | None = None, send_blueprint: bool = True,
                    attention: list[str] | None = None) -> Recorder:
     """The process's part of the run's recording (see the module doc)."""
     if mode not in MODES:
