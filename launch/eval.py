@@ -2,6 +2,8 @@
 
     python -m launch.eval --checkpoint runs/RUN --instances ../shared/data/instances/CVRP/A \\
         --decode greedy|sample:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
+    python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
+        [--sets A,P] [--limit K] --out DIR
 
 Writes one VRPLIB `.sol` per instance (validated, re-readable by vrplib) and `summary.csv` /
 `summary.json`: cost (file units and rounding), the reference cost and its source, the gap, and
@@ -113,6 +115,53 @@ def file_reference(fi: FileInstance) -> tuple[float | None, str]:
     return None, ""
 
 
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "instances"
+SUITES = {
+    "cvrplib": [("CVRP", name) for name in ("A", "B", "E", "P", "X", "XML100")],
+    "dimacs-sdvrp": [("SDVRP", name) for name in ("SET-1", "SET-2", "SET-4")],
+}
+
+
+def load_suite(suite: str, data_dir: Path, sets: list[str] | None, limit: int | None, num: int, seed: int
+               ) -> tuple[dict[str, list[FileInstance]], list[str]]:
+    """{set: instances} of a suite (smallest first, at most `limit` per set) and the files skipped
+    (instances the policy cannot take, e.g. explicit distance matrices without coordinates)."""
+    if suite == "random-kool20":
+        return {"kool-cvrp20": load_instances("kool-cvrp20", None, num, seed)}, []
+    if suite not in SUITES:
+        raise ConfigError(f"unknown suite {suite!r} (cvrplib, dimacs-sdvrp, random-kool20)")
+    out: dict[str, list[FileInstance]] = {}
+    skipped: list[str] = []
+    for kind, name in SUITES[suite]:
+        if sets and name not in sets:
+            continue
+        folder = data_dir / kind / name
+        if not folder.is_dir():
+            raise ConfigError(f"suite {suite}: {folder} not found (set --data-dir)")
+        loaded = []
+        for f in sorted(folder.glob("*.vrp")):
+            try:
+                loaded.append(read_instance(f, None))
+            except InstanceError as exc:
+                skipped.append(f"{f.name}: {exc}")
+        loaded.sort(key=lambda fi: (fi.num_customers, fi.name))
+        out[name] = loaded[:limit] if limit else loaded
+    if sets and not out:
+        raise ConfigError(f"suite {suite} has no set among {sets}")
+    return out, skipped
+
+
+def print_suite(results: dict[str, list[EvalRow]], trained_n: int) -> None:
+    print(f"\n{'set':<12}{'instances':>10}{'n range':>12}{'mean gap %':>12}{'mean time s':>13}")
+    for name, rows in results.items():
+        gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
+        ns = [r.n for r in rows]
+        gap = f"{np.mean(gaps):.2f}" if gaps else "-"
+        t = np.mean([r.time_s for r in rows])
+        print(f"{name:<12}{len(rows):>10}{f'{min(ns)}-{max(ns)}':>12}{gap:>12}{t:>13.3f}")
+    print(f"(the model was trained on n = {trained_n}; larger instances measure generalisation)")
+
+
 @torch.no_grad()
 def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int) -> list[int]:
     inst = fi.to_instances()
@@ -179,7 +228,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m launch.eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True, help="checkpoint file or run folder")
-    ap.add_argument("--instances", required=True, help=".vrp file, folder of .vrp files, or preset name")
+    ap.add_argument("--instances", default=None, help=".vrp file, folder of .vrp files, or preset name")
+    ap.add_argument("--suite", default=None, help="cvrplib, dimacs-sdvrp or random-kool20 (instead of --instances)")
+    ap.add_argument("--sets", default=None, help="suite sets to run, comma-separated (e.g. A,P or SET-1)")
+    ap.add_argument("--limit", type=int, default=None, help="at most this many instances per set, smallest first")
+    ap.add_argument("--data-dir", default=str(DATA), help="folder with CVRP/ and SDVRP/ instance sets")
     ap.add_argument("--decode", default="greedy", help="greedy or sample:K")
     ap.add_argument("--out", required=True, help="output folder for .sol files and the summary")
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],
@@ -193,8 +246,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     set_threads(a.threads)
     mode, k = parse_decode(a.decode)
+    if (a.instances is None) == (a.suite is None):
+        raise ConfigError("give exactly one of --instances and --suite")
+    if a.limit is not None and a.limit < 1:
+        raise ConfigError("--limit must be >= 1")
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
-    instances = load_instances(a.instances, None, a.num, a.seed)
+    if a.suite:
+        suite, skipped = load_suite(a.suite, Path(a.data_dir), a.sets.split(",") if a.sets else None, a.limit, a.num,
+                                    a.seed)
+    else:
+        suite, skipped = {"": load_instances(a.instances, None, a.num, a.seed)}, []
     with contextlib.ExitStack() as stack:
         if a.qpu_gateway:
             if not cfg.model.quantum_heads:
@@ -204,8 +265,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             attach_gateway(policy, client)
             print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
                   f"{a.qpu_shots} shots)")
-        rows = evaluate(policy, instances, mode, k, Path(a.out), a.reference, a.pyvrp_time, a.seed)
-    print_table(rows)
+        results = {}
+        for name, instances in suite.items():
+            if name:
+                print(f"\n== {name}: {len(instances)} instances")
+            rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed)
+            print_table(rows)
+            results[name] = rows
+    for line in skipped:
+        print(f"skipped {line}")
+    if a.suite:
+        print_suite(results, cfg.problem.num_customers)
     print(f"results in {a.out}")
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 from pathlib import Path
@@ -144,3 +145,44 @@ def test_generated_instances_are_seeded() -> None:
     assert np.array_equal(a.locs.numpy(), b.locs.numpy())
     d = a.demand[:, 1:]
     assert a.split and d.min() >= 1 and d.max() <= 23 and float(a.capacity[0]) == 10
+
+
+def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None:
+    """Two small instances of each set (a mini copy of the shared layout): every .sol re-reads with
+    vrplib and re-costs with the validator, and gaps are measured against the shipped references."""
+    import shutil
+
+    import vrplib
+
+    from common.vrp.files import read_instance
+    from common.vrp.validate import check_solution, routes_to_actions
+    from launch.eval import main as eval_main
+    from learner.trainer import Trainer
+
+    root = tmp_path / "instances"
+    for kind, name, files in (("CVRP", "A", ["A-n32-k5", "A-n33-k5"]), ("CVRP", "P", ["P-n16-k8", "P-n19-k2"]),
+                              ("SDVRP", "SET-1", ["SD1", "SD2"])):
+        (root / kind / name).mkdir(parents=True)
+        for f in files:
+            for ext in (".vrp", ".sol"):
+                if (data_dir / f"{f}{ext}").exists():
+                    shutil.copy(data_dir / f"{f}{ext}", root / kind / name)
+    shutil.copy(data_dir / "bks.csv", root / "SDVRP")
+    cfg = small_config("kool-cvrp20")
+    t = Trainer(cfg, tmp_path / "run", progress=False)
+    t.save()
+    out = tmp_path / "eval"
+    for suite, sets in (("cvrplib", "A,P"), ("dimacs-sdvrp", "SET-1")):
+        assert eval_main(["--checkpoint", str(tmp_path / "run"), "--suite", suite, "--sets", sets, "--limit", "2",
+                          "--data-dir", str(root), "--out", str(out)]) == 0
+    for name, kind in (("A", "CVRP"), ("P", "CVRP"), ("SET-1", "SDVRP")):
+        with (out / name / "summary.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 2
+        for r in rows:
+            fi = read_instance(root / kind / name / f"{r['instance']}.vrp")
+            sol = vrplib.read_solution(str(out / name / f"{r['instance']}.sol"))
+            cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(sol["routes"]), fi.split,
+                                  fi.round_distances)
+            assert abs(cost - float(r["cost"])) < 1e-6 * max(1, cost) + 0.5
+            assert r["reference"] and float(r["gap_pct"]) >= 0.0  # never better than the best known
