@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.config import PRESETS, load_config
-from common.errors import ConfigError, run_main
+from common.errors import require_positive, run_main
 from common.process import die_with_parent
 from common.quantum.remote import GatewayClient, add_qpu_args
 from common.rerun_log import add_rerun_args, open_recording
@@ -59,11 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     die_with_parent()
     check_chunk(a.run_id, "run id")
     check_chunk(a.actor_id, "actor id")
-    for name in ("max_inflight", "weights_every"):
-        if getattr(a, name) < 1:
-            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1")
-    if a.join_timeout <= 0:
-        raise ConfigError("--join-timeout must be > 0")
+    require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
     set_threads(a.threads)
     cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
     if not a.connect:

@@ -31,6 +31,13 @@ class InfeasibleSolution(QrouteError):
     """A solution that violates the problem's constraints."""
 
 
+def require_positive(args: object, *names: str) -> None:
+    """ConfigError naming the first option among `names` (attribute names) that is not > 0."""
+    for name in names:
+        if not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)!r}")
+
+
 def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
     """Run an entry point, turning QrouteError into one line on stderr and exit code 2."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.config import add_config_args, load_config, overrides_from_args
-from common.errors import ConfigError, run_main
+from common.errors import ConfigError, require_positive, run_main
 from common.process import die_with_parent
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
@@ -48,9 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     die_with_parent()
     run_id = check_chunk(a.run_id, "run id")
-    for name in ("publish_every", "checkpoint_every"):
-        if getattr(a, name) < 1:
-            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1")
+    require_positive(a, "publish_every", "checkpoint_every")
     set_threads(a.threads)
     run_dir = Path(a.runs_dir) / run_id
     if a.resume:

@@ -15,7 +15,7 @@ import signal
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.errors import ConfigError, run_main
+from common.errors import require_positive, run_main
 from common.process import die_with_parent
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
@@ -54,9 +54,7 @@ def make_gateway(a: argparse.Namespace):  # -> Gateway
     from qpu_gateway.service import Gateway
     from qpu_gateway.topology import load_chip
 
-    for name in ("window_ms", "max_batch", "max_queue", "rounds", "calibration_shots"):
-        if getattr(a, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
+    require_positive(a, "window_ms", "max_batch", "max_queue", "rounds", "calibration_shots")
     chip = load_chip(a.chip)
     noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout)
     backend = make_backend(a.backend, noise, a.seed, a.target)

@@ -116,6 +116,13 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
         (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "kool-cvrp20", "--decode", "beam",
           "--out", "x"], "--decode must be"),
         (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "BAD", "--out", "x"], "negative demand"),
+        (["-m", "launch.local", "--actors", "2", "--set", "train.batch_size=-4"], "train.batch_size"),
+        (["-m", "launch.local", "--actors", "2", "--run-id", "a/b"], "run id 'a/b' may only hold"),
+        (["-m", "actors", "--run-id", "r", "--max-inflight", "0"], "--max-inflight must be > 0"),
+        (["-m", "learner", "--run-id", "r", "--publish-every", "0"], "--publish-every must be > 0"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--rounds", "0"], "--rounds must be > 0"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--chip", "square:0x3"], "a lattice needs rows, cols >= 1"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--readout-p01", "0.7"], "noise p01 = 0.7 must be in [0, 0.5)"),
     ],
 )
 def test_bad_input_one_line_exit_2(tmp_path: Path, checkpoint: Path, args: list[str], needle: str) -> None:
