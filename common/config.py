@@ -32,7 +32,8 @@ class ProblemConfig:
     capacity: int = 30
     """Vehicle capacity in the same units; the model sees demand / capacity."""
     source: str = "uniform"
-    """`uniform`: depot and customers uniform in the unit square."""
+    """`uniform`: depot and customers uniform in the unit square; `japan-proxy`: `num_customers` of
+    the 288 suppliers of data/japan-proxy (factory at Anjo as depot, demands and capacity from the file)."""
 
     @property
     def split(self) -> bool:
@@ -123,7 +124,7 @@ class Config:
             (1 <= p.demand_low <= p.demand_high, "problem.demand_low/high must satisfy 1 <= low <= high"),
             (p.capacity >= 1, f"problem.capacity must be >= 1, got {p.capacity}"),
             (p.split or p.demand_high <= p.capacity, "cvrp: problem.demand_high must not exceed capacity"),
-            (p.source in ("uniform",), f"problem.source unknown: {p.source!r}"),
+            (p.source in ("uniform", "japan-proxy"), f"problem.source unknown: {p.source!r}"),
             (m.embed_dim >= 8, "model.embed_dim must be >= 8"),
             (m.encoder_layers >= 0, "model.encoder_layers must be >= 0"),
             (m.classical_heads >= 0 and m.quantum_heads >= 0, "model heads must be >= 0"),
@@ -190,6 +191,9 @@ _PAPER: dict[str, Any] = {
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": _PAPER,
+    # The paper's real-data protocol on the public proxy: 12 suppliers per episode (capacity 10 units).
+    "japan-proxy": {**_PAPER, "problem": {"kind": "sdvrp", "num_customers": 12, "demand_low": 1, "demand_high": 23,
+                                           "capacity": 10, "source": "japan-proxy"}},
     "paper-classical": {**_PAPER, "model": {**_PAPER["model"], "classical_heads": 8, "quantum_heads": 0}},
     **{f"kool-{k}{n}": _kool(k, n) for k in ("cvrp", "sdvrp") for n in (20, 50, 100)},
 }

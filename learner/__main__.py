@@ -20,6 +20,7 @@ from common.errors import ConfigError, require_positive, run_main
 from common.process import die_with_parent
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
+from common.vrp.generate import km_per_unit
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
@@ -86,7 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, %d garbled",
              trainer.epoch, trainer.version, c.accepted, c.stale, c.duplicates, c.garbled)
     if rows:
-        print(f"done: epoch {rows[-1]['epoch']}, version {rows[-1]['version']}, val cost {rows[-1]['val_cost']:.4f}")
+        km = km_per_unit(trainer.cfg.problem)
+        in_km = f" (= {km * rows[-1]['val_cost']:.0f} km)" if km != 1.0 else ""
+        print(f"done: epoch {rows[-1]['epoch']}, version {rows[-1]['version']}, "
+              f"val cost {rows[-1]['val_cost']:.4f}{in_km}")
     return 0
 
 

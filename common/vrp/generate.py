@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+from functools import cache
+from pathlib import Path
 
 import torch
 
@@ -16,6 +18,25 @@ def stream_seed(base: int, *parts: int) -> int:
     return int.from_bytes(h[:8], "little") & ((1 << 63) - 1)
 
 
+JAPAN_PROXY = Path(__file__).resolve().parents[2] / "data" / "japan-proxy" / "japan-proxy.vrp"
+
+
+@cache
+def _japan_proxy() -> tuple[torch.Tensor, torch.Tensor, float, float]:
+    """(normalised coords [289, 2], demand [289], capacity, km per model unit) of the proxy file."""
+    from common.vrp.files import read_instance
+
+    fi = read_instance(JAPAN_PROXY)
+    coords, scale = fi.normalised()
+    return (torch.tensor(coords, dtype=torch.float32), torch.tensor(fi.demand, dtype=torch.float32),
+            float(fi.capacity), float(scale))
+
+
+def km_per_unit(problem: ProblemConfig) -> float:
+    """Kilometres per model distance unit (japan-proxy), 1.0 for the unit-square sources."""
+    return _japan_proxy()[3] if problem.source == "japan-proxy" else 1.0
+
+
 def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | torch.device = "cpu") -> Instances:
     """`batch_size` instances of `problem`'s distribution, reproducibly from `seed`.
 
@@ -24,6 +45,11 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
     """
     g = torch.Generator().manual_seed(seed)
     n = problem.num_customers
+    if problem.source == "japan-proxy":  # n of the 288 suppliers per episode, the factory as depot
+        coords, demand_all, cap, _ = _japan_proxy()
+        pick = torch.rand(batch_size, coords.shape[0] - 1, generator=g).argsort(1)[:, :n] + 1
+        idx = torch.cat([torch.zeros(batch_size, 1, dtype=torch.long), pick], 1)
+        return Instances(coords[idx], demand_all[idx], torch.full((batch_size,), cap), problem.split).to(device)
     locs = torch.rand(batch_size, n + 1, 2, generator=g)
     demand = torch.randint(problem.demand_low, problem.demand_high + 1, (batch_size, n + 1), generator=g)
     demand[:, 0] = 0
