@@ -32,6 +32,7 @@ from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import generate, stream_seed
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
+from common.vrp.generate import km_per_unit
 from common.vrp.reference import solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
 from common.wire.session import add_zenoh_args, session_from_args
@@ -76,12 +77,13 @@ def load_instances(spec: str, split: bool | None, num: int, seed: int) -> list[F
     if spec in PRESETS:
         cfg = load_config(spec)
         inst = generate(cfg.problem, num, stream_seed(seed, 99))
+        km = km_per_unit(cfg.problem)  # japan-proxy: costs in km; the model keeps the preset's frame
         out = []
         for i in range(num):
             out.append(FileInstance(
-                name=f"{spec}-{i:05d}", coords=inst.locs[i].double().numpy(),
+                name=f"{spec}-{i:05d}", coords=inst.locs[i].double().numpy() * km,
                 demand=inst.demand[i].numpy().astype(np.int64), capacity=int(cfg.problem.capacity),
-                split=cfg.problem.split, round_distances=False))
+                split=cfg.problem.split, round_distances=False, frame=(np.zeros(2), km)))
         return out
     raise InstanceError(f"--instances {spec!r} is neither a file, a folder nor a preset")
 

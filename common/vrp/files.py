@@ -33,13 +33,19 @@ class FileInstance:
     split: bool
     round_distances: bool = True
     path: Path | None = None
+    frame: tuple[np.ndarray, float] | None = None  # fixed (offset, span) of the model's frame, e.g. a preset's
+
 
     @property
     def num_customers(self) -> int:
         return len(self.demand) - 1
 
     def normalised(self) -> tuple[np.ndarray, float]:
-        """Coordinates shifted and scaled into the unit square (aspect kept), and the scale."""
+        """Coordinates shifted and scaled into the unit square (aspect kept), and the scale; in
+        `frame` when one is set (instances drawn from a preset keep the preset's frame)."""
+        if self.frame is not None:
+            lo, span = self.frame
+            return (self.coords - lo) / span, span
         lo = self.coords.min(0)
         span = float((self.coords.max(0) - lo).max()) or 1.0
         return (self.coords - lo) / span, span
