@@ -67,3 +67,19 @@ def test_preset_samples_twelve_suppliers_of_the_file() -> None:
         assert idx[0] == 0 and len(set(idx[1:])) == 12 and 0 not in idx[1:]
         assert torch.equal(inst.demand[b], torch.tensor(fi.demand[idx], dtype=torch.float32))
     assert torch.equal(generate(cfg.problem, 64, 3).locs, inst.locs)  # seeded
+
+
+def test_eval_keeps_the_preset_frame_and_reports_km() -> None:
+    from common.vrp import stream_seed
+    from launch.eval import load_instances
+
+    cfg = load_config("japan-proxy")
+    fis = load_instances("japan-proxy", None, 4, 0)
+    inst = generate(cfg.problem, 4, stream_seed(0, 99))
+    km = km_per_unit(cfg.problem)
+    for i, fi in enumerate(fis):
+        assert torch.allclose(fi.to_instances().locs[0], inst.locs[i], atol=1e-6)  # the model's own frame
+        actions = [a for c in range(1, 13) for _ in range(-(-int(fi.demand[c]) // fi.capacity)) for a in (c, 0)]
+        path = inst.locs[i][[0, *actions]].double().numpy()
+        model_units = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        assert abs(fi.cost(actions) - km * model_units) < 1e-6 * km * model_units  # costs in km
