@@ -225,7 +225,6 @@ class Trainer:
         for i in range(self.show.batch_size):
             r.route(f"routes/{i}", self.show.locs[i], self.show.demand[i], float(self.show.capacity[i]),
                     out.actions[i], float(out.cost[i]), self.version, self.show.split)
-        self.last_shown = out
         h = self.policy.encode_start(self.show.index(slice(0, 1)))
         for k, layer in enumerate(self.policy.layers):
             mha = layer.mha

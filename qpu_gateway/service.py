@@ -106,7 +106,6 @@ class Gateway:
         self._lock = threading.Lock()
         self.stop = threading.Event()
         self.recorder = Recorder(None, "gateway")
-        self._logged = 0
 
     def log_chip(self) -> None:
         """Rerun: the chip's qubits and couplers with the placements of every layout."""
@@ -117,7 +116,6 @@ class Gateway:
 
     def _log_stats(self, latency_ms: float) -> None:
         c = self.counters.to_dict()
-        self._logged += 1
         self.recorder.scalars("qpu/stats", {"queue_depth": c["queue_depth"], "utilisation": c["utilisation"],
                                             "calls": c["calls"], "shots": c["shots"], "circuits": c["circuits"],
                                             "latency_ms": latency_ms, "busy_replies": c["busy"],
@@ -170,8 +168,6 @@ class Gateway:
     def _validate(self, job: QpuJob) -> None:
         if job.shots == 0 and self.backend.runs_circuits:
             raise WireError(f"shots 0 asks for exact values; this gateway runs the {self.backend.name} backend")
-        if job.shots > 0 and not self.backend.runs_circuits:
-            pass  # the exact backend ignores shots
         if self.backend.runs_circuits and self.packing(job.layout).count == 0:
             raise WireError(f"layout {job.layout} has no placement on {self.chip.name}")
 
