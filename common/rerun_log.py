@@ -6,8 +6,9 @@ viewer merges what the learner, the actors and the gateway log. Library code get
 no-op); only entry points choose the sink with :func:`open_recording`:
 
 - `save` (default): `runs/<run>/recording.rrd` for the learner (or the serial trainer),
-  `recording-<role>.rrd` for the other processes; `rerun runs/<run>/recording*.rrd` shows them as
-  one recording;
+  `recording-<role>.rrd` for the other processes (`.1.rrd`, `.2.rrd`, ... after a resume or a
+  restart: nothing saved is overwritten); `rerun runs/<run>/recording*.rrd` shows them as one
+  recording;
 - `connect`: stream to a running viewer or server at a gRPC URL (`launch.local --viewer` spawns
   the native viewer, `--serve` starts the web viewer bound to 127.0.0.1, and every process
   connects to it);
@@ -210,8 +211,13 @@ def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Pa
         if run_dir is None:
             raise ConfigError("rerun: saving needs the run folder")
         Path(run_dir).mkdir(parents=True, exist_ok=True)
-        name = "recording.rrd" if role == "learner" else f"recording-{role}.rrd"
-        rec.save(str(Path(run_dir) / name), default_blueprint=blueprint(attention) if send_blueprint else None)
+        stem = "recording" if role == "learner" else f"recording-{role}"
+        path = Path(run_dir) / f"{stem}.rrd"
+        k = 1
+        while path.exists():  # a resumed run or a restarted actor: never overwrite what was saved
+            path = Path(run_dir) / f"{stem}.{k}.rrd"
+            k += 1
+        rec.save(str(path), default_blueprint=blueprint(attention) if send_blueprint else None)
     else:
         if not url:
             raise ConfigError("--rerun connect needs --rerun-url (e.g. rerun+http://127.0.0.1:9876/proxy)")

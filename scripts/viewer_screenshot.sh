@@ -15,7 +15,7 @@ rerun_bin=$("$here/.venv/bin/python" -c 'import rerun_cli, pathlib; print(pathli
 grpc=$("$here/.venv/bin/python" -c 'from common.wire.session import free_port; print(free_port())')
 web=$("$here/.venv/bin/python" -c 'from common.wire.session import free_port; print(free_port())')
 "$rerun_bin" --serve-web --bind 127.0.0.1 --port "$grpc" --web-viewer-port "$web" --hide-welcome-screen \
-    "$run"/recording.rrd $(ls "$run"/recording-*.rrd 2>/dev/null) > "$run/viewer-serve.log" 2>&1 &
+    "$run"/recording.rrd $(ls "$run"/recording.*.rrd "$run"/recording-*.rrd 2>/dev/null) > "$run/viewer-serve.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true' EXIT
 for _ in $(seq 100); do

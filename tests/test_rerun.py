@@ -64,3 +64,13 @@ def test_no_rerun_writes_no_recording(tmp_path: Path) -> None:
     r.scalars("train", {"cost": 1.0}, 0)
     r.close()
     assert not list(tmp_path.glob("*.rrd"))
+
+
+def test_a_second_recording_never_overwrites_the_first(tmp_path: Path) -> None:
+    for v in range(2):
+        r = open_recording("again", "learner", "save", tmp_path)
+        r.scalars("train", {"cost": float(v)}, v)
+        r.close()
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["recording.1.rrd", "recording.rrd"]
+    assert series(read_recording(tmp_path / "recording.rrd"), "/train/cost") == {0: 0.0}
+    assert series(read_recording(tmp_path / "recording.1.rrd"), "/train/cost") == {1: 1.0}
