@@ -13,7 +13,7 @@ from common.errors import ConfigError
 from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.wire import keys
-from common.wire.messages import SCHEMA, AckMessage, RolloutBatch, WeightsMessage, WireError
+from common.wire.messages import SCHEMA, AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, WireError
 from tests.conftest import small_config
 
 
@@ -84,7 +84,7 @@ def test_out_of_range_actions_and_values_are_rejected() -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 def test_random_bytes_never_crash(data: bytes) -> None:
-    for decode in (RolloutBatch.decode, WeightsMessage.decode, AckMessage.decode):
+    for decode in (RolloutBatch.decode, WeightsMessage.decode, AckMessage.decode, QpuJob.decode, QpuReply.decode):
         with pytest.raises(WireError):
             decode(data)
 
@@ -105,6 +105,12 @@ def test_truncated_or_flipped_payloads_never_crash(cut: int, flip: int) -> None:
 
 
 _GOOD = _batch().encode()
+
+
+def test_an_ok_reply_without_values_is_a_wire_error() -> None:
+    bad = msgpack.packb({"schema": SCHEMA, "type": "qpu_reply", "job_id": "j", "ok": True}, use_bin_type=True)
+    with pytest.raises(WireError, match="qpu_reply.values"):
+        QpuReply.decode(bad)
 
 
 def test_keys_are_one_place_and_reject_wildcards() -> None:

@@ -328,7 +328,7 @@ class QpuReply:
         k = "qpu_reply"
         obj = _unpack_map(payload, k)
         ok = _field(obj, "ok", bool, k)
-        values = unpack_tensor(obj["values"], "qpu_reply.values") if ok else None
-        stderr = unpack_tensor(obj["stderr"], "qpu_reply.stderr") if ok else None
+        values = unpack_tensor(obj.get("values"), "qpu_reply.values") if ok else None
+        stderr = unpack_tensor(obj.get("stderr"), "qpu_reply.stderr") if ok else None
         return cls(_field(obj, "job_id", str, k), ok, str(obj.get("error", "")), values, stderr,
                    str(obj.get("backend", "")), dict(obj.get("stats") or {}))
