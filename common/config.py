@@ -34,6 +34,9 @@ class ProblemConfig:
     source: str = "uniform"
     """`uniform`: depot and customers uniform in the unit square; `japan-proxy`: `num_customers` of
     the 288 suppliers of data/japan-proxy (factory at Anjo as depot, demands and capacity from the file)."""
+    max_haul_km: float = 0.0
+    """japan-proxy: suppliers farther than this from the factory (km) are served by dedicated trips
+    and taken out of the policy's routing (common/vrp/haul.py); 0: the policy routes every supplier."""
 
     @property
     def split(self) -> bool:
@@ -125,6 +128,8 @@ class Config:
             (p.capacity >= 1, f"problem.capacity must be >= 1, got {p.capacity}"),
             (p.split or p.demand_high <= p.capacity, "cvrp: problem.demand_high must not exceed capacity"),
             (p.source in ("uniform", "japan-proxy"), f"problem.source unknown: {p.source!r}"),
+            (p.max_haul_km >= 0, f"problem.max_haul_km must be >= 0, got {p.max_haul_km}"),
+            (p.max_haul_km == 0 or p.source == "japan-proxy", "problem.max_haul_km applies to the japan-proxy source"),
             (m.embed_dim >= 8, "model.embed_dim must be >= 8"),
             (m.encoder_layers >= 0, "model.encoder_layers must be >= 0"),
             (m.classical_heads >= 0 and m.quantum_heads >= 0, "model heads must be >= 0"),

@@ -26,13 +26,13 @@ from typing import Any
 from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, run_main
 from common.threads import set_threads
-from common.vrp import generate, stream_seed
+from common.vrp import Instances, generate, stream_seed
 
 log = logging.getLogger(__name__)
 
 KINDS = ("quantum", "classical")
 COLUMNS = ["kind", "seed", "epoch", "episodes", "val_cost", "train_cost", "baseline_cost", "win_rate",
-           "baseline_updates", "epoch_s"]
+           "baseline_updates", "epoch_s", "advantage_std", "grad_norm", "grad_norm_max"]
 VAL_TAG = 101  # seed-stream tag of the common validation set
 
 
@@ -53,24 +53,24 @@ def head_configs(preset: str, overrides: list[str]) -> dict[str, Config]:
     return {"quantum": q, "classical": c.validate()}
 
 
-def run_comparison(preset: str, seeds: int, overrides: list[str], out: Path, val_size: int = 1000,
-                   progress: bool = False) -> list[dict[str, Any]]:
+def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],
+                 progress: bool = False, csv_name: str = "compare.csv") -> list[dict[str, Any]]:
+    """Train every variant `seeds` times (run k of each with training seed base + k, so the same
+    instances in the same order and the same budget) and validate each epoch on the variant's
+    greedy validation set; rows also go to `out/csv_name` as they come."""
     from learner.trainer import Trainer
 
-    configs = head_configs(preset, overrides)
-    base_seed = configs["quantum"].train.seed
-    val_set = generate(configs["quantum"].problem, val_size, stream_seed(base_seed, VAL_TAG))
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
-    with (out / "compare.csv").open("w", newline="") as f:
+    with (out / csv_name).open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         for k in range(seeds):
-            for kind in KINDS:
-                cfg = dataclasses.replace(configs[kind])
-                cfg.train = dataclasses.replace(cfg.train, seed=base_seed + k)
+            for kind, base in configs.items():
+                cfg = dataclasses.replace(base)
+                cfg.train = dataclasses.replace(cfg.train, seed=base.train.seed + k)
                 trainer = Trainer(cfg, out / f"{kind}-s{k}", progress)
-                trainer.val_set = val_set
+                trainer.val_set = val_sets[kind]
                 untrained = trainer.validate()
                 row0 = {"kind": kind, "seed": k, "epoch": -1, "episodes": 0, "val_cost": untrained}
                 w.writerow(row0)
@@ -79,8 +79,8 @@ def run_comparison(preset: str, seeds: int, overrides: list[str], out: Path, val
                     row = {"kind": kind, "seed": k, "epoch": r["epoch"],
                            "episodes": (r["epoch"] + 1) * cfg.train.batches_per_epoch * cfg.train.batch_size,
                            "val_cost": r["val_cost"], "train_cost": r["cost"], "baseline_cost": r["baseline_cost"],
-                           "win_rate": r["win_rate"], "baseline_updates": r["baseline_updates"],
-                           "epoch_s": r["epoch_s"]}
+                           **{c: r[c] for c in ("win_rate", "baseline_updates", "epoch_s", "advantage_std",
+                                                "grad_norm", "grad_norm_max")}}
                     w.writerow(row)
                     rows.append(row)
                 f.flush()
@@ -88,10 +88,18 @@ def run_comparison(preset: str, seeds: int, overrides: list[str], out: Path, val
     return rows
 
 
+def run_comparison(preset: str, seeds: int, overrides: list[str], out: Path, val_size: int = 1000,
+                   progress: bool = False) -> list[dict[str, Any]]:
+    """Quantum heads against their classical twin on one common validation set."""
+    configs = head_configs(preset, overrides)
+    val_set = generate(configs["quantum"].problem, val_size, stream_seed(configs["quantum"].train.seed, VAL_TAG))
+    return run_variants(configs, seeds, out, {kind: val_set for kind in configs}, progress)
+
+
 def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[int, tuple[float, float]]]:
     """Per kind and epoch: (mean, standard deviation) of the validation cost over seeds."""
     out: dict[str, dict[int, tuple[float, float]]] = {}
-    for kind in KINDS:
+    for kind in dict.fromkeys(r["kind"] for r in rows):
         by_epoch: dict[int, list[float]] = {}
         for r in rows:
             if r["kind"] == kind:
@@ -101,16 +109,20 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[int, tuple[float, fl
     return out
 
 
-def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+def plot(rows: list[dict[str, Any]], path: Path, title: str, ylabel: str = "greedy validation cost (mean route length)",
+         labels: dict[str, str] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"quantum": "tab:red", "classical": "tab:blue"}
+    kinds = list(dict.fromkeys(r["kind"] for r in rows))
+    palette = {"quantum": "tab:red", "classical": "tab:blue"}
+    colors = {k: palette.get(k, f"C{i}") for i, k in enumerate(kinds)}
+    labels = labels or {k: f"{k} heads" for k in kinds}
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
     seeds = sorted({int(r["seed"]) for r in rows})
-    for kind in KINDS:
+    for kind in kinds:
         for s in seeds:
             pts = sorted((int(r["epoch"]) + 1, float(r["val_cost"])) for r in rows
                          if r["kind"] == kind and int(r["seed"]) == s)
@@ -118,9 +130,9 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
         mean = summarize(rows)[kind]
         xs = [e + 1 for e in mean]
         ax.plot(xs, [m for m, _ in mean.values()], color=colors[kind], linewidth=2.5,
-                label=f"{kind} heads (mean of {len(seeds)})")
+                label=f"{labels[kind]} (mean of {len(seeds)})")
     ax.set_xlabel("epochs trained")
-    ax.set_ylabel("greedy validation cost (mean route length)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()

@@ -33,6 +33,7 @@ from common.threads import set_threads
 from common.vrp import generate, stream_seed
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.generate import km_per_unit
+from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
 from common.wire.session import add_zenoh_args, session_from_args
@@ -165,23 +166,33 @@ def print_suite(results: dict[str, list[EvalRow]], trained_n: int) -> None:
 
 
 @torch.no_grad()
-def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int) -> list[int]:
+def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int, max_haul: float = 0.0
+          ) -> list[int]:
+    """The policy's actions for one instance; with `max_haul` > 0 (the file's units) customers
+    farther than that from the depot get dedicated trips (first) and the policy routes the rest."""
     inst = fi.to_instances()
+    trips: list[int] = []
+    if max_haul > 0:
+        limit = max_haul / fi.normalised()[1]
+        trips = dedicated_trip_actions(far_customers(inst, limit)[0], inst.demand[0], float(fi.capacity))
+        inst = take_out_long_hauls(inst, limit)
+        if not bool((inst.demand > 0).any()):
+            return trips
     if mode == "greedy":
         roll: Rollout = policy.decode(inst, "greedy")
     else:
         # Ranked by the normalised (unrounded) length, proportional to the file's unrounded length.
         roll = policy.best_of(inst, k, torch.Generator().manual_seed(seed))
-    return [int(a) for a in roll.actions[0].tolist()]
+    return trips + [int(a) for a in roll.actions[0].tolist()]
 
 
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
-             reference: str, pyvrp_time: float, seed: int = 0) -> list[EvalRow]:
+             reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0) -> list[EvalRow]:
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     for fi in instances:
         t0 = time.perf_counter()
-        actions = solve(policy, fi, mode, k, seed)
+        actions = solve(policy, fi, mode, k, seed, max_haul)
         dt = time.perf_counter() - t0
         cost = fi.cost(actions)  # the validator: raises on an infeasible route
         ref, src = (None, "")
@@ -193,7 +204,8 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         write_solution(out / f"{fi.name}.sol", actions, cost)
         gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
         rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt))
-    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference})
+    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference,
+                              "max_haul": max_haul})
     return rows
 
 
@@ -243,6 +255,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--max-haul-km", type=float, default=None,
+                    help="customers farther than this from the depot (instance units: km for japan-proxy) get "
+                         "dedicated trips and the policy routes the rest (default: the checkpoint's "
+                         "problem.max_haul_km; 0: off)")
     add_qpu_args(ap)
     add_zenoh_args(ap)
     a = ap.parse_args(argv)
@@ -253,6 +269,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.limit is not None and a.limit < 1:
         raise ConfigError("--limit must be >= 1")
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+    max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
+    if max_haul < 0 or max_haul != max_haul:
+        raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")
+    if max_haul:
+        print(f"customers farther than {max_haul:g} from the depot get dedicated trips; the policy routes the rest")
     if a.suite:
         suite, skipped = load_suite(a.suite, Path(a.data_dir), a.sets.split(",") if a.sets else None, a.limit, a.num,
                                     a.seed)
@@ -271,7 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, instances in suite.items():
             if name:
                 print(f"\n== {name}: {len(instances)} instances")
-            rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed)
+            rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
+                            max_haul)
             print_table(rows)
             results[name] = rows
     for line in skipped:

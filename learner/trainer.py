@@ -25,6 +25,7 @@ from common.plots import plot_curves, plot_routes
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances
+from common.vrp.generate import km_per_unit
 from common.wire.messages import RolloutBatch
 from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, WarmupBaseline
 from learner.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
@@ -34,7 +35,7 @@ log = logging.getLogger(__name__)
 
 METRICS = ["epoch", "version", "cost", "baseline_cost", "win_rate", "loss", "lr", "grad_norm",
            "baseline_updates", "val_cost", "instances_per_s", "epoch_s", "importance", "policy_lag",
-           "accepted_batches", "dropped_batches"]
+           "accepted_batches", "dropped_batches", "advantage_std", "grad_norm_max", "cost_km", "val_cost_km"]
 
 # Seed-stream tags (the data of epoch e, batch b is stream_seed(seed, TAG, e, b)).
 DATA, VAL, HELD, INIT, CALIB = 0, 1, 2, 3, 4
@@ -62,6 +63,7 @@ class StepStats:
     grad_norm: float
     importance: float = 1.0
     lag: int = 0
+    advantage_std: float = 0.0
 
 
 def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances, actions: torch.Tensor,
@@ -79,7 +81,7 @@ def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Insta
     gn = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
     optimizer.step()
     return StepStats(float(cost.mean()), float(baseline_cost.mean()), loss.item(), float(gn),
-                     1.0 if weight is None else float(weight.mean()))
+                     1.0 if weight is None else float(weight.mean()), advantage_std=float((cost - baseline_cost).std()))
 
 
 def reinforce_step(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances,
@@ -123,6 +125,7 @@ class Trainer:
         self.policy.calibrate_norms(self.calib_set)
         self.baseline = build_baseline(self.cfg, self.policy)
         self.run_dir = Path(self.run_dir)
+        self.km = km_per_unit(self.cfg.problem) if self.cfg.problem.source == "japan-proxy" else None
         self.show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))  # routes shown each epoch
 
     # ------------------------------------------------------------------ one step
@@ -202,6 +205,11 @@ class Trainer:
             "policy_lag": sum(s.lag for s in stats) / n,
             "accepted_batches": len(stats),
             "dropped_batches": 0,
+            "advantage_std": sum(s.advantage_std for s in stats) / n,
+            "grad_norm_max": max((s.grad_norm for s in stats), default=0.0),
+            # km presets (japan-proxy): the costs in km too; blank for unit-square sources
+            "cost_km": "" if self.km is None else sum(s.cost for s in stats) / n * self.km,
+            "val_cost_km": "" if self.km is None else val * self.km,
             **(extra or {}),
         }
         self.log_epoch(row)
@@ -219,7 +227,8 @@ class Trainer:
         r = self.recorder
         if not r.enabled:
             return
-        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version")}, self.version)
+        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version") and not isinstance(v, str)},
+                  self.version)
         self.policy.eval()
         out = self.policy.decode(self.show, "greedy")
         for i in range(self.show.batch_size):

@@ -186,6 +186,9 @@ class AttentionModel(nn.Module):
             actions.append(a)
             logps.append(logp.gather(1, a[:, None]).squeeze(1))
             state = state.update(a)
+        if not actions:  # nothing to deliver anywhere (e.g. every customer on a dedicated trip)
+            actions.append(state.current.clone())
+            logps.append(torch.zeros_like(state.length))
         acts = torch.stack(actions, 1)
         return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost())
 

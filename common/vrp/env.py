@@ -12,6 +12,7 @@ all demand is served; and for CVRP (no split) a customer whose demand exceeds th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import torch
@@ -26,12 +27,15 @@ class Instances:
     demand:   [B, N]    demand in integer units, 0 at the depot
     capacity: [B]       vehicle capacity in the same units
     split:    whether split deliveries are allowed (SDVRP) or not (CVRP)
+    fixed_cost: [B] cost added to every route's length, or None: the dedicated trips of customers
+              taken out of the policy's routing (see common/vrp/haul.py)
     """
 
     locs: Tensor
     demand: Tensor
     capacity: Tensor
     split: bool
+    fixed_cost: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -46,18 +50,23 @@ class Instances:
         """[B, N] demand / capacity: what the model sees."""
         return self.demand / self.capacity[:, None]
 
+    def _map(self, f: Callable[[Tensor], Tensor]) -> Instances:
+        return replace(self, locs=f(self.locs), demand=f(self.demand), capacity=f(self.capacity),
+                       fixed_cost=None if self.fixed_cost is None else f(self.fixed_cost))
+
     def to(self, device: torch.device | str) -> Instances:
-        return replace(self, locs=self.locs.to(device), demand=self.demand.to(device),
-                       capacity=self.capacity.to(device))
+        return self._map(lambda t: t.to(device))
 
     def index(self, idx: Tensor | slice) -> Instances:
-        return replace(self, locs=self.locs[idx], demand=self.demand[idx], capacity=self.capacity[idx])
+        return self._map(lambda t: t[idx])
 
     def repeat(self, k: int) -> Instances:
         """Each instance k times in a row (for best-of-k sampling): [B] -> [B * k]."""
-        return replace(self, locs=self.locs.repeat_interleave(k, 0),
-                       demand=self.demand.repeat_interleave(k, 0),
-                       capacity=self.capacity.repeat_interleave(k, 0))
+        return self._map(lambda t: t.repeat_interleave(k, 0))
+
+    def with_fixed(self, length: Tensor) -> Tensor:
+        """Route lengths [B] plus the instances' fixed costs."""
+        return length if self.fixed_cost is None else length + self.fixed_cost.to(length.dtype)
 
 
 @dataclass(frozen=True)
@@ -121,8 +130,8 @@ class VRPState:
         return feasible_mask(self.remaining, self.load_left, self.current, self.inst.split)
 
     def cost(self) -> Tensor:
-        """[B] tour length; valid once finished (the return to the depot is an action)."""
-        return self.length
+        """[B] tour length plus the fixed cost; valid once finished (the return to the depot is an action)."""
+        return self.inst.with_fixed(self.length)
 
 
 def feasible_mask(remaining: Tensor, load_left: Tensor, current: Tensor, split: bool) -> Tensor:
@@ -146,7 +155,7 @@ class Trajectory:
     load_left: [B, T]    load before step t (units)
     remaining: [B, T, N] remaining demand before step t (units)
     feasible:  [B, T, N] mask before step t
-    cost:      [B]       tour length of the routes
+    cost:      [B]       tour length of the routes plus the fixed cost
     valid:     [B]       whether every action was allowed and the episode finished
     """
 
@@ -178,7 +187,7 @@ def replay(inst: Instances, actions: Tensor) -> Trajectory:
         load_left=torch.stack(load, 1),
         remaining=torch.stack(rem, 1),
         feasible=torch.stack(feas, 1),
-        cost=state.length,
+        cost=state.cost(),
         valid=valid,
     )
 

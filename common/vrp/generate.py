@@ -10,6 +10,7 @@ import torch
 
 from common.config import ProblemConfig
 from common.vrp.env import Instances
+from common.vrp.haul import take_out_long_hauls
 
 
 def stream_seed(base: int, *parts: int) -> int:
@@ -46,10 +47,13 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
     g = torch.Generator().manual_seed(seed)
     n = problem.num_customers
     if problem.source == "japan-proxy":  # n of the 288 suppliers per episode, the factory as depot
-        coords, demand_all, cap, _ = _japan_proxy()
+        coords, demand_all, cap, km = _japan_proxy()
         pick = torch.rand(batch_size, coords.shape[0] - 1, generator=g).argsort(1)[:, :n] + 1
         idx = torch.cat([torch.zeros(batch_size, 1, dtype=torch.long), pick], 1)
-        return Instances(coords[idx], demand_all[idx], torch.full((batch_size,), cap), problem.split).to(device)
+        inst = Instances(coords[idx], demand_all[idx], torch.full((batch_size,), cap), problem.split)
+        if problem.max_haul_km > 0:
+            inst = take_out_long_hauls(inst, problem.max_haul_km / km)
+        return inst.to(device)
     locs = torch.rand(batch_size, n + 1, 2, generator=g)
     demand = torch.randint(problem.demand_low, problem.demand_high + 1, (batch_size, n + 1), generator=g)
     demand[:, 0] = 0

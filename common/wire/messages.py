@@ -200,7 +200,8 @@ class RolloutBatch:
                "capacity": pack_tensor(self.inst.capacity.to(torch.int32)),
                "actions": pack_tensor(self.actions.to(torch.int16 if self.inst.num_nodes < 32000 else torch.int32)),
                "cost": pack_tensor(self.cost.float()), "log_likelihood": pack_tensor(self.log_likelihood.float()),
-               "baseline_cost": None if self.baseline_cost is None else pack_tensor(self.baseline_cost.float())}
+               "baseline_cost": None if self.baseline_cost is None else pack_tensor(self.baseline_cost.float()),
+               "fixed_cost": None if self.inst.fixed_cost is None else pack_tensor(self.inst.fixed_cost.float())}
         return msgpack.packb(msg, use_bin_type=True)
 
     @classmethod
@@ -224,6 +225,8 @@ class RolloutBatch:
         cost = unpack_tensor(obj.get("cost"), "rollout.cost")
         ll = unpack_tensor(obj.get("log_likelihood"), "rollout.log_likelihood")
         bl = None if obj.get("baseline_cost") is None else unpack_tensor(obj["baseline_cost"], "rollout.baseline_cost")
+        fixed = obj.get("fixed_cost")
+        fixed = None if fixed is None else unpack_tensor(fixed, "rollout.fixed_cost").float()
         if locs.dim() != 3 or locs.shape[2] != 2 or locs.shape[0] == 0 or locs.shape[1] < 2:
             raise WireError(f"rollout: locs shape {list(locs.shape)}")
         b, n = locs.shape[:2]
@@ -232,6 +235,8 @@ class RolloutBatch:
             (actions.dim() == 2 and actions.shape[0] == b, "actions shape"),
             (cost.shape == (b,) and ll.shape == (b,), "cost / log_likelihood shape"),
             (bl is None or bl.shape == (b,), "baseline_cost shape"),
+            (fixed is None or (fixed.shape == (b,) and bool(torch.isfinite(fixed).all()) and bool((fixed >= 0).all())),
+             "fixed_cost shape or value"),
             ((bl is None) == (bv is None), "baseline_cost without baseline_version or the reverse"),
             (bool(torch.isfinite(locs).all()) and bool(torch.isfinite(cost).all()), "non-finite locs or cost"),
             (bool((demand >= 0).all()) and bool((demand[:, 0] == 0).all()), "negative demand or depot demand"),
@@ -242,7 +247,7 @@ class RolloutBatch:
         for ok, what in checks:
             if not ok:
                 raise WireError(f"rollout: {what}")
-        inst = Instances(locs, demand, capacity, split)
+        inst = Instances(locs, demand, capacity, split, fixed)
         return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, int(obj.get("data_seed", -1)))
 
 

@@ -1,0 +1,124 @@
+"""Long hauls on dedicated trips (problem.max_haul_km): the policy's instance, the fixed cost,
+the wire, evaluation with the trips appended, all re-checked by the independent validator."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import load_config
+from common.errors import ConfigError
+from common.model.policy import AttentionModel
+from common.vrp import generate
+from common.vrp.files import read_solution
+from common.vrp.generate import km_per_unit
+from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
+from common.vrp.validate import check_solution, routes_to_actions
+from common.wire.messages import RolloutBatch
+
+
+def _japan(max_haul_km: float = 0.0, n: int = 12):
+    cfg = load_config("japan-proxy", overrides=[f"problem.max_haul_km={max_haul_km}", f"problem.num_customers={n}",
+                                                "model.quantum_heads=0", "model.classical_heads=4",
+                                                "model.embed_dim=32", "model.ff_hidden=32", "model.decoder_heads=4"])
+    return cfg
+
+
+def test_far_customers_taken_out_with_their_trips_as_fixed_cost() -> None:
+    cfg = _japan()
+    km = km_per_unit(cfg.problem)
+    full = generate(cfg.problem, 64, 7)
+    limit = 250.0 / km
+    part = take_out_long_hauls(full, limit)
+    d = (full.locs - full.locs[:, :1]).norm(dim=-1)
+    far = far_customers(full, limit)
+    assert far.any() and (~far).sum() > 64  # both kinds occur in this batch
+    assert torch.equal(far, (d > limit) & (full.demand > 0))
+    assert torch.all(part.demand[far] == 0) and torch.equal(part.demand[~far], full.demand[~far])
+    assert torch.all(part.locs[far] == full.locs[:, :1].expand_as(full.locs)[far])
+    assert part.fixed_cost is not None
+    for b in range(64):  # recomputed independently: one out-and-back per capacity load
+        want = sum(2 * float(d[b, i]) * math.ceil(float(full.demand[b, i]) / float(full.capacity[b]))
+                   for i in range(1, full.num_nodes) if far[b, i])
+        assert abs(float(part.fixed_cost[b]) - want) < 1e-4
+    # the limit beyond every supplier changes nothing
+    assert take_out_long_hauls(full, 10.0) is full
+
+
+def test_policy_routes_plus_trips_are_feasible_and_costed_by_the_validator() -> None:
+    cfg = _japan()
+    km = km_per_unit(cfg.problem)
+    full = generate(cfg.problem, 16, 3)
+    limit = 200.0 / km
+    part = take_out_long_hauls(full, limit)
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg).eval()
+    with torch.no_grad():
+        roll = policy.decode(part, "sample", torch.Generator().manual_seed(1))
+    far = far_customers(full, limit)
+    for b in range(16):
+        trips = dedicated_trip_actions(far[b], full.demand[b], float(full.capacity[b]))
+        assert set(trips[::2]) == set(far[b].nonzero().flatten().tolist())
+        actions = trips + roll.actions[b].tolist()
+        got = check_solution(full.locs[b].double().numpy(), full.demand[b].long().numpy(), int(full.capacity[b]),
+                             actions, True, False)
+        assert abs(got - float(roll.cost[b])) < 1e-4  # the env's cost includes the dedicated trips
+
+
+def test_preset_sampler_applies_the_limit_and_rejects_it_elsewhere() -> None:
+    cfg = _japan(300.0)
+    km = km_per_unit(cfg.problem)
+    a = generate(cfg.problem, 200, 5)
+    b = take_out_long_hauls(generate(_japan().problem, 200, 5), 300.0 / km)
+    assert torch.equal(a.demand, b.demand) and torch.allclose(a.fixed_cost, b.fixed_cost)
+    d = (a.locs - a.locs[:, :1]).norm(dim=-1) * km
+    assert float(d[a.demand > 0].max()) <= 300.0  # the policy never routes a long haul
+    with pytest.raises(ConfigError, match="max_haul_km"):
+        load_config("kool-cvrp20", overrides=["problem.max_haul_km=1"])
+    with pytest.raises(ConfigError, match="max_haul_km"):
+        load_config("japan-proxy", overrides=["problem.max_haul_km=-5"])
+
+
+def test_an_instance_with_only_long_hauls_decodes_to_nothing() -> None:
+    cfg = _japan(n=3)
+    full = generate(cfg.problem, 4, 11)
+    part = take_out_long_hauls(full, 1e-6)  # every supplier is "far"
+    assert float(part.demand.sum()) == 0
+    roll = AttentionModel(cfg).eval().decode(part, "greedy")
+    assert torch.allclose(roll.cost, part.fixed_cost) and int(roll.actions.abs().sum()) == 0
+
+
+def test_fixed_cost_crosses_the_wire() -> None:
+    cfg = _japan(250.0)
+    inst = generate(cfg.problem, 8, 2)
+    assert inst.fixed_cost is not None
+    msg = RolloutBatch("a0", 0, 0, 1, None, inst, torch.zeros(8, 3, dtype=torch.long), torch.ones(8),
+                       -torch.ones(8), None)
+    back = RolloutBatch.decode(msg.encode())
+    assert torch.allclose(back.inst.fixed_cost, inst.fixed_cost)
+    plain = dataclasses.replace(msg, inst=dataclasses.replace(inst, fixed_cost=None))
+    assert RolloutBatch.decode(plain.encode()).inst.fixed_cost is None
+
+
+def test_eval_with_dedicated_trips_writes_valid_solutions(tmp_path: Path) -> None:
+    from launch.eval import load_instances, main
+    from learner.trainer import Trainer
+
+    cfg = _japan(250.0)
+    cfg.train = dataclasses.replace(cfg.train, epochs=0, val_size=8, ttest_size=8, batch_size=8)
+    t = Trainer(cfg, tmp_path / "run", progress=False)
+    t.save()
+    assert main(["--checkpoint", str(tmp_path / "run"), "--instances", "japan-proxy", "--num", "6",
+                 "--out", str(tmp_path / "ev"), "--reference", "none"]) == 0
+    for fi in load_instances("japan-proxy", None, 6, 0):
+        routes, stated = read_solution(tmp_path / "ev" / f"{fi.name}.sol")
+        cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(routes), True, False)
+        assert stated is not None and abs(cost - stated) < 1e-3 * cost
+        d = np.hypot(*(fi.coords - fi.coords[0]).T)
+        for i in np.nonzero(d > 250.0)[0]:  # every long haul on a trip of its own
+            assert all(r == [i] for r in routes if i in r)
