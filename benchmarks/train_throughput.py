@@ -7,6 +7,7 @@ decoding of `--infer` instances in batches of `--infer-bs`. d_h 128, 3 layers, 8
 
     python benchmarks/train_throughput.py --env cvrp --n 20 [--heads classical|quantum|both]
     python benchmarks/train_throughput.py --env cvrp --n 50 --memory   # peak RSS of training
+    python benchmarks/train_throughput.py --env cvrp --n 20 --compile  # torch.compile'd decoder step
 
 Prints JSON lines; the last starts with RESULT.
 """
@@ -34,15 +35,17 @@ from learner.trainer import reinforce_step  # noqa: E402
 
 
 def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer: int, infer_bs: int, reps: int,
-          skip_infer: bool) -> dict:
+          skip_infer: bool, compile_decoder: bool = False) -> dict:
     over = ["model.classical_heads=0", "model.quantum_heads=8"] if heads == "quantum" else []
+    over.append(f"train.compile_decoder={compile_decoder}")
     cfg = load_config(f"kool-{env}{n}", overrides=over)
     torch.manual_seed(1234)
     policy = AttentionModel(cfg)
     bl_policy = copy.deepcopy(policy).eval()
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
-    res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "threads": torch.get_num_threads(),
+    res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "compile_decoder": compile_decoder,
+                 "threads": torch.get_num_threads(),
                  "torch": torch.__version__, "params": sum(p.numel() for p in policy.parameters())}
     t_bl, t_tr = [], []
     for i in range(warmup + steps):
@@ -89,12 +92,14 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--memory", action="store_true", help="training only; report peak RSS")
+    ap.add_argument("--compile", action="store_true",
+                    help="train.compile_decoder: torch.compile the decoder step (compilation falls in the warm-up)")
     a = ap.parse_args()
     set_threads(a.threads)
     kinds = ["classical", "quantum"] if a.heads == "both" else [a.heads]
     results = []
     for k in kinds:
-        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory)
+        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile)
         print(json.dumps(r), flush=True)
         results.append(r)
     out = results[-1] if len(results) == 1 else {

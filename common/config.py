@@ -107,6 +107,10 @@ class TrainConfig:
     """torch intra-op threads for this process (0: all cores)."""
     max_policy_lag: int = 4
     """Distributed mode: rollout batches older than this many versions are dropped."""
+    compile_decoder: bool = False
+    """torch.compile the decoder's step (inductor, C++ on CPU): about 1.6x faster routes at
+    n = 20, b = 512 after ~10 s of compilation per batch shape; routes equal the eager ones up to
+    float rounding (a near-tie may resolve differently). Needs a C++ compiler."""
 
 
 @dataclass

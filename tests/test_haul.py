@@ -122,3 +122,31 @@ def test_eval_with_dedicated_trips_writes_valid_solutions(tmp_path: Path) -> Non
         d = np.hypot(*(fi.coords - fi.coords[0]).T)
         for i in np.nonzero(d > 250.0)[0]:  # every long haul on a trip of its own
             assert all(r == [i] for r in routes if i in r)
+
+
+def test_haul_study_runs_both_variants_on_one_stream(tmp_path: Path) -> None:
+    import csv
+
+    from launch.haul_study import main
+
+    args = ["--seeds", "1", "--epochs", "2", "--batches", "2", "--batch-size", "8", "--val-size", "24",
+            "--max-haul-km", "250", "--runs-dir", str(tmp_path), "--run-id", "h", "--threads", "1",
+            "--set", "train.ttest_size=16", "--set", "model.embed_dim=16", "--set", "model.ff_hidden=16",
+            "--set", "model.quantum_heads=2", "--set", "model.decoder_heads=2"]
+    assert main(args) == 0
+    with (tmp_path / "h" / "haul.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    with (tmp_path / "h" / "haul_summary.csv").open() as f:
+        summary = {r["kind"]: r for r in csv.DictReader(f)}
+    assert [r["kind"] for r in rows] == ["all"] * 3 + ["haul-250"] * 3  # untrained + 2 epochs each
+    km = km_per_unit(_japan().problem)
+    for kind in ("all", "haul-250"):
+        last = [r for r in rows if r["kind"] == kind][-1]
+        assert abs(float(summary[kind]["val_km_final"]) - float(last["val_cost"]) * km) < 0.01
+        assert float(summary[kind]["val_km_best"]) <= float(summary[kind]["val_km_final"]) + 1e-6
+    # the same instances: identical sampled costs would need identical models, but the episode counts match
+    assert [r["episodes"] for r in rows[:3]] == [r["episodes"] for r in rows[3:]]
+    with pytest.raises(ConfigError, match="japan-proxy"):
+        main([*args[:-10], "--preset", "paper", "--run-id", "h2"])
+    with pytest.raises(ConfigError, match="already holds"):
+        main(args)

@@ -58,3 +58,23 @@ def test_greedy_is_deterministic_and_best_of_k_is_no_worse_than_its_samples() ->
         again = policy.decode(inst.repeat(16), "sample", torch.Generator().manual_seed(2))
     assert torch.allclose(best.cost, again.cost.view(10, 16).min(1).values)
     assert torch.allclose(replay(inst, best.actions).cost, best.cost)
+
+
+def test_compiled_decoder_step_gives_the_eager_routes() -> None:
+    """train.compile_decoder: the same routes and log-likelihoods (to float rounding), for each of two
+    models with different weights (the compiled step must read the calling model's parameters)."""
+    cfg = small_config("kool-sdvrp20")
+    torch.manual_seed(0)
+    a, b = AttentionModel(cfg).eval(), AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 64, 5)
+    with torch.no_grad():
+        eager = [(m.decode(inst, "greedy"), m.decode(inst, "sample", torch.Generator().manual_seed(1)))
+                 for m in (a, b)]
+        for m in (a, b):
+            m.compiled_decoder = True
+        comp = [(m.decode(inst, "greedy"), m.decode(inst, "sample", torch.Generator().manual_seed(1)))
+                for m in (a, b)]
+    assert not torch.equal(eager[0][0].actions, eager[1][0].actions)  # the two models do differ
+    for (eg, es), (cg, cs) in zip(eager, comp):
+        assert torch.equal(eg.actions, cg.actions) and torch.equal(es.actions, cs.actions)
+        assert torch.allclose(eg.cost, cg.cost) and torch.allclose(es.log_likelihood, cs.log_likelihood, atol=1e-4)

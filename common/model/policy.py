@@ -11,7 +11,9 @@ also what the distributed learner does with the actors' routes. Both paths share
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -73,6 +75,7 @@ class AttentionModel(nn.Module):
         self.project_nodes = nn.Linear(d, 2 * hk + d, bias=False)  # glimpse keys, values, logit keys
         self.project_dynamic = nn.Linear(1, 2 * hk + d, bias=False) if self.dynamic else None
         self.project_out = nn.Linear(hk, d, bias=False)
+        self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
 
     # ----------------------------------------------------------------------------- encoder
     def encode_start(self, inst: Instances) -> Tensor:
@@ -170,12 +173,13 @@ class AttentionModel(nn.Module):
         cap = inst.capacity[:, None]
         actions, logps = [], []
         limit = max_steps(inst)
+        step = _decoder_step() if self.compiled_decoder else AttentionModel._step_logits
         while not state.all_finished():
             if state.steps >= limit:
                 raise RuntimeError("decoder exceeded the episode-length bound (env bug)")
             feas = state.feasible()
-            logits = self._step_logits(
-                cache, state.current[:, None], (state.load_left[:, None] / cap),
+            logits = step(
+                self, cache, state.current[:, None], (state.load_left[:, None] / cap),
                 (state.remaining / cap)[:, None], feas[:, None],
             )[:, 0]
             logp = torch.log_softmax(logits, -1)
@@ -227,6 +231,16 @@ class AttentionModel(nn.Module):
             done += r
         assert best is not None
         return best
+
+
+@functools.cache
+def _decoder_step() -> Callable[..., Tensor]:
+    """`AttentionModel._step_logits` compiled for one decoder step (static shapes: one compilation
+    per batch shape and model; the limit is raised so a run's few shapes all stay compiled)."""
+    import torch._dynamo
+
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    return torch.compile(AttentionModel._step_logits, dynamic=False)
 
 
 def _better(a: Rollout, b: Rollout) -> Rollout:
