@@ -2,7 +2,7 @@
 
     python benchmarks/quality.py [--cvrp RUN] [--sdvrp RUN] [--epochs 8 --batches 80]
                                  [--test-size 10000] [--samples 1280 --sample-size 100]
-                                 [--pyvrp 100 --pyvrp-time 1]
+                                 [--pyvrp 100 --pyvrp-time 1] [--compile]
 
 For each problem a `kool-{cvrp,sdvrp}20` model: the given run (folder or checkpoint), or one
 trained here with the stated budget (`--epochs` x `--batches` x 512 episodes, lr `--lr`; Kool et
@@ -44,11 +44,11 @@ PUBLISHED = {"cvrp": {"greedy": 6.40, "sampling": 6.25}, "sdvrp": {"greedy": 6.3
 TEST_TAG = 77  # seed-stream tag of this benchmark's test instances
 
 
-def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path) -> Path:
+def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path, compile_decoder: bool) -> Path:
     from learner.trainer import Trainer
 
     cfg = load_config(f"kool-{kind}20", overrides=[f"train.epochs={epochs}", f"train.batches_per_epoch={batches}",
-                                                   f"train.lr={lr}"])
+                                                   f"train.lr={lr}", f"train.compile_decoder={compile_decoder}"])
     run = runs_dir / f"quality-{kind}20-e{epochs}x{batches}"
     print(f"training {run} ({epochs} x {batches} x {cfg.train.batch_size} episodes, lr {lr:g})", flush=True)
     Trainer(cfg, run, progress=False).run()
@@ -57,10 +57,11 @@ def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path) -> Pa
 
 @torch.no_grad()
 def measure(kind: str, run: Path, test_size: int, samples: int, sample_size: int, n_pyvrp: int,
-            pyvrp_time: float) -> dict:
+            pyvrp_time: float, compile_decoder: bool = False) -> dict:
     from learner.trainer import policy_from_checkpoint
 
     policy, cfg, state = policy_from_checkpoint(run)
+    policy.compiled_decoder = compile_decoder
     if cfg.problem.num_customers != 20 or cfg.problem.kind != kind:
         raise SystemExit(f"{run}: a {cfg.problem.kind}{cfg.problem.num_customers} model, expected {kind}20")
     test_cfg = load_config(f"kool-{kind}20").problem
@@ -131,6 +132,7 @@ def main() -> int:
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--out", default="runs/quality")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--compile", action="store_true", help="train.compile_decoder for training and decoding")
     a = ap.parse_args()
     set_threads(a.threads)
     if min(a.test_size, a.samples, a.sample_size) < 1 or a.pyvrp < 0:
@@ -140,8 +142,8 @@ def main() -> int:
         if kind not in PUBLISHED:
             raise SystemExit(f"--problems: unknown {kind!r} (cvrp, sdvrp)")
         given = getattr(a, kind)
-        run = Path(given) if given else train(kind, a.epochs, a.batches, a.lr, Path(a.runs_dir))
-        results[kind] = measure(kind, run, a.test_size, a.samples, a.sample_size, a.pyvrp, a.pyvrp_time)
+        run = Path(given) if given else train(kind, a.epochs, a.batches, a.lr, Path(a.runs_dir), a.compile)
+        results[kind] = measure(kind, run, a.test_size, a.samples, a.sample_size, a.pyvrp, a.pyvrp_time, a.compile)
         report(kind, results[kind])
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
