@@ -49,7 +49,9 @@ def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path, compi
 
     cfg = load_config(f"kool-{kind}20", overrides=[f"train.epochs={epochs}", f"train.batches_per_epoch={batches}",
                                                    f"train.lr={lr}", f"train.compile_decoder={compile_decoder}"])
-    run = runs_dir / f"quality-{kind}20-e{epochs}x{batches}"
+    run = runs_dir / f"quality-{kind}20-e{epochs}x{batches}-lr{lr:g}"
+    if run.exists():
+        raise SystemExit(f"{run} exists: pass it with --{kind} to measure it, or remove it to train again")
     print(f"training {run} ({epochs} x {batches} x {cfg.train.batch_size} episodes, lr {lr:g})", flush=True)
     Trainer(cfg, run, progress=False).run()
     return run

@@ -259,6 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="customers farther than this from the depot (instance units: km for japan-proxy) get "
                          "dedicated trips and the policy routes the rest (default: the checkpoint's "
                          "problem.max_haul_km; 0: off)")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the decoder step (~10 s per instance size; pays off for long suites)")
     add_qpu_args(ap)
     add_zenoh_args(ap)
     a = ap.parse_args(argv)
@@ -269,6 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.limit is not None and a.limit < 1:
         raise ConfigError("--limit must be >= 1")
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+    policy.compiled_decoder = a.compile  # not the training run's choice: compiling pays off only for many instances
     max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
     if max_haul < 0 or max_haul != max_haul:
         raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")
