@@ -143,10 +143,12 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str, ylabel: str = "gree
     tmp.replace(path)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m launch.compare_heads", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="paper")
-    ap.add_argument("--seeds", type=int, default=4)
+def build_parser(prog: str = "python -m launch.compare_heads", description: str = __doc__.split("\n\n")[0],
+                 preset: str = "paper", seeds: int = 4) -> argparse.ArgumentParser:
+    """The options every multi-run study shares (this one and launch.haul_study)."""
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap.add_argument("--preset", default=preset)
+    ap.add_argument("--seeds", type=int, default=seeds)
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
     ap.add_argument("--batch-size", type=int, default=None)
@@ -159,8 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+def study_args(ap: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    """Parsed options (checked, threads set) and the config overrides they amount to."""
+    a = ap.parse_args(argv)
     if a.seeds < 1:
         raise ConfigError("--seeds must be >= 1")
     if a.val_size < 1:
@@ -171,6 +174,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                       (a.batch_size, "train.batch_size")):
         if flag is not None:
             overrides.append(f"{key}={flag}")
+    return a, overrides
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a, overrides = study_args(build_parser(), argv)
     out = Path(a.runs_dir) / (a.run_id or f"compare-{a.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     if (out / "compare.csv").exists():
         raise ConfigError(f"{out} already holds a comparison; pick another --run-id")

@@ -17,7 +17,6 @@ cost, the spread of the REINFORCE advantage (cost - baseline, km), and the gradi
 
 from __future__ import annotations
 
-import argparse
 import csv
 import statistics
 import time
@@ -29,11 +28,10 @@ import torch
 
 from common.config import Config, load_config
 from common.errors import ConfigError, run_main
-from common.threads import set_threads
 from common.vrp import Instances, generate, stream_seed
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import far_customers, take_out_long_hauls
-from launch.compare_heads import VAL_TAG, plot, run_variants
+from launch.compare_heads import VAL_TAG, build_parser, plot, run_variants, study_args
 
 SUMMARY = ["kind", "seed", "val_km_untrained", "val_km_final", "val_km_best", "val_rise_total_km",
            "val_rise_max_km", "advantage_std_km", "grad_norm_mean", "grad_norm_max", "val_km_with_trips_at_test"]
@@ -75,30 +73,11 @@ def score_with_trips(run_dir: Path, val_full: Instances, limit: float) -> float:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m launch.haul_study", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="japan-proxy")
+    ap = build_parser("python -m launch.haul_study", __doc__.split("\n\n")[0], "japan-proxy", 2)
     ap.add_argument("--max-haul-km", type=float, default=300.0)
-    ap.add_argument("--seeds", type=int, default=2)
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--batches", type=int, default=None, help="batches per epoch")
-    ap.add_argument("--batch-size", type=int, default=None)
-    ap.add_argument("--val-size", type=int, default=1000)
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
-    ap.add_argument("--run-id", default=None)
-    ap.add_argument("--runs-dir", default="runs")
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--progress", action="store_true")
-    a = ap.parse_args(argv)
-    if a.seeds < 1 or a.val_size < 1:
-        raise ConfigError("--seeds and --val-size must be >= 1")
+    a, overrides = study_args(ap, argv)
     if not a.max_haul_km > 0:
         raise ConfigError(f"--max-haul-km must be > 0, got {a.max_haul_km}")
-    set_threads(a.threads)
-    overrides = list(a.overrides)
-    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
-                      (a.batch_size, "train.batch_size")):
-        if flag is not None:
-            overrides.append(f"{key}={flag}")
     configs = variant_configs(a.preset, a.max_haul_km, overrides)
     plain = configs["all"]
     km = km_per_unit(plain.problem)
