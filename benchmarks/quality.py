@@ -6,7 +6,8 @@
 
 For each problem a `kool-{cvrp,sdvrp}20` model: the given run (folder or checkpoint), or one
 trained here with the stated budget (`--epochs` x `--batches` x 512 episodes, lr `--lr`; Kool et
-al. train 100 x 2500 x 512 at lr 1e-4, so this budget is ~1/40 of theirs). Test instances are
+al. train 100 x 2500 x 512 at lr 1e-4, so this budget is 1/390 of theirs; default lr 1e-3 for
+CVRP, 3e-4 for SDVRP). Test instances are
 drawn from the same distribution as Kool's test sets (n = 20, depot and customers uniform in the
 unit square, demand uniform 1..9, capacity 30) with our own generator and seed: the same
 distribution, not the same 10,000 instances. Costs are unrounded unit-square tour lengths, like
@@ -42,6 +43,9 @@ from common.vrp.reference import solve_pyvrp  # noqa: E402
 # Kool, van Hoof & Welling (2019), Table 1: AM greedy and AM sampling (1280), n = 20.
 PUBLISHED = {"cvrp": {"greedy": 6.40, "sampling": 6.25}, "sdvrp": {"greedy": 6.39, "sampling": 6.25}}
 TEST_TAG = 77  # seed-stream tag of this benchmark's test instances
+# Learning rates for the short budget (Kool et al.: 1e-4 for 128 M episodes); SDVRP at 1e-3
+# degraded in its last epoch here (docs/quality_sdvrp20_lr1e-3.json).
+DEFAULT_LR = {"cvrp": 1e-3, "sdvrp": 3e-4}
 
 
 def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path, compile_decoder: bool) -> Path:
@@ -125,7 +129,7 @@ def main() -> int:
     ap.add_argument("--problems", default="cvrp,sdvrp")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--batches", type=int, default=80)
-    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr", type=float, default=None, help="training lr (default: 1e-3 CVRP, 3e-4 SDVRP)")
     ap.add_argument("--test-size", type=int, default=10000)
     ap.add_argument("--samples", type=int, default=1280)
     ap.add_argument("--sample-size", type=int, default=100)
@@ -144,7 +148,8 @@ def main() -> int:
         if kind not in PUBLISHED:
             raise SystemExit(f"--problems: unknown {kind!r} (cvrp, sdvrp)")
         given = getattr(a, kind)
-        run = Path(given) if given else train(kind, a.epochs, a.batches, a.lr, Path(a.runs_dir), a.compile)
+        lr = DEFAULT_LR[kind] if a.lr is None else a.lr
+        run = Path(given) if given else train(kind, a.epochs, a.batches, lr, Path(a.runs_dir), a.compile)
         results[kind] = measure(kind, run, a.test_size, a.samples, a.sample_size, a.pyvrp, a.pyvrp_time, a.compile)
         report(kind, results[kind])
     out = Path(a.out)
