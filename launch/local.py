@@ -298,8 +298,9 @@ def _print_epochs(path: Path, printed: int) -> int:
     with path.open() as f:
         rows = list(csv.DictReader(f))
     for r in rows[printed:]:
+        in_km = f" (= {float(r['val_cost_km']):.0f} km)" if r.get("val_cost_km") else ""
         print(f"epoch {r['epoch']}: version {r['version']}, cost {float(r['cost']):.4f}, "
-              f"val cost {float(r['val_cost']):.4f}, {float(r['instances_per_s']):.0f} inst/s, "
+              f"val cost {float(r['val_cost']):.4f}{in_km}, {float(r['instances_per_s']):.0f} inst/s, "
               f"dropped {r.get('dropped_batches', 0)}", flush=True)
     return max(printed, len(rows))
 
