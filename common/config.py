@@ -108,9 +108,10 @@ class TrainConfig:
     max_policy_lag: int = 4
     """Distributed mode: rollout batches older than this many versions are dropped."""
     compile_decoder: bool = False
-    """torch.compile the decoder's step (inductor, C++ on CPU): about 1.6x faster routes at
-    n = 20, b = 512 after ~10 s of compilation per batch shape; routes equal the eager ones up to
-    float rounding (a near-tie may resolve differently). Needs a C++ compiler."""
+    """torch.compile the decoder's step (inductor, C++ on CPU), ~10 s of compilation per batch
+    shape: measured at n = 20, b = 512, the decode loop alone 1.4-1.7x faster on one thread, whole
+    training steps 2.6 % and inference 8.7 % faster on two (README, Performance). Routes equal the
+    eager ones up to float rounding (a near-tie may resolve differently). Needs a C++ compiler."""
 
 
 @dataclass
