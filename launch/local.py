@@ -27,7 +27,6 @@ from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, QrouteError, run_main
 from common.rerun_log import open_recording
 from common.threads import set_threads
-from common.vrp.generate import km_per_unit
 from common.wire import keys
 from common.wire.session import free_port, open_session
 
@@ -108,8 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             viewer.stop()
     if rows:
         last = rows[-1]
-        km = km_per_unit(trainer.cfg.problem)
-        in_km = f" (= {km * last['val_cost']:.0f} km)" if km != 1.0 else ""
+        in_km = "" if last["val_cost_km"] is None else f" (= {last['val_cost_km']:.0f} km)"
         print(f"done: epoch {last['epoch']}, version {last['version']}, val cost {last['val_cost']:.4f}{in_km}")
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/)")
     return 0

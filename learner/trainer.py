@@ -188,10 +188,11 @@ class Trainer:
         self.baseline_updated = self.baseline.epoch_end(self.policy, self.epoch)
         val = self.validate()
         n = max(1, len(stats))
+        cost = sum(s.cost for s in stats) / n
         row = {
             "epoch": self.epoch,
             "version": self.version,
-            "cost": sum(s.cost for s in stats) / n,
+            "cost": cost,
             "baseline_cost": sum(s.baseline_cost for s in stats) / n,
             "win_rate": win,
             "loss": sum(s.loss for s in stats) / n,
@@ -207,9 +208,9 @@ class Trainer:
             "dropped_batches": 0,
             "advantage_std": sum(s.advantage_std for s in stats) / n,
             "grad_norm_max": max((s.grad_norm for s in stats), default=0.0),
-            # km presets (japan-proxy): the costs in km too; blank for unit-square sources
-            "cost_km": "" if self.km is None else sum(s.cost for s in stats) / n * self.km,
-            "val_cost_km": "" if self.km is None else val * self.km,
+            # km presets (japan-proxy): the costs in km too; None (blank in the csv) for unit-square sources
+            "cost_km": None if self.km is None else cost * self.km,
+            "val_cost_km": None if self.km is None else val * self.km,
             **(extra or {}),
         }
         self.log_epoch(row)
@@ -227,8 +228,7 @@ class Trainer:
         r = self.recorder
         if not r.enabled:
             return
-        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version") and not isinstance(v, str)},
-                  self.version)
+        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version")}, self.version)
         self.policy.eval()
         out = self.policy.decode(self.show, "greedy")
         for i in range(self.show.batch_size):

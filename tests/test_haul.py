@@ -29,12 +29,15 @@ def _japan(max_haul_km: float = 0.0, n: int = 12):
     return cfg
 
 
+def _batch(size: int, seed: int, max_haul_km: float):
+    """A japan-proxy batch, the limit in model units, and the batch with its long hauls taken out."""
+    full = generate(_japan().problem, size, seed)
+    limit = max_haul_km / km_per_unit(_japan().problem)
+    return full, limit, take_out_long_hauls(full, limit)
+
+
 def test_far_customers_taken_out_with_their_trips_as_fixed_cost() -> None:
-    cfg = _japan()
-    km = km_per_unit(cfg.problem)
-    full = generate(cfg.problem, 64, 7)
-    limit = 250.0 / km
-    part = take_out_long_hauls(full, limit)
+    full, limit, part = _batch(64, 7, 250.0)
     d = (full.locs - full.locs[:, :1]).norm(dim=-1)
     far = far_customers(full, limit)
     assert far.any() and (~far).sum() > 64  # both kinds occur in this batch
@@ -52,10 +55,7 @@ def test_far_customers_taken_out_with_their_trips_as_fixed_cost() -> None:
 
 def test_policy_routes_plus_trips_are_feasible_and_costed_by_the_validator() -> None:
     cfg = _japan()
-    km = km_per_unit(cfg.problem)
-    full = generate(cfg.problem, 16, 3)
-    limit = 200.0 / km
-    part = take_out_long_hauls(full, limit)
+    full, limit, part = _batch(16, 3, 200.0)
     torch.manual_seed(0)
     policy = AttentionModel(cfg).eval()
     with torch.no_grad():
