@@ -16,14 +16,21 @@ import re
 from common.errors import ConfigError
 
 ROOT = "qroute"
-_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_CHUNK = re.compile(r"[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}")
 ROLES = ("learner", "actor", "gateway")
 
 
+def valid_chunk(value: object) -> bool:
+    """Whether `value` is one plain key chunk: 1-64 letters, digits, '_', '.', '-', not starting
+    with '.' (no '/', '*', '$', '?', '#', spaces or newlines; never a hidden or parent folder)."""
+    return isinstance(value, str) and _CHUNK.fullmatch(value) is not None
+
+
 def check_chunk(value: str, what: str) -> str:
-    """A run id or actor id must be one plain key chunk (no '/', '*', '$', '?', '#', spaces)."""
-    if not _CHUNK.match(value):
-        raise ConfigError(f"{what} {value!r} may only hold letters, digits, '_', '.', '-'")
+    """A run id, actor id or client id, the same rule in every mode and in every message
+    (they name key chunks and folders): ConfigError otherwise."""
+    if not valid_chunk(value):
+        raise ConfigError(f"{what} {value!r} must be 1-64 letters, digits, '_', '.', '-', not starting with '.'")
     return value
 
 

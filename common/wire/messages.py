@@ -30,6 +30,7 @@ from torch import Tensor
 
 from common.errors import QrouteError
 from common.vrp.env import Instances
+from common.wire.keys import valid_chunk
 
 SCHEMA = 1
 _DTYPES = {"f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dtype("<f8")),
@@ -37,6 +38,8 @@ _DTYPES = {"f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dt
            "i16": (torch.int16, np.dtype("<i2")), "u8": (torch.uint8, np.dtype("u1"))}
 _BY_TORCH = {t: name for name, (t, _) in _DTYPES.items()}
 MAX_ELEMENTS = 1 << 26
+MAX_U63 = (1 << 63) - 1  # versions, sequence numbers, incarnations and seeds fit a signed 64-bit integer
+MAX_ACKS = 4096
 
 
 class WireError(QrouteError):
@@ -95,6 +98,25 @@ def _field(obj: dict[str, Any], name: str, typ: type | tuple[type, ...], kind: s
     return value
 
 
+def _count(obj: dict[str, Any], name: str, kind: str, low: int = 0) -> int:
+    """An integer field in [low, 2^63 - 1] (versions, sequence numbers, incarnations, seeds)."""
+    value = _field(obj, name, int, kind)
+    if not low <= value <= MAX_U63:
+        raise WireError(f"{kind}: field {name!r} = {value} out of range {low}..2^63-1")
+    return value
+
+
+def _ident(obj: dict[str, Any], name: str, kind: str) -> str:
+    value = _field(obj, name, str, kind)
+    if not valid_chunk(value):
+        raise WireError(f"{kind}: {name} {value[:40]!r} is not a valid id")
+    return value
+
+
+def _finite(t: Tensor) -> bool:
+    return bool(torch.isfinite(t).all())
+
+
 # ---------------------------------------------------------------------------- weights
 @dataclass
 class WeightsMessage:
@@ -127,10 +149,8 @@ class WeightsMessage:
         kind = _field(obj, "kind", str, k)
         if kind not in ("policy", "baseline"):
             raise WireError(f"weights: kind {kind!r}")
-        version = _field(obj, "version", int, k)
-        bversion = _field(obj, "baseline_version", int, k)
-        if version < 0 or bversion < 0:
-            raise WireError("weights: negative version")
+        version = _count(obj, "version", k)
+        bversion = _count(obj, "baseline_version", k)
         config = obj.get("config")
         if config is not None:
             try:
@@ -163,9 +183,12 @@ class AckMessage:
     def decode(cls, payload: bytes) -> AckMessage:
         obj = _unpack_map(payload, "acks")
         acks = _field(obj, "acks", dict, "acks")
-        if not all(isinstance(a, str) and isinstance(s, int) for a, s in acks.items()):
+        if len(acks) > MAX_ACKS:
+            raise WireError(f"acks: {len(acks)} entries, at most {MAX_ACKS}")
+        if not all(isinstance(a, str) and len(a) <= 96 and isinstance(s, int) and not isinstance(s, bool)
+                   and -1 <= s <= MAX_U63 for a, s in acks.items()):
             raise WireError("acks: must map actor keys to sequence numbers")
-        return cls(_field(obj, "version", int, "acks"), acks)
+        return cls(_count(obj, "version", "acks"), acks)
 
 
 # ---------------------------------------------------------------------------- rollouts
@@ -208,15 +231,14 @@ class RolloutBatch:
     def decode(cls, payload: bytes) -> RolloutBatch:
         k = "rollout"
         obj = _unpack_map(payload, k)
-        actor = _field(obj, "actor", str, k)
-        inc = _field(obj, "incarnation", int, k)
-        seq = _field(obj, "seq", int, k)
-        pv = _field(obj, "policy_version", int, k)
+        actor = _ident(obj, "actor", k)
+        inc = _count(obj, "incarnation", k)
+        seq = _count(obj, "seq", k)
+        pv = _count(obj, "policy_version", k)
         bv = obj.get("baseline_version")
-        if bv is not None and (not isinstance(bv, int) or isinstance(bv, bool) or bv < 0):
-            raise WireError("rollout: bad baseline_version")
-        if seq < 0 or pv < 0:
-            raise WireError("rollout: negative seq or policy_version")
+        if bv is not None:
+            bv = _count(obj, "baseline_version", k)
+        data_seed = _count(obj, "data_seed", k, low=-1)
         split = _field(obj, "split", bool, k)
         locs = unpack_tensor(obj.get("locs"), "rollout.locs").float()
         demand = unpack_tensor(obj.get("demand"), "rollout.demand").float()
@@ -235,12 +257,15 @@ class RolloutBatch:
             (actions.dim() == 2 and actions.shape[0] == b, "actions shape"),
             (cost.shape == (b,) and ll.shape == (b,), "cost / log_likelihood shape"),
             (bl is None or bl.shape == (b,), "baseline_cost shape"),
-            (fixed is None or (fixed.shape == (b,) and bool(torch.isfinite(fixed).all()) and bool((fixed >= 0).all())),
+            (fixed is None or (fixed.shape == (b,) and _finite(fixed) and bool((fixed >= 0).all())),
              "fixed_cost shape or value"),
             ((bl is None) == (bv is None), "baseline_cost without baseline_version or the reverse"),
-            (bool(torch.isfinite(locs).all()) and bool(torch.isfinite(cost).all()), "non-finite locs or cost"),
+            (_finite(locs) and _finite(demand) and _finite(capacity), "non-finite locs, demand or capacity"),
+            (_finite(cost) and _finite(ll) and (bl is None or _finite(bl)),
+             "non-finite cost, log_likelihood or baseline_cost"),
             (bool((demand >= 0).all()) and bool((demand[:, 0] == 0).all()), "negative demand or depot demand"),
             (bool((capacity > 0).all()), "non-positive capacity"),
+            (actions.shape[1] >= 1, "empty routes"),
             (actions.numel() == 0 or (int(actions.min()) >= 0 and int(actions.max()) < n), "action out of range"),
             (bool((ll <= 1e-4).all()), "positive log-likelihood"),
         ]
@@ -248,7 +273,7 @@ class RolloutBatch:
             if not ok:
                 raise WireError(f"rollout: {what}")
         inst = Instances(locs, demand, capacity, split, fixed)
-        return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, int(obj.get("data_seed", -1)))
+        return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, data_seed)
 
 
 # ---------------------------------------------------------------------------- QPU gateway
@@ -270,9 +295,11 @@ class QpuJob:
     deadline_ms: float  # relative to receipt at the gateway
     keys: Tensor
     queries: Tensor
+    client: str = "anon"  # who asked: the gateway's per-client share counts per client id
 
     def encode(self) -> bytes:
-        return msgpack.packb({"schema": SCHEMA, "type": "qpu_job", "job_id": self.job_id, "layout": self.layout,
+        return msgpack.packb({"schema": SCHEMA, "type": "qpu_job", "job_id": self.job_id, "client": self.client,
+                              "layout": self.layout,
                               "orientation": self.orientation, "shots": self.shots, "deadline_ms": self.deadline_ms,
                               "keys": pack_tensor(self.keys.double()), "queries": pack_tensor(self.queries.double())},
                              use_bin_type=True)
@@ -284,6 +311,7 @@ class QpuJob:
         job_id = _field(obj, "job_id", str, k)
         if not 0 < len(job_id) <= 128:
             raise WireError("qpu_job: job_id must have 1..128 characters")
+        client = _ident(obj, "client", k) if "client" in obj else "anon"
         layout = _field(obj, "layout", str, k)
         if layout not in QPU_LAYOUTS:
             raise WireError(f"qpu_job: layout {layout!r} (one of {', '.join(QPU_LAYOUTS)})")
@@ -307,7 +335,7 @@ class QpuJob:
                 raise WireError(f"qpu_job: {name} must be finite floats")
         if keys.shape != queries.shape:
             raise WireError(f"qpu_job: keys {list(keys.shape)} and queries {list(queries.shape)} differ")
-        return cls(job_id, layout, orientation, shots, float(deadline), keys.double(), queries.double())
+        return cls(job_id, layout, orientation, shots, float(deadline), keys.double(), queries.double(), client)
 
 
 @dataclass
@@ -335,5 +363,11 @@ class QpuReply:
         ok = _field(obj, "ok", bool, k)
         values = unpack_tensor(obj.get("values"), "qpu_reply.values") if ok else None
         stderr = unpack_tensor(obj.get("stderr"), "qpu_reply.stderr") if ok else None
-        return cls(_field(obj, "job_id", str, k), ok, str(obj.get("error", "")), values, stderr,
-                   str(obj.get("backend", "")), dict(obj.get("stats") or {}))
+        for name, t in (("values", values), ("stderr", stderr)):
+            if t is not None and (t.dim() != 4 or t.shape[3] != 2 or not t.is_floating_point() or not _finite(t)):
+                raise WireError(f"qpu_reply: {name} must be finite floats shaped [heads, n, n, 2]")
+        stats = obj.get("stats") or {}
+        error, backend = obj.get("error", ""), obj.get("backend", "")
+        if not isinstance(stats, dict) or not isinstance(error, str) or not isinstance(backend, str):
+            raise WireError("qpu_reply: stats must be a map, error and backend strings")
+        return cls(_field(obj, "job_id", str, k), ok, error[:500], values, stderr, backend[:200], stats)

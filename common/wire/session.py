@@ -1,10 +1,11 @@
 """Zenoh sessions with the project's safe defaults: peer mode, multicast scouting off, loopback only.
 
 Zenoh's own default configuration multicasts scouting packets and listens on every interface;
-qroute never uses it. A user opts into more with explicit `--listen` / `--connect` endpoints
-(e.g. `tcp/0.0.0.0:7447` on the learner host, `tcp/HOST:7447` on the others), a router
-(`--mode client --connect tcp/ROUTER:7447`) or TLS endpoints (`tls/HOST:7447` with
-`--zenoh-config` pointing at a JSON5 file holding the certificates).
+qroute never uses it. A user opts into more with explicit `--listen` / `--connect` endpoints, a
+router (`--mode client --connect tcp/ROUTER:7447`), and across machines mutual TLS plus access
+control (docs/security.md): `tls/HOST:7447` endpoints with `--tls-ca CA.pem --tls-cert NAME.pem
+--tls-key NAME.key` (each side proves its certificate, signed by the run's CA: a peer without one
+cannot connect) and `--acl docs/zenoh/acl.json5` (who may put what, by certificate name).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import re
 import socket
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -21,7 +23,7 @@ import zenoh
 from common.errors import ConfigError
 
 DEFAULT_PORT = 7447
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 
 def free_port() -> int:
@@ -34,16 +36,32 @@ def free_port() -> int:
 def check_endpoints(endpoints: Sequence[str], what: str) -> list[str]:
     out = []
     for e in endpoints:
-        if not _ENDPOINT.match(e):
+        if not _ENDPOINT.fullmatch(e):
             raise ConfigError(f"bad {what} endpoint {e!r} (expected e.g. tcp/127.0.0.1:7447)")
         out.append(e)
     return out
 
 
+@dataclass(frozen=True)
+class Tls:
+    """Mutual TLS: the run CA's certificate and this peer's certificate and key (PEM files)."""
+
+    ca: str
+    cert: str
+    key: str
+
+    def check(self) -> Tls:
+        for what, path in (("--tls-ca", self.ca), ("--tls-cert", self.cert), ("--tls-key", self.key)):
+            if not Path(path).is_file():
+                raise ConfigError(f"{what} {path}: no such file")
+        return self
+
+
 def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer",
-                config_file: str | None = None) -> zenoh.Config:
+                config_file: str | None = None, tls: Tls | None = None, acl: str | None = None) -> zenoh.Config:
     """A zenoh.Config: `mode`, multicast scouting off, the given endpoints (none: listen on a
-    loopback port chosen by the OS only when nothing is given to connect to)."""
+    loopback port chosen by the OS only when nothing is given to connect to), mutual TLS with
+    `tls`, the access control block of the JSON5 file `acl`."""
     if mode not in ("peer", "client", "router"):
         raise ConfigError(f"bad zenoh mode {mode!r} (peer, client or router)")
     if config_file:
@@ -63,12 +81,29 @@ def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: s
     if mode != "client":
         cfg.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:0"]))
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if tls is not None:
+        tls.check()
+        base = "transport/link/tls"
+        cfg.insert_json5(f"{base}/root_ca_certificate", json.dumps(str(Path(tls.ca).resolve())))
+        cfg.insert_json5(f"{base}/enable_mtls", "true")
+        for side in ("listen", "connect"):
+            cfg.insert_json5(f"{base}/{side}_certificate", json.dumps(str(Path(tls.cert).resolve())))
+            cfg.insert_json5(f"{base}/{side}_private_key", json.dumps(str(Path(tls.key).resolve())))
+    elif any(e.startswith("tls/") for e in (*listen, *connect)) and not config_file:
+        raise ConfigError("tls/ endpoints need --tls-ca, --tls-cert and --tls-key (or a --zenoh-config)")
+    if acl:
+        try:
+            cfg.insert_json5("access_control", Path(acl).read_text())
+        except OSError as exc:
+            raise ConfigError(f"--acl {acl}: {exc.strerror}") from None
+        except Exception as exc:
+            raise ConfigError(f"--acl {acl}: not a Zenoh access_control block ({exc})") from None
     return cfg
 
 
 def open_session(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer",
-                 config_file: str | None = None) -> zenoh.Session:
-    cfg = make_config(listen, connect, mode, config_file)
+                 config_file: str | None = None, tls: Tls | None = None, acl: str | None = None) -> zenoh.Session:
+    cfg = make_config(listen, connect, mode, config_file, tls, acl)
     try:
         return zenoh.open(cfg)
     except Exception as exc:  # e.g. the listen port is taken
@@ -83,8 +118,21 @@ def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint of a peer or router to connect to, e.g. tcp/127.0.0.1:7447")
     g.add_argument("--mode", default="peer", help="zenoh mode: peer (default), client or router")
-    g.add_argument("--zenoh-config", default=None, help="JSON5 zenoh config (TLS certificates etc.)")
+    g.add_argument("--zenoh-config", default=None, help="a JSON5 zenoh config to start from")
+    g.add_argument("--tls-ca", default=None, metavar="PEM", help="mutual TLS: the run CA's certificate")
+    g.add_argument("--tls-cert", default=None, metavar="PEM", help="mutual TLS: this role's certificate")
+    g.add_argument("--tls-key", default=None, metavar="PEM", help="mutual TLS: this role's private key")
+    g.add_argument("--acl", default=None, metavar="JSON5", help="Zenoh access control (docs/zenoh/acl.json5)")
+
+
+def tls_from_args(a: argparse.Namespace) -> Tls | None:
+    given = [a.tls_ca, a.tls_cert, a.tls_key]
+    if not any(given):
+        return None
+    if not all(given):
+        raise ConfigError("mutual TLS needs all three of --tls-ca, --tls-cert and --tls-key")
+    return Tls(a.tls_ca, a.tls_cert, a.tls_key).check()
 
 
 def session_from_args(a: argparse.Namespace) -> zenoh.Session:
-    return open_session(a.listen, a.connect, a.mode, a.zenoh_config)
+    return open_session(a.listen, a.connect, a.mode, a.zenoh_config, tls_from_args(a), a.acl)
