@@ -10,6 +10,15 @@ ENV = "QROUTE_PARENT_PID"
 PR_SET_PDEATHSIG = 1
 
 
+def pdeathsig_preexec() -> None:
+    """For `subprocess.Popen(preexec_fn=...)`: the child gets SIGTERM when its parent dies, set in
+    the fork before exec, so it holds for children that are not ours (the Rerun viewer binary)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
 def die_with_parent() -> None:
     """If started by launch.local (QROUTE_PARENT_PID set), get SIGTERM when the launcher dies,
     even by `kill -9`; exit at once if it is already gone. Linux only; a no-op elsewhere."""
@@ -22,3 +31,10 @@ def die_with_parent() -> None:
         return
     if str(os.getppid()) != parent:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def survive_full_disk() -> None:
+    """A write past a file-size limit (RLIMIT_FSIZE) raises OSError (EFBIG) instead of killing the
+    process with SIGXFSZ, so that the writers' own error handling (nothing saved is lost) runs."""
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

@@ -17,10 +17,11 @@ from pathlib import Path
 
 from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, require_positive, run_main
-from common.process import die_with_parent
+from common.process import die_with_parent, survive_full_disk
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
 from common.vrp.generate import km_per_unit
+from common.wire.auth import add_auth_args, auth_from_args
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--progress", action="store_true", help="a progress bar per epoch")
     add_rerun_args(ap)
     add_zenoh_args(ap)
+    add_auth_args(ap)
     return ap
 
 
@@ -48,15 +50,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     a = build_parser().parse_args(argv)
     die_with_parent()
+    survive_full_disk()
     run_id = check_chunk(a.run_id, "run id")
     require_positive(a, "publish_every", "checkpoint_every")
+    auth = auth_from_args(a, "learner")
     set_threads(a.threads)
     run_dir = Path(a.runs_dir) / run_id
     if a.resume:
         extra = {"epochs": a.epochs} if a.epochs is not None else None
         trainer = Trainer.resume(run_dir, False, extra)
-        log.info("resumed %s at epoch %d (+%d steps), version %d", run_dir, trainer.epoch, trainer.epoch_steps,
-                 trainer.version)
+        log.info("resumed %s at epoch %d (+%d steps), version %d from %s", run_dir, trainer.epoch,
+                 trainer.epoch_steps, trainer.version, trainer.resumed_from)
     else:
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
@@ -66,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     trainer.recorder = open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
                                       attention=trainer_attention_paths(trainer))
     with session_from_args(a) as session:
-        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every)
+        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every, auth=auth)
 
         def on_signal(signum: int, frame: object) -> None:
             log.info("signal %d: stopping after the current update", signum)
@@ -80,12 +84,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows = learner.run()
         finally:
             trainer.recorder.close()
-        learner.write_stats(run_dir / "learner_stats.json")
-        if rows:
-            trainer.write_plots()
-    c = learner.counters
-    log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, %d garbled",
-             trainer.epoch, trainer.version, c.accepted, c.stale, c.duplicates, c.garbled)
+        try:
+            learner.write_stats(run_dir / "learner_stats.json")
+            if rows:
+                trainer.write_plots()
+        except OSError as exc:
+            log.error("learner_stats.json or the plots not written: %s", exc.strerror or exc)
+    c = learner.counts()
+    log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, rejected %s, "
+             "%d steps skipped", trainer.epoch, trainer.version, c["accepted"], c["dropped_stale"], c["duplicates"],
+             c["rejected"] or "none", c["skipped_steps"])
     if rows:
         km = km_per_unit(trainer.cfg.problem)
         in_km = f" (= {km * rows[-1]['val_cost']:.0f} km)" if km != 1.0 else ""

@@ -3,24 +3,26 @@
 The learner owns a :class:`~learner.trainer.Trainer` (the same policy, update, baseline, epoch
 bookkeeping and checkpoints as serial mode) and feeds it the actors' batches:
 
-- each (actor, incarnation, sequence number) is accepted at most once (duplicates counted);
+- every payload goes through the trainer's :class:`~learner.intake.Intake` (authentication,
+  decoding, the routes replayed through the env, costs recomputed, the actor id bound to the key,
+  (actor, incarnation, sequence number) handled at most once, staleness); a rejected payload is
+  one log line and a counter by reason, never an exception;
 - a batch whose policy version lags the learner's by more than `max_policy_lag` is dropped and
   counted; the rest are weighted by the truncated importance ratio `min(1, p_theta / p_theta_v)`
   of the routes' log-likelihood recomputed under the current weights;
-- garbled payloads are logged and counted, never fatal;
-- after each update the weights are published (every `publish_every` versions), then the
-  acknowledgements (on their own small key) that actors use for flow control; the latest
-  weights also answer queries on the weights key, so a late-joining actor gets them at once;
+- after each update the weights are published (every `publish_every` versions) -- never when
+  they are not finite -- then the acknowledgements (on their own small key) that actors use for
+  flow control; the latest weights also answer queries on the weights key, so a late-joining
+  actor gets them at once; every payload is sealed with the run secret (common/wire/auth.py);
 - an epoch is `batches_per_epoch` accepted updates; at its end the baseline rule runs as in
   serial mode and, when the baseline changes, its weights are published on the baseline key;
-- checkpoints every `checkpoint_every` versions, at every epoch end and on shutdown.
+- checkpoints every `checkpoint_every` versions, at every epoch end and on shutdown, whatever
+  ended the loop.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import queue
 import threading
 import time
@@ -32,7 +34,9 @@ from typing import Any
 import zenoh
 
 from common.wire import keys
-from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
+from common.wire.auth import RunAuth
+from common.wire.messages import AckMessage, WeightsMessage
+from learner.runfiles import write_json
 from learner.trainer import Trainer
 
 log = logging.getLogger(__name__)
@@ -40,37 +44,28 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Counters:
-    received: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # per source, unique batches
+    received: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # per source, admitted batches
     accepted: int = 0
-    stale: int = 0
-    duplicates: int = 0
-    garbled: int = 0
+    skipped: int = 0  # admitted, but the update was skipped (non-finite loss or gradient)
     overflow: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"received": dict(self.received), "accepted": self.accepted, "dropped_stale": self.stale,
-                "duplicates": self.duplicates, "garbled": self.garbled, "overflow": self.overflow}
-
-
-def source_key(actor: str, incarnation: int) -> str:
-    return f"{actor}:{incarnation}"
 
 
 class DistributedLearner:
     def __init__(self, trainer: Trainer, session: zenoh.Session, run_id: str, publish_every: int = 1,
-                 checkpoint_every: int = 100, queue_size: int = 256) -> None:
+                 checkpoint_every: int = 100, queue_size: int = 256, auth: RunAuth | None = None) -> None:
         self.t = trainer
         self.session = session
         self.run_id = run_id
+        self.auth = auth or RunAuth(None)
+        self.intake = trainer.intake
+        self.intake.auth = self.auth
         self.publish_every = max(1, publish_every)
         self.checkpoint_every = max(1, checkpoint_every)
-        self.max_lag = trainer.cfg.train.max_policy_lag
         self.counters = Counters()
-        self.seen: dict[str, set[int]] = defaultdict(set)
         self.acks: dict[str, int] = {}
         self.actors_alive: set[str] = set()
         self.stop = threading.Event()
-        self._inbox: queue.Queue[bytes] = queue.Queue(maxsize=queue_size)
+        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()
         self._latest: dict[str, bytes] = {}
         self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
@@ -81,34 +76,46 @@ class DistributedLearner:
         self.acks = {str(k): int(v) for k, v in state.get("acks", {}).items()}
         for k, v in state.get("received", {}).items():
             self.counters.received[str(k)] = int(v)
-        for name in ("accepted", "stale", "duplicates", "garbled", "overflow"):
+        for name in ("accepted", "skipped", "overflow"):
             setattr(self.counters, name, int(state.get(name, 0)))
+        self.intake.restore(state)
 
     def _snapshot(self) -> None:
-        c = self.counters
+        c, i = self.counters, self.intake
         self.t.extra_state["learner"] = {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted,
-                                         "stale": c.stale, "duplicates": c.duplicates, "garbled": c.garbled,
-                                         "overflow": c.overflow}
+                                         "skipped": c.skipped, "overflow": c.overflow, "stale": i.stale,
+                                         "duplicates": i.duplicates, "rejected": dict(i.rejected)}
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self) -> Path | None:
         self._snapshot()
         return self.t.save()
+
+    def counts(self) -> dict[str, Any]:
+        c = self.counters
+        return {"received": dict(c.received), "accepted": c.accepted, "skipped_steps": c.skipped,
+                "overflow": c.overflow, **self.intake.to_dict(), "numeric": dict(self.t.numeric),
+                "write_failures": self.t.write_failures}
 
     # ------------------------------------------------------------------ zenoh callbacks (other threads)
     def _on_rollout(self, sample: zenoh.Sample) -> None:
         try:
-            self._inbox.put_nowait(sample.payload.to_bytes())
+            self._inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
         except queue.Full:
             with self._lock:
                 self.counters.overflow += 1
+        except Exception:  # no exception may leave a Zenoh callback
+            log.exception("rollout callback failed")
 
     def _on_query(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
-        kind = "baseline" if key.endswith("/baseline") else "policy"
-        with self._lock:
-            payload = self._latest.get(kind)
-        if payload is not None:
-            query.reply(key, payload)
+        try:
+            key = str(query.key_expr)
+            kind = "baseline" if key.endswith("/baseline") else "policy"
+            with self._lock:
+                payload = self._latest.get(kind)
+            if payload is not None:
+                query.reply(keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id), payload)
+        except Exception:
+            log.exception("weights query failed")
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
         actor = keys.last_chunk(str(sample.key_expr))
@@ -130,50 +137,49 @@ class DistributedLearner:
                               t.cfg.to_dict())
 
     def publish(self, kind: str = "policy") -> None:
+        """Publish the policy (or baseline) weights, sealed; non-finite weights are refused (the
+        trainer restores its newest intact checkpoint's) and the restored ones go out instead."""
         if kind == "baseline" and self.t.baseline.frozen_policy() is None:
             return
-        payload = self._weights_message(kind).encode()
+        if not self.t.weights_finite():
+            self.t.refuse_nonfinite("publication")
+        key = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
+        payload = self.auth.seal(key, self._weights_message(kind).encode())
         with self._lock:
             self._latest[kind] = payload
-        self.session.put(keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id), payload)
+        self.session.put(key, payload)
+
+    def publish_acks(self) -> None:
+        key = keys.acks(self.run_id)
+        self.session.put(key, self.auth.seal(key, AckMessage(self.t.version, dict(self.acks)).encode()))
 
     # ------------------------------------------------------------------ one batch
-    def handle(self, payload: bytes) -> str:
-        """Decode and apply one payload; returns what happened (accepted, stale, duplicate, garbled)."""
-        try:
-            batch = RolloutBatch.decode(payload)
-            self._check_shapes(batch)
-        except WireError as exc:
-            self.counters.garbled += 1
-            log.warning("dropped a garbled rollout payload (%d bytes): %s", len(payload), exc)
-            return "garbled"
-        src = source_key(*batch.source)
-        if batch.seq in self.seen[src]:
-            self.counters.duplicates += 1
-            return "duplicate"
-        self.seen[src].add(batch.seq)
+    def handle(self, payload: bytes, key: str | None = None) -> str:
+        """Judge and apply one payload received on `key`; returns what happened: accepted, stale,
+        duplicate, skipped (the update's numeric guard) or the intake's rejection reason."""
+        key = key or keys.rollouts(self.run_id, "unknown")
+        verdict = self.intake.admit(payload, key, self.t.version)
+        if verdict.admitted is None or verdict.outcome == "duplicate":
+            return verdict.outcome
+        batch = verdict.admitted.batch
+        src = verdict.source
         self.counters.received[src] += 1
         self.acks[src] = max(self.acks.get(src, -1), batch.seq)
-        lag = self.t.version - batch.policy_version
-        if lag > self.max_lag or lag < 0:
-            self.counters.stale += 1
+        if verdict.outcome == "stale":
             return "stale"
-        s = self.t.apply(batch)
+        s = self.t.apply(verdict.admitted)
+        if s.skipped:
+            self.counters.skipped += 1
+            return "skipped"
         self.t.record(s, batch.batch_size)
         self.counters.accepted += 1
         return "accepted"
-
-    def _check_shapes(self, batch: RolloutBatch) -> None:
-        p = self.t.cfg.problem
-        if batch.inst.num_nodes != p.num_customers + 1 or batch.inst.split != p.split:
-            raise WireError(f"rollout from {batch.actor}: {batch.inst.num_nodes} nodes, split={batch.inst.split}; "
-                            f"this run trains {p.num_customers + 1} nodes, split={p.split}")
 
     # ------------------------------------------------------------------ main loop
     def run(self, epochs: int | None = None) -> list[dict[str, Any]]:
         t = self.t
         total = t.cfg.train.epochs if epochs is None else epochs
-        t.write_config()
+        t.open_run()
         rows: list[dict[str, Any]] = []
         s = self.session
         token = s.liveliness().declare_token(keys.alive(self.run_id, "learner", "0"))
@@ -182,15 +188,15 @@ class DistributedLearner:
                 s.declare_queryable(keys.baseline(self.run_id), self._on_query),
                 s.liveliness().declare_subscriber(keys.alive(self.run_id, "actor"), self._on_actor_liveliness,
                                                   history=True)]
+        last_ckpt = t.version
         try:
             self.publish("policy")
             self.publish("baseline")
             fresh_epoch = True  # the epoch's clock starts with its first batch, not while actors start
             start = None
-            last_ckpt = t.version
             while t.epoch < total and not self.stop.is_set():
                 try:
-                    payload = self._inbox.get(timeout=0.2)
+                    key, payload = self._inbox.get(timeout=0.2)
                 except queue.Empty:
                     continue
                 start = start or time.perf_counter()
@@ -198,14 +204,14 @@ class DistributedLearner:
                     t.begin_epoch()
                     fresh_epoch = False
                 t0 = time.perf_counter()
-                outcome = self.handle(payload)
+                outcome = self.handle(payload, key)
                 t1 = time.perf_counter()
                 self.timing["update_s"] += t1 - t0
                 if outcome == "accepted" and t.version % self.publish_every == 0:
                     self.publish("policy")
                     self.timing["publish_s"] += time.perf_counter() - t1
-                if outcome in ("accepted", "stale"):  # after the weights: an acknowledged actor has them
-                    self.session.put(keys.acks(self.run_id), AckMessage(t.version, dict(self.acks)).encode())
+                if outcome in ("accepted", "stale", "skipped"):  # after the weights: an acknowledged actor has them
+                    self.publish_acks()
                 if outcome != "accepted":
                     continue
                 if t.epoch_steps >= t.cfg.train.batches_per_epoch:
@@ -224,25 +230,31 @@ class DistributedLearner:
                     last_ckpt = t.version
             if start is not None:
                 self.timing["wall_s"] = time.perf_counter() - start
-            if t.version != last_ckpt or self.stop.is_set():
-                self.checkpoint()
         finally:
-            for sub in subs:
-                sub.undeclare()
-            token.undeclare()
+            # Whatever ended the loop (done, a signal, an error of ours): the state so far is saved.
+            try:
+                if t.version != last_ckpt or self.stop.is_set():
+                    self.checkpoint()
+            finally:
+                for sub in subs:
+                    sub.undeclare()
+                token.undeclare()
+                t.close_run()
         return rows
 
     def _epoch_extra(self) -> dict[str, Any]:
-        c = self.counters
-        prev = self.t.extra_state.get("epoch_dropped_base", 0)
-        dropped = c.stale + c.duplicates + c.garbled + c.overflow
-        self.t.extra_state["epoch_dropped_base"] = dropped
-        return {"dropped_batches": dropped - prev}
+        c, i = self.counters, self.intake
+        base = self.t.extra_state.get("epoch_dropped_base", {})
+        if not isinstance(base, dict):  # checkpoints from before rejections were counted by reason
+            base = {}
+        now = {"dropped": i.stale + i.duplicates + i.rejected_total + c.overflow, "rejected": i.rejected_total,
+               "skipped": c.skipped}
+        self.t.extra_state["epoch_dropped_base"] = now
+        return {"dropped_batches": now["dropped"] - int(base.get("dropped", 0)),
+                "rejected_batches": now["rejected"] - int(base.get("rejected", 0))}
 
     def write_stats(self, path: Path) -> None:
-        data = {**self.counters.to_dict(), "version": self.t.version, "epoch": self.t.epoch,
+        data = {**self.counts(), "version": self.t.version, "epoch": self.t.epoch,
                 "recomputed_baselines": self.t.recomputed_baselines, "timing": dict(self.timing),
-                "seen": {k: sorted(v) for k, v in self.seen.items()}}
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(data, indent=1))
-        tmp.replace(path)
+                "seen": {k: sorted(v) for k, v in self.intake.seen.items()}}
+        write_json(path, data)

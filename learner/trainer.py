@@ -1,15 +1,23 @@
-"""Serial training: the learner with an in-process actor, no network.
+"""The learner's training state and its update, for serial runs and for the distributed learner.
 
-One REINFORCE step: encode the batch once (with gradients); sample routes from the detached
-embeddings (no graph through the decoder loop); greedy-roll the baseline policy; then evaluate
-the sampled routes' log-likelihood with teacher forcing, all decoder steps at once, and step
-Adam. The sampled and teacher-forced log-likelihoods are the same quantity (tested).
+Serial step (the learner with an in-process actor, no network): encode the batch once (with
+gradients); sample routes from the detached embeddings (no graph through the decoder loop); the
+batch passes the same intake as an actor's (learner/intake.py: the routes replayed through the
+env, the costs recomputed); greedy-roll the baseline policy; evaluate the sampled routes'
+log-likelihood with teacher forcing, all decoder steps at once, and step Adam. The sampled and
+teacher-forced log-likelihoods are the same quantity (tested).
+
+Numeric guards: a step whose loss or gradient norm is not finite is skipped and counted
+(`skipped_steps`); weights that are not finite are never checkpointed (nor published by the
+distributed learner): the trainer restores the newest intact checkpoint's weights instead.
+A checkpoint or metrics write that fails (disk full) is logged and counted; nothing written
+before is touched, and the next epoch writes again.
 """
 
 from __future__ import annotations
 
-import csv
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,18 +32,21 @@ from common.model.policy import AttentionModel
 from common.plots import plot_curves, plot_routes
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
-from common.vrp.env import Instances
+from common.vrp.env import Instances, Trajectory
 from common.vrp.generate import km_per_unit
 from common.wire.messages import RolloutBatch
 from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, WarmupBaseline
-from learner.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
+from learner.intake import Admitted, Intake, Rejected, finite_module, finite_tree
 from learner.reinforce import importance_weights, learning_rate, reinforce_loss
+from learner.runfiles import RunLock, read_metrics, write_metrics
 
 log = logging.getLogger(__name__)
 
 METRICS = ["epoch", "version", "cost", "baseline_cost", "win_rate", "loss", "lr", "grad_norm",
            "baseline_updates", "val_cost", "instances_per_s", "epoch_s", "importance", "policy_lag",
-           "accepted_batches", "dropped_batches", "advantage_std", "grad_norm_max", "cost_km", "val_cost_km"]
+           "accepted_batches", "dropped_batches", "advantage_std", "grad_norm_max", "cost_km", "val_cost_km",
+           "rejected_batches", "skipped_steps"]
 
 # Seed-stream tags (the data of epoch e, batch b is stream_seed(seed, TAG, e, b)).
 DATA, VAL, HELD, INIT, CALIB = 0, 1, 2, 3, 4
@@ -64,37 +75,61 @@ class StepStats:
     importance: float = 1.0
     lag: int = 0
     advantage_std: float = 0.0
+    skipped: str = ""  # why the step was not taken ("nonfinite_loss", "nonfinite_grad", a rejection), or ""
 
 
 def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances, actions: torch.Tensor,
            cost: torch.Tensor, baseline_cost: torch.Tensor, grad_clip: float, h: torch.Tensor | None = None,
-           behaviour_ll: torch.Tensor | None = None) -> StepStats:
+           behaviour_ll: torch.Tensor | None = None, traj: Trajectory | None = None) -> StepStats:
     """The learner's update: the routes' log-likelihood under the current weights (teacher forcing,
     all steps at once), REINFORCE against the baseline costs, truncated importance weights when the
-    routes came from an older policy version (`behaviour_ll`), gradient clipping, one Adam step."""
+    routes came from an older policy version (`behaviour_ll`), gradient clipping, one Adam step.
+    A non-finite loss or gradient norm skips the step (no Adam update; `skipped` says why)."""
     policy.train()
-    ll = policy.evaluate(inst, actions, h=h)
+    ll = policy.evaluate(inst, actions, h=h, traj=traj)
     weight = None if behaviour_ll is None else importance_weights(ll, behaviour_ll)
     loss = reinforce_loss(cost, baseline_cost, ll, weight)
     optimizer.zero_grad(set_to_none=True)
+    stats = StepStats(float(cost.mean()), float(baseline_cost.mean()), loss.item(), 0.0,
+                      1.0 if weight is None else float(weight.mean()),
+                      advantage_std=float((cost - baseline_cost).std()) if cost.numel() > 1 else 0.0)
+    if not bool(torch.isfinite(loss)):
+        stats.skipped = "nonfinite_loss"
+        return stats
     loss.backward()
     gn = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
+    stats.grad_norm = float(gn)
+    if not bool(torch.isfinite(gn)):
+        optimizer.zero_grad(set_to_none=True)
+        stats.skipped = "nonfinite_grad"
+        return stats
     optimizer.step()
-    return StepStats(float(cost.mean()), float(baseline_cost.mean()), loss.item(), float(gn),
-                     1.0 if weight is None else float(weight.mean()), advantage_std=float((cost - baseline_cost).std()))
+    return stats
 
 
 def reinforce_step(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances,
                    baseline: Callable[[Instances, torch.Tensor], torch.Tensor], sampler: torch.Generator,
-                   grad_clip: float) -> StepStats:
+                   grad_clip: float, intake: Intake | None = None, data_seed: int = -1) -> StepStats:
     """One serial REINFORCE step (the in-process actor and the learner in one): encode once with
-    gradients, sample routes from the detached embeddings, `baseline(inst, sampled_cost)`, update."""
+    gradients, sample routes from the detached embeddings, pass the batch through the learner's
+    intake (when given: the same checks as an actor's batch, the cost replayed), `baseline(inst,
+    cost)`, update."""
     policy.train()
     h = policy.encode(inst)
     with torch.no_grad():
         roll = policy.decode(inst, "sample", sampler, h=h.detach())
-    bl = baseline(inst, roll.cost)
-    return update(policy, optimizer, inst, roll.actions, roll.cost, bl, grad_clip, h=h)
+    cost, traj = roll.cost, None
+    if intake is not None:
+        batch = RolloutBatch("serial", 0, 0, 0, None, inst, roll.actions, roll.cost, roll.log_likelihood, None,
+                             data_seed)
+        try:
+            admitted = intake.check(batch)
+        except Rejected as exc:
+            log.error("the in-process batch failed the intake (%s): step skipped", exc)
+            return StepStats(float("nan"), float("nan"), float("nan"), 0.0, skipped=exc.reason)
+        cost, traj = admitted.batch.cost, admitted.traj
+    bl = baseline(inst, cost)
+    return update(policy, optimizer, inst, roll.actions, cost, bl, grad_clip, h=h, traj=traj)
 
 
 @dataclass
@@ -113,6 +148,11 @@ class Trainer:
     baseline_updated: bool = False
     extra_state: dict[str, Any] = field(default_factory=dict)
     recorder: Recorder = field(default_factory=Recorder)
+    metrics_rows: list[dict[str, Any]] = field(default_factory=list)  # every epoch's row, kept in checkpoints
+    numeric: dict[str, int] = field(default_factory=dict)  # skipped steps and refused weights, by reason
+    write_failures: int = 0
+    best: dict[str, float] = field(default_factory=dict)  # {"version", "val_cost"} of the best epoch so far
+    resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
 
     def __post_init__(self) -> None:
         torch.manual_seed(stream_seed(self.cfg.train.seed, INIT))
@@ -127,16 +167,31 @@ class Trainer:
         self.run_dir = Path(self.run_dir)
         self.km = km_per_unit(self.cfg.problem) if self.cfg.problem.source == "japan-proxy" else None
         self.show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))  # routes shown each epoch
+        self.intake = Intake(self.cfg, max_lag=self.cfg.train.max_policy_lag)
+        self._lock = RunLock(self.run_dir)
+        self._epoch_skips = 0
 
     # ------------------------------------------------------------------ one step
-    def step(self, inst: Instances) -> StepStats:
+    def step(self, inst: Instances, data_seed: int = -1) -> StepStats:
         s = reinforce_step(self.policy, self.optimizer, inst, self.baseline.eval, self.sampler,
-                           self.cfg.train.grad_clip)
-        self.version += 1
+                           self.cfg.train.grad_clip, self.intake, data_seed)
+        if not self._count_skip(s):
+            self.version += 1
         return s
 
+    def _count_skip(self, s: StepStats) -> bool:
+        if not s.skipped:
+            return False
+        self.numeric[s.skipped] = self.numeric.get(s.skipped, 0) + 1
+        self._epoch_skips += 1
+        log.warning("step skipped (%s) at version %d", s.skipped, self.version)
+        return True
+
+    def batch_seed(self, epoch: int, b: int) -> int:
+        return stream_seed(self.cfg.train.seed, DATA, epoch, b)
+
     def batch(self, epoch: int, b: int) -> Instances:
-        return generate(self.cfg.problem, self.cfg.train.batch_size, stream_seed(self.cfg.train.seed, DATA, epoch, b))
+        return generate(self.cfg.problem, self.cfg.train.batch_size, self.batch_seed(epoch, b))
 
     @torch.no_grad()
     def validate(self) -> float:
@@ -147,18 +202,22 @@ class Trainer:
         return float(torch.cat(costs).mean())
 
     # ------------------------------------------------------------------ epochs
-    def apply(self, batch: RolloutBatch) -> StepStats:
-        """The learner's update from an actor's rollout batch (distributed mode).
+    def apply(self, admitted: Admitted) -> StepStats:
+        """The learner's update from an actor's batch that passed the intake (distributed mode).
 
         The actor's baseline costs are used when they come from the current baseline policy;
-        otherwise (the baseline was updated since) the learner recomputes them."""
+        otherwise (the baseline was updated since) the learner recomputes them. A skipped step
+        (non-finite loss or gradient) leaves the version and the epoch's step count as they were."""
+        batch = admitted.batch
         use = batch.baseline_cost if batch.baseline_version == self.baseline.updates else None
         if self.baseline.needs_rollout and use is None:
             self.recomputed_baselines += 1
         bl = self.baseline.from_rollout(batch.inst, batch.cost, use)
         s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
-                   behaviour_ll=batch.log_likelihood)
+                   behaviour_ll=batch.log_likelihood, traj=admitted.traj)
         s.lag = self.version - batch.policy_version
+        if self._count_skip(s):
+            return s
         self.version += 1
         self.epoch_steps += 1
         return s
@@ -170,9 +229,12 @@ class Trainer:
         self._epoch_t0 = time.perf_counter()
         self._epoch_stats = []
         self._epoch_episodes = 0
+        self._epoch_skips = 0
         return lr
 
     def record(self, s: StepStats, episodes: int) -> None:
+        if s.skipped:
+            return
         self._epoch_stats.append(s)
         self._epoch_episodes += episodes
         self.recorder.scalars("train/step", {"cost": s.cost, "baseline_cost": s.baseline_cost, "loss": s.loss,
@@ -211,12 +273,17 @@ class Trainer:
             # km presets (japan-proxy): the costs in km too; None (blank in the csv) for unit-square sources
             "cost_km": None if self.km is None else cost * self.km,
             "val_cost_km": None if self.km is None else val * self.km,
+            "rejected_batches": 0,
+            "skipped_steps": self._epoch_skips,
             **(extra or {}),
         }
         self.log_epoch(row)
         self.epoch += 1
         self.epoch_steps = 0
-        self._append_metrics(row)
+        if math.isfinite(val) and (not self.best or val < self.best["val_cost"]):
+            self.best = {"version": self.version, "val_cost": val}
+        self.metrics_rows.append(row)
+        self.write_metrics()
         self.save()
         log.info("epoch %d: cost %.4f baseline %.4f val %.4f (%.0f inst/s)", row["epoch"], row["cost"],
                  row["baseline_cost"], row["val_cost"], row["instances_per_s"])
@@ -260,7 +327,8 @@ class Trainer:
         self.begin_epoch()
         bar = tqdm(range(t.batches_per_epoch), desc=f"epoch {self.epoch}", disable=not self.progress, leave=False)
         for b in bar:
-            s = self.step(self.batch(self.epoch, b))
+            seed = self.batch_seed(self.epoch, b)
+            s = self.step(generate(self.cfg.problem, t.batch_size, seed), seed)
             self.record(s, t.batch_size)
             bar.set_postfix(cost=f"{s.cost:.3f}", bl=f"{s.baseline_cost:.3f}")
         return self.end_epoch()
@@ -268,28 +336,46 @@ class Trainer:
     def run(self, epochs: int | None = None) -> list[dict[str, Any]]:
         """Train until `epochs` epochs are done in total (default: the config's), checkpointing each."""
         total = self.cfg.train.epochs if epochs is None else epochs
-        self.write_config()
-        rows = []
-        while self.epoch < total:
-            rows.append(self.train_epoch())
-        if rows:
-            self.write_plots()
-        return rows
+        self.open_run()
+        try:
+            rows = []
+            while self.epoch < total:
+                rows.append(self.train_epoch())
+            if rows:
+                try:
+                    self.write_plots()
+                except OSError as exc:
+                    log.error("curves.png / routes.png not written: %s", exc.strerror or exc)
+            return rows
+        finally:
+            self.close_run()
 
-    def write_config(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+    def open_run(self) -> None:
+        """Take the run folder: its lock (a second learner is refused), stale temp files removed,
+        config.toml written once."""
+        self._lock.acquire()
+        removed = remove_stale_temps(self.run_dir) + remove_stale_temps(self.run_dir / "checkpoints")
+        if removed:
+            log.info("removed %d temp file(s) left by an interrupted write", removed)
         path = self.run_dir / "config.toml"
         if not path.exists():
             path.write_text(self.cfg.to_toml())
+        if self.resumed_from is not None:  # rows of epochs after the checkpoint (a crash in between) go
+            self.write_metrics()
 
-    def _append_metrics(self, row: dict[str, Any]) -> None:
-        path = self.run_dir / "metrics.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRICS)
-            if new:
-                w.writeheader()
-            w.writerow(row)
+    def close_run(self) -> None:
+        self._lock.release()
+
+    def write_metrics(self) -> bool:
+        """metrics.csv from every row so far (atomically); False, logged and counted, when it fails."""
+        try:
+            write_metrics(self.run_dir / "metrics.csv", self.metrics_rows, METRICS)
+            return True
+        except OSError as exc:
+            self.write_failures += 1
+            log.error("metrics.csv not updated (%s); the previous file is intact, the next epoch retries",
+                      exc.strerror or exc)
+            return False
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -303,10 +389,40 @@ class Trainer:
             "version": self.version,
             "config": self.cfg.to_dict(),
             "extra": self.extra_state,
+            "metrics": list(self.metrics_rows),
+            "best": dict(self.best),
+            "numeric": dict(self.numeric),
         }
 
-    def save(self) -> Path:
-        return save_checkpoint(self.run_dir / "checkpoints", self.version, self.state_dict())
+    def weights_finite(self) -> bool:
+        frozen = self.baseline.frozen_policy()
+        return finite_module(self.policy) and (frozen is None or finite_module(frozen))
+
+    def save(self) -> Path | None:
+        """A checkpoint of the current state, or None when it was refused (non-finite weights: the
+        newest intact checkpoint's weights are restored) or failed to write (logged, counted)."""
+        if not self.weights_finite() or not finite_tree(self.optimizer.state_dict()["state"]):
+            self.refuse_nonfinite("checkpoint")
+            return None
+        try:
+            return save_checkpoint(self.run_dir / "checkpoints", self.version, self.state_dict(),
+                                   protect=[int(self.best["version"])] if self.best else [])
+        except OSError as exc:
+            self.write_failures += 1
+            log.error("checkpoint of version %d not written (%s); the earlier checkpoints are intact",
+                      self.version, exc.strerror or exc)
+            return None
+
+    def refuse_nonfinite(self, what: str) -> None:
+        """Non-finite weights must reach no checkpoint and no publication: count, and restore the
+        newest intact checkpoint's weights, optimizer and baseline (counters and version go on)."""
+        self.numeric["nonfinite_weights"] = self.numeric.get("nonfinite_weights", 0) + 1
+        state, path = load_checkpoint_with_path(self.run_dir)
+        log.error("non-finite weights at version %d: no %s; restored the weights of %s", self.version, what,
+                  path.name)
+        self.policy.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.baseline.load_state_dict(state["baseline"])
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["model"])
@@ -318,32 +434,26 @@ class Trainer:
         self.version = int(state["version"])
         self.epoch_steps = int(state.get("epoch_steps", 0))
         self.extra_state = dict(state.get("extra", {}))
-        self._truncate_metrics(self.epoch)
-
-    def _truncate_metrics(self, epoch: int) -> None:
-        """Drop metric rows of epochs after the checkpoint (a crash between csv and checkpoint)."""
-        path = self.run_dir / "metrics.csv"
-        if not path.exists():
-            return
-        with path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < epoch]
-        with path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRICS)
-            w.writeheader()
-            w.writerows(rows)
+        self.best = dict(state.get("best", {}))
+        self.numeric = {str(k): int(v) for k, v in state.get("numeric", {}).items()}
+        if "metrics" in state:
+            self.metrics_rows = [dict(r) for r in state["metrics"]]
+        else:  # a checkpoint from before rows were kept in it: the file's rows of earlier epochs
+            self.metrics_rows = [r for r in read_metrics(self.run_dir / "metrics.csv") if int(r["epoch"]) < self.epoch]
 
     @classmethod
     def resume(cls, run_dir: str | Path, progress: bool = True, overrides: dict[str, Any] | None = None
                ) -> Trainer:
-        """Continue a run from its newest checkpoint (same config, RNG, optimizer and baseline)."""
+        """Continue a run from its newest intact checkpoint (same config, RNG, optimizer and
+        baseline); metrics.csv is rewritten from the rows the checkpoint holds."""
         run_dir = Path(run_dir)
-        ckpt = latest_checkpoint(run_dir / "checkpoints")
-        state = load_checkpoint(ckpt if ckpt is not None else run_dir)
+        state, path = load_checkpoint_with_path(run_dir)
         data = state["config"]
         if overrides:
             data = {**data, "train": {**data["train"], **overrides}}
         trainer = cls(config_from_dict(data), run_dir, progress)
         trainer.load_state_dict(state)
+        trainer.resumed_from = path
         return trainer
 
 

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from common.config import Config
 from common.model.attention import EncoderLayer
-from common.vrp.env import Instances, VRPState, replay
+from common.vrp.env import Instances, Trajectory, VRPState, replay
 
 
 @dataclass
@@ -196,12 +196,15 @@ class AttentionModel(nn.Module):
         acts = torch.stack(actions, 1)
         return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost())
 
-    def evaluate(self, inst: Instances, actions: Tensor, h: Tensor | None = None) -> Tensor:
+    def evaluate(self, inst: Instances, actions: Tensor, h: Tensor | None = None,
+                 traj: Trajectory | None = None) -> Tensor:
         """Log-likelihood [B] of given action sequences [B, T] (teacher forcing, all steps at once).
 
-        Invalid sequences get -inf.
+        Invalid sequences get -inf. `traj`: the routes' replay when the caller has it already (the
+        learner's intake), else they are replayed here.
         """
-        traj = replay(inst, actions)
+        if traj is None:
+            traj = replay(inst, actions)
         if h is None:
             h = self.encode(inst)
         cache = self.precompute(h)

@@ -1,0 +1,233 @@
+"""The learner's one intake: every rollout batch, serial or distributed, enters here.
+
+`Intake.admit(payload, key, version)` (distributed) and `Intake.check(batch)` (serial, the
+in-process actor's batch) run the same checks, in this order, and name the first that fails:
+
+    unauthenticated  the run tag is missing or wrong (common/wire/auth.py)
+    garbled          not a well-formed rollout message (types, shapes, finiteness; messages.py)
+    wrong_actor      the actor id inside differs from the key it came on
+    wrong_problem    node count, split flag or batch size not this run's
+    wrong_data       the instances are not those of the batch's data seed under this run's
+                     distribution (the learner regenerates them: an actor cannot bias the data)
+    too_long         more steps than any feasible route of these instances can take
+    infeasible       a route breaks the env's rules or does not finish (replayed through the env)
+    cost_mismatch    the claimed cost differs from the replayed one
+    baseline_range   a baseline cost outside what any feasible route of the instance can cost
+    internal         anything unexpected (logged with its traceback; never raised)
+
+then, for an admitted batch, `duplicate` (this (actor, incarnation, seq) was handled before) and
+`stale` (policy version too old or from the future). A sequence number is marked handled only
+once the batch passed every check, so a rejected forgery cannot burn a genuine actor's number.
+The learner trains on the replayed costs, never on the claimed ones; the replay's trajectory is
+handed on to the update, which would otherwise replay the routes again (so the check is nearly
+free: benchmarks/intake_cost.py). No exception leaves `admit`; each rejection is one log line and
+a counter by reason (metrics.csv `rejected_batches`, learner_stats.json `rejected`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+
+from common.config import Config
+from common.model.policy import max_steps
+from common.vrp import generate
+from common.vrp.env import Instances, Trajectory, replay
+from common.wire import keys
+from common.wire.auth import RunAuth
+from common.wire.messages import RolloutBatch, WireError
+
+log = logging.getLogger(__name__)
+
+REASONS = ("unauthenticated", "garbled", "wrong_actor", "wrong_problem", "wrong_data", "too_long", "infeasible",
+           "cost_mismatch", "baseline_range", "internal")
+COST_RTOL = 1e-4  # the wire carries costs as float32
+
+
+class Rejected(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason, self.detail = reason, detail
+
+
+@dataclass
+class Admitted:
+    """A batch that passed the intake: its cost is the replayed one; `traj` the replay."""
+
+    batch: RolloutBatch
+    traj: Trajectory
+
+
+@dataclass
+class Verdict:
+    outcome: str  # "accepted", "stale", "duplicate", or a rejection reason
+    admitted: Admitted | None = None
+    source: str = ""
+
+
+def source_key(actor: str, incarnation: int) -> str:
+    """The key of an actor incarnation in acknowledgements and counters ("a0:123")."""
+    return f"{actor}:{incarnation}"
+
+
+@dataclass
+class Intake:
+    cfg: Config
+    auth: RunAuth = field(default_factory=lambda: RunAuth(None))
+    max_lag: int = 4
+    rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    duplicates: int = 0
+    stale: int = 0
+    seen: dict[str, set[int]] = field(default_factory=lambda: defaultdict(set))
+    time_s: float = 0.0
+    calls: int = 0
+
+    # ------------------------------------------------------------------ distributed: bytes from the network
+    def admit(self, payload: bytes, key: str, version: int) -> Verdict:
+        """Judge one payload received on `key` while the learner is at `version`. Never raises."""
+        t0 = time.perf_counter()
+        try:
+            return self._admit(payload, key, version)
+        except Rejected as exc:
+            self.rejected[exc.reason] += 1
+            log.warning("rejected a rollout batch on %s (%d bytes): %s", key, len(payload), exc)
+            return Verdict(exc.reason)
+        except Exception as exc:  # a bug of ours must not stop the learner either
+            self.rejected["internal"] += 1
+            log.exception("rejected a rollout batch on %s: internal error %s", key, type(exc).__name__)
+            return Verdict("internal")
+        finally:
+            self.time_s += time.perf_counter() - t0
+            self.calls += 1
+
+    def _admit(self, payload: bytes, key: str, version: int) -> Verdict:
+        try:
+            body = self.auth.open(key, payload)
+        except WireError as exc:
+            raise Rejected("unauthenticated", str(exc)) from None
+        try:
+            batch = RolloutBatch.decode(body)
+        except WireError as exc:
+            raise Rejected("garbled", str(exc)) from None
+        admitted = self._check(batch, keys.last_chunk(key))
+        src = source_key(*batch.source)
+        if batch.seq in self.seen[src]:
+            self.duplicates += 1
+            return Verdict("duplicate", source=src)
+        self.seen[src].add(batch.seq)
+        lag = version - batch.policy_version
+        if lag > self.max_lag or lag < 0:
+            self.stale += 1
+            return Verdict("stale", admitted, src)
+        return Verdict("accepted", admitted, src)
+
+    # ------------------------------------------------------------------ serial: the in-process actor's batch
+    def check(self, batch: RolloutBatch) -> Admitted:
+        """The same checks for a batch built in this process; Rejected names the failed one."""
+        t0 = time.perf_counter()
+        try:
+            return self._check(batch, None)
+        except Rejected as exc:
+            self.rejected[exc.reason] += 1
+            raise
+        finally:
+            self.time_s += time.perf_counter() - t0
+            self.calls += 1
+
+    def _check(self, batch: RolloutBatch, key_actor: str | None) -> Admitted:
+        p, t = self.cfg.problem, self.cfg.train
+        inst = batch.inst
+        if key_actor is not None and batch.actor != key_actor:
+            raise Rejected("wrong_actor", f"batch of actor {batch.actor!r} on the key of {key_actor!r}")
+        if inst.num_nodes != p.num_customers + 1 or inst.split != p.split or inst.batch_size != t.batch_size:
+            raise Rejected("wrong_problem", f"{inst.batch_size} instances of {inst.num_nodes} nodes, "
+                                            f"split={inst.split}; this run trains {t.batch_size} of "
+                                            f"{p.num_customers + 1}, split={p.split}")
+        self._check_data(batch)
+        bound = max_steps(inst)
+        if batch.actions.shape[1] > bound:
+            raise Rejected("too_long", f"routes of {batch.actions.shape[1]} steps; at most {bound} are possible")
+        traj = replay(inst, batch.actions)
+        bad = int((~traj.valid).sum())
+        if bad:
+            first = int(torch.nonzero(~traj.valid)[0, 0])
+            raise Rejected("infeasible", f"{bad} of {inst.batch_size} routes break the rules or do not finish "
+                                         f"(first: instance {first})")
+        cost = traj.cost.to(batch.cost.dtype)
+        err = (batch.cost - cost).abs()
+        tol = COST_RTOL * cost.abs().clamp(min=1.0)
+        if bool((err > tol).any()):
+            i = int(torch.argmax(err - tol))
+            raise Rejected("cost_mismatch", f"claimed cost {float(batch.cost[i]):.6g} for a route of length "
+                                            f"{float(cost[i]):.6g} (instance {i})")
+        if batch.baseline_cost is not None:
+            low, high = cost_bounds(inst, bound)
+            bl = batch.baseline_cost
+            out = (bl < low * (1 - COST_RTOL) - COST_RTOL) | (bl > high * (1 + COST_RTOL) + COST_RTOL)
+            if bool(out.any()):
+                i = int(torch.nonzero(out)[0, 0])
+                raise Rejected("baseline_range", f"baseline cost {float(bl[i]):.6g} outside "
+                                                 f"[{float(low[i]):.6g}, {float(high[i]):.6g}] (instance {i})")
+        return Admitted(replace(batch, cost=cost), traj)
+
+    def _check_data(self, batch: RolloutBatch) -> None:
+        if batch.data_seed < 0:
+            raise Rejected("wrong_data", "no data seed")
+        want = generate(self.cfg.problem, batch.inst.batch_size, batch.data_seed)
+        got = batch.inst
+        same = (torch.equal(got.locs, want.locs.float()) and torch.equal(got.demand, want.demand.float())
+                and torch.equal(got.capacity, want.capacity.float()))
+        if same and (want.fixed_cost is None) != (got.fixed_cost is None):
+            same = False
+        if same and want.fixed_cost is not None and got.fixed_cost is not None:
+            same = bool(torch.allclose(got.fixed_cost, want.fixed_cost.float(), rtol=1e-6, atol=1e-6))
+        if not same:
+            raise Rejected("wrong_data", f"the instances are not those of data seed {batch.data_seed}")
+
+    # ------------------------------------------------------------------ counters
+    def to_dict(self) -> dict[str, Any]:
+        return {"rejected": dict(self.rejected), "duplicates": self.duplicates, "dropped_stale": self.stale,
+                "intake_s": self.time_s, "intake_calls": self.calls}
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.rejected.update({str(k): int(v) for k, v in state.get("rejected", {}).items() if k in REASONS})
+        self.duplicates = int(state.get("duplicates", 0))
+        self.stale = int(state.get("stale", 0))
+
+
+def cost_bounds(inst: Instances, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """[B] bounds on the cost of any feasible route: at least the farthest customer with demand
+    there and back; at most `steps` edges, none longer than twice the farthest node's distance from
+    the depot; both plus the fixed cost."""
+    r = (inst.locs - inst.locs[:, :1]).norm(dim=-1)
+    low = 2 * torch.where(inst.demand > 0, r, torch.zeros_like(r)).max(1).values
+    high = 2 * r.max(1).values * steps
+    return inst.with_fixed(low), inst.with_fixed(high)
+
+
+def finite_module(module: torch.nn.Module) -> bool:
+    """Whether every parameter and buffer of `module` is finite."""
+    return all(bool(torch.isfinite(t).all()) for t in module.state_dict().values() if t.is_floating_point())
+
+
+def finite_tree(obj: Any) -> bool:
+    """Whether every floating tensor and float in a nested dict/list (optimizer state) is finite."""
+    if isinstance(obj, torch.Tensor):
+        return not obj.is_floating_point() or bool(torch.isfinite(obj).all())
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(finite_tree(v) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return all(finite_tree(v) for v in obj)
+    return True
