@@ -23,6 +23,7 @@ from common.process import die_with_parent
 from common.quantum.remote import GatewayClient, add_qpu_args
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
+from common.wire.auth import add_auth_args, auth_from_args
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
@@ -49,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_qpu_args(ap)
     add_rerun_args(ap)
     add_zenoh_args(ap)
+    add_auth_args(ap)
     return ap
 
 
@@ -60,6 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_chunk(a.run_id, "run id")
     check_chunk(a.actor_id, "actor id")
     require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
+    auth = auth_from_args(a, "actor")
     set_threads(a.threads)
     cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
     if not a.connect:
@@ -72,10 +75,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.qpu_gateway:
             orientation = cfg.model.orientation if cfg is not None else "QK"
             gateway = GatewayClient(session, check_chunk(a.qpu_gateway, "run id"), a.qpu_layout, orientation,
-                                    a.qpu_shots)
+                                    a.qpu_shots, timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
             log.info("quantum heads through the QPU gateway of run %s (%s, %d shots)", a.qpu_gateway, a.qpu_layout,
                      a.qpu_shots)
-        actor = Actor(session, opts, cfg, gateway)
+        actor = Actor(session, opts, cfg, gateway, auth)
         actor.recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id,
                                         a.rerun_url)
         actor.route_every = max(1, a.route_every)

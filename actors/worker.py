@@ -1,12 +1,17 @@
 """An actor: samples episodes under the newest policy it has and greedy-rolls the baseline policy.
 
-Weights arrive on the run's weights key (and, at start, from a query to it); the actor loads a
-version only when it is newer than the one it holds, and a policy only when the learner's model
-hash matches its own configuration. It sends one :class:`RolloutBatch` per `batch_size`
-instances, numbered 0, 1, 2, ... within its incarnation, and keeps at most `max_inflight` batches
-that the learner has not acknowledged yet (acknowledgements come on the run's acks key),
-so actors never run far ahead of the learner on a small machine. It stops when the learner's
-liveliness token goes away, on SIGTERM, or after `max_batches`.
+Weights arrive on the run's weights key (and, at start, from a query to it). Every weights and
+acknowledgement payload must carry the run's tag (common/wire/auth.py) for the key it came on;
+the actor loads a version only when it is newer than the one it holds, and only weights whose
+model hash equals its configuration's and whose tensors have its model's names, shapes and
+dtypes and are finite (checked on every message, not only the first). It sends one
+:class:`RolloutBatch` per `batch_size` instances, numbered 0, 1, 2, ... within its incarnation,
+and keeps at most `max_inflight` batches that the learner has not acknowledged yet
+(acknowledgements come on the run's acks key), so actors never run far ahead of the learner on a
+small machine. It stops on SIGTERM, after `max_batches`, or when the learner is gone: its own
+liveliness token (`alive/learner/0`) went away *and* neither a liveliness query nor an
+authenticated weights query finds it within a few seconds (a peer that declares and withdraws a
+token of that name stops nobody).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from common.quantum.remote import GatewayClient, attach_gateway
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
 from common.wire import keys
+from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
 
 log = logging.getLogger(__name__)
@@ -47,12 +53,16 @@ class ActorOptions:
     join_timeout: float = 60.0
     max_batches: int | None = None
     weights_every: int = 1  # load new weights at most every this many batches (forces lag when > 1)
+    learner_grace: float = 3.0  # seconds to confirm that a learner whose token went away is gone
 
 
 class Actor:
     def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
-                 gateway: GatewayClient | None = None) -> None:
+                 gateway: GatewayClient | None = None, auth: RunAuth | None = None) -> None:
         self.session = session
+        self.auth = auth or RunAuth(None)
+        self.rejected: dict[str, int] = {}  # weights/acks payloads refused, by reason
+        self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
         self.gateway = gateway
         self.recorder = Recorder(None, f"actor-{opts.actor_id}")
         self.route_every = 10
@@ -76,12 +86,26 @@ class Actor:
         self._num = zlib.crc32(opts.actor_id.encode())
 
     # ------------------------------------------------------------------ callbacks (zenoh threads)
-    def _offer(self, payload: bytes) -> None:
+    def _reject(self, reason: str, detail: object) -> None:
+        with self._lock:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        log.warning("ignored a %s message: %s", reason, detail)
+
+    def _offer(self, payload: bytes, key: str | None = None) -> bool:
+        """Take a weights payload received on `key` as pending if it is authentic and newer."""
         try:
-            msg = WeightsMessage.decode(payload)
+            key = key or keys.weights(self.o.run_id)
+            if key not in (keys.weights(self.o.run_id), keys.baseline(self.o.run_id)):
+                raise WireError(f"weights on an unexpected key {key}")
+            msg = WeightsMessage.decode(self.auth.open(key, payload))
+            if (msg.kind == "policy") != (key == keys.weights(self.o.run_id)):
+                raise WireError(f"{msg.kind} weights on {key}")
         except WireError as exc:
-            log.warning("ignored a bad weights message: %s", exc)
-            return
+            self._reject("weights", exc)
+            return False
+        except Exception as exc:  # no exception may leave a Zenoh callback
+            self._reject("weights", f"{type(exc).__name__}: {exc}")
+            return False
         with self._lock:
             cur = self._pending.get(msg.kind)
             held = self.version if msg.kind == "policy" else self.baseline_version
@@ -89,15 +113,19 @@ class Actor:
                 self._pending[msg.kind] = msg
             elif msg.kind == "policy":
                 self.baseline_needed = msg.baseline_needed if msg.version >= self.version else self.baseline_needed
+        return True
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
-        self._offer(sample.payload.to_bytes())
+        self._offer(sample.payload.to_bytes(), str(sample.key_expr))
 
     def _on_acks(self, sample: zenoh.Sample) -> None:
         try:
-            msg = AckMessage.decode(sample.payload.to_bytes())
+            msg = AckMessage.decode(self.auth.open(keys.acks(self.o.run_id), sample.payload.to_bytes()))
         except WireError as exc:
-            log.warning("ignored a bad acknowledgement message: %s", exc)
+            self._reject("acks", exc)
+            return
+        except Exception as exc:
+            self._reject("acks", f"{type(exc).__name__}: {exc}")
             return
         seq = msg.acks.get(self._source)
         if seq is not None:
@@ -106,17 +134,42 @@ class Actor:
                 self.acked_version = max(self.acked_version, msg.version)
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
+        if str(sample.key_expr) != keys.alive(self.o.run_id, "learner", "0"):
+            return  # only the learner's own token counts
         if sample.kind == zenoh.SampleKind.PUT:
             self.learner_seen = True
-        elif self.learner_seen:
+            self._learner_gone = None
+        elif self.learner_seen and self._learner_gone is None:
+            log.info("the learner's token went away: checking that it is gone")
+            self._learner_gone = time.monotonic()
+
+    def _confirm_learner_gone(self) -> None:
+        """Called from the main loop after the learner's token went away: stop only if no token of
+        that name remains and no authenticated weights answer comes within `learner_grace` s."""
+        if self._learner_gone is None:
+            return
+        key = keys.alive(self.o.run_id, "learner", "0")
+        try:
+            alive = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0))
+        except Exception:
+            alive = False
+        if not alive:
+            alive = self._fetch(keys.weights(self.o.run_id), timeout=self.o.learner_grace)
+        if alive:
+            log.info("the learner is still there: carrying on")
+            self._learner_gone = None
+        else:
             log.info("the learner left: stopping")
             self.stop.set()
 
     # ------------------------------------------------------------------ weights
-    def _fetch(self, key: str) -> None:
-        for reply in self.session.get(key, timeout=2.0):
+    def _fetch(self, key: str, timeout: float = 2.0) -> bool:
+        """Query `key`; True when an authentic weights payload came back."""
+        got = False
+        for reply in self.session.get(key, timeout=timeout):
             if reply.ok is not None:
-                self._offer(reply.ok.payload.to_bytes())
+                got |= self._offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
+        return got
 
     def _model(self, msg: WeightsMessage) -> AttentionModel:
         if self.cfg is None:
@@ -128,8 +181,24 @@ class Actor:
                               f"{msg.config_hash} (start the actor with the learner's preset and overrides)")
         return AttentionModel(self.cfg)
 
+    def _fits(self, msg: WeightsMessage, model: AttentionModel) -> str | None:
+        """None when `msg` may be loaded into `model`; else why not."""
+        assert self.cfg is not None
+        if msg.config_hash != self.cfg.model_hash():
+            return f"model hash {msg.config_hash}, this actor's model is {self.cfg.model_hash()}"
+        own = model.state_dict()
+        if set(own) != set(msg.state):
+            return f"tensor names differ ({len(set(own) ^ set(msg.state))} not in both)"
+        for name, t in msg.state.items():
+            mine = own[name]
+            if t.shape != mine.shape or t.dtype != mine.dtype:
+                return f"{name}: {t.dtype}{list(t.shape)}, expected {mine.dtype}{list(mine.shape)}"
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                return f"{name} has non-finite values"
+        return None
+
     def apply_pending(self) -> bool:
-        """Load any newer weights received; True when the policy changed."""
+        """Load any newer weights received (each checked against the model); True when the policy changed."""
         with self._lock:
             pending, self._pending = self._pending, {}
         changed = False
@@ -143,6 +212,10 @@ class Actor:
                     if self.gateway is not None and self.cfg is not None:
                         self.gateway.orientation = self.cfg.model.orientation
                     attach_gateway(self.policy, self.gateway)
+                problem = self._fits(msg, self.policy)
+                if problem is not None:
+                    self._reject("weights", f"policy version {msg.version} not loaded: {problem}")
+                    continue
                 self.policy.load_state_dict(msg.state)
                 self.version = msg.version
                 self.baseline_needed = msg.baseline_needed
@@ -152,6 +225,10 @@ class Actor:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
                     attach_gateway(self.baseline, self.gateway)
+                problem = self._fits(msg, self.baseline)
+                if problem is not None:
+                    self._reject("weights", f"baseline version {msg.version} not loaded: {problem}")
+                    continue
                 self.baseline.load_state_dict(msg.state)
                 self.baseline_version = msg.version
         return changed
@@ -179,7 +256,8 @@ class Actor:
                 s.declare_subscriber(keys.baseline(o.run_id), self._on_weights),
                 s.declare_subscriber(keys.acks(o.run_id), self._on_acks),
                 s.liveliness().declare_subscriber(keys.alive(o.run_id, "learner"), self._on_learner, history=True)]
-        pub = s.declare_publisher(keys.rollouts(o.run_id, o.actor_id))
+        rollout_key = keys.rollouts(o.run_id, o.actor_id)
+        pub = s.declare_publisher(rollout_key)
         try:
             if not self._join():
                 raise ConfigError(f"no weights from a learner of run {o.run_id!r} within {o.join_timeout:.0f} s "
@@ -190,6 +268,9 @@ class Actor:
                                                                 self._num, o.incarnation))
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
+                self._confirm_learner_gone()
+                if self.stop.is_set():
+                    break
                 t0 = time.perf_counter()
                 if not self._wait_credit(seq):  # first: the acknowledgement follows the newer weights
                     break
@@ -199,7 +280,7 @@ class Actor:
                 t2 = time.perf_counter()
                 batch = self.rollout(seq, sampler)
                 t3 = time.perf_counter()
-                pub.put(batch.encode())
+                pub.put(self.auth.seal(rollout_key, batch.encode()))
                 t4 = time.perf_counter()
                 for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
                     self.timing[k] += dt
@@ -234,6 +315,8 @@ class Actor:
         """Block while `max_inflight` batches are unacknowledged (at most `ack_timeout` s)."""
         end = time.monotonic() + self.o.ack_timeout
         while seq - self.acked - 1 >= self.o.max_inflight:
+            if self._learner_gone is not None:
+                self._confirm_learner_gone()
             if self.stop.is_set():
                 return False
             if time.monotonic() > end:
@@ -253,7 +336,7 @@ class Actor:
 
     def stats(self) -> dict[str, Any]:
         return {"actor": self.o.actor_id, "incarnation": self.o.incarnation, "sent": self.sent,
-                "loads": self.loads, "version": self.version, "timing": self.timing}
+                "loads": self.loads, "version": self.version, "timing": self.timing, "rejected": dict(self.rejected)}
 
     def write_stats(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,10 +15,11 @@ import signal
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.errors import require_positive, run_main
+from common.errors import ConfigError, require_positive, run_main
 from common.process import die_with_parent
 from common.rerun_log import add_rerun_args, open_recording
 from common.threads import set_threads
+from common.wire.auth import add_auth_args, auth_from_args
 from common.wire.keys import check_chunk
 from common.wire.session import add_zenoh_args, session_from_args
 
@@ -34,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--window-ms", type=float, default=5.0, help="batching window")
     ap.add_argument("--max-batch", type=int, default=64, help="jobs per batch at most")
     ap.add_argument("--max-queue", type=int, default=256, help="queued jobs before 'busy' replies")
+    ap.add_argument("--max-job-work", type=float, default=None,
+                    help="a job's budget in circuits x shots (default 2e7); larger jobs get an error reply")
+    ap.add_argument("--client-share", type=float, default=0.5,
+                    help="the share of the queued work one client may hold (0, 1]")
     ap.add_argument("--rounds", type=int, default=1, help="rounds per call (active RESET between rounds)")
     ap.add_argument("--readout-p01", type=float, default=0.0, help="sampled: P(read 1 | 0)")
     ap.add_argument("--readout-p10", type=float, default=0.0, help="sampled: P(read 0 | 1)")
@@ -45,21 +50,28 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--runs-dir", default="runs", help="where the run's folder is (for the Rerun recording)")
     add_rerun_args(ap)
     add_zenoh_args(ap)
+    add_auth_args(ap)
     return ap
 
 
 def make_gateway(a: argparse.Namespace):  # -> Gateway
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
-    from qpu_gateway.service import Gateway
+    from qpu_gateway.service import MAX_JOB_WORK, Gateway
     from qpu_gateway.topology import load_chip
 
     require_positive(a, "window_ms", "max_batch", "max_queue", "rounds", "calibration_shots")
+    if a.max_job_work is not None and not a.max_job_work >= 1:
+        raise ConfigError(f"--max-job-work must be >= 1, got {a.max_job_work!r}")
+    if not 0 < a.client_share <= 1:
+        raise ConfigError(f"--client-share must be in (0, 1], got {a.client_share!r}")
     chip = load_chip(a.chip)
     noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout)
     backend = make_backend(a.backend, noise, a.seed, a.target)
     correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
-    return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction)
+    work = int(a.max_job_work) if a.max_job_work is not None else MAX_JOB_WORK
+    return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction, max_job_work=work,
+                   client_share=a.client_share, auth=auth_from_args(a, "gateway"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

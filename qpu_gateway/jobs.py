@@ -76,6 +76,15 @@ def settings_per_circuit(layout: str, orientation: str) -> dict[str, int]:
     return {"pair": len(active_bases(layout, orientation))}
 
 
+def circuit_count(job: QpuJob) -> int:
+    """How many circuits `expand` makes of `job` (without building them): the gateway's budget."""
+    heads, n, _ = job.keys.shape
+    if job.layout == "factorized":
+        st = factorized_settings(job.orientation)
+        return heads * n * (len(st["key"]) + len(st["query"]))
+    return heads * n * n * len(active_bases(job.layout, job.orientation))
+
+
 def expand(index: int, job: QpuJob) -> list[Task]:
     keys, queries = job.keys.numpy(), job.queries.numpy()
     heads, n, _ = keys.shape

@@ -7,6 +7,16 @@ jobs), answers jobs past their deadline with a timeout error, expands the rest i
 packs the circuits of all jobs of one layout into shared calls (placements x rounds), runs the
 calls on the backend, and replies to each job once with its values, standard errors and the
 statistics of the calls that served it. Counters answer queries on `qroute/<run>/qpu/stats`.
+
+Budgets (the gateway is shared; one client must not hold it for long):
+- a job's work is its circuits x max(shots, 1); a job above `max_job_work` gets an error reply
+  ("over budget") at once, before any circuit is built;
+- queued and running work is capped at `max_pending_work` in all ("busy") and at `client_share`
+  of that per client id ("busy" for that client only), so one client cannot starve the others;
+- deadlines are checked before every call, not only when a batch starts: a job whose deadline
+  passes while its batch runs gets its "timeout" reply at once and its remaining circuits are
+  dropped from the later calls.
+With a run secret (common/wire/auth.py) a job must carry the run's tag; replies carry it too.
 """
 
 from __future__ import annotations
@@ -26,13 +36,19 @@ import zenoh
 from common.quantum.circuits import Distribution
 from common.rerun_log import Recorder
 from common.wire import keys
+from common.wire.auth import RunAuth
 from common.wire.messages import QpuJob, QpuReply, WireError
 from qpu_gateway.backends import Backend, Call, build_call
-from qpu_gateway.jobs import Task, estimate, exact_values, expand, settings_per_circuit
+from qpu_gateway.jobs import Task, circuit_count, estimate, exact_values, expand, settings_per_circuit
 from qpu_gateway.packing import Packing, pack
 from qpu_gateway.topology import Chip, chip_coords
 
 log = logging.getLogger(__name__)
+
+# A paper-sized job (4 heads, 21 nodes, line6, 2 settings, 500 shots) is 1.8e6 circuit-shots;
+# the sampled backend runs ~6e4 circuit-shots/s (benchmarks/gateway_throughput.py): 2e7 is
+# about 11 paper jobs, a few minutes of the worker at most.
+MAX_JOB_WORK = 20_000_000
 
 
 @dataclass
@@ -41,6 +57,7 @@ class Pending:
     query: zenoh.Query | None
     received: float
     reply: QpuReply | None = None  # set when answered (the in-process path reads it)
+    work: int = 0  # circuits x max(shots, 1), counted against the budgets until answered
 
 
 @dataclass
@@ -49,6 +66,8 @@ class Counters:
     answered: int = 0
     errors: int = 0
     busy: int = 0
+    over_budget: int = 0
+    unauthenticated: int = 0
     timeouts: int = 0
     calls: int = 0
     circuits: int = 0
@@ -93,8 +112,16 @@ class _Mitigated(Distribution):
 
 class Gateway:
     def __init__(self, chip: Chip, backend: Backend, window_ms: float = 5.0, max_batch: int = 64,
-                 max_queue: int = 256, rounds: int = 1, correction: ReadoutCorrection | None = None) -> None:
+                 max_queue: int = 256, rounds: int = 1, correction: ReadoutCorrection | None = None,
+                 max_job_work: int = MAX_JOB_WORK, max_pending_work: int | None = None, client_share: float = 0.5,
+                 auth: RunAuth | None = None) -> None:
         self.chip = chip
+        self.max_job_work = max_job_work
+        self.max_pending_work = max_pending_work if max_pending_work is not None else 4 * max_job_work
+        self.client_share = client_share
+        self.auth = auth or RunAuth(None)
+        self.pending_work = 0
+        self.client_work: dict[str, int] = {}
         self.backend = backend
         self.window = window_ms / 1000.0
         self.max_batch = max_batch
@@ -130,30 +157,75 @@ class Gateway:
     # ------------------------------------------------------------------ intake (zenoh thread)
     def _reply(self, query: zenoh.Query | None, key: str, reply: QpuReply, pending: Pending | None = None) -> None:
         if pending is not None:
+            if pending.reply is not None:
+                return  # each job is answered once
             pending.reply = reply
+            self._release(pending)
         if query is not None:
             try:
-                query.reply(key, reply.encode())
+                query.reply(key, self.auth.seal(key, reply.encode()))
+            except Exception as exc:  # the asker may be gone; the gateway goes on
+                log.warning("reply to %s not sent: %s", reply.job_id, exc)
             finally:
                 query.drop()
 
-    def on_query(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+    def _release(self, p: Pending) -> None:
         with self._lock:
-            self.counters.jobs += 1
+            self.pending_work -= p.work
+            c = p.job.client
+            self.client_work[c] = self.client_work.get(c, 0) - p.work
+            if self.client_work[c] <= 0:
+                del self.client_work[c]
+            p.work = 0
+
+    def on_query(self, query: zenoh.Query) -> None:
         try:
-            job = QpuJob.decode(payload)
-            self._validate(job)
-        except WireError as exc:
+            key = str(query.key_expr)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
             with self._lock:
-                self.counters.errors += 1
-            self._reply(query, key, QpuReply(_job_id(payload), False, f"bad job: {exc}", backend=self.backend.name))
-            return
-        self.submit(job, query, key)
+                self.counters.jobs += 1
+            try:
+                body = self.auth.open(key, payload)
+            except WireError as exc:
+                with self._lock:
+                    self.counters.unauthenticated += 1
+                self._reply(query, key, QpuReply("", False, f"unauthenticated: {exc}", backend=self.backend.name))
+                return
+            try:
+                job = QpuJob.decode(body)
+                self._validate(job)
+            except WireError as exc:
+                with self._lock:
+                    self.counters.errors += 1
+                self._reply(query, key, QpuReply(_job_id(body), False, f"bad job: {exc}", backend=self.backend.name))
+                return
+            self.submit(job, query, key)
+        except Exception:  # no exception may leave a Zenoh callback
+            log.exception("job intake failed")
 
     def submit(self, job: QpuJob, query: zenoh.Query | None = None, key: str = "") -> Pending:
+        """Queue a decoded job, or answer it at once: over budget (error), busy (retry later)."""
         p = Pending(job, query, time.monotonic())
+        work = circuit_count(job) * max(job.shots, 1)
+        refusal = None
+        with self._lock:
+            if work > self.max_job_work:
+                self.counters.over_budget += 1
+                refusal = (f"over budget: {work:.3g} circuit-shots ({circuit_count(job)} circuits x {job.shots} "
+                           f"shots); this gateway takes at most {self.max_job_work:.3g} per job")
+            elif self.pending_work + work > self.max_pending_work:
+                self.counters.busy += 1
+                refusal = "busy: the gateway's queue is full, retry later"
+            elif self.client_work.get(job.client, 0) + work > self.client_share * self.max_pending_work:
+                self.counters.busy += 1
+                refusal = f"busy: client {job.client} holds its share of the gateway, retry later"
+            else:
+                p.work = work
+                self.pending_work += work
+                self.client_work[job.client] = self.client_work.get(job.client, 0) + work
+        if refusal is not None:
+            self._reply(query, key, QpuReply(job.job_id, False, refusal, backend=self.backend.name), p)
+            return p
         try:
             self._queue.put_nowait(p)
         except queue.Full:
@@ -170,6 +242,18 @@ class Gateway:
             raise WireError(f"shots 0 asks for exact values; this gateway runs the {self.backend.name} backend")
         if self.backend.runs_circuits and self.packing(job.layout).count == 0:
             raise WireError(f"layout {job.layout} has no placement on {self.chip.name}")
+
+    def _expired(self, p: Pending, now: float) -> bool:
+        """Answer `p` with a timeout if its deadline has passed; whether it had."""
+        if p.reply is not None:
+            return True
+        if now - p.received <= p.job.deadline_ms / 1000.0:
+            return False
+        with self._lock:
+            self.counters.timeouts += 1
+        self._reply(p.query, _key(p), QpuReply(p.job.job_id, False, f"timeout: deadline of {p.job.deadline_ms:.0f} ms "
+                                               "passed before the job could finish", backend=self.backend.name), p)
+        return True
 
     # ------------------------------------------------------------------ worker
     def serve_forever(self) -> None:
@@ -205,18 +289,11 @@ class Gateway:
 
     def process(self, batch: list[Pending]) -> None:
         now = time.monotonic()
-        live = []
-        for p in batch:
-            if now - p.received > p.job.deadline_ms / 1000.0:
-                with self._lock:
-                    self.counters.timeouts += 1
-                self._reply(p.query, _key(p), QpuReply(p.job.job_id, False,
-                                                       f"timeout: deadline of {p.job.deadline_ms:.0f} ms passed "
-                                                       "before the job could run", backend=self.backend.name), p)
-            else:
-                live.append(p)
+        live = [p for p in batch if not self._expired(p, now)]
         if not self.backend.runs_circuits:
             for p in live:
+                if self._expired(p, time.monotonic()):
+                    continue
                 v = exact_values(p.job)
                 stats = {"circuits": 0, "calls": 0, "shots": 0, "layout": p.job.layout,
                          "settings": settings_per_circuit(p.job.layout, p.job.orientation)}
@@ -235,16 +312,25 @@ class Gateway:
             tasks.extend(expand(idx, p.job))
         shots = max(p.job.shots for p in group)  # one call has one shot count; jobs get at least theirs
         per_call = pk.count * self.rounds
-        dists: list[Distribution] = []
+        done: list[tuple[Task, Distribution]] = []
         calls_of: dict[int, set[int]] = {i: set() for i in range(len(group))}
         n_calls = 0
-        for start in range(0, len(tasks), per_call):
-            chunk = tasks[start:start + per_call]
+        pos = 0
+        while pos < len(tasks):
+            now = time.monotonic()  # deadlines between calls: expired jobs leave the later calls
+            dead = {i for i, p in enumerate(group) if self._expired(p, now)}
+            chunk: list[Task] = []
+            while pos < len(tasks) and len(chunk) < per_call:
+                if tasks[pos].job not in dead:
+                    chunk.append(tasks[pos])
+                pos += 1
+            if not chunk:
+                continue
             call: Call = build_call(layout, [t.program for t in chunk], pk.placements, self.chip)
             out = self.backend.run(call, shots)
             if self.correction is not None:
                 out = [self.correction.apply(d, s.placement) for d, s in zip(out, call.slots)]
-            dists.extend(out)
+            done.extend(zip(chunk, out))
             for t in chunk:
                 calls_of[t.job].add(n_calls)
             n_calls += 1
@@ -255,10 +341,12 @@ class Gateway:
                 self.counters.slots_used += len(chunk)
                 self.counters.slots_offered += per_call
         by_job: dict[int, tuple[list[Task], list[Distribution]]] = {i: ([], []) for i in range(len(group))}
-        for t, d in zip(tasks, dists):
+        for t, d in done:
             by_job[t.job][0].append(t)
             by_job[t.job][1].append(d)
         for i, p in enumerate(group):
+            if p.reply is not None:  # timed out while its batch ran
+                continue
             ts, ds = by_job[i]
             v, se = estimate(p.job, ts, ds)
             shared = sum(1 for c in calls_of[i] if any(c in calls_of[o] for o in calls_of if o != i))
@@ -303,10 +391,14 @@ class Gateway:
             token.undeclare()
 
     def _on_stats(self, query: zenoh.Query) -> None:
-        with self._lock:
-            data = {**self.counters.to_dict(), "backend": self.backend.describe(), "chip": self.chip.describe(),
-                    "packings": {k: v.describe() for k, v in self.packings.items()}}
-        query.reply(str(query.key_expr), json.dumps(data))
+        try:
+            with self._lock:
+                data = {**self.counters.to_dict(), "backend": self.backend.describe(), "chip": self.chip.describe(),
+                        "packings": {k: v.describe() for k, v in self.packings.items()},
+                        "pending_work": self.pending_work, "clients": dict(self.client_work)}
+            query.reply(str(query.key_expr), json.dumps(data))
+        except Exception:
+            log.exception("stats query failed")
 
 
 def _key(p: Pending) -> str:

@@ -5,12 +5,22 @@
 
 Used by actors and `launch.eval` with `--qpu-gateway`: the policy's quantum heads then take their
 expectation values from the gateway instead of the analytic path (inference only).
+
+At most `max_inflight` jobs are outstanding at once (below the gateway's queue limit, 256 by
+default); a `busy` or `timeout` answer, or none at all (a gateway restarting), is retried with
+exponential backoff (50 ms doubling to 2 s; at most `retries` times and `timeout_s` seconds per
+job); any other error reply is a GatewayError. Jobs and
+replies carry the run's tag (common/wire/auth.py) when the run has a secret; a reply must answer
+the job's id with finite values of the job's shape.
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 import os
+import time
+from collections import deque
 from typing import Any
 
 import torch
@@ -18,7 +28,11 @@ import zenoh
 
 from common.errors import QrouteError
 from common.wire import keys as wire_keys
+from common.wire.auth import RunAuth
 from common.wire.messages import QpuJob, QpuReply, WireError
+
+log = logging.getLogger(__name__)
+RETRYABLE = ("busy", "timeout")
 
 
 class GatewayError(QrouteError):
@@ -29,12 +43,18 @@ class GatewayClient:
     _ids = itertools.count()
 
     def __init__(self, session: zenoh.Session, run_id: str, layout: str = "line6", orientation: str = "QK",
-                 shots: int = 500, deadline_ms: float = 60_000.0, timeout_s: float = 120.0) -> None:
+                 shots: int = 500, deadline_ms: float = 60_000.0, timeout_s: float = 120.0,
+                 auth: RunAuth | None = None, client: str = "anon", max_inflight: int = 32, retries: int = 60,
+                 backoff_s: float = 0.05) -> None:
         self.session = session
         self.key = wire_keys.qpu_jobs(run_id)
         self.layout, self.orientation, self.shots = layout, orientation, shots
         self.deadline_ms, self.timeout_s = deadline_ms, timeout_s
-        self.history: list[dict[str, Any]] = []  # stats of every answered job
+        self.auth = auth or RunAuth(None)
+        self.client = wire_keys.check_chunk(client, "client id")
+        self.max_inflight, self.retries, self.backoff_s = max(1, max_inflight), max(0, retries), backoff_s
+        self.history: deque[dict[str, Any]] = deque(maxlen=1024)  # stats of the latest answered jobs
+        self.retried = 0
 
     def evaluate(self, key_angles: torch.Tensor, query_angles: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -42,30 +62,67 @@ class GatewayClient:
 
     def evaluate_many(self, jobs: list[tuple[torch.Tensor, torch.Tensor]]
                       ) -> list[tuple[torch.Tensor, torch.Tensor, dict[str, Any]]]:
-        """Send every job at once (so the gateway can pack them into shared calls), then collect."""
-        handles = []
-        for key_angles, query_angles in jobs:
-            job_id = f"{os.getpid()}-{next(self._ids)}"
-            job = QpuJob(job_id, self.layout, self.orientation, self.shots, self.deadline_ms,
-                         key_angles.detach().double().cpu(), query_angles.detach().double().cpu())
-            handles.append((job_id, self.session.get(self.key, payload=job.encode(), timeout=self.timeout_s)))
-        return [self._collect(job_id, h) for job_id, h in handles]
+        """Send up to `max_inflight` jobs at once (so the gateway can pack them into shared calls),
+        collect in order, retry busy / timed-out ones with backoff."""
+        results: list[Any] = [None] * len(jobs)
+        todo = deque(range(len(jobs)))
+        tries = [0] * len(jobs)
+        first_sent = [0.0] * len(jobs)
+        inflight: dict[int, tuple[str, Any]] = {}
+        while todo or inflight:
+            while todo and len(inflight) < self.max_inflight:
+                i = todo.popleft()
+                if tries[i] == 0:
+                    first_sent[i] = time.monotonic()
+                inflight[i] = self._send(*jobs[i])
+            i = next(iter(inflight))
+            job_id, handle = inflight.pop(i)
+            shape = tuple(jobs[i][0].shape)
+            outcome, value = self._collect(job_id, handle, shape)
+            if outcome == "ok":
+                results[i] = value
+                continue
+            tries[i] += 1
+            spent = time.monotonic() - first_sent[i]
+            if tries[i] > self.retries or spent > self.timeout_s:
+                raise GatewayError(f"gateway on {self.key}: {value} (after {tries[i]} tries in {spent:.0f} s)")
+            self.retried += 1
+            delay = min(2.0, self.backoff_s * 2 ** (tries[i] - 1))
+            log.info("gateway job %s: %s; retrying in %.2f s (%d/%d)", job_id, value, delay, tries[i], self.retries)
+            time.sleep(delay)
+            todo.append(i)
+        return results
 
-    def _collect(self, job_id: str, handle: Any) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    def _send(self, key_angles: torch.Tensor, query_angles: torch.Tensor) -> tuple[str, Any]:
+        job_id = f"{self.client}-{os.getpid()}-{next(self._ids)}"
+        job = QpuJob(job_id, self.layout, self.orientation, self.shots, self.deadline_ms,
+                     key_angles.detach().double().cpu(), query_angles.detach().double().cpu(), self.client)
+        payload = self.auth.seal(self.key, job.encode())
+        return job_id, self.session.get(self.key, payload=payload, timeout=self.timeout_s)
+
+    def _collect(self, job_id: str, handle: Any, shape: tuple[int, ...]) -> tuple[str, Any]:
+        """("ok", (values, stderr, stats)) or ("retry", why); GatewayError for a final error."""
         for r in handle:
             if r.ok is None:
                 continue
             try:
-                rep = QpuReply.decode(r.ok.payload.to_bytes())
+                rep = QpuReply.decode(self.auth.open(self.key, r.ok.payload.to_bytes()))
             except WireError as exc:
-                raise GatewayError(f"unreadable gateway reply: {exc}") from None
+                log.warning("ignored a gateway reply: %s", exc)
+                continue
             if rep.job_id != job_id:
                 continue
             if not rep.ok or rep.values is None or rep.stderr is None:
+                if rep.error.startswith(RETRYABLE):
+                    return "retry", rep.error
                 raise GatewayError(f"gateway: {rep.error}")
+            h, n = shape[0], shape[1]
+            if tuple(rep.values.shape) != (h, n, n, 2) or tuple(rep.stderr.shape) != (h, n, n, 2):
+                raise GatewayError(f"gateway: values shaped {list(rep.values.shape)} for a job of {h} heads x "
+                                   f"{n} nodes")
             self.history.append({**(rep.stats or {}), "backend": rep.backend})
-            return rep.values, rep.stderr, rep.stats or {}
-        raise GatewayError(f"no answer from a QPU gateway on {self.key} within {self.timeout_s:.0f} s")
+            return "ok", (rep.values, rep.stderr, rep.stats or {})
+        return "retry", "no answer from a QPU gateway"
 
 
 def attach_gateway(policy: torch.nn.Module, client: GatewayClient | None) -> int:
@@ -93,3 +150,4 @@ def add_qpu_args(ap: Any) -> None:
                    help="evaluate the quantum heads on the QPU gateway serving this run id")
     g.add_argument("--qpu-layout", default="line6", choices=("line6", "4q", "factorized"))
     g.add_argument("--qpu-shots", type=int, default=500)
+    g.add_argument("--qpu-timeout", type=float, default=120.0, help="seconds to wait for one job's answer")

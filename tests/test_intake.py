@@ -1,0 +1,463 @@
+"""The trust boundary in process: the learner's intake, the actor's weights and acks, the gateway's
+jobs and the client's replies, each fed genuine messages with one field changed.
+
+Every hostile input the issue lists gets a named rejection, never an exception, and no accepted
+input makes a parameter non-finite. Fuzzing is semantic: hypothesis changes one field of a genuine
+message to a value of a plausible type (extreme integers, NaN/inf/huge floats, tensors of the
+right or wrong shape), not only random bytes."""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from actors.worker import Actor, ActorOptions
+from common.model.policy import AttentionModel, max_steps
+from common.quantum.remote import GatewayClient, GatewayError
+from common.vrp import generate, stream_seed
+from common.wire import keys
+from common.wire.auth import RunAuth
+from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
+from learner.intake import Intake, cost_bounds
+from learner.trainer import Trainer
+from qpu_gateway.backends import make_backend
+from qpu_gateway.service import Gateway
+from qpu_gateway.topology import load_chip
+from tests.conftest import small_config
+
+RUN = "trust"
+KEY = keys.rollouts(RUN, "a0")
+AUTH = RunAuth(bytes(range(32)))
+
+
+def _cfg(preset: str = "kool-cvrp20"):
+    return small_config(preset, baseline="ttest", warmup_epochs=0)
+
+
+CFG = _cfg()
+POLICY = AttentionModel(CFG)
+
+
+def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int = 0) -> RolloutBatch:
+    seed = stream_seed(7, seq)
+    inst = generate(cfg.problem, cfg.train.batch_size, seed)
+    with torch.no_grad():
+        roll = policy.train().decode(inst, "sample", torch.Generator().manual_seed(seq))
+        bl = policy.eval().decode(inst, "greedy").cost
+    return RolloutBatch("a0", 11, seq, version, 0, inst, roll.actions, roll.cost, roll.log_likelihood, bl, seed)
+
+
+def admit(intake: Intake, batch: RolloutBatch | bytes, key: str = KEY, version: int = 0, seal: bool = True) -> str:
+    body = batch if isinstance(batch, bytes) else batch.encode()
+    return intake.admit(AUTH.seal(key, body) if seal else body, key, version).outcome
+
+
+def with_field(batch: RolloutBatch, name: str, value: Any) -> bytes:
+    obj = msgpack.unpackb(batch.encode(), raw=False)
+    obj[name] = value
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+@pytest.fixture
+def intake() -> Intake:
+    return Intake(CFG, AUTH, max_lag=4)
+
+
+def test_a_genuine_batch_is_accepted_with_the_replayed_cost(intake: Intake) -> None:
+    b = genuine(0)
+    v = intake.admit(AUTH.seal(KEY, b.encode()), KEY, 0)
+    assert v.outcome == "accepted" and v.admitted is not None
+    assert torch.allclose(v.admitted.batch.cost, b.cost, rtol=1e-6)
+    assert bool(v.admitted.traj.valid.all())
+    assert admit(intake, b) == "duplicate"
+    assert intake.rejected_total == 0 and intake.duplicates == 1
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("data_seed_string", "garbled"), ("actions_empty", "garbled"), ("demand_inf", "garbled"),
+    ("baseline_nan", "garbled"), ("actor_newline", "garbled"), ("seq_2_63", "garbled"),
+    ("demand_above_capacity", "wrong_data"), ("other_data", "wrong_data"), ("no_seed", "wrong_data"),
+    ("cost_3e38", "cost_mismatch"), ("cost_minus_1000", "cost_mismatch"),
+    ("baseline_3e38", "baseline_range"), ("baseline_minus_3e38", "baseline_range"), ("baseline_zero", "baseline_range"),
+    ("random_routes", "infeasible"), ("all_depot", "infeasible"), ("too_long", "too_long"),
+    ("other_actor_key", "wrong_actor"), ("wrong_size", "wrong_problem"),
+    ("unsealed", "unauthenticated"), ("sealed_for_other_key", "unauthenticated"),
+])
+def test_each_hostile_batch_is_rejected_by_name(intake: Intake, case: str, reason: str) -> None:
+    b = genuine(1)
+    bsz, n = b.inst.batch_size, b.inst.num_nodes
+    key, seal = KEY, True
+    payload: RolloutBatch | bytes = b
+    if case == "data_seed_string":
+        payload = with_field(b, "data_seed", "x")
+    elif case == "actions_empty":
+        payload = with_field(b, "actions", pack_tensor(torch.zeros(bsz, 0, dtype=torch.int16)))
+    elif case == "demand_inf":
+        d = b.inst.demand.clone()
+        d[0, 3] = math.inf
+        payload = with_field(b, "demand", pack_tensor(d.float()))
+    elif case == "baseline_nan":
+        payload = with_field(b, "baseline_cost", pack_tensor(torch.full((bsz,), math.nan)))
+    elif case == "actor_newline":
+        payload = with_field(b, "actor", "a0\n")
+    elif case == "seq_2_63":
+        payload = with_field(b, "seq", 1 << 63)
+    elif case == "demand_above_capacity":
+        d = b.inst.demand.clone()
+        d[0, 2] = b.inst.capacity[0] + 5
+        payload = with_field(b, "demand", pack_tensor(d.to(torch.int32)))
+    elif case == "other_data":
+        payload = replace(b, data_seed=b.data_seed + 1)
+    elif case == "no_seed":
+        payload = replace(b, data_seed=-1)
+    elif case == "cost_3e38":
+        payload = replace(b, cost=torch.full((bsz,), 3e38))
+    elif case == "cost_minus_1000":
+        payload = replace(b, cost=torch.full((bsz,), -1000.0))
+    elif case == "baseline_3e38":
+        payload = replace(b, baseline_cost=torch.full((bsz,), 3e38))
+    elif case == "baseline_minus_3e38":
+        payload = replace(b, baseline_cost=torch.full((bsz,), -3e38))
+    elif case == "baseline_zero":
+        payload = replace(b, baseline_cost=torch.zeros(bsz))
+    elif case == "random_routes":
+        acts = torch.randint(0, n, b.actions.shape, generator=torch.Generator().manual_seed(0))
+        payload = replace(b, actions=acts, cost=torch.full((bsz,), -1000.0))
+    elif case == "all_depot":
+        payload = replace(b, actions=torch.zeros_like(b.actions), cost=torch.zeros(bsz))
+    elif case == "too_long":
+        pad = torch.zeros(bsz, max_steps(b.inst) + 1 - b.actions.shape[1], dtype=b.actions.dtype)
+        payload = replace(b, actions=torch.cat([b.actions, pad], 1))
+    elif case == "other_actor_key":
+        key = keys.rollouts(RUN, "a1")
+    elif case == "wrong_size":
+        cfg = _cfg("paper")
+        payload = genuine(1, cfg, AttentionModel(cfg))
+    elif case == "unsealed":
+        seal = False
+    elif case == "sealed_for_other_key":
+        payload = AUTH.seal(keys.rollouts(RUN, "a1"), b.encode())
+        seal = False
+    assert admit(intake, payload, key, seal=seal) == reason
+    assert intake.rejected == {reason: 1}
+    assert not intake.seen[f"a0:{b.incarnation}"]  # a rejected batch burns no sequence number
+    assert admit(intake, b) == "accepted"  # the genuine batch with the same number is still taken
+
+
+def test_staleness_and_future_versions(intake: Intake) -> None:
+    assert admit(intake, replace(genuine(2), policy_version=10), version=15) == "stale"
+    assert admit(intake, replace(genuine(3), policy_version=16), version=15) == "stale"  # from the future
+    assert admit(intake, replace(genuine(4), policy_version=13), version=15) == "accepted"
+    assert intake.stale == 2
+
+
+def test_cost_bounds_hold_for_every_genuine_route() -> None:
+    """The baseline range is never tighter than real routes: sampled and greedy costs lie inside."""
+    for seq in range(4):
+        b = genuine(seq)
+        low, high = cost_bounds(b.inst, max_steps(b.inst))
+        for c in (b.cost, b.baseline_cost):
+            assert bool((c >= low - 1e-5).all()) and bool((c <= high).all())
+
+
+# --------------------------------------------------------------------------- fuzzing: rollouts
+_TRAINER: list[Trainer] = []
+
+
+def _trainer() -> Trainer:
+    if not _TRAINER:
+        t = Trainer(CFG, Path(tempfile.mkdtemp()) / "fuzz", progress=False)
+        t.intake.auth = AUTH
+        t.begin_epoch()
+        _TRAINER.append(t)
+    return _TRAINER[0]
+
+
+_GENUINE = genuine(5)
+_FIELDS = ["actor", "incarnation", "seq", "policy_version", "baseline_version", "data_seed", "split", "locs",
+           "demand", "capacity", "actions", "cost", "log_likelihood", "baseline_cost", "fixed_cost", "schema", "type"]
+_FLOATS = st.sampled_from([math.nan, math.inf, -math.inf, 3e38, -3e38, 1e-45, 0.0, -1.0, 1e6])
+_INTS = st.sampled_from([-1, 0, 1, 2, (1 << 63) - 1, 1 << 63, (1 << 64) - 1, -(1 << 63)])
+
+
+@st.composite
+def mutated_rollout(draw) -> bytes:
+    obj = msgpack.unpackb(_GENUINE.encode(), raw=False)
+    name = draw(st.sampled_from(_FIELDS))
+    old = obj.get(name)
+    if isinstance(old, dict):  # a tensor: perturb values, or change dtype/shape
+        t = {"dtype": old["dtype"], "shape": list(old["shape"]), "data": old["data"]}
+        arr = np.frombuffer(old["data"], dtype={"f32": "<f4", "i16": "<i2", "i32": "<i4"}[old["dtype"]]).copy()
+        how = draw(st.sampled_from(["value", "shape", "dtype", "drop"]))
+        if how == "value" and arr.size:
+            idx = draw(st.integers(0, arr.size - 1))
+            if arr.dtype.kind == "f":
+                arr[idx] = draw(_FLOATS)
+            else:
+                arr[idx] = draw(st.sampled_from([-1, 0, 1, 21, 22, 30, 31, 100, np.iinfo(arr.dtype).max]))
+            t["data"] = arr.tobytes()
+        elif how == "shape":
+            t["shape"] = draw(st.sampled_from([[1], [0], list(reversed(t["shape"])), t["shape"] + [1], [1 << 30]]))
+        elif how == "dtype":
+            t["dtype"] = draw(st.sampled_from(["f32", "f64", "i64", "u8", "c64"]))
+        else:
+            t = None
+        obj[name] = t
+    else:
+        obj[name] = draw(st.one_of(_INTS, _FLOATS, st.booleans(), st.none(), st.text(max_size=5),
+                                   st.sampled_from(["a0", "a1", ".x", "a/b", "a0\n"])))
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(mutated_rollout())
+def test_fuzzed_rollouts_never_raise_and_never_spoil_the_weights(payload: bytes) -> None:
+    t = _trainer()
+    v = t.intake.admit(AUTH.seal(KEY, payload), KEY, t.version)
+    if v.outcome == "accepted":
+        assert v.admitted is not None
+        t.apply(v.admitted)
+        t.intake.seen.clear()  # let the next example reuse the sequence number
+    assert t.weights_finite()
+
+
+# --------------------------------------------------------------------------- fuzzing: weights and acks
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self._d = data
+
+    def to_bytes(self) -> bytes:
+        return self._d
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, _Payload(data)
+
+
+def _actor() -> Actor:
+    a = Actor(None, ActorOptions(RUN, "a0", 11), CFG, auth=AUTH)  # type: ignore[arg-type]
+    msg = WeightsMessage("policy", 1, CFG.model_hash(), 0, POLICY.state_dict(), True, CFG.to_dict())
+    assert a._offer(AUTH.seal(keys.weights(RUN), msg.encode()), keys.weights(RUN))
+    assert a.apply_pending() and a.version == 1
+    return a
+
+
+_ACTOR = _actor()
+_GOOD = {k: v.clone() for k, v in POLICY.state_dict().items()}
+
+
+@st.composite
+def mutated_weights(draw) -> tuple[str, bytes]:
+    state = {k: v.clone() for k, v in _GOOD.items()}
+    version = draw(st.sampled_from([0, 1, 2, 5, (1 << 63) - 1]))
+    config_hash = CFG.model_hash()
+    how = draw(st.sampled_from(["nan", "shape", "missing", "extra", "hash", "dtype", "none", "key", "kind"]))
+    name = draw(st.sampled_from(sorted(state)))
+    kind, key = "policy", keys.weights(RUN)
+    if how == "nan" and state[name].is_floating_point() and state[name].numel():
+        state[name].view(-1)[0] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    elif how == "shape":
+        state[name] = torch.zeros(3, 1)
+    elif how == "missing":
+        del state[name]
+    elif how == "extra":
+        state["intruder"] = torch.zeros(2)
+    elif how == "hash":
+        config_hash = "0" * 16
+    elif how == "dtype" and state[name].is_floating_point():
+        state[name] = state[name].double()
+    elif how == "key":
+        key = keys.acks(RUN)
+    elif how == "kind":
+        kind = "baseline"
+    body = WeightsMessage(kind, version, config_hash, 0, state, True, CFG.to_dict()).encode()
+    return key, AUTH.seal(key, body) if draw(st.booleans()) else body
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
+@given(mutated_weights(), st.binary(max_size=40))
+def test_fuzzed_weights_and_acks_never_reach_the_actors_model(item: tuple[str, bytes], junk: bytes) -> None:
+    key, payload = item
+    a = _ACTOR
+    before = a.version
+    a._on_weights(_Sample(key, payload))
+    a.apply_pending()
+    params = a.policy.state_dict()
+    assert all(bool(torch.isfinite(v).all()) for v in params.values() if v.is_floating_point())
+    genuine_now = all(torch.equal(params[k], _GOOD[k]) for k in _GOOD)
+    assert genuine_now  # every mutation changes the tensors' meaning, so none may be loaded ...
+    assert a.version >= before  # ... and versions only grow
+    a.version = 1
+    for ack in (junk, AckMessage(3, {"a0:11": 2}).encode(), AUTH.seal(keys.acks(RUN), junk)):
+        a._on_acks(_Sample(keys.acks(RUN), ack))  # never raises
+    assert a.acked == -1  # an unsealed acknowledgement counts for nothing
+
+
+def test_genuine_weights_load_and_a_sealed_acknowledgement_counts() -> None:
+    a = _actor()
+    other = AttentionModel(CFG)
+    msg = WeightsMessage("policy", 2, CFG.model_hash(), 0, other.state_dict(), True, CFG.to_dict())
+    a._on_weights(_Sample(keys.weights(RUN), AUTH.seal(keys.weights(RUN), msg.encode())))
+    assert a.apply_pending() and a.version == 2
+    assert all(torch.equal(a.policy.state_dict()[k], v) for k, v in other.state_dict().items())
+    a._on_acks(_Sample(keys.acks(RUN), AUTH.seal(keys.acks(RUN), AckMessage(2, {"a0:11": 4}).encode())))
+    assert a.acked == 4 and a.acked_version == 2
+    assert a.rejected == {}
+
+
+# --------------------------------------------------------------------------- fuzzing: gateway jobs and replies
+class _Query:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, _Payload(data)
+        self.replies: list[bytes] = []
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.replies.append(payload)
+
+    def drop(self) -> None:
+        pass
+
+
+JOBS = keys.qpu_jobs(RUN)
+
+
+def _job(heads: int = 2, n: int = 5, shots: int = 0, client: str = "a0", job_id: str = "j") -> QpuJob:
+    g = torch.Generator().manual_seed(heads * 100 + n)
+    ang = torch.rand(heads, n, 3, generator=g, dtype=torch.float64) * 6
+    return QpuJob(job_id, "line6", "QK", shots, 60_000.0, ang, ang.flip(1), client)
+
+
+@st.composite
+def mutated_job(draw) -> bytes:
+    obj = msgpack.unpackb(_job().encode(), raw=False)
+    name = draw(st.sampled_from(sorted(obj)))
+    if isinstance(obj[name], dict):
+        obj[name] = draw(st.sampled_from([
+            pack_tensor(torch.full((2, 5, 3), math.nan, dtype=torch.float64)),
+            pack_tensor(torch.zeros(65, 5, 3, dtype=torch.float64)), pack_tensor(torch.zeros(2, 65, 3)),
+            pack_tensor(torch.zeros(2, 5, 4)), pack_tensor(torch.zeros(2, 5, 3, dtype=torch.int64)), None]))
+    else:
+        obj[name] = draw(st.one_of(_INTS, _FLOATS, st.booleans(), st.none(), st.text(max_size=4),
+                                   st.sampled_from(["4q", "line6", "factorized", "QK", "XX", "a/b", ""])))
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+_GW = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), auth=AUTH)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
+@given(mutated_job(), st.booleans())
+def test_fuzzed_jobs_get_one_reply_each_and_the_gateway_goes_on(body: bytes, sealed: bool) -> None:
+    q = _Query(JOBS, AUTH.seal(JOBS, body) if sealed else body)
+    _GW.on_query(q)  # never raises
+    queued = []
+    while not _GW._queue.empty():
+        queued.append(_GW._queue.get_nowait())
+    _GW.process(queued)
+    assert len(q.replies) == 1
+    rep = QpuReply.decode(AUTH.open(JOBS, q.replies[0]))
+    assert rep.ok == (rep.values is not None)
+    if not sealed:
+        assert not rep.ok and rep.error.startswith("unauthenticated")
+    assert _GW.pending_work == 0 and not _GW.client_work  # every job's budget share was given back
+
+
+def test_the_largest_legal_job_is_refused_within_its_budget() -> None:
+    """64 heads x 64 nodes x 10^6 shots: 5e11 circuit-shots, answered 'over budget' before any
+    circuit is built; a job within budget from the same client is still served."""
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), auth=AUTH)
+    big = _job(64, 64, 1_000_000, job_id="big")
+    q = _Query(JOBS, AUTH.seal(JOBS, big.encode()))
+    gw.on_query(q)
+    rep = QpuReply.decode(AUTH.open(JOBS, q.replies[0]))
+    assert not rep.ok and rep.error.startswith("over budget") and gw._queue.empty()
+    assert gw.counters.over_budget == 1 and gw.counters.circuits == 0
+    small = gw.submit(_job(1, 3, 100, job_id="small"))
+    gw.process([gw._queue.get_nowait()])
+    assert small.reply is not None and small.reply.ok
+
+
+def test_one_client_cannot_take_the_whole_gateway() -> None:
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), max_job_work=10_000, max_pending_work=20_000,
+                 client_share=0.5)
+    job = _job(2, 5, 0, client="greedy")  # 2 x 25 x 2 settings = 100 circuits x 1: work 100
+    work = 100
+    first = [gw.submit(replace(job, job_id=f"g{i}")) for i in range(10_000 // work)]
+    assert all(p.reply is None for p in first)
+    over = gw.submit(replace(job, job_id="g-over"))
+    assert over.reply is not None and over.reply.error.startswith("busy: client greedy")
+    other = gw.submit(_job(2, 5, 0, client="polite", job_id="p0"))
+    assert other.reply is None  # another client still gets in
+    gw.process([gw._queue.get_nowait() for _ in range(gw._queue.qsize())])
+    assert gw.pending_work == 0 and all(p.reply is not None and p.reply.ok for p in [*first, other])
+
+
+def test_a_deadline_is_checked_between_calls() -> None:
+    """A job whose deadline passes while its batch runs is answered 'timeout' before the batch
+    ends and its remaining circuits are dropped from the later calls."""
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    calls = []
+    run = gw.backend.run
+
+    def slow(call, shots):  # the first call outlasts the short job's deadline
+        calls.append(len(call.slots))
+        if len(calls) == 1:
+            short.job = replace(short.job, deadline_ms=1.0)
+        return run(call, shots)
+
+    gw.backend.run = slow  # type: ignore[method-assign]
+    short = gw.submit(_job(2, 6, 50, job_id="short"))
+    long = gw.submit(_job(1, 6, 50, job_id="long", client="b"))
+    gw.process([gw._queue.get_nowait(), gw._queue.get_nowait()])
+    assert short.reply is not None and short.reply.error.startswith("timeout")
+    assert long.reply is not None and long.reply.ok
+    circuits_long = 1 * 36 * 2
+    assert gw.counters.circuits < 3 * 36 * 2 and gw.counters.circuits >= circuits_long
+
+
+class _Reply:
+    def __init__(self, data: bytes) -> None:
+        self.ok = _Sample(JOBS, data)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.sampled_from(["values_nan", "values_shape", "stats_list", "error_int", "job_id", "busy", "bad", "ok"]))
+def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> None:
+    client = GatewayClient(None, RUN, "line6", auth=AUTH, client="a0")  # type: ignore[arg-type]
+    v = torch.zeros(2, 5, 5, 2, dtype=torch.float64)
+    rep: dict[str, Any] = {"job_id": "j", "ok": True, "values": v, "stderr": v}
+    if how == "values_nan":
+        rep["values"] = torch.full_like(v, math.nan)
+    elif how == "values_shape":
+        rep["values"] = rep["stderr"] = torch.zeros(2, 4, 4, 2, dtype=torch.float64)
+    elif how == "job_id":
+        rep["job_id"] = "other"
+    elif how in ("busy", "bad"):
+        rep = {"job_id": "j", "ok": False, "error": "busy: retry later" if how == "busy" else "bad job: no"}
+    body = QpuReply(**rep).encode()
+    if how == "stats_list":
+        obj = msgpack.unpackb(body, raw=False)
+        obj["stats"] = [1, 2]
+        body = msgpack.packb(obj, use_bin_type=True)
+    elif how == "error_int":
+        obj = msgpack.unpackb(body, raw=False)
+        obj["error"] = 5
+        body = msgpack.packb(obj, use_bin_type=True)
+    try:
+        outcome, value = client._collect("j", [_Reply(AUTH.seal(JOBS, body))], (2, 5, 3))
+    except GatewayError:
+        assert how in ("values_shape", "bad")
+        return
+    assert (outcome == "ok") == (how == "ok")
+    assert len(client.history) == (1 if how == "ok" else 0)
