@@ -17,6 +17,7 @@ import contextlib
 import csv
 import json
 import logging
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from common.vrp.generate import km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
+from common.wire.auth import RunAuth
 from common.wire.session import add_zenoh_args, session_from_args
 
 log = logging.getLogger(__name__)
@@ -186,10 +188,30 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
     return trips + [int(a) for a in roll.actions[0].tolist()]
 
 
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]")
+
+
+def sol_path(out: Path, name: str, used: set[str]) -> Path:
+    """`out/NAME.sol` for an instance NAME taken from its file, made safe: characters other than
+    letters, digits, '_', '.', '-' become '_', no leading dot, at most 100 characters, a numbered
+    suffix when two names collide; never outside `out` ("NAME : ../../x" gives "_.._x.sol")."""
+    safe = _UNSAFE.sub("_", name).lstrip(".")[:100] or "instance"
+    base, k = safe, 1
+    while safe in used:
+        safe = f"{base}-{k}"
+        k += 1
+    used.add(safe)
+    path = out / f"{safe}.sol"
+    if path.resolve().parent != out.resolve():
+        raise InstanceError(f"instance name {name!r} does not give a file name inside {out}")
+    return path
+
+
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
              reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0) -> list[EvalRow]:
     rows = []
     out.mkdir(parents=True, exist_ok=True)
+    used: set[str] = set()
     for fi in instances:
         t0 = time.perf_counter()
         actions = solve(policy, fi, mode, k, seed, max_haul)
@@ -201,7 +223,7 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
             ref, src = r.cost, r.source
         elif reference == "auto":
             ref, src = file_reference(fi)
-        write_solution(out / f"{fi.name}.sol", actions, cost)
+        write_solution(sol_path(out, fi.name, used), actions, cost)
         gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
         rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt))
     write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference,
@@ -287,7 +309,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not cfg.model.quantum_heads:
                 raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
             session = stack.enter_context(session_from_args(a))
-            client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots)
+            client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots,
+                                   timeout_s=a.qpu_timeout, auth=RunAuth.from_env(), client="eval")
             attach_gateway(policy, client)
             print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
                   f"{a.qpu_shots} shots)")

@@ -4,9 +4,12 @@
 
 `--actors 0` (or `--serial`) runs the learner with an in-process actor: one process, no network.
 `--actors N` (N >= 1) starts the learner and N actor processes talking Zenoh on 127.0.0.1
-(multicast scouting off), prints each epoch as the learner finishes it, restarts actors that die
-(bounded), and ends by itself when the epochs are done. Ctrl-C / SIGTERM: the learner writes a
-final checkpoint, every child stops, exit 0. `--resume RUN` continues a run in either mode.
+(multicast scouting off), with a fresh run secret in their environment that signs every message
+(common/wire/auth.py); prints each epoch as the learner finishes it; restarts actors that exit
+while the learner lives (failures bounded by --max-restarts, with backoff) and the QPU gateway
+likewise; ends the run with an error when no actor has been alive for --watchdog seconds; ends
+by itself when the epochs are done. Ctrl-C / SIGTERM: the learner writes a final checkpoint,
+every child stops, exit 0. `--resume RUN` continues a run in either mode.
 """
 
 from __future__ import annotations
@@ -25,10 +28,14 @@ import zenoh
 
 from common.config import add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, QrouteError, run_main
+from common.process import survive_full_disk
 from common.rerun_log import open_recording
 from common.threads import set_threads
 from common.wire import keys
+from common.wire.auth import ENV as SECRET_ENV
+from common.wire.auth import new_secret
 from common.wire.session import free_port, open_session
+from learner.checkpoint import checkpoint_files
 
 log = logging.getLogger("launch.local")
 
@@ -58,7 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--web-port", type=int, default=9090, help="--serve: web viewer port")
     g = ap.add_argument_group("distributed mode (--actors >= 1)")
     g.add_argument("--port", type=int, default=0, help="the learner's loopback port (0: a free one)")
-    g.add_argument("--max-restarts", type=int, default=3, help="restarts per actor before giving up on it")
+    g.add_argument("--max-restarts", type=int, default=3,
+                   help="failed exits per actor (or gateway) restarted before giving up on it")
+    g.add_argument("--watchdog", type=float, default=120.0,
+                   help="end the run with an error when no actor has been alive for this many seconds")
     g.add_argument("--startup-timeout", type=float, default=120.0, help="seconds for each role to appear")
     g.add_argument("--actor-arg", action="append", default=[], metavar="ARG", help="extra argument for actors")
     g.add_argument("--gateway", action="store_true",
@@ -74,6 +84,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.actors < 0:
         raise ConfigError("--actors must be >= 0")
+    if not a.watchdog > 0:
+        raise ConfigError(f"--watchdog must be > 0, got {a.watchdog!r}")
+    survive_full_disk()
     overrides = overrides_from_args(a)
     if a.actors > 0 and not a.serial:
         return run_distributed(a, overrides)
@@ -86,7 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("resuming %s at epoch %d, version %d", run_dir, trainer.epoch, trainer.version)
     else:
         cfg = load_config(a.preset, a.config, overrides)
-        run_id = a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
         run_dir = Path(a.runs_dir) / run_id
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
@@ -147,16 +160,18 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     viewer, mode, url = start_viewer(a)
     rerun_args = ["--rerun", mode] + (["--rerun-url", url] if url else [])
     learner_args += rerun_args
-    learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log")
+    secret = {SECRET_ENV: new_secret()}  # in the environment only: never on a command line or on disk
+    learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log",
+                    env=secret)
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
-                    logs / "gateway.log") if a.gateway else None
+                    logs / "gateway.log", env=secret) if a.gateway else None
     qpu_args = ["--qpu-gateway", run_id] if a.gateway else []
     actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
                                            "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
                                            "--stats", str(run_dir / "actors" / f"a{i}.json"),
                                            "--runs-dir", str(runs_dir), *rerun_args, *qpu_args, *a.actor_arg),
-                    logs / f"a{i}.log") for i in range(a.actors)]
+                    logs / f"a{i}.log", env=secret) for i in range(a.actors)]
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {run_dir} (logs in {logs})")
@@ -184,7 +199,10 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
             for c in actors:
                 key = keys.alive(run_id, "actor", c.name)
                 _wait_role(lambda key=key: key in alive, c, a.startup_timeout, f"actor {c.name}")
-            rc = _supervise(learner, actors, a.max_restarts, stop, run_dir)
+            watch = Watch(learner, actors, gateway, a.max_restarts, a.watchdog, stop, run_dir,
+                          lambda: sum(1 for k in list(alive) if "/alive/actor/" in k),
+                          lambda: learner_key in alive)
+            rc = watch.run()
             sub.undeclare()
     finally:
         if learner.running:
@@ -251,43 +269,80 @@ def _wait_role(present: object, child: object, timeout: float, what: str) -> Non
     raise RunFailed(f"{what} did not appear on Zenoh within {timeout:.0f} s (log: {child.log_path})")
 
 
-def _supervise(learner: object, actors: list, max_restarts: int, stop: threading.Event, run_dir: Path) -> int:
-    from launch.supervisor import Child
+class Watch:
+    """The supervision loop of a distributed run: epochs printed as they land, the learner's exit
+    ends the run, actors and the gateway restarted with backoff when they exit while the learner
+    lives (failed exits bounded by `max_restarts`), and a watchdog that ends the run with an error
+    when no actor has been alive for `watchdog` seconds."""
 
-    assert isinstance(learner, Child)
-    printed = 0
-    while True:
-        printed = _print_epochs(run_dir / "metrics.csv", printed)
-        if stop.is_set():
-            log.info("interrupted: stopping the run")
-            learner.stop(timeout=120.0)
-            _print_epochs(run_dir / "metrics.csv", printed)
-            return 0
-        rc = learner.poll()
-        if rc is not None:
-            _print_epochs(run_dir / "metrics.csv", printed)
-            if rc == 0:
+    def __init__(self, learner: object, actors: list, gateway: object | None, max_restarts: int, watchdog: float,
+                 stop: threading.Event, run_dir: Path, actors_alive: object, learner_alive: object) -> None:
+        from launch.supervisor import Child
+
+        assert isinstance(learner, Child) and callable(actors_alive) and callable(learner_alive)
+        self.learner, self.actors, self.gateway = learner, actors, gateway
+        self.max_restarts, self.watchdog, self.stop = max_restarts, watchdog, stop
+        self.run_dir, self.actors_alive, self.learner_alive = run_dir, actors_alive, learner_alive
+        self.printed = 0
+        self.last_actor = time.monotonic()
+
+    def run(self) -> int:
+        while True:
+            self.printed = _print_epochs(self.run_dir / "metrics.csv", self.printed)
+            if self.stop.is_set():
+                log.info("interrupted: stopping the run")
+                self.learner.stop(timeout=120.0)
+                _print_epochs(self.run_dir / "metrics.csv", self.printed)
                 return 0
-            raise RunFailed(f"the learner died (exit code {rc}); its last checkpoint in {run_dir / 'checkpoints'} "
-                            f"is intact: continue with --resume {run_dir.name}. Last log line: {learner.last_line()}")
-        for c in actors:
-            code = c.poll()
-            if code is None or c.proc is None:
-                continue
-            c.exits.append(code)
-            c.proc = None
-            if code == 0:  # a clean stop: the learner left, or --max-batches
-                log.info("actor %s stopped", c.name)
-            elif c.starts <= max_restarts:
-                log.warning("actor %s exited with code %s: restarting it (%d/%d)", c.name, code, c.starts, max_restarts)
-                c.start()
-            else:
-                log.error("actor %s exited with code %s %d times: giving up on it", c.name, code, c.starts)
+            rc = self.learner.poll()
+            if rc is not None:
+                _print_epochs(self.run_dir / "metrics.csv", self.printed)
+                if rc == 0:
+                    return 0
+                raise RunFailed(f"the learner died (exit code {rc}); {_resume_hint(self.run_dir)} "
+                                f"Last log line: {self.learner.last_line()}")
+            for c in [*self.actors, *([self.gateway] if self.gateway is not None else [])]:
+                self._tend(c)
+            if self.actors and all(c.gave_up for c in self.actors):
+                self.learner.stop(timeout=120.0)
+                raise RunFailed("every actor failed repeatedly; the learner was stopped (see the actors' logs)")
+            self._watchdog()
+            time.sleep(0.2)
+
+    def _tend(self, c: object) -> None:
+        from launch.supervisor import Child
+
+        assert isinstance(c, Child)
+        code = c.exited()
+        if code is not None and not c.gave_up:
+            if c.failures > self.max_restarts:
+                log.error("%s exited with code %s %d times in a row: giving up on it", c.name, code, c.failures)
                 c.gave_up = True
-        if actors and all(c.gave_up for c in actors):
-            learner.stop(timeout=120.0)
-            raise RunFailed("every actor failed repeatedly; the learner was stopped (see the actors' logs)")
-        time.sleep(0.2)
+            else:
+                delay = c.schedule_restart()
+                (log.warning if code else log.info)("%s exited with code %s%s; a restart is due in %.0f s", c.name,
+                                                    code, f" (failure {c.failures}/{self.max_restarts})"
+                                                    if c.failures else "", delay)
+        if c.due() and self.learner_alive():  # a learner that is finishing gets no new actors
+            log.warning("%s exited while the learner runs: restarting it (start %d)", c.name, c.starts + 1)
+            c.start()
+
+    def _watchdog(self) -> None:
+        now = time.monotonic()
+        if self.actors_alive() > 0:
+            self.last_actor = now
+        elif now - self.last_actor > self.watchdog:
+            self.learner.stop(timeout=120.0)
+            raise RunFailed(f"no actor has been alive for {self.watchdog:.0f} s; the learner was stopped "
+                            f"({_resume_hint(self.run_dir)})")
+
+
+def _resume_hint(run_dir: Path) -> str:
+    """Where to continue from, naming a checkpoint only if one exists."""
+    ckpts = checkpoint_files(run_dir / "checkpoints")
+    if not ckpts:
+        return "no checkpoint was written yet: start the run again."
+    return f"its newest checkpoint is {ckpts[-1]}: continue with --resume {run_dir.name}."
 
 
 def _print_epochs(path: Path, printed: int) -> int:

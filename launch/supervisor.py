@@ -1,8 +1,10 @@
 """Child processes of `launch.local`: spawned on loopback, watched, restarted, stopped cleanly.
 
-Every child is told the launcher's pid (QROUTE_PARENT_PID) and sets PR_SET_PDEATHSIG = SIGTERM
-itself at start (common.process), so that even a `kill -9` of the launcher leaves no orphans;
-actors also stop by themselves when the learner's liveliness token goes away.
+Every child gets PR_SET_PDEATHSIG = SIGTERM in the fork, before exec (common.process), so that
+even a `kill -9` of the launcher leaves no orphans -- the Rerun viewer binary included; the roles
+also check the launcher's pid (QROUTE_PARENT_PID) at start. Actors also stop by themselves when
+the learner is gone. A child that exits is restarted after a backoff that doubles with each
+consecutive failure (1 s, 2 s, ... at most 30 s).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.process import ENV as PARENT_ENV
+from common.process import pdeathsig_preexec
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +34,9 @@ class Child:
     starts: int = 0
     exits: list[int] = field(default_factory=list)
     gave_up: bool = False
+    env: dict[str, str] = field(default_factory=dict)  # extra environment (the run secret)
+    failures: int = 0  # consecutive failed exits (for the backoff)
+    restart_at: float | None = None  # when an exited child is due to start again
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -38,8 +44,30 @@ class Child:
             out.write(f"--- start {self.starts} at {time.strftime('%H:%M:%S')}: {' '.join(self.argv)}\n".encode())
             out.flush()
             self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
+                                         env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid()),
+                                              **self.env},
+                                         preexec_fn=pdeathsig_preexec)
         self.starts += 1
+        self.restart_at = None
+
+    def exited(self) -> int | None:
+        """The exit code when the child has just exited (recorded once), else None."""
+        code = self.poll()
+        if code is None or self.proc is None:
+            return None
+        self.exits.append(code)
+        self.proc = None
+        self.failures = self.failures + 1 if code != 0 else 0
+        return code
+
+    def schedule_restart(self) -> float:
+        """Plan a restart after the backoff; returns the delay in seconds."""
+        delay = min(30.0, 2.0 ** max(0, self.failures - 1)) if self.failures else 1.0
+        self.restart_at = time.monotonic() + delay
+        return delay
+
+    def due(self) -> bool:
+        return self.proc is None and self.restart_at is not None and time.monotonic() >= self.restart_at
 
     def poll(self) -> int | None:
         return None if self.proc is None else self.proc.poll()

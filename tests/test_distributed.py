@@ -20,6 +20,7 @@ from actors.worker import Actor, ActorOptions
 from common.config import config_from_dict
 from common.rerun_log import read_recording
 from common.wire import keys
+from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import latest_checkpoint, load_checkpoint
@@ -66,7 +67,7 @@ def _metrics(run_dir: Path) -> list[dict[str, str]]:
 
 def _check_counting(run_dir: Path) -> dict:
     stats = json.loads((run_dir / "learner_stats.json").read_text())
-    assert sum(stats["received"].values()) == stats["accepted"] + stats["dropped_stale"]
+    assert sum(stats["received"].values()) == stats["accepted"] + stats["dropped_stale"] + stats["skipped_steps"]
     assert stats["duplicates"] == 0
     for src, seqs in stats["seen"].items():
         assert len(seqs) == len(set(seqs)) == stats["received"][src]
@@ -151,8 +152,10 @@ def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path)
     p = _launch(tmp_path, "kill", "--actors", "2", "--epochs", "3", "--batches", "20", "--port", str(port), *SMALL)
     versions: list[int] = []
     with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as s:
-        sub = s.declare_subscriber(keys.weights("kill"),
-                                   lambda m: versions.append(WeightsMessage.peek(m.payload.to_bytes())[1]))
+        def seen(m: zenoh.Sample) -> None:  # the launcher's secret is not ours: read the version only
+            versions.append(WeightsMessage.peek(RunAuth.unverified_body(m.payload.to_bytes()))[1])
+
+        sub = s.declare_subscriber(keys.weights("kill"), seen)
         _wait(lambda: bool(versions) and max(versions) >= 8, 300)
         victim = _pids("-m actors", "--run-id kill", "--actor-id a0")
         assert len(victim) == 1
@@ -227,9 +230,9 @@ def test_stale_and_garbled_batches_are_dropped_and_counted(tmp_path: Path) -> No
     out, _ = learner.communicate(timeout=120)
     assert learner.returncode == 0 and actor.returncode == 0, out + actor.stderr
     stats = _check_counting(tmp_path / "st")
-    assert stats["garbled"] == len(garbage)
+    assert stats["rejected"] == {"garbled": len(garbage) - 1, "wrong_problem": 1}
     assert stats["dropped_stale"] > 0 and stats["accepted"] == 12
-    assert out.count("dropped a garbled rollout payload") == len(garbage)
+    assert out.count("rejected a rollout batch") == len(garbage)
     rows = _metrics(tmp_path / "st")
     assert int(rows[0]["dropped_batches"]) == stats["dropped_stale"] + len(garbage)
     assert 0 < float(rows[0]["importance"]) <= 1.0

@@ -117,7 +117,7 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
           "--out", "x"], "--decode must be"),
         (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "BAD", "--out", "x"], "negative demand"),
         (["-m", "launch.local", "--actors", "2", "--set", "train.batch_size=-4"], "train.batch_size"),
-        (["-m", "launch.local", "--actors", "2", "--run-id", "a/b"], "run id 'a/b' may only hold"),
+        (["-m", "launch.local", "--actors", "2", "--run-id", "a/b"], "run id 'a/b' must be 1-64"),
         (["-m", "actors", "--run-id", "r", "--max-inflight", "0"], "--max-inflight must be > 0"),
         (["-m", "learner", "--run-id", "r", "--publish-every", "0"], "--publish-every must be > 0"),
         (["-m", "qpu_gateway", "--run-id", "r", "--rounds", "0"], "--rounds must be > 0"),
