@@ -31,6 +31,7 @@ from common.config import load_config  # noqa: E402
 from common.model.policy import AttentionModel  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate  # noqa: E402
+from learner.intake import Intake  # noqa: E402
 from learner.trainer import reinforce_step  # noqa: E402
 
 
@@ -44,6 +45,7 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
     bl_policy = copy.deepcopy(policy).eval()
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
+    intake = Intake(load_config(f"kool-{env}{n}", overrides=[*over, f"train.batch_size={bs}"]))
     res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "compile_decoder": compile_decoder,
                  "threads": torch.get_num_threads(),
                  "torch": torch.__version__, "params": sum(p.numel() for p in policy.parameters())}
@@ -54,7 +56,8 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
         with torch.inference_mode():
             bl = bl_policy.decode(inst, "greedy").cost
         t1 = time.perf_counter()
-        reinforce_step(policy, opt, inst, lambda _inst, _cost, bl=bl: bl, gen, 1.0)  # the trainer's own step
+        # the trainer's own step, its intake included (the batch's routes replayed, costs checked)
+        reinforce_step(policy, opt, inst, lambda _inst, _cost, bl=bl: bl, gen, 1.0, intake, 1000 + i)
         t2 = time.perf_counter()
         if i >= warmup:
             t_bl.append(t1 - t0)

@@ -94,6 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress = not a.no_progress
     if a.resume:
         run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
+        keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         extra = {"epochs": a.epochs} if a.epochs is not None else None
         trainer = Trainer.resume(run_dir, progress, extra)
         log.info("resuming %s at epoch %d, version %d", run_dir, trainer.epoch, trainer.version)
@@ -134,6 +135,7 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         raise ConfigError("--max-restarts must be >= 0")
     if a.resume:
         run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
+        keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         if not (run_dir / "checkpoints").is_dir():
             raise ConfigError(f"no run to resume at {run_dir}")
         run_id, runs_dir = run_dir.name, run_dir.parent

@@ -108,6 +108,21 @@ class Child:
         return (errors or lines or [""])[-1]
 
 
+def pids_matching(*needles: str) -> list[int]:
+    """Processes whose command line holds every needle (from /proc): finding a run's roles."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if all(n in cmd for n in needles):
+            found.append(int(d.name))
+    return found
+
+
 def python_module(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 

@@ -1,1 +1,1 @@
-"""The QPU gateway: packs quantum-head circuits of many actors onto a chip (not built yet)."""
+"""The QPU gateway: packs quantum-head circuits of many actors onto a chip and answers them."""

@@ -23,6 +23,7 @@ from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
+from launch.supervisor import pids_matching
 from learner.checkpoint import latest_checkpoint, load_checkpoint
 from learner.trainer import Trainer
 from tests.test_rerun import check_curves
@@ -40,17 +41,7 @@ def _launch(tmp: Path, run: str, *args: str) -> subprocess.Popen[str]:
 
 
 def _pids(*needles: str) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if all(n in cmd for n in needles):
-            out.append(int(d.name))
-    return out
+    return pids_matching(*needles)
 
 
 def _wait(pred, timeout: float = 120.0) -> None:  # a bound against hangs, not a timing assertion

@@ -85,7 +85,10 @@ class RunAuth:
 
     def _tag(self, key: str, body: bytes) -> bytes:
         assert self._secret is not None
-        return hmac.new(self._secret, key.encode() + b"\0" + body, hashlib.sha256).digest()
+        h = hmac.new(self._secret, key.encode(), hashlib.sha256)
+        h.update(b"\0")
+        h.update(body)  # no concatenated copy of a multi-MB payload
+        return h.digest()
 
     @staticmethod
     def unverified_body(payload: bytes) -> bytes:

@@ -1,17 +1,23 @@
 """Messages between roles: msgpack maps with a schema version, tensors as raw little-endian bytes.
 
-Never pickle. Every decoder checks types, shapes and ranges and raises :class:`WireError` (one
-line naming the problem) on anything malformed, so a garbled payload is logged and dropped by the
-receiver instead of crashing it.
+Never pickle. Every decoder checks types, shapes, integer ranges (0..2^63-1), ids
+(`keys.valid_chunk`) and the finiteness of every float, and raises :class:`WireError` (one line
+naming the problem) on anything malformed, so a garbled payload is logged and dropped by the
+receiver instead of crashing it. Decoding is structural only: what a well-formed message means is
+checked at each role's intake (the learner's in learner/intake.py), and who sent it by the run
+tag around the payload (common/wire/auth.py).
 
 - :class:`WeightsMessage`: a policy's `state_dict` as safetensors bytes plus a header (kind
   `policy` or `baseline`, version, config hash, baseline version, whether actors must roll out the
   baseline, and the run's configuration so that an actor started by hand can adopt it).
 - :class:`AckMessage`: the learner's acknowledgements `{actor:incarnation: last sequence number
   handled}` after each batch, which actors use for flow control.
-- :class:`RolloutBatch`: the instances an actor sampled, the routes, costs, baseline costs, the
-  actor's log-likelihoods, the policy and baseline versions, the actor id, its incarnation and a
-  sequence number.
+- :class:`RolloutBatch`: the instances an actor sampled and their data seed, the routes, costs,
+  baseline costs, the actor's log-likelihoods, the policy and baseline versions, the actor id,
+  its incarnation and a sequence number.
+- :class:`QpuJob`: one layer's quantum-head angles for the QPU gateway, with layout, orientation,
+  shots, a deadline and the asking client's id.
+- :class:`QpuReply`: the gateway's answer to one job: values and standard errors, or an error.
 """
 
 from __future__ import annotations

@@ -1,0 +1,109 @@
+"""The learner intake's cost: what checking a rollout batch adds to the learner's time.
+
+Per batch (kool-cvrp20 model, d_h 128, 3 layers; CVRP20, batch 512 by default), timed separately
+on one genuine sealed batch: the intake (`Intake.admit`: tag check, decoding, the instances
+regenerated from the data seed, the routes replayed through the env, costs compared) and the
+update that follows (`Trainer.apply`: teacher-forced log-likelihood with the intake's replay,
+backward, clip, Adam). The update no longer replays the routes itself, so the intake's *net* cost
+is its time minus that replay. Also the serial step with and without the intake.
+
+    python benchmarks/intake_cost.py [--n 20] [--batch 512] [--reps 10] [--threads 2]
+
+Prints the machine, then JSON lines; the last starts with RESULT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch  # noqa: E402
+
+from benchmarks.machine import describe, machine_info  # noqa: E402
+from common.config import load_config  # noqa: E402
+from common.threads import set_threads  # noqa: E402
+from common.vrp import generate, replay, stream_seed  # noqa: E402
+from common.wire import keys  # noqa: E402
+from common.wire.auth import RunAuth  # noqa: E402
+from common.wire.messages import RolloutBatch  # noqa: E402
+from learner.trainer import Trainer, reinforce_step  # noqa: E402
+
+
+def _median(f, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=512)
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    set_threads(a.threads)
+    print(describe())
+    cfg = load_config(f"kool-cvrp{a.n}", overrides=[f"train.batch_size={a.batch}", "train.val_size=64",
+                                                     "train.ttest_size=64", "train.warmup_epochs=0"])
+    t = Trainer(cfg, Path(tempfile.mkdtemp()) / "intake", progress=False)
+    auth = RunAuth(bytes(range(32)))
+    t.intake.auth = auth
+    t.begin_epoch()
+    key = keys.rollouts("bench", "a0")
+    seed = stream_seed(1, 2)
+    inst = generate(cfg.problem, a.batch, seed)
+    with torch.no_grad():
+        roll = t.policy.train().decode(inst, "sample", torch.Generator().manual_seed(0))
+        bl_cost = t.policy.eval().decode(inst, "greedy").cost  # as an actor sends it: no rollout at the learner
+    t.policy.train()
+    payload = auth.seal(key, RolloutBatch("a0", 1, 0, 0, t.baseline.updates, inst, roll.actions, roll.cost,
+                                          roll.log_likelihood, bl_cost, seed).encode())
+
+    def admit():
+        t.intake.seen.clear()
+        v = t.intake.admit(payload, key, t.version)
+        assert v.outcome == "accepted", v.outcome
+        return v
+
+    admit()
+    intake_s = _median(admit, a.reps)
+    replay_s = _median(lambda: replay(inst, roll.actions), a.reps)
+    v = admit()
+
+    def apply():
+        t.version = 0
+        t.apply(v.admitted)
+
+    apply()
+    update_s = _median(apply, a.reps)
+    # the serial step, with and without the intake (the trainer's own step function)
+    opt, gen = t.optimizer, torch.Generator().manual_seed(0)
+    bl = torch.zeros(a.batch)
+    with_t, without_t = [], []
+    for _ in range(a.reps):  # interleaved, so that drift in the machine's speed hits both alike
+        with_t.append(_median(lambda: reinforce_step(t.policy, opt, inst, lambda i, c: bl, gen, 1.0, t.intake, seed),
+                              1))
+        without_t.append(_median(lambda: reinforce_step(t.policy, opt, inst, lambda i, c: bl, gen, 1.0), 1))
+    serial_with, serial_without = statistics.median(with_t), statistics.median(without_t)
+    res = {"n": a.n, "batch": a.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
+           "replay_ms": 1e3 * replay_s, "update_ms": 1e3 * update_s,
+           "intake_share_of_learner": intake_s / (intake_s + update_s),
+           "net_intake_share": (intake_s - replay_s) / (intake_s + update_s),
+           "serial_step_ms_with_intake": 1e3 * serial_with, "serial_step_ms_without": 1e3 * serial_without,
+           "serial_overhead": serial_with / serial_without - 1, "machine": machine_info()}
+    print("RESULT " + json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
