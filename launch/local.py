@@ -322,9 +322,10 @@ class Watch:
                 c.gave_up = True
             else:
                 delay = c.schedule_restart()
-                (log.warning if code else log.info)("%s exited with code %s%s; a restart is due in %.0f s", c.name,
-                                                    code, f" (failure {c.failures}/{self.max_restarts})"
-                                                    if c.failures else "", delay)
+                if code or self.learner_alive():  # a clean stop because the learner is finishing is no news
+                    (log.warning if code else log.info)("%s exited with code %s%s; a restart is due in %.0f s",
+                                                        c.name, code, f" (failure {c.failures}/{self.max_restarts})"
+                                                        if c.failures else "", delay)
         if c.due() and self.learner_alive():  # a learner that is finishing gets no new actors
             log.warning("%s exited while the learner runs: restarting it (start %d)", c.name, c.starts + 1)
             c.start()
