@@ -37,10 +37,11 @@ from common.vrp import generate, stream_seed
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
+from common.wire.protocol import Stream, ack_key
 
 log = logging.getLogger(__name__)
 
-ACTOR_DATA, ACTOR_SAMPLE = 10, 11  # seed-stream tags
+ACTOR_DATA, ACTOR_SAMPLE = Stream.ACTOR_DATA, Stream.ACTOR_SAMPLE  # seed-stream tags
 
 
 @dataclass
@@ -82,7 +83,7 @@ class Actor:
         self.learner_seen = False
         self._lock = threading.Lock()
         self._pending: dict[str, WeightsMessage] = {}
-        self._source = f"{opts.actor_id}:{opts.incarnation}"
+        self._source = ack_key(opts.actor_id, opts.incarnation)
         self._num = zlib.crc32(opts.actor_id.encode())
 
     # ------------------------------------------------------------------ callbacks (zenoh threads)

@@ -39,10 +39,11 @@ from common.config import load_config  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate, stream_seed  # noqa: E402
 from common.vrp.reference import solve_pyvrp  # noqa: E402
+from common.wire.protocol import Stream  # noqa: E402
 
 # Kool, van Hoof & Welling (2019), Table 1: AM greedy and AM sampling (1280), n = 20.
 PUBLISHED = {"cvrp": {"greedy": 6.40, "sampling": 6.25}, "sdvrp": {"greedy": 6.39, "sampling": 6.25}}
-TEST_TAG = 77  # seed-stream tag of this benchmark's test instances
+TEST_TAG = Stream.TEST  # seed-stream tag of this benchmark's test instances
 # Learning rates for the short budget (Kool et al.: 1e-4 for 128 M episodes); SDVRP at 1e-3
 # degraded in its last epoch here (docs/quality_sdvrp20_lr1e-3.json).
 DEFAULT_LR = {"cvrp": 1e-3, "sdvrp": 3e-4}

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
+from common.wire.protocol import ORIENTATIONS
 
 
 @dataclass
@@ -144,7 +145,7 @@ class Config:
             (m.ff_hidden >= 1, "model.ff_hidden must be >= 1"),
             (m.normalization in ("batch", "instance", "layer"), f"model.normalization: {m.normalization!r}"),
             (m.tanh_clip > 0, "model.tanh_clip must be > 0"),
-            (m.orientation in ("QK", "KK", "KQ", "QQ"), f"model.orientation: {m.orientation!r}"),
+            (m.orientation in ORIENTATIONS, f"model.orientation: {m.orientation!r}"),
             (t.epochs >= 0 and t.batches_per_epoch >= 1, "train.epochs >= 0 and batches_per_epoch >= 1"),
             (t.batch_size >= 2, "train.batch_size must be >= 2"),
             (t.lr > 0 and math.isfinite(t.lr), f"train.lr must be positive, got {t.lr}"),

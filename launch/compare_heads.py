@@ -27,13 +27,14 @@ from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, run_main
 from common.threads import set_threads
 from common.vrp import Instances, generate, stream_seed
+from common.wire.protocol import Stream
 
 log = logging.getLogger(__name__)
 
 KINDS = ("quantum", "classical")
 COLUMNS = ["kind", "seed", "epoch", "episodes", "val_cost", "train_cost", "baseline_cost", "win_rate",
            "baseline_updates", "epoch_s", "advantage_std", "grad_norm", "grad_norm_max"]
-VAL_TAG = 101  # seed-stream tag of the common validation set
+VAL_TAG = Stream.COMPARE_VAL  # seed-stream tag of the common validation set
 
 
 def head_configs(preset: str, overrides: list[str]) -> dict[str, Config]:

@@ -38,6 +38,7 @@ from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long
 from common.vrp.reference import solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
 from common.wire.auth import RunAuth
+from common.wire.protocol import Stream
 from common.wire.session import add_zenoh_args, session_from_args
 
 log = logging.getLogger(__name__)
@@ -79,7 +80,7 @@ def load_instances(spec: str, split: bool | None, num: int, seed: int) -> list[F
         return [read_instance(f, split) for f in files]
     if spec in PRESETS:
         cfg = load_config(spec)
-        inst = generate(cfg.problem, num, stream_seed(seed, 99))
+        inst = generate(cfg.problem, num, stream_seed(seed, Stream.EVAL))
         km = km_per_unit(cfg.problem)  # japan-proxy: costs in km; the model keeps the preset's frame
         out = []
         for i in range(num):

@@ -29,6 +29,7 @@ from common.quantum.remote import GatewayClient, attach_gateway
 from common.threads import set_threads
 from common.vrp.env import Instances
 from common.vrp.validate import actions_to_routes
+from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 
 log = logging.getLogger("launch.hardware_episode")
@@ -62,7 +63,7 @@ def get_policy(a: argparse.Namespace, run_dir: Path):  # -> AttentionModel
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m launch.hardware_episode", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--layout", nargs="+", default=["line6", "factorized"], choices=("line6", "4q", "factorized"))
+    ap.add_argument("--layout", nargs="+", default=["line6", "factorized"], choices=LAYOUTS)
     ap.add_argument("--backend", default="sampled", choices=("exact", "sampled", "pyquil"))
     ap.add_argument("--target", default="pyqvm")
     ap.add_argument("--chip", default="aspen-8")

@@ -28,6 +28,7 @@ from common.errors import run_main
 from common.quantum.remote import GatewayClient, attach_gateway
 from common.threads import set_threads
 from common.vrp import generate
+from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 
 
@@ -40,7 +41,9 @@ def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, ro
         t = threading.Thread(target=gw.serve, args=(gs, "study"), daemon=True)
         t.start()
         time.sleep(0.2)
-        attach_gateway(policy, GatewayClient(cs, "study", layout, "QK", shots))
+        # the model's own orientation, as actors send it
+        orientation = next((m.orientation for m in policy.modules() if hasattr(m, "orientation")), "QK")
+        attach_gateway(policy, GatewayClient(cs, "study", layout, orientation, shots))
         try:
             with torch.no_grad():
                 out = policy.decode(inst, "greedy")
@@ -63,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--shots", type=int, nargs="+", default=[50, 100, 200, 500, 1000, 2000, 5000])
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.005, 0.01, 0.02, 0.05])
     ap.add_argument("--noise-shots", type=int, default=500)
-    ap.add_argument("--layout", default="factorized", choices=("line6", "4q", "factorized"))
+    ap.add_argument("--layout", default="factorized", choices=LAYOUTS)
     ap.add_argument("--out", default="runs/qpu-study")
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--seed", type=int, default=0)

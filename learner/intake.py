@@ -42,6 +42,7 @@ from common.vrp.env import Instances, Trajectory, replay
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WireError
+from common.wire.protocol import ack_key
 
 log = logging.getLogger(__name__)
 
@@ -71,9 +72,7 @@ class Verdict:
     source: str = ""
 
 
-def source_key(actor: str, incarnation: int) -> str:
-    """The key of an actor incarnation in acknowledgements and counters ("a0:123")."""
-    return f"{actor}:{incarnation}"
+source_key = ack_key  # the key of an actor incarnation in acknowledgements and counters ("a0:123")
 
 
 @dataclass

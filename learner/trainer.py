@@ -35,6 +35,7 @@ from common.vrp import generate, stream_seed
 from common.vrp.env import Instances, Trajectory
 from common.vrp.generate import km_per_unit
 from common.wire.messages import RolloutBatch
+from common.wire.protocol import Stream
 from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, WarmupBaseline
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.intake import Admitted, Intake, Rejected, finite_module, finite_tree
@@ -48,8 +49,8 @@ METRICS = ["epoch", "version", "cost", "baseline_cost", "win_rate", "loss", "lr"
            "accepted_batches", "dropped_batches", "advantage_std", "grad_norm_max", "cost_km", "val_cost_km",
            "rejected_batches", "skipped_steps"]
 
-# Seed-stream tags (the data of epoch e, batch b is stream_seed(seed, TAG, e, b)).
-DATA, VAL, HELD, INIT, CALIB = 0, 1, 2, 3, 4
+# Seed-stream tags (common/wire/protocol.py): the data of epoch e, batch b is stream_seed(seed, DATA, e, b).
+DATA, VAL, HELD, INIT, CALIB = Stream.DATA, Stream.VAL, Stream.HELD, Stream.INIT, Stream.CALIB
 
 
 def build_baseline(cfg: Config, policy: AttentionModel) -> Baseline:

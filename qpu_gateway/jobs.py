@@ -32,10 +32,11 @@ from common.quantum.circuits import (
 )
 from common.quantum.statevector import LINE6_OBSERVABLES
 from common.wire.messages import QpuJob
+from common.wire.protocol import LAYOUT_WIDTH
 
 PAIR_COLUMNS = {"4q": ((0, 2), (1, 3)),
                 "line6": tuple((a - 1, b - 1) for a, b in LINE6_OBSERVABLES)}
-WIDTH = {"4q": 4, "line6": 6, "factorized": 2}
+WIDTH = LAYOUT_WIDTH
 
 
 @dataclass(frozen=True)

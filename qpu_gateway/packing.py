@@ -19,9 +19,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common.errors import ConfigError
+from common.wire.protocol import LAYOUT_WIDTH
 from qpu_gateway.topology import Chip
 
-SIZES = {"line6": 6, "4q": 4, "factorized": 2}
+SIZES = LAYOUT_WIDTH  # qubits per placement
 
 
 def placements(chip: Chip, layout: str) -> list[tuple[int, ...]]:

@@ -38,6 +38,7 @@ from common.rerun_log import Recorder
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import QpuJob, QpuReply, WireError
+from common.wire.protocol import LAYOUTS
 from qpu_gateway.backends import Backend, Call, build_call
 from qpu_gateway.jobs import Task, circuit_count, estimate, exact_values, expand, settings_per_circuit
 from qpu_gateway.packing import Packing, pack
@@ -138,7 +139,7 @@ class Gateway:
         """Rerun: the chip's qubits and couplers with the placements of every layout."""
         if not self.recorder.enabled:
             return
-        placements = {lay: self.packing(lay).placements for lay in ("line6", "4q", "factorized")}
+        placements = {lay: self.packing(lay).placements for lay in LAYOUTS}
         self.recorder.chip(sorted(self.chip.qubits), self.chip.edges, chip_coords(self.chip), placements)
 
     def _log_stats(self, latency_ms: float) -> None:

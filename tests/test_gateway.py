@@ -15,9 +15,10 @@ from pyquil.quilbase import Gate
 
 from common.errors import ConfigError
 from common.quantum.circuits import pair_program_4q, pair_program_line6, state_program, wavefunction
+from common.wire.protocol import LAYOUT_WIDTH
 from qpu_gateway.backends import Slot, slot_probabilities, slot_probabilities_pyquil
 from qpu_gateway.native import _H, _X, check_native, compile_native, native_1q, rx, ry, rz, xy_matrix, zyz
-from qpu_gateway.packing import SIZES, pack, placements
+from qpu_gateway.packing import pack, placements
 from qpu_gateway.topology import Chip, from_user, line, load_chip, square_lattice
 
 
@@ -44,7 +45,7 @@ def _brute_force(chip: Chip, layout: str) -> int:
 def _is_valid(chip: Chip, layout: str, plc: tuple[int, ...]) -> bool:
     need = {"line6": [(i, i + 1) for i in range(5)], "4q": [(0, 1), (1, 2), (2, 3), (3, 0)],
             "factorized": [(0, 1)]}[layout]
-    return len(set(plc)) == SIZES[layout] and all(chip.has_edge(plc[a], plc[b]) for a, b in need)
+    return len(set(plc)) == LAYOUT_WIDTH[layout] and all(chip.has_edge(plc[a], plc[b]) for a, b in need)
 
 
 @pytest.mark.parametrize("layout", ["line6", "4q", "factorized"])

@@ -33,7 +33,8 @@ from common.quantum.statevector import LINE6_CNOTS, LINE6_OBSERVABLES
 warnings.filterwarnings("ignore", message="Call to deprecated", module=r"pyquil\..*")
 warnings.filterwarnings("ignore", message="Call to deprecated", module=__name__)
 
-LAYOUTS = ("4q", "line6", "factorized")
+from common.wire.protocol import LAYOUTS  # noqa: E402  (re-exported: the names live in one place)
+
 BASES = "XYZ"
 
 

@@ -14,6 +14,8 @@ from functools import reduce
 
 import numpy as np
 
+from common.wire.protocol import ORIENTATIONS as PROTOCOL_ORIENTATIONS
+
 I2 = np.eye(2, dtype=complex)
 X = np.array([[0, 1], [1, 0]], dtype=complex)
 Y = np.array([[0, -1j], [1j, 0]], dtype=complex)
@@ -28,6 +30,7 @@ ORIENTATIONS: dict[str, tuple[tuple[int, int], tuple[int, int]]] = {
     "KQ": ((1, 4), (3, 2)),
     "QQ": ((4, 1), (3, 2)),
 }
+assert tuple(ORIENTATIONS) == PROTOCOL_ORIENTATIONS  # the names are the wire protocol's
 
 
 def kron(*ms: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from common.errors import QrouteError
 from common.wire import keys as wire_keys
 from common.wire.auth import RunAuth
 from common.wire.messages import QpuJob, QpuReply, WireError
+from common.wire.protocol import LAYOUTS
 
 log = logging.getLogger(__name__)
 RETRYABLE = ("busy", "timeout")
@@ -148,6 +149,6 @@ def add_qpu_args(ap: Any) -> None:
     g = ap.add_argument_group("hardware-in-the-loop (QPU gateway)")
     g.add_argument("--qpu-gateway", default=None, metavar="RUN_ID",
                    help="evaluate the quantum heads on the QPU gateway serving this run id")
-    g.add_argument("--qpu-layout", default="line6", choices=("line6", "4q", "factorized"))
+    g.add_argument("--qpu-layout", default="line6", choices=LAYOUTS)
     g.add_argument("--qpu-shots", type=int, default=500)
     g.add_argument("--qpu-timeout", type=float, default=120.0, help="seconds to wait for one job's answer")

@@ -37,6 +37,7 @@ from torch import Tensor
 from common.errors import QrouteError
 from common.vrp.env import Instances
 from common.wire.keys import valid_chunk
+from common.wire.protocol import LAYOUTS, ORIENTATIONS
 
 SCHEMA = 1
 _DTYPES = {"f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dtype("<f8")),
@@ -283,8 +284,6 @@ class RolloutBatch:
 
 
 # ---------------------------------------------------------------------------- QPU gateway
-QPU_LAYOUTS = ("4q", "line6", "factorized")
-QPU_ORIENTATIONS = ("QK", "KK", "KQ", "QQ")
 MAX_QPU_HEADS, MAX_QPU_NODES, MAX_QPU_SHOTS = 64, 64, 1_000_000
 
 
@@ -319,11 +318,11 @@ class QpuJob:
             raise WireError("qpu_job: job_id must have 1..128 characters")
         client = _ident(obj, "client", k) if "client" in obj else "anon"
         layout = _field(obj, "layout", str, k)
-        if layout not in QPU_LAYOUTS:
-            raise WireError(f"qpu_job: layout {layout!r} (one of {', '.join(QPU_LAYOUTS)})")
+        if layout not in LAYOUTS:
+            raise WireError(f"qpu_job: layout {layout!r} (one of {', '.join(LAYOUTS)})")
         orientation = _field(obj, "orientation", str, k)
-        if orientation not in QPU_ORIENTATIONS:
-            raise WireError(f"qpu_job: orientation {orientation!r} (one of {', '.join(QPU_ORIENTATIONS)})")
+        if orientation not in ORIENTATIONS:
+            raise WireError(f"qpu_job: orientation {orientation!r} (one of {', '.join(ORIENTATIONS)})")
         shots = _field(obj, "shots", int, k)
         if not 0 <= shots <= MAX_QPU_SHOTS:
             raise WireError(f"qpu_job: shots {shots} out of range 0..{MAX_QPU_SHOTS}")
