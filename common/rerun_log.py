@@ -1,4 +1,4 @@
-"""Rerun logging: one recording per run, shared by every process (DESIGN.md "Rerun").
+"""Rerun logging: one recording per run, shared by every process (docs/design.md, A run on disk).
 
 Every process opens a stream with application id `qroute` and recording id = the run id, so the
 viewer merges what the learner, the actors and the gateway log. Library code gets a

@@ -25,6 +25,7 @@ import torch
 
 from common.config import load_config
 from common.errors import ConfigError, run_main
+from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayClient, attach_gateway
 from common.threads import set_threads
 from common.vrp.env import Instances
@@ -43,7 +44,8 @@ def episode_instance() -> Instances:
     return Instances(torch.tensor([LOCS]), torch.tensor([DEMAND], dtype=torch.float32), torch.tensor([10.0]), True)
 
 
-def get_policy(a: argparse.Namespace, run_dir: Path):  # -> AttentionModel
+def get_policy(a: argparse.Namespace, run_dir: Path) -> tuple[AttentionModel, str]:
+    """(policy, where it came from): a checkpoint's, or a small `paper` model trained here."""
     from learner.trainer import Trainer, policy_from_checkpoint
 
     if a.checkpoint:

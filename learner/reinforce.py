@@ -30,5 +30,5 @@ def learning_rate(cfg: TrainConfig, epoch: int) -> float:
 
 def importance_weights(log_likelihood: Tensor, behaviour_log_likelihood: Tensor) -> Tensor:
     """Truncated importance ratios min(1, p_theta / p_theta_v) of routes sampled under an older
-    policy version (DESIGN.md); detached, in [0, 1]."""
+    policy version (docs/design.md, Conventions); detached, in [0, 1]."""
     return (log_likelihood.detach() - behaviour_log_likelihood).clamp(max=0.0).exp()

@@ -4,7 +4,9 @@ A call (:class:`Call`) is one program for the chip: up to `rounds` rounds, each 
 disjoint placements with one circuit each, in the chip's native gates on its real qubits, rounds
 separated by an active RESET. Every slot's readout lands in its own `ro` bits.
 
-- `exact`: no circuits run; jobs are answered from the closed form (the gateway handles it).
+- `exact`: the service answers jobs from the closed form without building circuits
+  (`runs_circuits` is False); a call given to it directly (calibration, tests) returns each slot's
+  exact probabilities, no shots.
 - `sampled`: each slot's exact probabilities (pyquil's wavefunction simulator on the native
   program), multinomial shots, optional depolarising noise (per two-qubit gate, folded into a global
   depolarising channel of the slot) and readout error (p(0->1), p(1->0) per qubit), optionally

@@ -36,7 +36,7 @@ class ClassicalCompat(nn.Module):
 
 
 class QuantumCompat(nn.Module):
-    """4-qubit circuit heads: u_ij = w1 <S1.S3> + w2 <S2.S4> for key j, query i (DESIGN.md)."""
+    """4-qubit circuit heads: u_ij = w1 <S1.S3> + w2 <S2.S4> for key j, query i (docs/design.md, Conventions)."""
 
     def __init__(self, embed_dim: int, num_heads: int, orientation: str = "QK") -> None:
         super().__init__()

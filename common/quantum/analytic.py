@@ -1,6 +1,6 @@
 """Exact, differentiable quantum attention heads by factorisation.
 
-Circuit per (key i, query j) pair (DESIGN.md): qubits 1,2 hold
+Circuit per (key i, query j) pair (docs/design.md, Conventions): qubits 1,2 hold
 ``|K> = exp(-i a Z1 X2) Ry1(t1) Ry2(t2)|00>``, qubits 3,4 hold
 ``|Q> = exp(-i b Z3 X4) Ry3(p1) Ry4(p2)|00>``, then a layer of two commuting CNOTs
 (orientation QK: 4->1 and 2->3), then ``e1 = <S1.S3>``, ``e2 = <S2.S4>``.

@@ -1,6 +1,6 @@
 """pyquil programs for the three hardware layouts, and estimators from bitstrings.
 
-Layouts (DESIGN.md):
+Layouts (docs/design.md, Conventions):
 - `4q`: the pair circuit on four qubits (key on 1, 2; query on 3, 4); three measurement settings
   (every qubit in X, in Y, in Z), each giving one term of both <S1.S3> and <S2.S4>.
 - `line6`: the paper's SWAP-free layout on a path of six qubits, positions (query copy A q1, q2,

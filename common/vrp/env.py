@@ -1,6 +1,6 @@
 """Batched SDVRP / CVRP environment in torch: one implementation, a `split` switch.
 
-Conventions (DESIGN.md): node 0 is the depot, actions are node indices, the route starts and
+Conventions (docs/design.md, Conventions): node 0 is the depot, actions are node indices, the route starts and
 ends at the depot. Demands are kept in integer units (as float tensors) so that deliveries are
 exact; the model sees them divided by the capacity (capacity 1).
 

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of a run, in one place (DESIGN.md "Transport").
+"""Every Zenoh key expression of a run, in one place (docs/design.md, Wire protocol).
 
     qroute/<run>/weights               policy weights (latest version; also answered as a query)
     qroute/<run>/baseline              baseline-policy weights (same message type)
