@@ -34,7 +34,7 @@ class ProblemConfig:
     """Vehicle capacity in the same units; the model sees demand / capacity."""
     source: str = "uniform"
     """`uniform`: depot and customers uniform in the unit square; `japan-proxy`: `num_customers` of
-    the 288 suppliers of data/japan-proxy (factory at Anjo as depot, demands and capacity from the file)."""
+    the 288 suppliers of common/data/japan-proxy (factory at Anjo as depot, demands and capacity from the file)."""
     max_haul_km: float = 0.0
     """japan-proxy: suppliers farther than this from the factory (km) are served by dedicated trips
     and taken out of the policy's routing (common/vrp/haul.py); 0: the policy routes every supplier."""

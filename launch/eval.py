@@ -1,6 +1,6 @@
 """Evaluate a trained policy on instance files or a preset's random instances.
 
-    python -m launch.eval --checkpoint runs/RUN --instances ../shared/data/instances/CVRP/A \\
+    python -m launch.eval --checkpoint runs/RUN --instances common/data/instances/CVRP/A \\
         --decode greedy|sample:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
     python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
         [--sets A,P] [--limit K] --out DIR
@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common import data_path
 from common.config import PRESETS, load_config
 from common.errors import ConfigError, InstanceError, run_main
 from common.model.policy import AttentionModel, Rollout
@@ -121,7 +122,7 @@ def file_reference(fi: FileInstance) -> tuple[float | None, str]:
     return None, ""
 
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "instances"
+DATA = data_path("instances")  # shipped with the package (common/data/README.md)
 SUITES = {
     "cvrplib": [("CVRP", name) for name in ("A", "B", "E", "P", "X", "XML100")],
     "dimacs-sdvrp": [("SDVRP", name) for name in ("SET-1", "SET-2", "SET-4")],

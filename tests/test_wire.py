@@ -123,3 +123,15 @@ def test_keys_are_one_place_and_reject_wildcards() -> None:
             keys.rollouts("r1", bad)
     assert SCHEMA == 1
     assert load_config("paper").model_hash() != load_config("paper-classical").model_hash()
+
+
+def test_seed_streams_are_fixed_whatever_type_names_the_tag() -> None:
+    """The seed tags decide every run's data: the values (pinned here) must never move, and an
+    IntEnum tag must give what its plain value gives (repr of an enum member differs)."""
+    from common.vrp import stream_seed
+    from common.wire.protocol import Stream
+
+    assert stream_seed(1234, Stream.DATA, 0, 0) == stream_seed(1234, 0, 0, 0) == 6474537224674545341
+    assert stream_seed(1234, Stream.ACTOR_DATA, 77, 3, 5) == 1263130189995896834
+    assert stream_seed(0, Stream.EVAL) == 4628808287137726864
+    assert len({int(s) for s in Stream}) == len(Stream)  # no two streams share a tag

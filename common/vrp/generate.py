@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import hashlib
 from functools import cache
-from pathlib import Path
 
 import torch
 
+from common import data_path
 from common.config import ProblemConfig
 from common.vrp.env import Instances
 from common.vrp.haul import take_out_long_hauls
@@ -15,11 +15,12 @@ from common.vrp.haul import take_out_long_hauls
 
 def stream_seed(base: int, *parts: int) -> int:
     """A 63-bit seed for (base, epoch, batch, ...): the same data stream on every run and resume."""
-    h = hashlib.sha256(repr((base, *parts)).encode()).digest()
+    # plain ints: an IntEnum tag (common/wire/protocol.Stream) must give the seed its value gives
+    h = hashlib.sha256(repr((int(base), *(int(p) for p in parts))).encode()).digest()
     return int.from_bytes(h[:8], "little") & ((1 << 63) - 1)
 
 
-JAPAN_PROXY = Path(__file__).resolve().parents[2] / "data" / "japan-proxy" / "japan-proxy.vrp"
+JAPAN_PROXY = data_path("japan-proxy", "japan-proxy.vrp")
 
 
 @cache
