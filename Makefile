@@ -25,6 +25,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy common learner actors qpu_gateway launch
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/train_throughput.py

@@ -166,7 +166,8 @@ class Recorder:
 
 
 def route_trips(actions: list[int]) -> list[list[int]]:
-    trips, cur = [], []
+    trips: list[list[int]] = []
+    cur: list[int] = []
     for a in actions:
         if a == 0:
             if cur:

@@ -22,6 +22,7 @@ import signal
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -35,6 +36,7 @@ from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.session import free_port, open_session
+from launch.supervisor import Child, python_module, wait_port
 from learner.checkpoint import checkpoint_files
 
 log = logging.getLogger("launch.local")
@@ -127,44 +129,60 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
-    """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
-    from launch.supervisor import Child, python_module, wait_port
+@dataclass
+class Plan:
+    """A distributed run as data: which children, with which arguments, where (one function builds
+    it, `plan_run`; `Watch` supervises it)."""
 
-    if a.max_restarts < 0:
-        raise ConfigError("--max-restarts must be >= 0")
+    run_id: str
+    run_dir: Path
+    port: int
+    threads: int
+    learner: Child
+    actors: list[Child]
+    gateway: Child | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def children(self) -> list[Child]:
+        return [self.learner, *([self.gateway] if self.gateway else []), *self.actors]
+
+
+def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path]:
+    """(run id, run folder) of a new or resumed run; a bad value fails here, before any process starts."""
     if a.resume:
         run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
         keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         if not (run_dir / "checkpoints").is_dir():
             raise ConfigError(f"no run to resume at {run_dir}")
-        run_id, runs_dir = run_dir.name, run_dir.parent
-    else:
-        cfg = load_config(a.preset, a.config, overrides)  # a bad value fails here, before any process starts
-        run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
-        runs_dir = Path(a.runs_dir)
-        run_dir = runs_dir / run_id
-        if (run_dir / "checkpoints").exists():
-            raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
+        return run_dir.name, run_dir
+    cfg = load_config(a.preset, a.config, overrides)
+    run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
+    run_dir = Path(a.runs_dir) / run_id
+    if (run_dir / "checkpoints").exists():
+        raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
+    return run_id, run_dir
+
+
+def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str]) -> Plan:
+    """The learner, the actors and (with --gateway) the QPU gateway of a run, with their arguments
+    and a fresh run secret in their environment (never on a command line or on disk)."""
+    run_id, run_dir = _run_folder(a, overrides)
+    runs_dir, logs = run_dir.parent, run_dir / "logs"
     port = a.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     threads = a.threads or max(1, (os.cpu_count() or 1) // (a.actors + 1))
-    logs = run_dir / "logs"
-    learner_args = ["--run-id", run_id, "--runs-dir", str(runs_dir), "--listen", endpoint, "--threads", str(threads)]
+    secret = {SECRET_ENV: new_secret()}
     if a.resume:
-        learner_args.append("--resume")
-        if a.epochs is not None:
-            learner_args += ["--epochs", str(a.epochs)]
+        config = ["--resume"] + (["--epochs", str(a.epochs)] if a.epochs is not None else [])
     else:
-        learner_args += (["--preset", a.preset] if a.preset else []) + (["--config", a.config] if a.config else [])
-        for o in overrides:
-            learner_args += ["--set", o]
-    viewer, mode, url = start_viewer(a)
-    rerun_args = ["--rerun", mode] + (["--rerun-url", url] if url else [])
-    learner_args += rerun_args
-    secret = {SECRET_ENV: new_secret()}  # in the environment only: never on a command line or on disk
-    learner = Child("learner", python_module("learner", *learner_args, *a.learner_arg), logs / "learner.log",
-                    env=secret)
+        config = (["--preset", a.preset] if a.preset else []) + (["--config", a.config] if a.config else [])
+        config += [x for o in overrides for x in ("--set", o)]
+    learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir), "--listen",
+                                             endpoint, "--threads", str(threads), *config, *rerun_args,
+                                             *a.learner_arg), logs / "learner.log", env=secret)
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
                     logs / "gateway.log", env=secret) if a.gateway else None
@@ -174,60 +192,87 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
                                            "--stats", str(run_dir / "actors" / f"a{i}.json"),
                                            "--runs-dir", str(runs_dir), *rerun_args, *qpu_args, *a.actor_arg),
                     logs / f"a{i}.log", env=secret) for i in range(a.actors)]
+    return Plan(run_id, run_dir, port, threads, learner, actors, gateway)
+
+
+def _start_learner(plan: Plan, timeout: float) -> None:
+    plan.learner.start()
+    if not wait_port(plan.port, timeout, plan.learner):
+        raise RunFailed(f"the learner did not start listening on {plan.endpoint} "
+                        f"(exit code {plan.learner.poll()}): {plan.learner.last_line()}")
+
+
+def _start_roles(plan: Plan, alive: set[str], timeout: float) -> None:
+    """After the learner listens: its token, then the gateway, then the actors, each confirmed by
+    its liveliness token."""
+    learner_key = keys.alive(plan.run_id, "learner", "0")
+    _wait_role(lambda: learner_key in alive, plan.learner, timeout, "the learner")
+    if plan.gateway is not None:
+        plan.gateway.start()
+        gw_key = keys.alive(plan.run_id, "gateway", "0")
+        _wait_role(lambda: gw_key in alive, plan.gateway, timeout, "the QPU gateway")
+    for c in plan.actors:
+        c.start()
+    for c in plan.actors:
+        key = keys.alive(plan.run_id, "actor", c.name)
+        _wait_role(lambda key=key: key in alive, c, timeout, f"actor {c.name}")
+
+
+def _stop_roles(plan: Plan) -> None:
+    if plan.learner.running:
+        log.info("stopping the learner (it writes a final checkpoint)")
+        plan.learner.stop(timeout=120.0)
+    for c in plan.actors:
+        c.stop(timeout=10.0)
+    if plan.gateway is not None:
+        plan.gateway.stop(timeout=10.0)
+
+
+def _keep_serving(viewer: Child | None, serve: bool) -> None:
+    if viewer is not None and serve:
+        print("the web viewer keeps serving; Ctrl-C to stop it")
+        try:
+            if viewer.proc is not None:
+                viewer.proc.wait()
+        except KeyboardInterrupt:
+            viewer.stop()
+
+
+def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
+    """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
+    if a.max_restarts < 0:
+        raise ConfigError("--max-restarts must be >= 0")
+    _run_folder(a, overrides)  # bad input fails before the viewer starts
+    viewer, mode, url = start_viewer(a)
+    plan = plan_run(a, overrides, ["--rerun", mode] + (["--rerun-url", url] if url else []))
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print(f"run folder: {run_dir} (logs in {logs})")
-    print(f"learner on {endpoint}, {a.actors} actor(s){' + QPU gateway' if a.gateway else ''}, "
-          f"{threads} torch thread(s) per process")
+    print(f"run folder: {plan.run_dir} (logs in {plan.run_dir / 'logs'})")
+    print(f"learner on {plan.endpoint}, {a.actors} actor(s){' + QPU gateway' if a.gateway else ''}, "
+          f"{plan.threads} torch thread(s) per process")
     try:
-        learner.start()
-        if not wait_port(port, a.startup_timeout, learner):
-            raise RunFailed(f"the learner did not start listening on {endpoint} "
-                            f"(exit code {learner.poll()}): {learner.last_line()}")
-        with open_session(connect=[endpoint]) as session:
+        _start_learner(plan, a.startup_timeout)
+        with open_session(connect=[plan.endpoint]) as session:
             alive: set[str] = set()
             sub = session.liveliness().declare_subscriber(
-                f"{keys.ROOT}/{run_id}/alive/**",
+                f"{keys.ROOT}/{plan.run_id}/alive/**",
                 lambda s: (alive.add if s.kind == zenoh.SampleKind.PUT else alive.discard)(str(s.key_expr)),
                 history=True)
-            learner_key = keys.alive(run_id, "learner", "0")
-            _wait_role(lambda: learner_key in alive, learner, a.startup_timeout, "the learner")
-            if gateway is not None:
-                gateway.start()
-                gw_key = keys.alive(run_id, "gateway", "0")
-                _wait_role(lambda: gw_key in alive, gateway, a.startup_timeout, "the QPU gateway")
-            for c in actors:
-                c.start()
-            for c in actors:
-                key = keys.alive(run_id, "actor", c.name)
-                _wait_role(lambda key=key: key in alive, c, a.startup_timeout, f"actor {c.name}")
-            watch = Watch(learner, actors, gateway, a.max_restarts, a.watchdog, stop, run_dir,
-                          lambda: sum(1 for k in list(alive) if "/alive/actor/" in k),
-                          lambda: learner_key in alive)
-            rc = watch.run()
+            _start_roles(plan, alive, a.startup_timeout)
+            learner_key = keys.alive(plan.run_id, "learner", "0")
+            rc = Watch(plan.learner, plan.actors, plan.gateway, a.max_restarts, a.watchdog, stop, plan.run_dir,
+                       lambda: sum(1 for k in list(alive) if "/alive/actor/" in k), lambda: learner_key in alive).run()
             sub.undeclare()
     finally:
-        if learner.running:
-            log.info("stopping the learner (it writes a final checkpoint)")
-            learner.stop(timeout=120.0)
-        for c in actors:
-            c.stop(timeout=10.0)
-        if gateway is not None:
-            gateway.stop(timeout=10.0)
-        if viewer is not None and a.serve:
-            print("the web viewer keeps serving; Ctrl-C to stop it")
-            try:
-                if viewer.proc is not None:
-                    viewer.proc.wait()
-            except KeyboardInterrupt:
-                viewer.stop()
+        _stop_roles(plan)
+        _keep_serving(viewer, a.serve)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
+    print(f"results in {plan.run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
     return rc
 
 
-def start_viewer(a: argparse.Namespace) -> tuple[object | None, str, str | None]:
+def start_viewer(a: argparse.Namespace) -> tuple[Child | None, str, str | None]:
     """(viewer process or None, rerun mode for the roles, gRPC URL) for the launcher's flags."""
     from launch.supervisor import Child, wait_port
 

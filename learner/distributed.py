@@ -183,7 +183,7 @@ class DistributedLearner:
         rows: list[dict[str, Any]] = []
         s = self.session
         token = s.liveliness().declare_token(keys.alive(self.run_id, "learner", "0"))
-        subs = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
+        subs: list[Any] = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
                 s.declare_queryable(keys.weights(self.run_id), self._on_query),
                 s.declare_queryable(keys.baseline(self.run_id), self._on_query),
                 s.liveliness().declare_subscriber(keys.alive(self.run_id, "actor"), self._on_actor_liveliness,
@@ -203,28 +203,11 @@ class DistributedLearner:
                 if fresh_epoch:
                     t.begin_epoch()
                     fresh_epoch = False
-                t0 = time.perf_counter()
-                outcome = self.handle(payload, key)
-                t1 = time.perf_counter()
-                self.timing["update_s"] += t1 - t0
-                if outcome == "accepted" and t.version % self.publish_every == 0:
-                    self.publish("policy")
-                    self.timing["publish_s"] += time.perf_counter() - t1
-                if outcome in ("accepted", "stale", "skipped"):  # after the weights: an acknowledged actor has them
-                    self.publish_acks()
-                if outcome != "accepted":
+                if self._step(key, payload) != "accepted":
                     continue
                 if t.epoch_steps >= t.cfg.train.batches_per_epoch:
-                    # The version does not change here: actors keep sampling while the epoch ends.
-                    t2 = time.perf_counter()
-                    self._snapshot()
-                    rows.append(t.end_epoch(self._epoch_extra()))
-                    self.timing["epoch_end_s"] += time.perf_counter() - t2
-                    last_ckpt = t.version
-                    if t.baseline_updated:
-                        self.publish("baseline")
-                    self.publish("policy")  # recalibrated norms; baseline_needed may change with the warm-up
-                    fresh_epoch = True
+                    rows.append(self._end_epoch())
+                    last_ckpt, fresh_epoch = t.version, True
                 elif t.version - last_ckpt >= self.checkpoint_every:
                     self.checkpoint()
                     last_ckpt = t.version
@@ -241,6 +224,30 @@ class DistributedLearner:
                 token.undeclare()
                 t.close_run()
         return rows
+
+    def _step(self, key: str, payload: bytes) -> str:
+        """One payload: judged and applied, the weights then the acknowledgements published."""
+        t0 = time.perf_counter()
+        outcome = self.handle(payload, key)
+        t1 = time.perf_counter()
+        self.timing["update_s"] += t1 - t0
+        if outcome == "accepted" and self.t.version % self.publish_every == 0:
+            self.publish("policy")
+            self.timing["publish_s"] += time.perf_counter() - t1
+        if outcome in ("accepted", "stale", "skipped"):  # after the weights: an acknowledged actor has them
+            self.publish_acks()
+        return outcome
+
+    def _end_epoch(self) -> dict[str, Any]:
+        """The epoch's bookkeeping; the version does not change, so actors keep sampling meanwhile."""
+        t2 = time.perf_counter()
+        self._snapshot()
+        row = self.t.end_epoch(self._epoch_extra())
+        self.timing["epoch_end_s"] += time.perf_counter() - t2
+        if self.t.baseline_updated:
+            self.publish("baseline")
+        self.publish("policy")  # recalibrated norms; baseline_needed may change with the warm-up
+        return row
 
     def _epoch_extra(self) -> dict[str, Any]:
         c, i = self.counters, self.intake

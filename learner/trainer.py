@@ -228,7 +228,7 @@ class Trainer:
         for g in self.optimizer.param_groups:
             g["lr"] = lr
         self._epoch_t0 = time.perf_counter()
-        self._epoch_stats = []
+        self._epoch_stats: list[StepStats] = []
         self._epoch_episodes = 0
         self._epoch_skips = 0
         return lr
@@ -303,11 +303,8 @@ class Trainer:
             r.route(f"routes/{i}", self.show.locs[i], self.show.demand[i], float(self.show.capacity[i]),
                     out.actions[i], float(out.cost[i]), self.version, self.show.split)
         h = self.policy.encode_start(self.show.index(slice(0, 1)))
-        for k, layer in enumerate(self.policy.layers):
-            mha = layer.mha
-            kinds = [("quantum" if type(hd).__name__ == "QuantumCompat" else "classical")
-                     for hd in mha.heads for _ in range(hd.num_heads)]
-            r.attention(k, torch.softmax(mha.compatibility(h), -1)[0], kinds, self.version)
+        for k, layer in enumerate(self.policy.encoder_layers()):
+            r.attention(k, torch.softmax(layer.mha.compatibility(h), -1)[0], layer.mha.head_kinds(), self.version)
             h = layer(h)
         self.policy.train()
 
@@ -461,10 +458,8 @@ class Trainer:
 def trainer_attention_paths(t: Trainer) -> list[str]:
     """The `attention/...` entity paths the trainer logs (for the viewer's blueprint)."""
     out = []
-    for k, layer in enumerate(t.policy.layers):
-        kinds = [("quantum" if type(hd).__name__ == "QuantumCompat" else "classical")
-                 for hd in layer.mha.heads for _ in range(hd.num_heads)]
-        out += [f"layer{k}/{h:02d}-{kind}" for h, kind in enumerate(kinds)]
+    for k, layer in enumerate(t.policy.encoder_layers()):
+        out += [f"layer{k}/{h:02d}-{kind}" for h, kind in enumerate(layer.mha.head_kinds())]
     return out
 
 

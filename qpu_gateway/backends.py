@@ -22,6 +22,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 from functools import cache
+from typing import Any
 
 import numpy as np
 from pyquil import Program
@@ -32,7 +33,7 @@ from pyquil.quilbase import Declare, Gate
 from common.errors import ConfigError
 from common.quantum.circuits import Distribution, counts_distribution, wavefunction
 from common.quantum.statevector import Statevector
-from qpu_gateway.native import NativeProgram, compile_native, xy_matrix
+from qpu_gateway.native import NativeProgram, compile_native, qubit_index, xy_matrix
 from qpu_gateway.topology import Chip
 
 
@@ -89,7 +90,7 @@ def _relabelled(slot: Slot) -> Program:
     p = Program()
     for ins in slot.native.program.instructions:
         if isinstance(ins, Gate):
-            p += Gate(ins.name, ins.params, [Qubit(m[int(q.index)]) for q in ins.qubits])
+            p += Gate(ins.name, ins.params, [Qubit(m[qubit_index(q)]) for q in ins.qubits])
     return p
 
 
@@ -209,7 +210,7 @@ class PyquilBackend(Backend):
 
     def __init__(self, target: str = "pyqvm") -> None:
         self.target = target
-        self._qcs = None
+        self._qcs: Any = None  # pyquil QuantumComputer, made on first use
 
     def describe(self) -> str:
         return f"pyquil ({self.target})"
@@ -221,6 +222,7 @@ class PyquilBackend(Backend):
             if self._qcs is None:
                 self._qcs = get_qc(self.target)
             bits = self._qcs.run(call.program(shots)).get_register_map()["ro"]
+            assert bits is not None
             return [counts_distribution(bits[:, s.ro_offset:s.ro_offset + len(s.placement)]) for s in call.slots]
         out = []
         for s in call.slots:
@@ -230,7 +232,9 @@ class PyquilBackend(Backend):
             for i in range(k):
                 p += MEASURE(i, ("ro", i))
             p.wrap_in_numshots_loop(shots)
-            out.append(counts_distribution(qc.run(p).get_register_map()["ro"]))
+            ro = qc.run(p).get_register_map()["ro"]
+            assert ro is not None
+            out.append(counts_distribution(ro))
         return out
 
 

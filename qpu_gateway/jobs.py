@@ -126,9 +126,9 @@ def estimate(job: QpuJob, tasks: list[Task], dists: list[Distribution]) -> tuple
         cols = PAIR_COLUMNS[job.layout]
         for t, d in zip(tasks, dists):
             for k, c in enumerate(cols):
-                m, se = d.parity_mean(list(c))  # both qubits carry the same basis sign: the product's is +1
-                values[t.head, t.a, t.b, k] += m / 4
-                var[t.head, t.a, t.b, k] += (se / 4) ** 2
+                mean, err = d.parity_mean(list(c))  # both qubits carry the same basis sign: the product's is +1
+                values[t.head, t.a, t.b, k] += mean / 4
+                var[t.head, t.a, t.b, k] += (err / 4) ** 2
     return torch.from_numpy(values), torch.from_numpy(np.sqrt(var))
 
 

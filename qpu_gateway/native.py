@@ -103,82 +103,98 @@ class NativeProgram:
     ops: list[tuple[str, float, tuple[int, ...]]] = field(default_factory=list)  # the gates as plain tuples
 
 
+def qubit_index(q: object) -> int:
+    """The index of a pyquil qubit argument (a Qubit, or an int in some pyquil versions)."""
+    return q if isinstance(q, int) else int(q.index)  # type: ignore[attr-defined]
+
+
+class _Builder:
+    """Accumulates one-qubit rotations per qubit and emits them as native RZ/RX only when a
+    two-qubit gate or the end needs them; CZ where the edge offers it, else two XY(pi/2)."""
+
+    def __init__(self, chip: Chip) -> None:
+        self.chip = chip
+        self.pend: dict[int, np.ndarray] = {}
+        self.out = Program()
+        self.counts: dict[str, int] = {"CZ": 0, "XY": 0}
+        self.ops: list[tuple[str, float, tuple[int, ...]]] = []
+        self.n1 = 0
+
+    def one(self, q: int, m: np.ndarray) -> None:
+        self.pend[q] = m @ self.pend.get(q, _I)
+
+    def flush(self, q: int) -> None:
+        m = self.pend.pop(q, None)
+        if m is not None:
+            for name, t in native_1q_ops(m):
+                self.out.inst((RZ if name == "RZ" else RX)(t, q))
+                self.ops.append((name, t, (q,)))
+                self.n1 += 1
+
+    def _two(self, gate: object, name: str, theta: float, a: int, b: int) -> None:
+        self.out.inst(gate)
+        self.ops.append((name, theta, (a, b)))
+
+    def cz(self, a: int, b: int) -> None:
+        gates = self.chip.edge_gates(a, b)
+        if not gates:
+            raise ConfigError(f"no coupler between qubits {a} and {b} on {self.chip.name}")
+        self.flush(a)
+        self.flush(b)
+        if "CZ" in gates:
+            self._two(CZ(a, b), "CZ", 0.0, a, b)
+            self.counts["CZ"] += 1
+            return
+        for q in (a, b):  # no CZ on this edge: two XY(pi/2) with one-qubit rotations around them
+            self.one(q, rz(math.pi / 2))
+            self.one(q, _H)
+        self.flush(a)
+        self.flush(b)
+        self._two(XY(math.pi / 2, a, b), "XY", math.pi / 2, a, b)
+        self.one(b, _X)
+        self.flush(b)
+        self._two(XY(math.pi / 2, a, b), "XY", math.pi / 2, a, b)
+        self.one(b, _X)
+        self.one(a, _H)
+        self.one(b, _H)
+        self.counts["XY"] += 2
+
+    def gate(self, ins: Gate, qubits: tuple[int, ...]) -> None:
+        qs = [qubits[qubit_index(q)] for q in ins.qubits]
+        params = [float(complex(p).real) for p in ins.params]
+        if ins.name in ONE_QUBIT:
+            self.one(qs[0], ONE_QUBIT[ins.name](params))
+        elif ins.name == "CNOT":
+            c, t = qs
+            self.one(t, _H)
+            self.cz(c, t)
+            self.one(t, _H)
+        elif ins.name == "CZ":
+            self.cz(*qs)
+        else:
+            raise ValueError(f"no native rule for {ins.name}")
+
+
 def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measure: bool = True,
                    ro_offset: int = 0, declare: bool = True, ro_size: int | None = None) -> NativeProgram:
     """`logical` (RX, RY, RZ, H, X, CNOT on qubits 0..k-1) on the physical `qubits` of `chip`."""
-    pend: dict[int, np.ndarray] = {}
-    out = Program()
-    counts: dict[str, int] = {"CZ": 0, "XY": 0}
-    ops: list[tuple[str, float, tuple[int, ...]]] = []
-    n1 = 0
-
-    def one(q: int, m: np.ndarray) -> None:
-        pend[q] = m @ pend.get(q, _I)
-
-    def flush(q: int) -> None:
-        nonlocal n1
-        m = pend.pop(q, None)
-        if m is not None:
-            for name, t in native_1q_ops(m):
-                out.inst((RZ if name == "RZ" else RX)(t, q))
-                ops.append((name, t, (q,)))
-                n1 += 1
-
-    def cz(a: int, b: int) -> None:
-        gates = chip.edge_gates(a, b)
-        if not gates:
-            raise ConfigError(f"no coupler between qubits {a} and {b} on {chip.name}")
-        flush(a)
-        flush(b)
-        if "CZ" in gates:
-            out.inst(CZ(a, b))
-            ops.append(("CZ", 0.0, (a, b)))
-            counts["CZ"] += 1
-            return
-        one(a, rz(math.pi / 2))
-        one(b, rz(math.pi / 2))
-        one(a, _H)
-        one(b, _H)
-        flush(a)
-        flush(b)
-        out.inst(XY(math.pi / 2, a, b))
-        ops.append(("XY", math.pi / 2, (a, b)))
-        one(b, _X)
-        flush(b)
-        out.inst(XY(math.pi / 2, a, b))
-        ops.append(("XY", math.pi / 2, (a, b)))
-        one(b, _X)
-        one(a, _H)
-        one(b, _H)
-        counts["XY"] += 2
-
+    b = _Builder(chip)
     for ins in logical.instructions:
         if isinstance(ins, Declare):
             continue
         if not isinstance(ins, Gate):
             raise ValueError(f"cannot compile {ins}")
-        qs = [qubits[int(q.index)] for q in ins.qubits]
-        params = [float(complex(p).real) for p in ins.params]
-        if ins.name in ONE_QUBIT:
-            one(qs[0], ONE_QUBIT[ins.name](params))
-        elif ins.name == "CNOT":
-            c, t = qs
-            one(t, _H)
-            cz(c, t)
-            one(t, _H)
-        elif ins.name == "CZ":
-            cz(*qs)
-        else:
-            raise ValueError(f"no native rule for {ins.name}")
-    for q in list(pend):
-        flush(q)
+        b.gate(ins, qubits)
+    for q in list(b.pend):
+        b.flush(q)
+    out = b.out
     if measure:
         size = ro_size if ro_size is not None else ro_offset + len(qubits)
         if declare:
             out = Program(Declare("ro", "BIT", size)) + out
         for k, q in enumerate(qubits):
             out.inst(MEASURE(q, ("ro", ro_offset + k)))
-    return NativeProgram(out, tuple(qubits), counts, n1, ops)
+    return NativeProgram(out, tuple(qubits), b.counts, b.n1, b.ops)
 
 
 def check_native(program: Program, chip: Chip) -> None:
@@ -186,7 +202,7 @@ def check_native(program: Program, chip: Chip) -> None:
     for ins in program.instructions:
         if not isinstance(ins, Gate):
             continue
-        qs = [int(q.index) for q in ins.qubits]
+        qs = [qubit_index(q) for q in ins.qubits]
         if any(q not in chip.qubits for q in qs):
             raise ValueError(f"{ins} uses a qubit that is not usable on {chip.name}")
         if ins.name == "RX":

@@ -29,29 +29,37 @@ def placements(chip: Chip, layout: str) -> list[tuple[int, ...]]:
     """Every placement of `layout` on `chip`, each once (a path and its reverse are one placement)."""
     if layout not in SIZES:
         raise ConfigError(f"unknown layout {layout!r} (line6, 4q or factorized)")
-    out: set[tuple[int, ...]] = set()
-    qs = sorted(chip.qubits)
     if layout == "factorized":
-        return chip.edges
-    if layout == "line6":
-        def extend(path: list[int]) -> None:
-            if len(path) == 6:
-                t = tuple(path)
-                out.add(min(t, t[::-1]))
-                return
-            for n in sorted(chip.neighbours(path[-1])):
-                if n not in path:
-                    path.append(n)
-                    extend(path)
-                    path.pop()
-        for q in qs:
-            extend([q])
-        return sorted(out)
-    for a in qs:  # 4-cycles a-b-c-d-a, canonical: a smallest, b < d
+        return [tuple(e) for e in chip.edges]
+    return _lines(chip, 6) if layout == "line6" else _four_cycles(chip)
+
+
+def _lines(chip: Chip, length: int) -> list[tuple[int, ...]]:
+    """Simple paths of `length` qubits, each once (canonical: the smaller of a path and its reverse)."""
+    out: set[tuple[int, ...]] = set()
+
+    def extend(path: list[int]) -> None:
+        if len(path) == length:
+            t = tuple(path)
+            out.add(min(t, t[::-1]))
+            return
+        for n in sorted(chip.neighbours(path[-1])):
+            if n not in path:
+                path.append(n)
+                extend(path)
+                path.pop()
+
+    for q in sorted(chip.qubits):
+        extend([q])
+    return sorted(out)
+
+
+def _four_cycles(chip: Chip) -> list[tuple[int, ...]]:
+    """4-cycles a-b-c-d-a, canonical: a smallest, b < d."""
+    out: set[tuple[int, ...]] = set()
+    for a in sorted(chip.qubits):
         for b in chip.neighbours(a):
-            for c in chip.neighbours(b):
-                if c in (a,):
-                    continue
+            for c in chip.neighbours(b) - {a}:
                 for d in chip.neighbours(c) & chip.neighbours(a):
                     if len({a, b, c, d}) == 4 and a == min(a, b, c, d) and b < d:
                         out.add((a, b, c, d))
@@ -88,6 +96,56 @@ class Packing:
                 f"{' (optimal)' if self.optimal else ''}, {self.candidates} candidate placements")
 
 
+class _Search:
+    """Branch and bound for the most disjoint placements: branch on the lowest uncovered qubit
+    (take one of its placements, or leave it idle), bound by the coverable qubits left / size."""
+
+    def __init__(self, masks: list[int], by_qubit: dict[int, list[int]], size: int, start: list[int],
+                 node_budget: int) -> None:
+        self.masks, self.by_qubit, self.size, self.node_budget = masks, by_qubit, size, node_budget
+        self.coverable = 0
+        for m in masks:
+            self.coverable |= m
+        self.best = list(start)
+        self.nodes = 0
+        self.exhausted = False
+
+    def run(self, used: int = 0, idle: int = 0, chosen: list[int] | None = None) -> None:
+        chosen = [] if chosen is None else chosen
+        self.nodes += 1
+        if self.nodes > self.node_budget:
+            self.exhausted = True
+            return
+        rest = self.coverable & ~used & ~idle
+        if len(chosen) + bin(rest).count("1") // self.size <= len(self.best):
+            return
+        if not rest:
+            self.best = list(chosen)  # the bound above guarantees it beats the best so far
+            return
+        v = (rest & -rest).bit_length() - 1
+        for k in self.by_qubit[v]:
+            if not self.masks[k] & (used | idle):
+                chosen.append(k)
+                self.run(used | self.masks[k], idle, chosen)
+                chosen.pop()
+                if self.exhausted:
+                    return
+        self.run(used, idle | (1 << v), chosen)
+
+
+def _greedy(cands: list[tuple[int, ...]], masks: list[int], by_qubit: dict[int, list[int]],
+            index: dict[int, int]) -> list[int]:
+    """A first packing: placements touching low-degree qubits first."""
+    deg = {i: len(v) for i, v in by_qubit.items()}
+    order = sorted(range(len(cands)), key=lambda k: sum(deg[index[q]] for q in cands[k]))
+    used, chosen = 0, []
+    for k in order:
+        if not masks[k] & used:
+            used |= masks[k]
+            chosen.append(k)
+    return chosen
+
+
 def pack(chip: Chip, layout: str, node_budget: int = 200_000) -> Packing:
     size = SIZES.get(layout)
     if size is None:
@@ -99,49 +157,8 @@ def pack(chip: Chip, layout: str, node_budget: int = 200_000) -> Packing:
     for k, cand in enumerate(cands):
         for q in cand:
             by_qubit[index[q]].append(k)
-    coverable = 0
-    for m in masks:
-        coverable |= m
-
-    # greedy start: placements touching low-degree qubits first
-    deg = {i: len(v) for i, v in by_qubit.items()}
-    order = sorted(range(len(cands)), key=lambda k: sum(deg[index[q]] for q in cands[k]))
-    used, greedy = 0, []
-    for k in order:
-        if not masks[k] & used:
-            used |= masks[k]
-            greedy.append(k)
-    best = list(greedy)
-    nodes = 0
-    exhausted = False
-
-    def free_coverable(used: int, idle: int) -> int:
-        return bin(coverable & ~used & ~idle).count("1")
-
-    def search(used: int, idle: int, chosen: list[int]) -> None:
-        nonlocal best, nodes, exhausted
-        nodes += 1
-        if nodes > node_budget:
-            exhausted = True
-            return
-        if len(chosen) + free_coverable(used, idle) // size <= len(best):
-            return
-        rest = coverable & ~used & ~idle
-        if not rest:
-            if len(chosen) > len(best):
-                best = list(chosen)
-            return
-        v = (rest & -rest).bit_length() - 1
-        for k in by_qubit[v]:
-            if not masks[k] & (used | idle):
-                chosen.append(k)
-                search(used | masks[k], idle, chosen)
-                chosen.pop()
-                if exhausted:
-                    return
-        search(used, idle | (1 << v), chosen)
-
+    search = _Search(masks, by_qubit, size, _greedy(cands, masks, by_qubit, index), node_budget)
     if cands:
-        search(0, 0, [])
-    return Packing(layout, chip.name, [cands[k] for k in best], len(chip.qubits), len(cands), not exhausted,
-                   len(chip.qubits) // size, nodes)
+        search.run()
+    return Packing(layout, chip.name, [cands[k] for k in search.best], len(chip.qubits), len(cands),
+                   not search.exhausted, len(chip.qubits) // size, search.nodes)

@@ -83,72 +83,63 @@ def test_a_genuine_batch_is_accepted_with_the_replayed_cost(intake: Intake) -> N
     assert intake.rejected_total == 0 and intake.duplicates == 1
 
 
-@pytest.mark.parametrize("case, reason", [
-    ("data_seed_string", "garbled"), ("actions_empty", "garbled"), ("demand_inf", "garbled"),
-    ("baseline_nan", "garbled"), ("actor_newline", "garbled"), ("seq_2_63", "garbled"),
-    ("demand_above_capacity", "wrong_data"), ("other_data", "wrong_data"), ("no_seed", "wrong_data"),
-    ("cost_3e38", "cost_mismatch"), ("cost_minus_1000", "cost_mismatch"),
-    ("baseline_3e38", "baseline_range"), ("baseline_minus_3e38", "baseline_range"), ("baseline_zero", "baseline_range"),
-    ("random_routes", "infeasible"), ("all_depot", "infeasible"), ("too_long", "too_long"),
-    ("other_actor_key", "wrong_actor"), ("wrong_size", "wrong_problem"),
-    ("unsealed", "unauthenticated"), ("sealed_for_other_key", "unauthenticated"),
-])
-def test_each_hostile_batch_is_rejected_by_name(intake: Intake, case: str, reason: str) -> None:
+def _demand_with(b: RolloutBatch, node: int, value: float, dtype: torch.dtype) -> bytes:
+    d = b.inst.demand.clone()
+    d[0, node] = value
+    return with_field(b, "demand", pack_tensor(d.to(dtype)))
+
+
+def _padded(b: RolloutBatch) -> RolloutBatch:
+    pad = torch.zeros(b.inst.batch_size, max_steps(b.inst) + 1 - b.actions.shape[1], dtype=b.actions.dtype)
+    return replace(b, actions=torch.cat([b.actions, pad], 1))
+
+
+def _other_problem(b: RolloutBatch) -> RolloutBatch:
+    cfg = _cfg("paper")
+    return genuine(1, cfg, AttentionModel(cfg))
+
+
+def _full(b: RolloutBatch, v: float) -> torch.Tensor:
+    return torch.full((b.inst.batch_size,), v)
+
+
+# case: (expected reason, payload from the genuine batch b, key, seal with the run secret)
+HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
+    "data_seed_string": ("garbled", lambda b: with_field(b, "data_seed", "x"), KEY, True),
+    "actions_empty": ("garbled", lambda b: with_field(b, "actions", pack_tensor(
+        torch.zeros(b.inst.batch_size, 0, dtype=torch.int16))), KEY, True),
+    "demand_inf": ("garbled", lambda b: _demand_with(b, 3, math.inf, torch.float32), KEY, True),
+    "baseline_nan": ("garbled", lambda b: with_field(b, "baseline_cost", pack_tensor(_full(b, math.nan))), KEY, True),
+    "actor_newline": ("garbled", lambda b: with_field(b, "actor", "a0\n"), KEY, True),
+    "seq_2_63": ("garbled", lambda b: with_field(b, "seq", 1 << 63), KEY, True),
+    "demand_above_capacity": ("wrong_data", lambda b: _demand_with(b, 2, float(b.inst.capacity[0]) + 5,
+                                                                   torch.int32), KEY, True),
+    "other_data": ("wrong_data", lambda b: replace(b, data_seed=b.data_seed + 1), KEY, True),
+    "no_seed": ("wrong_data", lambda b: replace(b, data_seed=-1), KEY, True),
+    "cost_3e38": ("cost_mismatch", lambda b: replace(b, cost=_full(b, 3e38)), KEY, True),
+    "cost_minus_1000": ("cost_mismatch", lambda b: replace(b, cost=_full(b, -1000.0)), KEY, True),
+    "baseline_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 3e38)), KEY, True),
+    "baseline_minus_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, -3e38)), KEY, True),
+    "baseline_zero": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 0.0)), KEY, True),
+    "random_routes": ("infeasible", lambda b: replace(b, actions=torch.randint(
+        0, b.inst.num_nodes, b.actions.shape, generator=torch.Generator().manual_seed(0)), cost=_full(b, -1000.0)),
+        KEY, True),
+    "all_depot": ("infeasible", lambda b: replace(b, actions=torch.zeros_like(b.actions), cost=_full(b, 0.0)),
+                  KEY, True),
+    "too_long": ("too_long", _padded, KEY, True),
+    "other_actor_key": ("wrong_actor", lambda b: b, keys.rollouts(RUN, "a1"), True),
+    "wrong_size": ("wrong_problem", _other_problem, KEY, True),
+    "unsealed": ("unauthenticated", lambda b: b, KEY, False),
+    "sealed_for_other_key": ("unauthenticated", lambda b: AUTH.seal(keys.rollouts(RUN, "a1"), b.encode()), KEY,
+                             False),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_each_hostile_batch_is_rejected_by_name(intake: Intake, case: str) -> None:
     b = genuine(1)
-    bsz, n = b.inst.batch_size, b.inst.num_nodes
-    key, seal = KEY, True
-    payload: RolloutBatch | bytes = b
-    if case == "data_seed_string":
-        payload = with_field(b, "data_seed", "x")
-    elif case == "actions_empty":
-        payload = with_field(b, "actions", pack_tensor(torch.zeros(bsz, 0, dtype=torch.int16)))
-    elif case == "demand_inf":
-        d = b.inst.demand.clone()
-        d[0, 3] = math.inf
-        payload = with_field(b, "demand", pack_tensor(d.float()))
-    elif case == "baseline_nan":
-        payload = with_field(b, "baseline_cost", pack_tensor(torch.full((bsz,), math.nan)))
-    elif case == "actor_newline":
-        payload = with_field(b, "actor", "a0\n")
-    elif case == "seq_2_63":
-        payload = with_field(b, "seq", 1 << 63)
-    elif case == "demand_above_capacity":
-        d = b.inst.demand.clone()
-        d[0, 2] = b.inst.capacity[0] + 5
-        payload = with_field(b, "demand", pack_tensor(d.to(torch.int32)))
-    elif case == "other_data":
-        payload = replace(b, data_seed=b.data_seed + 1)
-    elif case == "no_seed":
-        payload = replace(b, data_seed=-1)
-    elif case == "cost_3e38":
-        payload = replace(b, cost=torch.full((bsz,), 3e38))
-    elif case == "cost_minus_1000":
-        payload = replace(b, cost=torch.full((bsz,), -1000.0))
-    elif case == "baseline_3e38":
-        payload = replace(b, baseline_cost=torch.full((bsz,), 3e38))
-    elif case == "baseline_minus_3e38":
-        payload = replace(b, baseline_cost=torch.full((bsz,), -3e38))
-    elif case == "baseline_zero":
-        payload = replace(b, baseline_cost=torch.zeros(bsz))
-    elif case == "random_routes":
-        acts = torch.randint(0, n, b.actions.shape, generator=torch.Generator().manual_seed(0))
-        payload = replace(b, actions=acts, cost=torch.full((bsz,), -1000.0))
-    elif case == "all_depot":
-        payload = replace(b, actions=torch.zeros_like(b.actions), cost=torch.zeros(bsz))
-    elif case == "too_long":
-        pad = torch.zeros(bsz, max_steps(b.inst) + 1 - b.actions.shape[1], dtype=b.actions.dtype)
-        payload = replace(b, actions=torch.cat([b.actions, pad], 1))
-    elif case == "other_actor_key":
-        key = keys.rollouts(RUN, "a1")
-    elif case == "wrong_size":
-        cfg = _cfg("paper")
-        payload = genuine(1, cfg, AttentionModel(cfg))
-    elif case == "unsealed":
-        seal = False
-    elif case == "sealed_for_other_key":
-        payload = AUTH.seal(keys.rollouts(RUN, "a1"), b.encode())
-        seal = False
-    assert admit(intake, payload, key, seal=seal) == reason
+    reason, make, key, seal = HOSTILE[case]
+    assert admit(intake, make(b), key, seal=seal) == reason
     assert intake.rejected == {reason: 1}
     assert not intake.seen[f"a0:{b.incarnation}"]  # a rejected batch burns no sequence number
     assert admit(intake, b) == "accepted"  # the genuine batch with the same number is still taken

@@ -93,10 +93,18 @@ class MultiHeadAttention(nn.Module):
         b, n, _ = h.shape
         return self.values(h).view(b, n, self.num_heads, self.value_dim).transpose(1, 2)
 
+    def head_modules(self) -> list[ClassicalCompat | QuantumCompat]:
+        return [h for h in self.heads if isinstance(h, ClassicalCompat | QuantumCompat)]
+
+    def head_kinds(self) -> list[str]:
+        """"classical" or "quantum" for every head, in the order of `compatibility`."""
+        return [("quantum" if isinstance(hd, QuantumCompat) else "classical")
+                for hd in self.head_modules() for _ in range(hd.num_heads)]
+
     def forward(self, h: Tensor) -> Tensor:
         v = self._values(h)
         outs, start = [], 0
-        for head in self.heads:
+        for head in self.head_modules():
             vm = v[:, start:start + head.num_heads]
             if isinstance(head, QuantumCompat) and head.expectations is not None:
                 outs.append(torch.softmax(head.external_compatibility(h), -1) @ vm)
@@ -111,7 +119,7 @@ class MultiHeadAttention(nn.Module):
     def compatibility(self, h: Tensor) -> Tensor:
         """[B, M, N, N] compatibilities of every head (classical heads first), for inspection."""
         mats = []
-        for head in self.heads:
+        for head in self.head_modules():
             q, k, scale = head.factors(h)
             mats.append(scale * q @ k.transpose(-1, -2))
         return torch.cat(mats, 1)

@@ -78,6 +78,9 @@ class AttentionModel(nn.Module):
         self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
 
     # ----------------------------------------------------------------------------- encoder
+    def encoder_layers(self) -> list[EncoderLayer]:
+        return [layer for layer in self.layers if isinstance(layer, EncoderLayer)]
+
     def encode_start(self, inst: Instances) -> Tensor:
         """The initial embeddings [B, N, d] (before the encoder layers)."""
         depot = self.embed_depot(inst.locs[:, :1])

@@ -69,15 +69,28 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
                   ) -> FileInstance:
     """Read a VRPLIB file; `split` defaults to TYPE == SDVRP. Raises InstanceError on bad files."""
     path = Path(path)
+    data = _parse(path)
+    kind = str(data.get("type", "CVRP")).upper()
+    is_split = kind == "SDVRP" if split is None else split
+    ewt = _check_sections(path, data)
+    coords, demand = _arrays(path, data)
+    capacity = _capacity(path, data, demand, is_split)
+    rounding = (ewt == "EUC_2D") if round_distances is None else round_distances
+    return FileInstance(str(data.get("name", path.stem)), coords, demand.astype(np.int64), int(capacity), is_split,
+                        rounding, path)
+
+
+def _parse(path: Path) -> dict:
     if not path.is_file():
         raise InstanceError(f"{path}: no such instance file")
     try:
-        data = vrplib.read_instance(path, compute_edge_weights=False)
+        return vrplib.read_instance(path, compute_edge_weights=False)
     except Exception as exc:  # vrplib raises many kinds on malformed text
         raise InstanceError(f"{path}: cannot parse VRPLIB instance ({type(exc).__name__}: {exc})") from None
-    name = str(data.get("name", path.stem))
-    kind = str(data.get("type", "CVRP")).upper()
-    is_split = kind == "SDVRP" if split is None else split
+
+
+def _check_sections(path: Path, data: dict) -> str:
+    """The edge weight type (2-D coordinates only) after checking that every section is there."""
     ewt = str(data.get("edge_weight_type", "EUC_2D")).upper()
     if ewt not in ("EUC_2D", "EXACT_2D", "FLOAT_2D"):
         raise InstanceError(f"{path}: EDGE_WEIGHT_TYPE {ewt} not supported (the policy needs 2-D coordinates)")
@@ -86,28 +99,41 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
             raise InstanceError(f"{path}: missing {key.upper()} section")
     if "depot" not in data or len(np.atleast_1d(data["depot"])) == 0:
         raise InstanceError(f"{path}: missing DEPOT_SECTION")
+    return ewt
+
+
+def _first_failure(path: Path, checks: list[tuple[bool, str]]) -> None:
+    for ok, what in checks:
+        if not ok:
+            raise InstanceError(f"{path}: {what}")
+
+
+def _arrays(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray]:
     coords = np.asarray(data["node_coord"], dtype=float)
     demand = np.asarray(data["demand"], dtype=float).reshape(-1)
     depots = np.atleast_1d(np.asarray(data["depot"])).astype(int)
     dim = int(data.get("dimension", len(coords)))
-    if coords.ndim != 2 or coords.shape[1] != 2:
-        raise InstanceError(f"{path}: NODE_COORD_SECTION must have two coordinates per node")
-    if len(coords) != dim or len(demand) != dim:
-        raise InstanceError(
-            f"{path}: DIMENSION is {dim} but there are {len(coords)} coordinates and {len(demand)} demands"
-        )
-    if len(depots) != 1 or depots[0] != 0:
-        raise InstanceError(f"{path}: exactly one depot, node 1, is supported (got {(depots + 1).tolist()})")
-    if not np.all(np.isfinite(coords)):
-        raise InstanceError(f"{path}: non-finite coordinates")
-    if not np.all(np.isfinite(demand)):
-        raise InstanceError(f"{path}: NaN or infinite demand")
-    if np.any(demand < 0):
-        raise InstanceError(f"{path}: negative demand at node {int(np.argmax(demand < 0)) + 1}")
-    if np.any(demand != np.round(demand)):
-        raise InstanceError(f"{path}: demands must be integers")
-    if demand[0] != 0:
-        raise InstanceError(f"{path}: the depot has demand {demand[0]:g}, expected 0")
+    _first_failure(path, [
+        (coords.ndim == 2 and coords.shape[1] == 2, "NODE_COORD_SECTION must have two coordinates per node"),
+        (len(coords) == dim and len(demand) == dim,
+         f"DIMENSION is {dim} but there are {len(coords)} coordinates and {len(demand)} demands"),
+        (len(depots) == 1 and depots[0] == 0, f"exactly one depot, node 1, is supported (got {(depots + 1).tolist()})"),
+    ])
+    _first_failure(path, [
+        (bool(np.all(np.isfinite(coords))), "non-finite coordinates"),
+        (bool(np.all(np.isfinite(demand))), "NaN or infinite demand"),
+    ])
+    if demand.size == 0:
+        raise InstanceError(f"{path}: no nodes")
+    _first_failure(path, [
+        (not np.any(demand < 0), f"negative demand at node {int(np.argmax(demand < 0)) + 1}"),
+        (bool(np.all(demand == np.round(demand))), "demands must be integers"),
+        (demand[0] == 0, f"the depot has demand {demand[0]:g}, expected 0"),
+    ])
+    return coords, demand
+
+
+def _capacity(path: Path, data: dict, demand: np.ndarray, is_split: bool) -> float:
     try:
         capacity = float(data["capacity"])
     except (TypeError, ValueError):
@@ -120,8 +146,7 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
         )
     if len(demand) < 2 or demand[1:].sum() == 0:
         raise InstanceError(f"{path}: no customer demand")
-    rounding = (ewt == "EUC_2D") if round_distances is None else round_distances
-    return FileInstance(name, coords, demand.astype(np.int64), int(capacity), is_split, rounding, path)
+    return capacity
 
 
 def write_solution(path: str | Path, actions: list[int], cost: float, extra: dict | None = None) -> Path:

@@ -29,6 +29,7 @@ import argparse
 import csv
 import io
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -131,7 +132,7 @@ def build(seed: int = SEED, n: int = NUM_SUPPLIERS) -> tuple[str, str]:
     return vrp.getvalue(), out.getvalue()
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m common.vrp.japan", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(data_path("japan-proxy")))
     ap.add_argument("--seed", type=int, default=SEED)

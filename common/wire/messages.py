@@ -40,9 +40,10 @@ from common.wire.keys import valid_chunk
 from common.wire.protocol import LAYOUTS, ORIENTATIONS
 
 SCHEMA = 1
-_DTYPES = {"f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dtype("<f8")),
-           "i64": (torch.int64, np.dtype("<i8")), "i32": (torch.int32, np.dtype("<i4")),
-           "i16": (torch.int16, np.dtype("<i2")), "u8": (torch.uint8, np.dtype("u1"))}
+_DTYPES: dict[str, tuple[torch.dtype, np.dtype]] = {
+    "f32": (torch.float32, np.dtype("<f4")), "f64": (torch.float64, np.dtype("<f8")),
+    "i64": (torch.int64, np.dtype("<i8")), "i32": (torch.int32, np.dtype("<i4")),
+    "i16": (torch.int16, np.dtype("<i2")), "u8": (torch.uint8, np.dtype("u1"))}
 _BY_TORCH = {t: name for name, (t, _) in _DTYPES.items()}
 MAX_ELEMENTS = 1 << 26
 MAX_U63 = (1 << 63) - 1  # versions, sequence numbers, incarnations and seeds fit a signed 64-bit integer
