@@ -13,17 +13,15 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 from collections.abc import Sequence
 from pathlib import Path
 
 from common.config import PRESETS, load_config
 from common.errors import require_positive, run_main
-from common.process import die_with_parent
 from common.quantum.remote import GatewayClient, add_qpu_args
 from common.rerun_log import add_rerun_args, open_recording
-from common.threads import set_threads
-from common.wire.auth import add_auth_args, auth_from_args
+from common.role import start_role, stop_on_signals
+from common.wire.auth import add_auth_args
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
@@ -58,18 +56,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from actors.worker import Actor, ActorOptions
 
     a = build_parser().parse_args(argv)
-    die_with_parent()
-    check_chunk(a.run_id, "run id")
     check_chunk(a.actor_id, "actor id")
     require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
-    auth = auth_from_args(a, "actor")
-    set_threads(a.threads)
+    auth = start_role(a, "actor", a.threads).auth
     cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
     if not a.connect:
         a.connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
     incarnation = a.incarnation if a.incarnation is not None else (os.getpid() << 20) ^ int.from_bytes(os.urandom(3))
     opts = ActorOptions(a.run_id, a.actor_id, incarnation, a.max_inflight, join_timeout=a.join_timeout,
-                        max_batches=a.max_batches, weights_every=a.weights_every)
+                        max_batches=a.max_batches, weights_every=a.weights_every, route_every=a.route_every)
     with session_from_args(a) as session:
         gateway = None
         if a.qpu_gateway:
@@ -78,16 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                                     a.qpu_shots, timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
             log.info("quantum heads through the QPU gateway of run %s (%s, %d shots)", a.qpu_gateway, a.qpu_layout,
                      a.qpu_shots)
-        actor = Actor(session, opts, cfg, gateway, auth)
-        actor.recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id,
-                                        a.rerun_url)
-        actor.route_every = max(1, a.route_every)
-
-        def on_signal(signum: int, frame: object) -> None:
-            actor.stop.set()
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+        recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url)
+        actor = Actor(session, opts, cfg, gateway, auth, recorder)
+        stop_on_signals(actor.stop, f"actor {a.actor_id}")
         try:
             rc = actor.run()
         finally:

@@ -55,18 +55,19 @@ class ActorOptions:
     max_batches: int | None = None
     weights_every: int = 1  # load new weights at most every this many batches (forces lag when > 1)
     learner_grace: float = 3.0  # seconds to confirm that a learner whose token went away is gone
+    route_every: int = 10  # log the latest sampled route to Rerun every this many batches
 
 
 class Actor:
     def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
-                 gateway: GatewayClient | None = None, auth: RunAuth | None = None) -> None:
+                 gateway: GatewayClient | None = None, auth: RunAuth | None = None,
+                 recorder: Recorder | None = None) -> None:
         self.session = session
         self.auth = auth or RunAuth(None)
         self.rejected: dict[str, int] = {}  # weights/acks payloads refused, by reason
         self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
         self.gateway = gateway
-        self.recorder = Recorder(None, f"actor-{opts.actor_id}")
-        self.route_every = 10
+        self.recorder = recorder or Recorder(None, f"actor-{opts.actor_id}")
         self.o = opts
         self.cfg = cfg
         self.policy: AttentionModel | None = None
@@ -285,7 +286,7 @@ class Actor:
                 t4 = time.perf_counter()
                 for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
                     self.timing[k] += dt
-                if seq % self.route_every == 0:
+                if seq % max(1, o.route_every) == 0:
                     i = batch.inst
                     self.recorder.route(f"actors/{o.actor_id}/route", i.locs[0], i.demand[0], float(i.capacity[0]),
                                         batch.actions[0], float(batch.cost[0]), batch.policy_version, i.split)

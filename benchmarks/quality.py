@@ -67,8 +67,7 @@ def measure(kind: str, run: Path, test_size: int, samples: int, sample_size: int
             pyvrp_time: float, compile_decoder: bool = False) -> dict:
     from learner.trainer import policy_from_checkpoint
 
-    policy, cfg, state = policy_from_checkpoint(run)
-    policy.compiled_decoder = compile_decoder
+    policy, cfg, state = policy_from_checkpoint(run, compile_decoder=compile_decoder)
     if cfg.problem.num_customers != 20 or cfg.problem.kind != kind:
         raise SystemExit(f"{run}: a {cfg.problem.kind}{cfg.problem.num_customers} model, expected {kind}20")
     test_cfg = load_config(f"kool-{kind}20").problem

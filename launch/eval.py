@@ -294,8 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("give exactly one of --instances and --suite")
     if a.limit is not None and a.limit < 1:
         raise ConfigError("--limit must be >= 1")
-    policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
-    policy.compiled_decoder = a.compile  # not the training run's choice: compiling pays off only for many instances
+    policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile)  # not the run's choice
     max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
     if max_haul < 0 or max_haul != max_haul:
         raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import add_config_args, load_config, overrides_from_args
+from common.config import Config, add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, QrouteError, run_main
 from common.process import survive_full_disk
-from common.rerun_log import open_recording
+from common.rerun_log import Recorder, open_recording
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from learner.trainer import Trainer, trainer_attention_paths
+    from learner.trainer import Trainer, attention_paths
 
     a = build_parser().parse_args(argv)
     if a.actors < 0:
@@ -94,33 +94,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_distributed(a, overrides)
     set_threads(a.threads)
     progress = not a.no_progress
+    run_id, run_dir = _run_folder(a, overrides)
+    print(f"run folder: {run_dir}")
+    viewer, mode, url = start_viewer(a)
+
+    def recorder_for(cfg: Config) -> Recorder:
+        return open_recording(run_id, "learner", mode, run_dir, url, send_blueprint=True,
+                              attention=attention_paths(cfg))
+
     if a.resume:
-        run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
-        keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         extra = {"epochs": a.epochs} if a.epochs is not None else None
-        trainer = Trainer.resume(run_dir, progress, extra)
+        trainer = Trainer.resume(run_dir, progress, extra, recorder_for)
         log.info("resuming %s at epoch %d, version %d", run_dir, trainer.epoch, trainer.version)
     else:
         cfg = load_config(a.preset, a.config, overrides)
-        run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
-        run_dir = Path(a.runs_dir) / run_id
-        if (run_dir / "checkpoints").exists():
-            raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
-        trainer = Trainer(cfg, run_dir, progress)
-    print(f"run folder: {run_dir}")
-    viewer, mode, url = start_viewer(a)
-    trainer.recorder = open_recording(run_dir.name, "learner", mode, run_dir, url, send_blueprint=True,
-                                      attention=trainer_attention_paths(trainer))
+        trainer = Trainer(cfg, run_dir, progress, recorder=recorder_for(cfg))
     try:
         rows = trainer.run()
     finally:
         trainer.recorder.close()
-    if viewer is not None and a.serve:
-        print("the web viewer keeps serving; Ctrl-C to stop it")
-        try:
-            viewer.proc.wait() if viewer.proc is not None else None
-        except KeyboardInterrupt:
-            viewer.stop()
+    _keep_serving(viewer, a.serve)
     if rows:
         last = rows[-1]
         in_km = "" if last["val_cost_km"] is None else f" (= {last['val_cost_km']:.0f} km)"

@@ -11,18 +11,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import add_config_args, load_config, overrides_from_args
+from common.config import Config, add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, require_positive, run_main
-from common.process import die_with_parent, survive_full_disk
-from common.rerun_log import add_rerun_args, open_recording
-from common.threads import set_threads
+from common.rerun_log import Recorder, add_rerun_args, open_recording
+from common.role import start_role, stop_on_signals
 from common.vrp.generate import km_per_unit
-from common.wire.auth import add_auth_args, auth_from_args
-from common.wire.keys import check_chunk
+from common.wire.auth import add_auth_args
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 
 log = logging.getLogger("learner")
@@ -46,38 +43,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from learner.distributed import DistributedLearner
-    from learner.trainer import Trainer, trainer_attention_paths
+    from learner.trainer import Trainer, attention_paths
 
     a = build_parser().parse_args(argv)
-    die_with_parent()
-    survive_full_disk()
-    run_id = check_chunk(a.run_id, "run id")
     require_positive(a, "publish_every", "checkpoint_every")
-    auth = auth_from_args(a, "learner")
-    set_threads(a.threads)
+    role = start_role(a, "learner", a.threads)
+    run_id = role.run_id
     run_dir = Path(a.runs_dir) / run_id
+
+    def recorder_for(cfg: Config) -> Recorder:
+        return open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
+                              attention=attention_paths(cfg))
+
     if a.resume:
         extra = {"epochs": a.epochs} if a.epochs is not None else None
-        trainer = Trainer.resume(run_dir, False, extra)
+        trainer = Trainer.resume(run_dir, False, extra, recorder_for)
         log.info("resumed %s at epoch %d (+%d steps), version %d from %s", run_dir, trainer.epoch,
                  trainer.epoch_steps, trainer.version, trainer.resumed_from)
     else:
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
-        trainer = Trainer(load_config(a.preset, a.config, overrides_from_args(a)), run_dir, a.progress)
+        cfg = load_config(a.preset, a.config, overrides_from_args(a))
+        trainer = Trainer(cfg, run_dir, a.progress, recorder=recorder_for(cfg))
     if not a.listen:
         a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
-    trainer.recorder = open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
-                                      attention=trainer_attention_paths(trainer))
     with session_from_args(a) as session:
-        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every, auth=auth)
-
-        def on_signal(signum: int, frame: object) -> None:
-            log.info("signal %d: stopping after the current update", signum)
-            learner.stop.set()
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every, auth=role.auth)
+        stop_on_signals(learner.stop, "learner")
         log.info("learner of run %s: version %d, listening on %s", run_id, trainer.version,
                  a.listen or "a loopback port")
         try:

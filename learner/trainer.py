@@ -154,13 +154,15 @@ class Trainer:
     write_failures: int = 0
     best: dict[str, float] = field(default_factory=dict)  # {"version", "val_cost"} of the best epoch so far
     resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
+    val_set: Instances | None = None  # the validation set (default: drawn from the run's seed)
 
     def __post_init__(self) -> None:
         torch.manual_seed(stream_seed(self.cfg.train.seed, INIT))
         self.policy = AttentionModel(self.cfg)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.train.lr)
         self.sampler = torch.Generator().manual_seed(stream_seed(self.cfg.train.seed, DATA, -1))
-        self.val_set = generate(self.cfg.problem, self.cfg.train.val_size, stream_seed(self.cfg.train.seed, VAL))
+        if self.val_set is None:
+            self.val_set = generate(self.cfg.problem, self.cfg.train.val_size, stream_seed(self.cfg.train.seed, VAL))
         self.calib_set = generate(self.cfg.problem, max(self.cfg.train.batch_size, 512),
                                   stream_seed(self.cfg.train.seed, CALIB))
         self.policy.calibrate_norms(self.calib_set)
@@ -196,9 +198,11 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> float:
+        val = self.val_set
+        assert val is not None  # set in __post_init__
         self.policy.eval()
-        costs = [self.policy.decode(self.val_set.index(slice(i, i + 1024)), "greedy").cost
-                 for i in range(0, self.val_set.batch_size, 1024)]
+        costs = [self.policy.decode(val.index(slice(i, i + 1024)), "greedy").cost
+                 for i in range(0, val.batch_size, 1024)]
         self.policy.train()
         return float(torch.cat(costs).mean())
 
@@ -440,32 +444,42 @@ class Trainer:
             self.metrics_rows = [r for r in read_metrics(self.run_dir / "metrics.csv") if int(r["epoch"]) < self.epoch]
 
     @classmethod
-    def resume(cls, run_dir: str | Path, progress: bool = True, overrides: dict[str, Any] | None = None
-               ) -> Trainer:
+    def resume(cls, run_dir: str | Path, progress: bool = True, overrides: dict[str, Any] | None = None,
+               recorder_for: Callable[[Config], Recorder] | None = None) -> Trainer:
         """Continue a run from its newest intact checkpoint (same config, RNG, optimizer and
-        baseline); metrics.csv is rewritten from the rows the checkpoint holds."""
+        baseline); metrics.csv is rewritten from the rows the checkpoint holds. `recorder_for`
+        makes the Rerun recorder once the run's configuration is known."""
         run_dir = Path(run_dir)
         state, path = load_checkpoint_with_path(run_dir)
         data = state["config"]
         if overrides:
             data = {**data, "train": {**data["train"], **overrides}}
-        trainer = cls(config_from_dict(data), run_dir, progress)
+        cfg = config_from_dict(data)
+        trainer = cls(cfg, run_dir, progress, recorder=recorder_for(cfg) if recorder_for else Recorder())
         trainer.load_state_dict(state)
         trainer.resumed_from = path
         return trainer
 
 
+def attention_paths(cfg: Config) -> list[str]:
+    """The `attention/...` entity paths the trainer logs (for the viewer's blueprint): per encoder
+    layer, the classical heads then the quantum heads (MultiHeadAttention.head_kinds)."""
+    kinds = ["classical"] * cfg.model.classical_heads + ["quantum"] * cfg.model.quantum_heads
+    return [f"layer{k}/{h:02d}-{kind}" for k in range(cfg.model.encoder_layers) for h, kind in enumerate(kinds)]
+
+
 def trainer_attention_paths(t: Trainer) -> list[str]:
-    """The `attention/...` entity paths the trainer logs (for the viewer's blueprint)."""
-    out = []
-    for k, layer in enumerate(t.policy.encoder_layers()):
-        out += [f"layer{k}/{h:02d}-{kind}" for h, kind in enumerate(layer.mha.head_kinds())]
-    return out
+    return attention_paths(t.cfg)
 
 
-def policy_from_checkpoint(path: str | Path) -> tuple[AttentionModel, Config, dict[str, Any]]:
+def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None
+                           ) -> tuple[AttentionModel, Config, dict[str, Any]]:
+    """(policy in eval mode, config, state) of a checkpoint; `compile_decoder` overrides the
+    training run's choice (compiling pays off only for many instances)."""
     state = load_checkpoint(path)
     cfg = config_from_dict(state["config"])
+    if compile_decoder is not None:
+        cfg.train.compile_decoder = compile_decoder
     policy = AttentionModel(cfg)
     policy.load_state_dict(state["model"])
     policy.eval()

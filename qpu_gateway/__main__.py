@@ -11,17 +11,18 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.errors import ConfigError, require_positive, run_main
-from common.process import die_with_parent
-from common.rerun_log import add_rerun_args, open_recording
-from common.threads import set_threads
-from common.wire.auth import add_auth_args, auth_from_args
-from common.wire.keys import check_chunk
+from common.rerun_log import Recorder, add_rerun_args, open_recording
+from common.role import start_role, stop_on_signals
+from common.wire.auth import RunAuth, add_auth_args
 from common.wire.session import add_zenoh_args, session_from_args
+
+if TYPE_CHECKING:
+    from qpu_gateway.service import Gateway
 
 log = logging.getLogger("qpu_gateway")
 
@@ -54,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def make_gateway(a: argparse.Namespace):  # -> Gateway
+def make_gateway(a: argparse.Namespace, auth: RunAuth | None = None, recorder: Recorder | None = None) -> Gateway:
+    """The gateway the options describe (every bad value a one-line ConfigError)."""
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
     from qpu_gateway.service import MAX_JOB_WORK, Gateway
@@ -71,24 +73,18 @@ def make_gateway(a: argparse.Namespace):  # -> Gateway
     correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
     work = int(a.max_job_work) if a.max_job_work is not None else MAX_JOB_WORK
     return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction, max_job_work=work,
-                   client_share=a.client_share, auth=auth_from_args(a, "gateway"))
+                   client_share=a.client_share, auth=auth, recorder=recorder)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    die_with_parent()
-    run_id = check_chunk(a.run_id, "run id")
-    set_threads(1)
-    gw = make_gateway(a)
+    role = start_role(a, "gateway", 1)
+    run_id = role.run_id
+    gw = make_gateway(a, role.auth, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url))
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
-    gw.recorder = open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url)
     gw.log_chip()
     with session_from_args(a) as session:
-        def on_signal(signum: int, frame: object) -> None:
-            gw.stop.set()
-
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+        stop_on_signals(gw.stop, "gateway")
         try:
             gw.serve(session, run_id)
         finally:

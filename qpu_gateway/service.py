@@ -115,7 +115,7 @@ class Gateway:
     def __init__(self, chip: Chip, backend: Backend, window_ms: float = 5.0, max_batch: int = 64,
                  max_queue: int = 256, rounds: int = 1, correction: ReadoutCorrection | None = None,
                  max_job_work: int = MAX_JOB_WORK, max_pending_work: int | None = None, client_share: float = 0.5,
-                 auth: RunAuth | None = None) -> None:
+                 auth: RunAuth | None = None, recorder: Recorder | None = None) -> None:
         self.chip = chip
         self.max_job_work = max_job_work
         self.max_pending_work = max_pending_work if max_pending_work is not None else 4 * max_job_work
@@ -133,7 +133,7 @@ class Gateway:
         self._queue: queue.Queue[Pending] = queue.Queue(maxsize=max_queue)
         self._lock = threading.Lock()
         self.stop = threading.Event()
-        self.recorder = Recorder(None, "gateway")
+        self.recorder = recorder or Recorder(None, "gateway")
 
     def log_chip(self) -> None:
         """Rerun: the chip's qubits and couplers with the placements of every layout."""

@@ -78,3 +78,19 @@ def test_compiled_decoder_step_gives_the_eager_routes() -> None:
     for (eg, es), (cg, cs) in zip(eager, comp):
         assert torch.equal(eg.actions, cg.actions) and torch.equal(es.actions, cs.actions)
         assert torch.allclose(eg.cost, cg.cost) and torch.allclose(es.log_likelihood, cs.log_likelihood, atol=1e-4)
+
+
+def test_attention_paths_from_the_config_follow_the_model_heads() -> None:
+    """The Rerun blueprint is made from the configuration before the model exists: its paths must
+    be the model's own heads, in order (classical then quantum, per encoder layer)."""
+    from common.config import load_config
+    from learner.trainer import attention_paths
+
+    for preset, over in [("paper", []), ("kool-cvrp20", []),
+                         ("paper", ["model.classical_heads=2", "model.quantum_heads=3", "model.encoder_layers=2"])]:
+        cfg = load_config(preset, overrides=over)
+        model = AttentionModel(cfg)
+        from_model = [f"layer{k}/{h:02d}-{kind}" for k, layer in enumerate(model.encoder_layers())
+                      for h, kind in enumerate(layer.mha.head_kinds())]
+        assert from_model == attention_paths(cfg)
+        assert len(from_model) == cfg.model.encoder_layers * (cfg.model.classical_heads + cfg.model.quantum_heads)

@@ -1,0 +1,45 @@
+"""The start of every role process (learner, actor, gateway): one sequence in one place.
+
+Stop with the launcher (PR_SET_PDEATHSIG), survive a full disk (SIGXFSZ ignored), check the run
+id, read the run secret, set the torch threads; `stop_on_signals` turns SIGTERM / SIGINT into a
+stop event that the role's loop watches (it finishes its step and checkpoints).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+
+from common.process import die_with_parent, survive_full_disk
+from common.threads import set_threads
+from common.wire.auth import RunAuth, auth_from_args
+from common.wire.keys import check_chunk
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RoleStart:
+    run_id: str
+    auth: RunAuth
+    threads: int
+
+
+def start_role(a: argparse.Namespace, role: str, threads: int) -> RoleStart:
+    die_with_parent()
+    survive_full_disk()
+    run_id = check_chunk(a.run_id, "run id")
+    auth = auth_from_args(a, role)
+    return RoleStart(run_id, auth, set_threads(threads))
+
+
+def stop_on_signals(stop: threading.Event, role: str) -> None:
+    def on_signal(signum: int, frame: object) -> None:
+        log.info("%s: signal %d: stopping after the current step", role, signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
