@@ -15,6 +15,7 @@ a `paper` model on 4-supplier instances for `--train-epochs` short epochs and sa
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import threading
 import time
@@ -74,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-epochs", type=int, default=3)
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures per layout as JSON here")
     return ap
 
 
@@ -104,6 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     shots = 0 if a.backend == "exact" else a.shots
+    figures: dict[str, dict] = {}
     for layout in a.layout:
         rounds = a.rounds or ROUNDS[layout]
         gw = Gateway(chip, make_backend(a.backend, seed=a.seed, target=a.target), window_ms=2.0, rounds=rounds)
@@ -139,6 +142,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"  calls: {calls}; wall time {wall:.1f} s")
         print(f"  route {route}, cost {float(hw.cost[0]):.4f}; "
               f"{'equals' if route == exact_route else 'DIFFERS from'} the exact heads' route")
+        figures[layout] = {"pair_circuits": pair_circuits, "state_circuits": layers * heads * n * 2,
+                           "settings": settings, "circuit_runs": runs, "calls": calls, "rounds": rounds,
+                           "placements_per_call": gw.packing(layout).count, "route": route,
+                           "equals_exact_route": route == exact_route, "wall_s": wall}
+    if a.json:
+        Path(a.json).write_text(json.dumps(figures, indent=1))
     return 0
 
 

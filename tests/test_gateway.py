@@ -392,12 +392,20 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
     assert all(h["calls"] == 0 and h["backend"] == "exact" for h in client.history)
 
 
-def test_hardware_episode_call_counts(tmp_path, capsys) -> None:
+def test_hardware_episode_call_counts(tmp_path) -> None:
     """The paper's episode: 450 pair circuits; line6 needs 180 calls (paper: 270, with the vanishing
     Y setting skipped), factorized 24 calls (two rounds per call)."""
+    import json
+
     from launch.hardware_episode import main
 
-    assert main(["--train-epochs", "1", "--runs-dir", str(tmp_path), "--shots", "200"]) == 0
-    out = capsys.readouterr().out
-    assert "450 pair circuits" in out and "calls: 180;" in out and "calls: 24;" in out
-    assert "900 runs" in out and "720 circuit runs" in out
+    assert main(["--train-epochs", "1", "--runs-dir", str(tmp_path), "--shots", "200", "--json",
+                 str(tmp_path / "ep.json")]) == 0
+    fig = json.loads((tmp_path / "ep.json").read_text())
+    line6, fact = fig["line6"], fig["factorized"]
+    assert line6["pair_circuits"] == 450 and line6["settings"] == {"pair": 2}  # 3 layers x 6 heads x 5 x 5
+    assert line6["circuit_runs"] == 900 and line6["calls"] == 180  # 2 settings; 5 placements per call
+    assert line6["placements_per_call"] == 5 and line6["calls"] == line6["circuit_runs"] // 5
+    assert fact["state_circuits"] == 180 and fact["circuit_runs"] == 720  # 4 settings per state
+    assert fact["calls"] == 24 and fact["rounds"] == 2 and fact["placements_per_call"] == 15
+    assert fact["calls"] == -(-fact["circuit_runs"] // (15 * 2))

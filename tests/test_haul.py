@@ -144,8 +144,25 @@ def test_haul_study_runs_both_variants_on_one_stream(tmp_path: Path) -> None:
         last = [r for r in rows if r["kind"] == kind][-1]
         assert abs(float(summary[kind]["val_km_final"]) - float(last["val_cost"]) * km) < 0.01
         assert float(summary[kind]["val_km_best"]) <= float(summary[kind]["val_km_final"]) + 1e-6
-    # the same instances: identical sampled costs would need identical models, but the episode counts match
     assert [r["episodes"] for r in rows[:3]] == [r["episodes"] for r in rows[3:]]
+    # the same instances: both variants' saved configurations draw the same data stream, and the
+    # dedicated-trip variant's instances are the full ones with the long hauls taken out
+    import tomllib
+
+    from common.config import config_from_dict
+    from common.vrp import stream_seed
+    from common.wire.protocol import Stream
+
+    cfgs = {k: config_from_dict(tomllib.loads((tmp_path / "h" / f"{k}-s0" / "config.toml").read_text()))
+            for k in ("all", "haul-250")}
+    assert cfgs["all"].train == cfgs["haul-250"].train and cfgs["all"].problem.max_haul_km == 0
+    seed = stream_seed(cfgs["all"].train.seed, Stream.DATA, 0, 0)
+    full, haul = (generate(cfgs[k].problem, 8, seed) for k in ("all", "haul-250"))
+    far = (haul.demand == 0) & (full.demand > 0)
+    assert bool(far.any())  # japan-proxy at 250 km: some episode has a long haul
+    assert torch.equal(full.demand[~far], haul.demand[~far]) and torch.equal(full.locs[~far], haul.locs[~far])
+    assert torch.equal(haul.locs[far], haul.locs[:, :1].expand_as(haul.locs)[far])  # moved onto the depot
+    assert haul.fixed_cost is not None and bool((haul.fixed_cost[far.any(1)] > 0).all())
     with pytest.raises(ConfigError, match="japan-proxy"):
         main([*args[:-10], "--preset", "paper", "--run-id", "h2"])
     with pytest.raises(ConfigError, match="already holds"):

@@ -103,12 +103,27 @@ def test_pyquil_sampled_within_four_standard_errors(layout: str) -> None:
 
 
 def test_factorized_layout_is_linear_in_nodes() -> None:
-    """n nodes: n key + n query state circuits (x settings) give all n^2 pairs exactly."""
+    """n nodes: the gateway expands a factorized job into n key + n query state circuits per
+    setting (4 each for QK), against settings x n^2 pair circuits for 4q and line6; the counts the
+    budget uses equal the circuits actually built."""
+    import torch
+
+    from common.wire.messages import QpuJob
+    from qpu_gateway.jobs import active_bases, circuit_count, expand
+
     st = factorized_settings("QK")
     assert len(st["key"]) == len(st["query"]) == 4
+    ang = torch.rand(1, 5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    built = {}
+    for layout in ("factorized", "4q", "line6"):
+        job = QpuJob("j", layout, "QK", 100, 1000.0, ang, ang.flip(1))
+        tasks = expand(0, job)
+        assert len(tasks) == circuit_count(job)
+        built[layout] = len(tasks)
     n = 5
-    circuits = n * len(st["key"]) + n * len(st["query"])
-    assert circuits == 40 < 3 * n * n  # the 4q layout needs 3 settings x n^2 circuits
+    assert built["factorized"] == 40 == n * 4 + n * 4  # linear in n
+    assert built["4q"] == n * n * len(active_bases("4q", "QK")) and built["line6"] == n * n * 2
+    assert built["factorized"] < built["line6"] < 3 * n * n
 
 
 def test_quantum_policy_learns() -> None:
