@@ -468,10 +468,6 @@ def attention_paths(cfg: Config) -> list[str]:
     return [f"layer{k}/{h:02d}-{kind}" for k in range(cfg.model.encoder_layers) for h, kind in enumerate(kinds)]
 
 
-def trainer_attention_paths(t: Trainer) -> list[str]:
-    return attention_paths(t.cfg)
-
-
 def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None
                            ) -> tuple[AttentionModel, Config, dict[str, Any]]:
     """(policy in eval mode, config, state) of a checkpoint; `compile_decoder` overrides the

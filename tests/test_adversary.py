@@ -28,7 +28,11 @@ from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import load_checkpoint
-from tests.test_distributed import SMALL, _launch, _metrics, _pids, _wait
+from tests.helpers import SMALL
+from tests.helpers import launch_run as _launch
+from tests.helpers import metrics as _metrics
+from tests.helpers import pids as _pids
+from tests.helpers import wait_for as _wait
 
 
 class Adversary:

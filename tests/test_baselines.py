@@ -9,7 +9,7 @@ from common.model.policy import AttentionModel
 from common.vrp import generate
 from learner.baselines import ExponentialBaseline, RolloutBaseline, WarmupBaseline, paper_rule, ttest_rule
 from learner.reinforce import learning_rate, reinforce_loss
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 
 def run_paper_rule(shares: list[float]) -> list[int]:

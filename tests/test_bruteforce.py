@@ -12,7 +12,7 @@ import torch
 
 from common.model.policy import AttentionModel
 from common.vrp import Instances, VRPState, routes_to_actions
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 
 def partitions(items: list[int]):

@@ -10,7 +10,7 @@ import torch
 from common.errors import CheckpointError
 from learner.checkpoint import load_checkpoint
 from learner.trainer import Trainer
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 
 @pytest.mark.parametrize("baseline", ["ttest", "paper"])

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -23,37 +21,14 @@ from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
-from launch.supervisor import pids_matching
 from learner.checkpoint import latest_checkpoint, load_checkpoint
 from learner.trainer import Trainer
-from tests.test_rerun import check_curves
-from tests.test_wire import _batch
-
-SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
-         "--set", "model.encoder_layers=2", "--set", "model.classical_heads=4", "--set", "model.decoder_heads=4",
-         "--set", "train.val_size=256", "--set", "train.ttest_size=256", "--set", "train.lr=3e-4"]
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def _launch(tmp: Path, run: str, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "launch.local", "--runs-dir", str(tmp), "--run-id", run, *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
-
-
-def _pids(*needles: str) -> list[int]:
-    return pids_matching(*needles)
-
-
-def _wait(pred, timeout: float = 120.0) -> None:  # a bound against hangs, not a timing assertion
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, "condition not reached"
-        time.sleep(0.1)
-
-
-def _metrics(run_dir: Path) -> list[dict[str, str]]:
-    with (run_dir / "metrics.csv").open() as f:
-        return list(csv.DictReader(f))
+from tests.helpers import ENV, SMALL, check_curves
+from tests.helpers import launch_run as _launch
+from tests.helpers import metrics as _metrics
+from tests.helpers import pids as _pids
+from tests.helpers import rollout_batch as _batch
+from tests.helpers import wait_for as _wait
 
 
 def _check_counting(run_dir: Path) -> dict:

@@ -15,7 +15,7 @@ from common.errors import InstanceError
 from common.vrp.files import read_instance, read_solution, write_solution
 from common.vrp.validate import routes_to_actions
 from learner.trainer import Trainer
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 ROOT = Path(__file__).parent.parent
 

@@ -367,7 +367,7 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
     from common.model.policy import AttentionModel
     from common.quantum.remote import GatewayClient, attach_gateway
     from common.vrp import generate
-    from tests.conftest import small_config
+    from tests.helpers import small_config
 
     cfg = small_config("paper")
     policy = AttentionModel(cfg).eval()

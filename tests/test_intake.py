@@ -33,7 +33,7 @@ from learner.trainer import Trainer
 from qpu_gateway.backends import make_backend
 from qpu_gateway.service import Gateway
 from qpu_gateway.topology import load_chip
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 RUN = "trust"
 KEY = keys.rollouts(RUN, "a0")

@@ -7,7 +7,7 @@ import torch
 
 from common.model.policy import AttentionModel
 from common.vrp import generate, replay
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 
 @pytest.mark.parametrize("preset", ["kool-cvrp20", "kool-sdvrp20", "paper", "paper-classical"])

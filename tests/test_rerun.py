@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -10,31 +9,15 @@ import torch
 
 from common.rerun_log import open_recording, read_recording, route_trips
 from learner.checkpoint import latest_checkpoint
-from learner.trainer import Trainer, policy_from_checkpoint, trainer_attention_paths
-from tests.conftest import small_config
-
-
-def series(rec: dict, entity: str) -> dict[int, float]:
-    cols = rec[entity]
-    return {int(v): float(x[0]) for v, x in zip(cols["policy_version"], cols["Scalars:scalars"])}
-
-
-def check_curves(run_dir: Path, rec: dict) -> None:
-    with (run_dir / "metrics.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    for name in ("cost", "baseline_cost", "val_cost", "loss", "lr"):
-        got = series(rec, f"/train/{name}")
-        assert len(got) == len(rows)
-        for r in rows:  # one value per epoch, at the epoch's last version
-            assert abs(got[int(r["version"])] - float(r[name])) <= 1e-6 * max(1.0, abs(float(r[name])))
+from learner.trainer import Trainer, attention_paths, policy_from_checkpoint
+from tests.helpers import check_curves, series, small_config
 
 
 def test_serial_recording_matches_metrics_and_routes(tmp_path: Path) -> None:
     cfg = small_config("paper", epochs=2)
     run = tmp_path / "run"
-    t = Trainer(cfg, run, progress=False)
-    t.recorder = open_recording("rr-serial", "learner", "save", run, send_blueprint=True,
-                                attention=trainer_attention_paths(t))
+    t = Trainer(cfg, run, progress=False, recorder=open_recording("rr-serial", "learner", "save", run,
+                                                                  send_blueprint=True, attention=attention_paths(cfg)))
     t.run()
     t.recorder.close()
     rec = read_recording(run / "recording.rrd")

@@ -23,7 +23,7 @@ from launch.eval import sol_path
 from learner.checkpoint import checkpoint_files, load_checkpoint_with_path, save_checkpoint, verify
 from learner.runfiles import RunLock, read_metrics
 from learner.trainer import Trainer
-from tests.conftest import small_config
+from tests.helpers import small_config
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 

@@ -11,20 +11,10 @@ from hypothesis import strategies as st
 from common.config import load_config
 from common.errors import ConfigError
 from common.model.policy import AttentionModel
-from common.vrp import generate
 from common.wire import keys
 from common.wire.messages import SCHEMA, AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, WireError
-from tests.conftest import small_config
-
-
-def _batch(split: bool = True) -> RolloutBatch:
-    cfg = small_config("paper" if split else "kool-cvrp20")
-    policy = AttentionModel(cfg)
-    inst = generate(cfg.problem, 8, 5)
-    with torch.no_grad():
-        roll = policy.decode(inst, "sample", torch.Generator().manual_seed(1))
-        bl = policy.eval().decode(inst, "greedy").cost
-    return RolloutBatch("a0", 77, 3, 12, 2, inst, roll.actions, roll.cost, roll.log_likelihood, bl, 99)
+from tests.helpers import rollout_batch as _batch
+from tests.helpers import small_config
 
 
 def test_rollout_round_trip_is_exact() -> None:

@@ -1,0 +1,88 @@
+"""Helpers the test modules share: small configurations, a genuine rollout batch, launching a run,
+finding its processes, waiting with a bound, reading its metrics and recordings."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from common.config import Config, load_config
+from common.model.policy import AttentionModel
+from common.vrp import generate
+from common.wire.messages import RolloutBatch
+from launch.supervisor import pids_matching
+
+
+def small_config(preset: str = "kool-cvrp20", **train: object) -> Config:
+    """A preset shrunk for tests: tiny model, few small batches."""
+    over = [
+        "model.embed_dim=32", "model.ff_hidden=64", "model.encoder_layers=2",
+        "train.batches_per_epoch=2", "train.batch_size=16", "train.val_size=32", "train.ttest_size=64",
+    ]
+    cfg = load_config(preset, overrides=over)
+    if cfg.model.classical_heads:
+        cfg.model.classical_heads = 4
+    if cfg.model.quantum_heads:
+        cfg.model.quantum_heads = 2
+    cfg.model.decoder_heads = 4
+    for k, v in train.items():
+        setattr(cfg.train, k, v)
+    return cfg.validate()
+
+
+def rollout_batch(split: bool = True) -> RolloutBatch:
+    cfg = small_config("paper" if split else "kool-cvrp20")
+    policy = AttentionModel(cfg)
+    inst = generate(cfg.problem, 8, 5)
+    with torch.no_grad():
+        roll = policy.decode(inst, "sample", torch.Generator().manual_seed(1))
+        bl = policy.eval().decode(inst, "greedy").cost
+    return RolloutBatch("a0", 77, 3, 12, 2, inst, roll.actions, roll.cost, roll.log_likelihood, bl, 99)
+
+
+SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
+         "--set", "model.encoder_layers=2", "--set", "model.classical_heads=4", "--set", "model.decoder_heads=4",
+         "--set", "train.val_size=256", "--set", "train.ttest_size=256", "--set", "train.lr=3e-4"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def launch_run(tmp: Path, run: str, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "launch.local", "--runs-dir", str(tmp), "--run-id", run, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+
+
+def pids(*needles: str) -> list[int]:
+    return pids_matching(*needles)
+
+
+def wait_for(pred, timeout: float = 120.0) -> None:  # a bound against hangs, not a timing assertion
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.1)
+
+
+def metrics(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def series(rec: dict, entity: str) -> dict[int, float]:
+    cols = rec[entity]
+    return {int(v): float(x[0]) for v, x in zip(cols["policy_version"], cols["Scalars:scalars"])}
+
+
+def check_curves(run_dir: Path, rec: dict) -> None:
+    with (run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for name in ("cost", "baseline_cost", "val_cost", "loss", "lr"):
+        got = series(rec, f"/train/{name}")
+        assert len(got) == len(rows)
+        for r in rows:  # one value per epoch, at the epoch's last version
+            assert abs(got[int(r["version"])] - float(r[name])) <= 1e-6 * max(1.0, abs(float(r[name])))
