@@ -66,15 +66,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     opts = ActorOptions(a.run_id, a.actor_id, incarnation, a.max_inflight, join_timeout=a.join_timeout,
                         max_batches=a.max_batches, weights_every=a.weights_every, route_every=a.route_every)
     with session_from_args(a) as session:
-        gateway = None
+        gateway_for = None
         if a.qpu_gateway:
-            orientation = cfg.model.orientation if cfg is not None else "QK"
-            gateway = GatewayClient(session, check_chunk(a.qpu_gateway, "run id"), a.qpu_layout, orientation,
-                                    a.qpu_shots, timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
-            log.info("quantum heads through the QPU gateway of run %s (%s, %d shots)", a.qpu_gateway, a.qpu_layout,
-                     a.qpu_shots)
+            qpu_run = check_chunk(a.qpu_gateway, "run id")
+
+            def gateway_for(orientation: str) -> GatewayClient:
+                log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, a.qpu_layout,
+                         orientation, a.qpu_shots)
+                return GatewayClient(session, qpu_run, a.qpu_layout, orientation, a.qpu_shots,
+                                     timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
         recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url)
-        actor = Actor(session, opts, cfg, gateway, auth, recorder)
+        actor = Actor(session, opts, cfg, gateway_for, auth, recorder)
         stop_on_signals(actor.stop, f"actor {a.actor_id}")
         try:
             rc = actor.run()

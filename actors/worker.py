@@ -21,6 +21,7 @@ import logging
 import threading
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -60,13 +61,14 @@ class ActorOptions:
 
 class Actor:
     def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
-                 gateway: GatewayClient | None = None, auth: RunAuth | None = None,
+                 gateway_for: Callable[[str], GatewayClient] | None = None, auth: RunAuth | None = None,
                  recorder: Recorder | None = None) -> None:
         self.session = session
         self.auth = auth or RunAuth(None)
         self.rejected: dict[str, int] = {}  # weights/acks payloads refused, by reason
         self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
-        self.gateway = gateway
+        self.gateway_for = gateway_for  # orientation -> client, once the model's configuration is known
+        self.gateway: GatewayClient | None = None
         self.recorder = recorder or Recorder(None, f"actor-{opts.actor_id}")
         self.o = opts
         self.cfg = cfg
@@ -183,6 +185,12 @@ class Actor:
                               f"{msg.config_hash} (start the actor with the learner's preset and overrides)")
         return AttentionModel(self.cfg)
 
+    def _gateway(self) -> GatewayClient | None:
+        """The QPU gateway client for the model's orientation (made once the configuration is known)."""
+        if self.gateway is None and self.gateway_for is not None and self.cfg is not None:
+            self.gateway = self.gateway_for(self.cfg.model.orientation)
+        return self.gateway
+
     def _fits(self, msg: WeightsMessage, model: AttentionModel) -> str | None:
         """None when `msg` may be loaded into `model`; else why not."""
         assert self.cfg is not None
@@ -211,9 +219,7 @@ class Actor:
             if kind == "policy":
                 if self.policy is None:
                     self.policy = self._model(msg)
-                    if self.gateway is not None and self.cfg is not None:
-                        self.gateway.orientation = self.cfg.model.orientation
-                    attach_gateway(self.policy, self.gateway)
+                    attach_gateway(self.policy, self._gateway())
                 problem = self._fits(msg, self.policy)
                 if problem is not None:
                     self._reject("weights", f"policy version {msg.version} not loaded: {problem}")
@@ -226,7 +232,7 @@ class Actor:
             else:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
-                    attach_gateway(self.baseline, self.gateway)
+                    attach_gateway(self.baseline, self._gateway())
                 problem = self._fits(msg, self.baseline)
                 if problem is not None:
                     self._reject("weights", f"baseline version {msg.version} not loaded: {problem}")

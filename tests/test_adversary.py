@@ -162,7 +162,10 @@ def test_a_killed_gateway_is_restarted_and_the_actors_carry_on(tmp_path: Path) -
     assert "gateway exited with code -9" in out and "gateway exited while the learner runs: restarting it" in out
     stats = json.loads((ckdir / "learner_stats.json").read_text())
     assert stats["accepted"] == 24
-    assert (ckdir / "logs" / "gateway.log").read_text().count("--- start") == 2
+    gw_log = (ckdir / "logs" / "gateway.log").read_text()
+    assert gw_log.count("--- start") == 2
+    answered = [int(line.split("stopped: ")[1].split()[0]) for line in gw_log.splitlines() if "stopped: " in line]
+    assert len(answered) == 1 and answered[0] > 0  # the restarted gateway served the actor's jobs to the end
     assert not _pids("--run-id gw")
 
 
