@@ -42,8 +42,6 @@ from common.wire.protocol import Stream, ack_key
 
 log = logging.getLogger(__name__)
 
-ACTOR_DATA, ACTOR_SAMPLE = Stream.ACTOR_DATA, Stream.ACTOR_SAMPLE  # seed-stream tags
-
 
 @dataclass
 class ActorOptions:
@@ -95,10 +93,9 @@ class Actor:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
         log.warning("ignored a %s message: %s", reason, detail)
 
-    def _offer(self, payload: bytes, key: str | None = None) -> bool:
+    def _offer(self, payload: bytes, key: str) -> bool:
         """Take a weights payload received on `key` as pending if it is authentic and newer."""
         try:
-            key = key or keys.weights(self.o.run_id)
             if key not in (keys.weights(self.o.run_id), keys.baseline(self.o.run_id)):
                 raise WireError(f"weights on an unexpected key {key}")
             msg = WeightsMessage.decode(self.auth.open(key, payload))
@@ -245,7 +242,7 @@ class Actor:
     @torch.no_grad()
     def rollout(self, seq: int, sampler: torch.Generator) -> RolloutBatch:
         assert self.policy is not None and self.cfg is not None
-        seed = stream_seed(self.cfg.train.seed, ACTOR_DATA, self._num, self.o.incarnation, seq)
+        seed = stream_seed(self.cfg.train.seed, Stream.ACTOR_DATA, self._num, self.o.incarnation, seq)
         inst = generate(self.cfg.problem, self.cfg.train.batch_size, seed)
         self.policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
         roll = self.policy.decode(inst, "sample", sampler)
@@ -272,8 +269,9 @@ class Actor:
                                   "(is the learner running, and --connect pointing at it?)")
             self.apply_pending()
             log.info("actor %s (incarnation %d) joined at policy version %d", o.actor_id, o.incarnation, self.version)
-            sampler = torch.Generator().manual_seed(stream_seed(self.cfg.train.seed if self.cfg else 0, ACTOR_SAMPLE,
-                                                                self._num, o.incarnation))
+            sample_seed = stream_seed(self.cfg.train.seed if self.cfg else 0, Stream.ACTOR_SAMPLE, self._num,
+                                      o.incarnation)
+            sampler = torch.Generator().manual_seed(sample_seed)
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
                 self._confirm_learner_gone()

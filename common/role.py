@@ -25,7 +25,6 @@ log = logging.getLogger(__name__)
 class RoleStart:
     run_id: str
     auth: RunAuth
-    threads: int
 
 
 def start_role(a: argparse.Namespace, role: str, threads: int) -> RoleStart:
@@ -33,7 +32,8 @@ def start_role(a: argparse.Namespace, role: str, threads: int) -> RoleStart:
     survive_full_disk()
     run_id = check_chunk(a.run_id, "run id")
     auth = auth_from_args(a, role)
-    return RoleStart(run_id, auth, set_threads(threads))
+    set_threads(threads)
+    return RoleStart(run_id, auth)
 
 
 def stop_on_signals(stop: threading.Event, role: str) -> None:

@@ -94,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_distributed(a, overrides)
     set_threads(a.threads)
     progress = not a.no_progress
-    run_id, run_dir = _run_folder(a, overrides)
+    run_id, run_dir, cfg = _run_folder(a, overrides)
     print(f"run folder: {run_dir}")
     viewer, mode, url = start_viewer(a)
 
@@ -102,12 +102,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return open_recording(run_id, "learner", mode, run_dir, url, send_blueprint=True,
                               attention=attention_paths(cfg))
 
-    if a.resume:
+    if cfg is None:  # --resume
         extra = {"epochs": a.epochs} if a.epochs is not None else None
         trainer = Trainer.resume(run_dir, progress, extra, recorder_for)
         log.info("resuming %s at epoch %d, version %d", run_dir, trainer.epoch, trainer.version)
     else:
-        cfg = load_config(a.preset, a.config, overrides)
         trainer = Trainer(cfg, run_dir, progress, recorder=recorder_for(cfg))
     try:
         rows = trainer.run()
@@ -139,30 +138,28 @@ class Plan:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def children(self) -> list[Child]:
-        return [self.learner, *([self.gateway] if self.gateway else []), *self.actors]
 
-
-def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path]:
-    """(run id, run folder) of a new or resumed run; a bad value fails here, before any process starts."""
+def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path, Config | None]:
+    """(run id, run folder, configuration; None when resuming: the checkpoint's) of a new or resumed
+    run; a bad value fails here, before any process starts."""
     if a.resume:
         run_dir = Path(a.resume) if Path(a.resume).is_dir() else Path(a.runs_dir) / a.resume
         keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         if not (run_dir / "checkpoints").is_dir():
             raise ConfigError(f"no run to resume at {run_dir}")
-        return run_dir.name, run_dir
+        return run_dir.name, run_dir, None
     cfg = load_config(a.preset, a.config, overrides)
     run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
     run_dir = Path(a.runs_dir) / run_id
     if (run_dir / "checkpoints").exists():
         raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
-    return run_id, run_dir
+    return run_id, run_dir, cfg
 
 
-def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str]) -> Plan:
+def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str], run_id: str, run_dir: Path
+             ) -> Plan:
     """The learner, the actors and (with --gateway) the QPU gateway of a run, with their arguments
     and a fresh run secret in their environment (never on a command line or on disk)."""
-    run_id, run_dir = _run_folder(a, overrides)
     runs_dir, logs = run_dir.parent, run_dir / "logs"
     port = a.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -235,9 +232,9 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
     if a.max_restarts < 0:
         raise ConfigError("--max-restarts must be >= 0")
-    _run_folder(a, overrides)  # bad input fails before the viewer starts
+    run_id, run_dir, _ = _run_folder(a, overrides)  # bad input fails before the viewer starts
     viewer, mode, url = start_viewer(a)
-    plan = plan_run(a, overrides, ["--rerun", mode] + (["--rerun-url", url] if url else []))
+    plan = plan_run(a, overrides, ["--rerun", mode] + (["--rerun-url", url] if url else []), run_id, run_dir)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {plan.run_dir} (logs in {plan.run_dir / 'logs'})")

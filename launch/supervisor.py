@@ -62,7 +62,7 @@ class Child:
 
     def schedule_restart(self) -> float:
         """Plan a restart after the backoff; returns the delay in seconds."""
-        delay = min(30.0, 2.0 ** max(0, self.failures - 1)) if self.failures else 1.0
+        delay = min(30.0, 2.0 ** max(0, self.failures - 1))  # 1 s after a clean exit or a first failure
         self.restart_at = time.monotonic() + delay
         return delay
 

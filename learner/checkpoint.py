@@ -10,8 +10,9 @@ next start). A failed write (disk full, file-size limit) raises OSError and dele
 
 Loading a run folder takes the newest checkpoint that matches its digest and loads; a corrupt or
 truncated newer one is skipped with a warning naming it (files from before digests existed are
-taken if they load). Retention keeps the newest `keep`, the versions the caller protects (the best
-by validation cost) and the newest intact one.
+taken if they load). Retention keeps the newest `keep` and the versions the caller protects (the
+best by validation cost); the one just written, hashed from the bytes in memory, is the newest
+intact one, so a run always keeps an intact checkpoint however its older files were damaged.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import io
 import logging
 import os
 import re
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from common.errors import CheckpointError
+from learner.runfiles import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -55,19 +56,6 @@ def _digest_path(path: Path) -> Path:
     return path.with_name(path.name + DIGEST)
 
 
-def _write_atomic(directory: Path, target: Path, data: bytes, prefix: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=prefix, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _sync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -91,8 +79,8 @@ def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], 
     torch.save(state, buf)
     data = buf.getvalue()
     digest = hashlib.sha256(data).hexdigest()
-    _write_atomic(directory, _digest_path(path), f"{digest}  {path.name}\n".encode(), ".ckpt.")
-    _write_atomic(directory, path, data, ".ckpt.")
+    write_atomic(_digest_path(path), f"{digest}  {path.name}\n".encode())
+    write_atomic(path, data)
     _sync_dir(directory)
     rotate(directory, keep, {version, *protect})
     return path
@@ -101,10 +89,6 @@ def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], 
 def rotate(directory: Path, keep: int, protect: set[int]) -> None:
     files = checkpoint_files(directory)
     keep_set = {p for p in files[-keep:]} | {p for p in files if version_of(p) in protect}
-    for p in reversed(files):  # the newest intact one survives even if every newer file is damaged
-        if verify(p) is None:
-            keep_set.add(p)
-            break
     for p in files:
         if p not in keep_set:
             p.unlink(missing_ok=True)
@@ -133,14 +117,11 @@ def verify(path: Path) -> str | None:
 
 
 def remove_stale_temps(directory: str | Path) -> int:
-    """Delete temp files a killed writer left behind (checkpoints and run-folder files)."""
-    n = 0
-    d = Path(directory)
-    for pattern in (".ckpt.*.tmp", ".*.tmp"):
-        for p in d.glob(pattern):
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
+    """Delete temp files a killed writer left behind (`write_atomic`'s `.NAME.*.tmp`)."""
+    stale = list(Path(directory).glob(".*.tmp"))
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return len(stale)
 
 
 def latest_checkpoint(directory: str | Path) -> Path | None:

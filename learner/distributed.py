@@ -154,10 +154,9 @@ class DistributedLearner:
         self.session.put(key, self.auth.seal(key, AckMessage(self.t.version, dict(self.acks)).encode()))
 
     # ------------------------------------------------------------------ one batch
-    def handle(self, payload: bytes, key: str | None = None) -> str:
+    def handle(self, payload: bytes, key: str) -> str:
         """Judge and apply one payload received on `key`; returns what happened: accepted, stale,
         duplicate, skipped (the update's numeric guard) or the intake's rejection reason."""
-        key = key or keys.rollouts(self.run_id, "unknown")
         verdict = self.intake.admit(payload, key, self.t.version)
         if verdict.admitted is None or verdict.outcome == "duplicate":
             return verdict.outcome

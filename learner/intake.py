@@ -15,9 +15,10 @@ in-process actor's batch) run the same checks, in this order, and name the first
     baseline_range   a baseline cost outside what any feasible route of the instance can cost
     internal         anything unexpected (logged with its traceback; never raised)
 
-then, for an admitted batch, `duplicate` (this (actor, incarnation, seq) was handled before) and
-`stale` (policy version too old or from the future). A sequence number is marked handled only
-once the batch passed every check, so a rejected forgery cannot burn a genuine actor's number.
+with `duplicate` (this (actor, incarnation, seq) was handled before: looked up right after
+decoding, so a replay costs no replay of its routes) and, for an admitted batch, `stale` (policy
+version too old or from the future). A sequence number is marked handled only once the batch
+passed every check, so a rejected forgery cannot burn a genuine actor's number.
 The learner trains on the replayed costs, never on the claimed ones; the replay's trajectory is
 handed on to the update, which would otherwise replay the routes again (so the check is nearly
 free: benchmarks/intake_cost.py). No exception leaves `admit`; each rejection is one log line and
@@ -72,9 +73,6 @@ class Verdict:
     source: str = ""
 
 
-source_key = ack_key  # the key of an actor incarnation in acknowledgements and counters ("a0:123")
-
-
 @dataclass
 class Intake:
     cfg: Config
@@ -114,12 +112,12 @@ class Intake:
             batch = RolloutBatch.decode(body)
         except WireError as exc:
             raise Rejected("garbled", str(exc)) from None
-        admitted = self._check(batch, keys.last_chunk(key))
-        src = source_key(*batch.source)
-        if batch.seq in self.seen[src]:
+        src = ack_key(*batch.source)
+        if batch.seq in self.seen.get(src, ()):  # looked up first (adding no entry): a replay costs no replay
             self.duplicates += 1
             return Verdict("duplicate", source=src)
-        self.seen[src].add(batch.seq)
+        admitted = self._check(batch, keys.last_chunk(key))
+        self.seen[src].add(batch.seq)  # marked only once every check passed
         lag = version - batch.policy_version
         if lag > self.max_lag or lag < 0:
             self.stale += 1

@@ -49,8 +49,6 @@ METRICS = ["epoch", "version", "cost", "baseline_cost", "win_rate", "loss", "lr"
            "accepted_batches", "dropped_batches", "advantage_std", "grad_norm_max", "cost_km", "val_cost_km",
            "rejected_batches", "skipped_steps"]
 
-# Seed-stream tags (common/wire/protocol.py): the data of epoch e, batch b is stream_seed(seed, DATA, e, b).
-DATA, VAL, HELD, INIT, CALIB = Stream.DATA, Stream.VAL, Stream.HELD, Stream.INIT, Stream.CALIB
 
 
 def build_baseline(cfg: Config, policy: AttentionModel) -> Baseline:
@@ -59,7 +57,7 @@ def build_baseline(cfg: Config, policy: AttentionModel) -> Baseline:
         return ExponentialBaseline(t.exp_beta)
 
     def held(k: int) -> Instances:
-        return generate(cfg.problem, t.ttest_size, stream_seed(t.seed, HELD, k))
+        return generate(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k))
 
     inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha)
     if t.warmup_epochs > 0:
@@ -157,14 +155,15 @@ class Trainer:
     val_set: Instances | None = None  # the validation set (default: drawn from the run's seed)
 
     def __post_init__(self) -> None:
-        torch.manual_seed(stream_seed(self.cfg.train.seed, INIT))
+        torch.manual_seed(stream_seed(self.cfg.train.seed, Stream.INIT))
         self.policy = AttentionModel(self.cfg)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.train.lr)
-        self.sampler = torch.Generator().manual_seed(stream_seed(self.cfg.train.seed, DATA, -1))
+        self.sampler = torch.Generator().manual_seed(stream_seed(self.cfg.train.seed, Stream.DATA, -1))
         if self.val_set is None:
-            self.val_set = generate(self.cfg.problem, self.cfg.train.val_size, stream_seed(self.cfg.train.seed, VAL))
+            self.val_set = generate(self.cfg.problem, self.cfg.train.val_size,
+                                    stream_seed(self.cfg.train.seed, Stream.VAL))
         self.calib_set = generate(self.cfg.problem, max(self.cfg.train.batch_size, 512),
-                                  stream_seed(self.cfg.train.seed, CALIB))
+                                  stream_seed(self.cfg.train.seed, Stream.CALIB))
         self.policy.calibrate_norms(self.calib_set)
         self.baseline = build_baseline(self.cfg, self.policy)
         self.run_dir = Path(self.run_dir)
@@ -191,10 +190,7 @@ class Trainer:
         return True
 
     def batch_seed(self, epoch: int, b: int) -> int:
-        return stream_seed(self.cfg.train.seed, DATA, epoch, b)
-
-    def batch(self, epoch: int, b: int) -> Instances:
-        return generate(self.cfg.problem, self.cfg.train.batch_size, self.batch_seed(epoch, b))
+        return stream_seed(self.cfg.train.seed, Stream.DATA, epoch, b)
 
     @torch.no_grad()
     def validate(self) -> float:

@@ -80,10 +80,10 @@ def settings_per_circuit(layout: str, orientation: str) -> dict[str, int]:
 def circuit_count(job: QpuJob) -> int:
     """How many circuits `expand` makes of `job` (without building them): the gateway's budget."""
     heads, n, _ = job.keys.shape
-    if job.layout == "factorized":
-        st = factorized_settings(job.orientation)
-        return heads * n * (len(st["key"]) + len(st["query"]))
-    return heads * n * n * len(active_bases(job.layout, job.orientation))
+    per_circuit = settings_per_circuit(job.layout, job.orientation)
+    if job.layout == "factorized":  # one state circuit per node, role and setting
+        return heads * n * (per_circuit["key"] + per_circuit["query"])
+    return heads * n * n * per_circuit["pair"]
 
 
 def expand(index: int, job: QpuJob) -> list[Task]:

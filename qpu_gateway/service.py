@@ -207,12 +207,13 @@ class Gateway:
     def submit(self, job: QpuJob, query: zenoh.Query | None = None, key: str = "") -> Pending:
         """Queue a decoded job, or answer it at once: over budget (error), busy (retry later)."""
         p = Pending(job, query, time.monotonic())
-        work = circuit_count(job) * max(job.shots, 1)
+        circuits = circuit_count(job)
+        work = circuits * max(job.shots, 1)
         refusal = None
         with self._lock:
             if work > self.max_job_work:
                 self.counters.over_budget += 1
-                refusal = (f"over budget: {work:.3g} circuit-shots ({circuit_count(job)} circuits x {job.shots} "
+                refusal = (f"over budget: {work:.3g} circuit-shots ({circuits} circuits x {job.shots} "
                            f"shots); this gateway takes at most {self.max_job_work:.3g} per job")
             elif self.pending_work + work > self.max_pending_work:
                 self.counters.busy += 1

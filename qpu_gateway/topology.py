@@ -177,4 +177,5 @@ def load_chip(spec: str) -> Chip:
     raise ConfigError(f"unknown chip {spec!r}: aspen-8, square:RxC, line:N or a file")
 
 
-ASPEN8 = Path(__file__).resolve().parent / "chips" / "Aspen-8-ISA.json"  # copied from ../shared/data/topologies
+# Rigetti's Aspen-8 ISA from Cirq's cirq-rigetti test fixtures (Apache-2.0; provenance in common/data/README.md)
+ASPEN8 = Path(__file__).resolve().parent / "chips" / "Aspen-8-ISA.json"

@@ -7,11 +7,26 @@ from pathlib import Path
 import pytest
 import torch
 
+from common import data_path
+
 DATA = Path(__file__).parent / "data"
+# The instances the tests read, from the data the package ships (common/data/instances)
+SHIPPED = {"CVRP/A": ["A-n32-k5", "A-n33-k5"], "CVRP/B": ["B-n50-k8"], "CVRP/P": ["P-n16-k8", "P-n19-k2"],
+           "SDVRP/SET-1": ["SD1", "SD2"]}
 
 torch.set_num_threads(2)
 
 
-@pytest.fixture
-def data_dir() -> Path:
-    return DATA
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One flat folder: the shipped instances above (with their .sol where one exists) and
+    tests/data/bks.csv, two rows of the DIMACS table."""
+    out = tmp_path_factory.mktemp("data")
+    for folder, names in SHIPPED.items():
+        for name in names:
+            for ext in (".vrp", ".sol"):
+                src = data_path("instances", *folder.split("/"), name + ext)
+                if src.exists():
+                    (out / src.name).write_bytes(src.read_bytes())
+    (out / "bks.csv").write_bytes((DATA / "bks.csv").read_bytes())
+    return out
