@@ -3,7 +3,7 @@
 Per batch (kool-cvrp20 model, d_h 128, 3 layers; CVRP20, batch 512 by default), timed separately
 on one genuine sealed batch: the intake (`Intake.admit`: tag check, decoding, the instances
 regenerated from the data seed, the routes replayed through the env, costs compared) and the
-update that follows (`Trainer.apply`: teacher-forced log-likelihood with the intake's replay,
+update that follows (`LearnerCore.update`: teacher-forced log-likelihood with the intake's replay,
 backward, clip, Adam). The update no longer replays the routes itself, so the intake's *net* cost
 is its time minus that replay. Also the serial step with and without the intake.
 
@@ -18,7 +18,6 @@ import argparse
 import json
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -33,7 +32,9 @@ from common.vrp import generate, replay, stream_seed  # noqa: E402
 from common.wire import keys  # noqa: E402
 from common.wire.auth import RunAuth  # noqa: E402
 from common.wire.messages import RolloutBatch  # noqa: E402
-from learner.trainer import Trainer, reinforce_step  # noqa: E402
+from learner.core import LearnerCore, Rollout, update  # noqa: E402
+from learner.intake import Intake  # noqa: E402
+from learner.sources import InProcessActor  # noqa: E402
 
 
 def _median(f, reps: int) -> float:
@@ -56,23 +57,24 @@ def main() -> None:
     print(describe())
     cfg = load_config(f"kool-cvrp{a.n}", overrides=[f"train.batch_size={a.batch}", "train.val_size=64",
                                                      "train.ttest_size=64", "train.warmup_epochs=0"])
-    t = Trainer(cfg, Path(tempfile.mkdtemp()) / "intake", progress=False)
+    core = LearnerCore(cfg)
     auth = RunAuth(bytes(range(32)))
-    t.intake.auth = auth
-    t.begin_epoch()
+    intake = Intake(cfg, auth)
+    core.begin_epoch()
+    policy = core.policy
     key = keys.rollouts("bench", "a0")
     seed = stream_seed(1, 2)
     inst = generate(cfg.problem, a.batch, seed)
     with torch.no_grad():
-        roll = t.policy.train().decode(inst, "sample", torch.Generator().manual_seed(0))
-        bl_cost = t.policy.eval().decode(inst, "greedy").cost  # as an actor sends it: no rollout at the learner
-    t.policy.train()
-    payload = auth.seal(key, RolloutBatch("a0", 1, 0, 0, t.baseline.updates, inst, roll.actions, roll.cost,
+        roll = policy.train().decode(inst, "sample", torch.Generator().manual_seed(0))
+        bl_cost = policy.eval().decode(inst, "greedy").cost  # as an actor sends it: no rollout at the learner
+    policy.train()
+    payload = auth.seal(key, RolloutBatch("a0", 1, 0, 0, core.baseline.updates, inst, roll.actions, roll.cost,
                                           roll.log_likelihood, bl_cost, seed).encode())
 
     def admit():
-        t.intake.seen.clear()
-        v = t.intake.admit(payload, key, t.version)
+        intake.seen.clear()
+        v = intake.admit(payload, key, core.version)
         assert v.outcome == "accepted", v.outcome
         return v
 
@@ -82,19 +84,32 @@ def main() -> None:
     v = admit()
 
     def apply():
-        t.version = 0
-        t.apply(v.admitted)
+        core.version = 0
+        core.update(Rollout(v.admitted, 0.0))
 
     apply()
     update_s = _median(apply, a.reps)
-    # the serial step, with and without the intake (the trainer's own step function)
-    opt, gen = t.optimizer, torch.Generator().manual_seed(0)
+    # the serial step (the in-process actor's fused encode and sample, then the update), with and
+    # without the intake
+    actor = InProcessActor(cfg)
+    opt, gen = core.optimizer, torch.Generator().manual_seed(0)
     bl = torch.zeros(a.batch)
+
+    def with_intake() -> None:
+        r = actor.sample(core, inst, seed, 0.0)
+        b = r.admitted.batch
+        update(policy, opt, inst, b.actions, b.cost, bl, 1.0, h=r.h, traj=r.admitted.traj)
+
+    def without_intake() -> None:
+        h = policy.encode(inst)
+        with torch.no_grad():
+            out = policy.decode(inst, "sample", gen, h=h.detach())
+        update(policy, opt, inst, out.actions, out.cost, bl, 1.0, h=h)
+
     with_t, without_t = [], []
     for _ in range(a.reps):  # interleaved, so that drift in the machine's speed hits both alike
-        with_t.append(_median(lambda: reinforce_step(t.policy, opt, inst, lambda i, c: bl, gen, 1.0, t.intake, seed),
-                              1))
-        without_t.append(_median(lambda: reinforce_step(t.policy, opt, inst, lambda i, c: bl, gen, 1.0), 1))
+        with_t.append(_median(with_intake, 1))
+        without_t.append(_median(without_intake, 1))
     serial_with, serial_without = statistics.median(with_t), statistics.median(without_t)
     res = {"n": a.n, "batch": a.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
            "replay_ms": 1e3 * replay_s, "update_ms": 1e3 * update_s,

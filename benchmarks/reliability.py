@@ -132,7 +132,7 @@ def disk_full(out: Path) -> dict:
             survive_full_disk()
             t = Trainer.resume({str(run)!r}, False, {{"epochs": 4}})
             t.run()
-            print("write_failures", t.write_failures)
+            print("write_failures", t.log.write_failures)
     """
     first = subprocess.run([sys.executable, "-c", textwrap.dedent(code), "first"], cwd=ROOT, env=ENV,
                            capture_output=True, text=True, timeout=600)

@@ -8,6 +8,7 @@ decoding of `--infer` instances in batches of `--infer-bs`. d_h 128, 3 layers, 8
     python benchmarks/train_throughput.py --env cvrp --n 20 [--heads classical|quantum|both]
     python benchmarks/train_throughput.py --env cvrp --n 50 --memory   # peak RSS of training
     python benchmarks/train_throughput.py --env cvrp --n 20 --compile  # torch.compile'd decoder step
+    python benchmarks/train_throughput.py --env cvrp --n 20 --encode both  # fused vs separate encode
 
 Prints JSON lines; the last starts with RESULT.
 """
@@ -27,26 +28,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
 
+from benchmarks.machine import describe, machine_info  # noqa: E402
 from common.config import load_config  # noqa: E402
-from common.model.policy import AttentionModel  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate  # noqa: E402
-from learner.intake import Intake  # noqa: E402
-from learner.trainer import reinforce_step  # noqa: E402
+from learner.core import LearnerCore, update  # noqa: E402
+from learner.sources import InProcessActor  # noqa: E402
 
 
 def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer: int, infer_bs: int, reps: int,
-          skip_infer: bool, compile_decoder: bool = False) -> dict:
+          skip_infer: bool, compile_decoder: bool = False, encode: str = "fused") -> dict:
     over = ["model.classical_heads=0", "model.quantum_heads=8"] if heads == "quantum" else []
-    over.append(f"train.compile_decoder={compile_decoder}")
+    over += [f"train.compile_decoder={compile_decoder}", f"train.batch_size={bs}", "train.lr=1e-4"]
     cfg = load_config(f"kool-{env}{n}", overrides=over)
     torch.manual_seed(1234)
-    policy = AttentionModel(cfg)
+    core = LearnerCore(cfg)
+    policy, opt = core.policy, core.optimizer
     bl_policy = copy.deepcopy(policy).eval()
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
-    gen = torch.Generator().manual_seed(0)
-    intake = Intake(load_config(f"kool-{env}{n}", overrides=[*over, f"train.batch_size={bs}"]))
+    actor = InProcessActor(cfg, fused=encode == "fused")
     res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "compile_decoder": compile_decoder,
+                 "encode": encode,
                  "threads": torch.get_num_threads(),
                  "torch": torch.__version__, "params": sum(p.numel() for p in policy.parameters())}
     t_bl, t_tr = [], []
@@ -56,8 +57,11 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
         with torch.inference_mode():
             bl = bl_policy.decode(inst, "greedy").cost
         t1 = time.perf_counter()
-        # the trainer's own step, its intake included (the batch's routes replayed, costs checked)
-        reinforce_step(policy, opt, inst, lambda _inst, _cost, bl=bl: bl, gen, 1.0, intake, 1000 + i)
+        # the serial run's step: the in-process actor samples (its intake included: the batch's routes
+        # replayed, costs checked), then the update (fused: on the actor's embeddings)
+        r = actor.sample(core, inst, 1000 + i, t1)
+        b = r.admitted.batch
+        update(policy, opt, inst, b.actions, b.cost, bl, 1.0, h=r.h, traj=r.admitted.traj)
         t2 = time.perf_counter()
         if i >= warmup:
             t_bl.append(t1 - t0)
@@ -82,6 +86,20 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
     return res
 
 
+def compare_encode(a: argparse.Namespace) -> int:
+    """Fused vs separate encode of the serial step, in interleaved rounds on one machine."""
+    times: dict[str, list[float]] = {"fused": [], "separate": []}
+    for _ in range(a.rounds):
+        for enc in ("fused", "separate"):
+            r = bench(a.env, a.n, "classical", a.bs, a.steps, a.warmup, 0, a.infer_bs, 0, True, a.compile, enc)
+            print(json.dumps(r), flush=True)
+            times[enc].append(r["train_step_s_median"])
+    f, s = statistics.median(times["fused"]), statistics.median(times["separate"])
+    print("RESULT " + json.dumps({"env": a.env, "n": a.n, "bs": a.bs, "fused_step_s": f, "separate_step_s": s,
+                                  "separate_over_fused": s / f, "machine": machine_info()}), flush=True)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="cvrp", choices=["cvrp", "sdvrp"])
@@ -97,12 +115,20 @@ def main() -> int:
     ap.add_argument("--memory", action="store_true", help="training only; report peak RSS")
     ap.add_argument("--compile", action="store_true",
                     help="train.compile_decoder: torch.compile the decoder step (compilation falls in the warm-up)")
+    ap.add_argument("--encode", default="fused", choices=["fused", "separate", "both"],
+                    help="fused: the serial step encodes once (the in-process actor hands its embeddings to the "
+                         "update); separate: sampling and the update encode each (as for an actor's batch); "
+                         "both: interleaved rounds of each, compared")
+    ap.add_argument("--rounds", type=int, default=2, help="with --encode both: interleaved rounds")
     a = ap.parse_args()
     set_threads(a.threads)
+    print(describe(), flush=True)
+    if a.encode == "both":
+        return compare_encode(a)
     kinds = ["classical", "quantum"] if a.heads == "both" else [a.heads]
     results = []
     for k in kinds:
-        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile)
+        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile, a.encode)
         print(json.dumps(r), flush=True)
         results.append(r)
     out = results[-1] if len(results) == 1 else {

@@ -71,7 +71,7 @@ def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: di
                 cfg = dataclasses.replace(base)
                 cfg.train = dataclasses.replace(cfg.train, seed=base.train.seed + k)
                 trainer = Trainer(cfg, out / f"{kind}-s{k}", progress, val_set=val_sets[kind])
-                untrained = trainer.validate()
+                untrained = trainer.core.validate(trainer.val_set)
                 row0 = {"kind": kind, "seed": k, "epoch": -1, "episodes": 0, "val_cost": untrained}
                 w.writerow(row0)
                 rows.append(row0)

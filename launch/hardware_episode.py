@@ -58,8 +58,8 @@ def get_policy(a: argparse.Namespace, run_dir: Path) -> tuple[AttentionModel, st
                                           "train.batches_per_epoch=25", "train.val_size=256", "train.ttest_size=512"])
     t = Trainer(cfg, run_dir, progress=False)
     rows = t.run()
-    t.policy.eval()
-    return t.policy, (f"a `paper` model trained here for {a.train_epochs} epochs x 25 batches x 128 on 4-supplier "
+    t.core.policy.eval()
+    return t.core.policy, (f"a `paper` model trained here for {a.train_epochs} epochs x 25 batches x 128 on 4-supplier "
                       f"instances (val cost {rows[-1]['val_cost']:.3f})")
 
 

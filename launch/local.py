@@ -105,13 +105,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if cfg is None:  # --resume
         extra = {"epochs": a.epochs} if a.epochs is not None else None
         trainer = Trainer.resume(run_dir, progress, extra, recorder_for)
-        log.info("resuming %s at epoch %d, version %d", run_dir, trainer.epoch, trainer.version)
+        log.info("resuming %s at epoch %d, version %d", run_dir, trainer.core.epoch, trainer.core.version)
     else:
         trainer = Trainer(cfg, run_dir, progress, recorder=recorder_for(cfg))
     try:
         rows = trainer.run()
     finally:
-        trainer.recorder.close()
+        trainer.log.recorder.close()
     _keep_serving(viewer, a.serve)
     if rows:
         last = rows[-1]

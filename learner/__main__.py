@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from learner.distributed import DistributedLearner
+    from learner.distributed import ZenohSource, write_stats
     from learner.trainer import Trainer, attention_paths
 
     a = build_parser().parse_args(argv)
@@ -58,8 +58,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.resume:
         extra = {"epochs": a.epochs} if a.epochs is not None else None
         trainer = Trainer.resume(run_dir, False, extra, recorder_for)
-        log.info("resumed %s at epoch %d (+%d steps), version %d from %s", run_dir, trainer.epoch,
-                 trainer.epoch_steps, trainer.version, trainer.resumed_from)
+        log.info("resumed %s at epoch %d (+%d steps), version %d from %s", run_dir, trainer.core.epoch,
+                 trainer.core.epoch_steps, trainer.core.version, trainer.resumed_from)
     else:
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
@@ -67,24 +67,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         trainer = Trainer(cfg, run_dir, a.progress, recorder=recorder_for(cfg))
     if not a.listen:
         a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    core = trainer.core
     with session_from_args(a) as session:
-        learner = DistributedLearner(trainer, session, run_id, a.publish_every, a.checkpoint_every, auth=role.auth)
-        stop_on_signals(learner.stop, "learner")
-        log.info("learner of run %s: version %d, listening on %s", run_id, trainer.version,
-                 a.listen or "a loopback port")
+        source = ZenohSource(trainer.cfg, session, run_id, role.auth, trainer.refuse_nonfinite, a.publish_every)
+        stop_on_signals(source.stop, "learner")
+        log.info("learner of run %s: version %d, listening on %s", run_id, core.version, a.listen)
         try:
-            rows = learner.run()
+            rows = trainer.run(source=source, checkpoint_every=a.checkpoint_every)
         finally:
-            trainer.recorder.close()
+            trainer.log.recorder.close()
         try:
-            learner.write_stats(run_dir / "learner_stats.json")
-            if rows:
-                trainer.write_plots()
+            write_stats(run_dir / "learner_stats.json", trainer, source)
         except OSError as exc:
-            log.error("learner_stats.json or the plots not written: %s", exc.strerror or exc)
-    c = learner.counts()
+            log.error("learner_stats.json not written: %s", exc.strerror or exc)
+    c = source.counts()
     log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, rejected %s, "
-             "%d steps skipped", trainer.epoch, trainer.version, c["accepted"], c["dropped_stale"], c["duplicates"],
+             "%d steps skipped", core.epoch, core.version, c["accepted"], c["dropped_stale"], c["duplicates"],
              c["rejected"] or "none", c["skipped_steps"])
     if rows:
         km = km_per_unit(trainer.cfg.problem)

@@ -1,9 +1,10 @@
-"""The distributed learner: rollout batches in over Zenoh, versioned weights out.
+"""The distributed learner's rollout source: the actors' batches in over Zenoh, versioned weights out.
 
-The learner owns a :class:`~learner.trainer.Trainer` (the same policy, update, baseline, epoch
-bookkeeping and checkpoints as serial mode) and feeds it the actors' batches:
+:class:`ZenohSource` is the rollout source (learner/sources.py) of a distributed run; the loop,
+the update, the epoch bookkeeping and the checkpoints are the trainer's, the same as in serial
+mode (learner/trainer.py `Trainer.run`):
 
-- every payload goes through the trainer's :class:`~learner.intake.Intake` (authentication,
+- every payload goes through the source's :class:`~learner.intake.Intake` (authentication,
   decoding, the routes replayed through the env, costs recomputed, the actor id bound to the key,
   (actor, incarnation, sequence number) handled at most once, staleness); a rejected payload is
   one log line and a counter by reason, never an exception;
@@ -14,10 +15,8 @@ bookkeeping and checkpoints as serial mode) and feeds it the actors' batches:
   they are not finite -- then the acknowledgements (on their own small key) that actors use for
   flow control; the latest weights also answer queries on the weights key, so a late-joining
   actor gets them at once; every payload is sealed with the run secret (common/wire/auth.py);
-- an epoch is `batches_per_epoch` accepted updates; at its end the baseline rule runs as in
-  serial mode and, when the baseline changes, its weights are published on the baseline key;
-- checkpoints every `checkpoint_every` versions, at every epoch end and on shutdown, whatever
-  ended the loop.
+- at an epoch's end, when the baseline changed, its weights are published on the baseline key,
+  then the policy's (recalibrated norms).
 """
 
 from __future__ import annotations
@@ -27,15 +26,19 @@ import queue
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from common.config import Config
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, WeightsMessage
+from learner.core import LearnerCore, Rollout, StepStats
+from learner.intake import Intake
 from learner.runfiles import write_json
 from learner.trainer import Trainer
 
@@ -50,51 +53,148 @@ class Counters:
     overflow: int = 0
 
 
-class DistributedLearner:
-    def __init__(self, trainer: Trainer, session: zenoh.Session, run_id: str, publish_every: int = 1,
-                 checkpoint_every: int = 100, queue_size: int = 256, auth: RunAuth | None = None) -> None:
-        self.t = trainer
+class ZenohSource:
+    """Rollout batches from the actors of run `run_id` on `session`; weights and acks published.
+
+    `refuse_nonfinite(what)` is called when the weights to publish are not finite (the trainer's:
+    it restores the newest intact checkpoint's, which are published instead)."""
+
+    def __init__(self, cfg: Config, session: zenoh.Session, run_id: str, auth: RunAuth,
+                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, queue_size: int = 256) -> None:
+        self.cfg = cfg
         self.session = session
         self.run_id = run_id
-        self.auth = auth or RunAuth(None)
-        self.intake = trainer.intake
-        self.intake.auth = self.auth
+        self.auth = auth
+        self.refuse_nonfinite = refuse_nonfinite
+        self.intake = Intake(cfg, auth, max_lag=cfg.train.max_policy_lag)
         self.publish_every = max(1, publish_every)
-        self.checkpoint_every = max(1, checkpoint_every)
         self.counters = Counters()
         self.acks: dict[str, int] = {}
         self.actors_alive: set[str] = set()
         self.stop = threading.Event()
+        self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
         self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()
         self._latest: dict[str, bytes] = {}
-        self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
-        self._restore(trainer.extra_state.get("learner", {}))
+        self._epoch_base: dict[str, int] = {}  # the drop counters at the start of the epoch
+        self._core: LearnerCore | None = None
+        self._subs: list[Any] = []
+        self._token: Any = None
+        self._start: float | None = None
+        self._epoch_end_t0: float | None = None
+
+    @property
+    def core(self) -> LearnerCore:
+        assert self._core is not None, "open() first"
+        return self._core
+
+    # ------------------------------------------------------------------ the source's life
+    def open(self, core: LearnerCore) -> None:
+        """Listen (rollouts, weights queries, actors' liveliness), announce the learner, publish."""
+        self._core = core
+        s = self.session
+        self._token = s.liveliness().declare_token(keys.alive(self.run_id, "learner", "0"))
+        self._subs = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
+                      s.declare_queryable(keys.weights(self.run_id), self._on_query),
+                      s.declare_queryable(keys.baseline(self.run_id), self._on_query),
+                      s.liveliness().declare_subscriber(keys.alive(self.run_id, "actor"), self._on_actor_liveliness,
+                                                        history=True)]
+        self.publish("policy")
+        self.publish("baseline")
+
+    def stopped(self) -> bool:
+        return self.stop.is_set()
+
+    def close(self) -> None:
+        if self._start is not None:
+            self.timing["wall_s"] = time.perf_counter() - self._start
+        for sub in self._subs:
+            sub.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        self._subs, self._token = [], None
+
+    # ------------------------------------------------------------------ one batch
+    def next(self) -> Rollout | None:
+        """The next payload judged by the intake; an admitted, fresh batch is returned."""
+        try:
+            key, payload = self._inbox.get(timeout=0.2)
+        except queue.Empty:
+            return None
+        t0 = time.perf_counter()
+        self._start = self._start or t0
+        r = self.admit(payload, key, t0)
+        if r is None:
+            self.timing["update_s"] += time.perf_counter() - t0
+        return r
+
+    def admit(self, payload: bytes, key: str, t0: float) -> Rollout | None:
+        """Judge one payload received on `key`: None unless it is admitted and fresh (a stale batch
+        is acknowledged, so its actor moves on)."""
+        verdict = self.intake.admit(payload, key, self.core.version)
+        if verdict.admitted is None or verdict.outcome == "duplicate":
+            return None
+        batch = verdict.admitted.batch
+        self.counters.received[verdict.source] += 1
+        self.acks[verdict.source] = max(self.acks.get(verdict.source, -1), batch.seq)
+        if verdict.outcome == "stale":
+            self.publish_acks()
+            return None
+        return Rollout(verdict.admitted, t0)
+
+    def after_step(self, r: Rollout, s: StepStats) -> None:
+        """Counted; the weights (every `publish_every` versions), then the acknowledgements, out."""
+        t1 = time.perf_counter()
+        self.timing["update_s"] += t1 - r.started
+        if s.skipped:
+            self.counters.skipped += 1
+        else:
+            self.counters.accepted += 1
+            if self.core.version % self.publish_every == 0:
+                self.publish("policy")
+                self.timing["publish_s"] += time.perf_counter() - t1
+        self.publish_acks()  # after the weights: an acknowledged actor has them
+        self._epoch_end_t0 = time.perf_counter()
+
+    def after_epoch(self) -> None:
+        """The baseline's weights when it changed, then the policy's (recalibrated norms;
+        baseline_needed may change with the warm-up)."""
+        if self._epoch_end_t0 is not None:
+            self.timing["epoch_end_s"] += time.perf_counter() - self._epoch_end_t0
+        if self.core.baseline_updated:
+            self.publish("baseline")
+        self.publish("policy")
+
+    def epoch_extra(self) -> dict[str, Any]:
+        c, i = self.counters, self.intake
+        base = self._epoch_base
+        now = {"dropped": i.stale + i.duplicates + i.rejected_total + c.overflow, "rejected": i.rejected_total}
+        self._epoch_base = now
+        return {"dropped_batches": now["dropped"] - int(base.get("dropped", 0)),
+                "rejected_batches": now["rejected"] - int(base.get("rejected", 0))}
 
     # ------------------------------------------------------------------ state in checkpoints
-    def _restore(self, state: dict[str, Any]) -> None:
+    def state_dict(self) -> dict[str, Any]:
+        c, i = self.counters, self.intake
+        return {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted, "skipped": c.skipped,
+                "overflow": c.overflow, "stale": i.stale, "duplicates": i.duplicates, "rejected": dict(i.rejected),
+                "epoch_base": dict(self._epoch_base)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         self.acks = {str(k): int(v) for k, v in state.get("acks", {}).items()}
         for k, v in state.get("received", {}).items():
             self.counters.received[str(k)] = int(v)
         for name in ("accepted", "skipped", "overflow"):
             setattr(self.counters, name, int(state.get(name, 0)))
+        base = state.get("epoch_base", {})
+        # checkpoints from before rejections were counted by reason kept a number here
+        self._epoch_base = {str(k): int(v) for k, v in base.items()} if isinstance(base, dict) else {}
         self.intake.restore(state)
-
-    def _snapshot(self) -> None:
-        c, i = self.counters, self.intake
-        self.t.extra_state["learner"] = {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted,
-                                         "skipped": c.skipped, "overflow": c.overflow, "stale": i.stale,
-                                         "duplicates": i.duplicates, "rejected": dict(i.rejected)}
-
-    def checkpoint(self) -> Path | None:
-        self._snapshot()
-        return self.t.save()
 
     def counts(self) -> dict[str, Any]:
         c = self.counters
         return {"received": dict(c.received), "accepted": c.accepted, "skipped_steps": c.skipped,
-                "overflow": c.overflow, **self.intake.to_dict(), "numeric": dict(self.t.numeric),
-                "write_failures": self.t.write_failures}
+                "overflow": c.overflow, **self.intake.to_dict()}
 
     # ------------------------------------------------------------------ zenoh callbacks (other threads)
     def _on_rollout(self, sample: zenoh.Sample) -> None:
@@ -118,31 +218,33 @@ class DistributedLearner:
             log.exception("weights query failed")
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
-        actor = keys.last_chunk(str(sample.key_expr))
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.actors_alive.add(actor)
-            log.info("actor %s joined (%d alive)", actor, len(self.actors_alive))
-        else:
-            self.actors_alive.discard(actor)
-            log.info("actor %s left (%d alive)", actor, len(self.actors_alive))
+        try:
+            actor = keys.last_chunk(str(sample.key_expr))
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.actors_alive.add(actor)
+                log.info("actor %s joined (%d alive)", actor, len(self.actors_alive))
+            else:
+                self.actors_alive.discard(actor)
+                log.info("actor %s left (%d alive)", actor, len(self.actors_alive))
+        except Exception:
+            log.exception("liveliness callback failed")
 
     # ------------------------------------------------------------------ publishing
     def _weights_message(self, kind: str) -> WeightsMessage:
-        t = self.t
-        frozen = t.baseline.frozen_policy()
-        module = t.policy if kind == "policy" else frozen
+        core = self.core
+        module = core.policy if kind == "policy" else core.baseline.frozen_policy()
         assert module is not None
-        return WeightsMessage(kind, t.version if kind == "policy" else t.baseline.updates, t.cfg.model_hash(),
-                              t.baseline.updates, dict(module.state_dict()), t.baseline.needs_rollout,
-                              t.cfg.to_dict())
+        return WeightsMessage(kind, core.version if kind == "policy" else core.baseline.updates, self.cfg.model_hash(),
+                              core.baseline.updates, dict(module.state_dict()), core.baseline.needs_rollout,
+                              self.cfg.to_dict())
 
     def publish(self, kind: str = "policy") -> None:
         """Publish the policy (or baseline) weights, sealed; non-finite weights are refused (the
         trainer restores its newest intact checkpoint's) and the restored ones go out instead."""
-        if kind == "baseline" and self.t.baseline.frozen_policy() is None:
+        if kind == "baseline" and self.core.baseline.frozen_policy() is None:
             return
-        if not self.t.weights_finite():
-            self.t.refuse_nonfinite("publication")
+        if not self.core.weights_finite():
+            self.refuse_nonfinite("publication")
         key = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
         payload = self.auth.seal(key, self._weights_message(kind).encode())
         with self._lock:
@@ -151,116 +253,12 @@ class DistributedLearner:
 
     def publish_acks(self) -> None:
         key = keys.acks(self.run_id)
-        self.session.put(key, self.auth.seal(key, AckMessage(self.t.version, dict(self.acks)).encode()))
+        self.session.put(key, self.auth.seal(key, AckMessage(self.core.version, dict(self.acks)).encode()))
 
-    # ------------------------------------------------------------------ one batch
-    def handle(self, payload: bytes, key: str) -> str:
-        """Judge and apply one payload received on `key`; returns what happened: accepted, stale,
-        duplicate, skipped (the update's numeric guard) or the intake's rejection reason."""
-        verdict = self.intake.admit(payload, key, self.t.version)
-        if verdict.admitted is None or verdict.outcome == "duplicate":
-            return verdict.outcome
-        batch = verdict.admitted.batch
-        src = verdict.source
-        self.counters.received[src] += 1
-        self.acks[src] = max(self.acks.get(src, -1), batch.seq)
-        if verdict.outcome == "stale":
-            return "stale"
-        s = self.t.apply(verdict.admitted)
-        if s.skipped:
-            self.counters.skipped += 1
-            return "skipped"
-        self.t.record(s, batch.batch_size)
-        self.counters.accepted += 1
-        return "accepted"
 
-    # ------------------------------------------------------------------ main loop
-    def run(self, epochs: int | None = None) -> list[dict[str, Any]]:
-        t = self.t
-        total = t.cfg.train.epochs if epochs is None else epochs
-        t.open_run()
-        rows: list[dict[str, Any]] = []
-        s = self.session
-        token = s.liveliness().declare_token(keys.alive(self.run_id, "learner", "0"))
-        subs: list[Any] = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
-                s.declare_queryable(keys.weights(self.run_id), self._on_query),
-                s.declare_queryable(keys.baseline(self.run_id), self._on_query),
-                s.liveliness().declare_subscriber(keys.alive(self.run_id, "actor"), self._on_actor_liveliness,
-                                                  history=True)]
-        last_ckpt = t.version
-        try:
-            self.publish("policy")
-            self.publish("baseline")
-            fresh_epoch = True  # the epoch's clock starts with its first batch, not while actors start
-            start = None
-            while t.epoch < total and not self.stop.is_set():
-                try:
-                    key, payload = self._inbox.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                start = start or time.perf_counter()
-                if fresh_epoch:
-                    t.begin_epoch()
-                    fresh_epoch = False
-                if self._step(key, payload) != "accepted":
-                    continue
-                if t.epoch_steps >= t.cfg.train.batches_per_epoch:
-                    rows.append(self._end_epoch())
-                    last_ckpt, fresh_epoch = t.version, True
-                elif t.version - last_ckpt >= self.checkpoint_every:
-                    self.checkpoint()
-                    last_ckpt = t.version
-            if start is not None:
-                self.timing["wall_s"] = time.perf_counter() - start
-        finally:
-            # Whatever ended the loop (done, a signal, an error of ours): the state so far is saved.
-            try:
-                if t.version != last_ckpt or self.stop.is_set():
-                    self.checkpoint()
-            finally:
-                for sub in subs:
-                    sub.undeclare()
-                token.undeclare()
-                t.close_run()
-        return rows
-
-    def _step(self, key: str, payload: bytes) -> str:
-        """One payload: judged and applied, the weights then the acknowledgements published."""
-        t0 = time.perf_counter()
-        outcome = self.handle(payload, key)
-        t1 = time.perf_counter()
-        self.timing["update_s"] += t1 - t0
-        if outcome == "accepted" and self.t.version % self.publish_every == 0:
-            self.publish("policy")
-            self.timing["publish_s"] += time.perf_counter() - t1
-        if outcome in ("accepted", "stale", "skipped"):  # after the weights: an acknowledged actor has them
-            self.publish_acks()
-        return outcome
-
-    def _end_epoch(self) -> dict[str, Any]:
-        """The epoch's bookkeeping; the version does not change, so actors keep sampling meanwhile."""
-        t2 = time.perf_counter()
-        self._snapshot()
-        row = self.t.end_epoch(self._epoch_extra())
-        self.timing["epoch_end_s"] += time.perf_counter() - t2
-        if self.t.baseline_updated:
-            self.publish("baseline")
-        self.publish("policy")  # recalibrated norms; baseline_needed may change with the warm-up
-        return row
-
-    def _epoch_extra(self) -> dict[str, Any]:
-        c, i = self.counters, self.intake
-        base = self.t.extra_state.get("epoch_dropped_base", {})
-        if not isinstance(base, dict):  # checkpoints from before rejections were counted by reason
-            base = {}
-        now = {"dropped": i.stale + i.duplicates + i.rejected_total + c.overflow, "rejected": i.rejected_total,
-               "skipped": c.skipped}
-        self.t.extra_state["epoch_dropped_base"] = now
-        return {"dropped_batches": now["dropped"] - int(base.get("dropped", 0)),
-                "rejected_batches": now["rejected"] - int(base.get("rejected", 0))}
-
-    def write_stats(self, path: Path) -> None:
-        data = {**self.counts(), "version": self.t.version, "epoch": self.t.epoch,
-                "recomputed_baselines": self.t.recomputed_baselines, "timing": dict(self.timing),
-                "seen": {k: sorted(v) for k, v in self.intake.seen.items()}}
-        write_json(path, data)
+def write_stats(path: Path, trainer: Trainer, source: ZenohSource) -> None:
+    """learner_stats.json: the source's counters, the trainer's numeric guards and timings."""
+    core = trainer.core
+    write_json(path, {**source.counts(), "numeric": dict(core.numeric), "write_failures": trainer.log.write_failures,
+                      "version": core.version, "epoch": core.epoch, "recomputed_baselines": core.recomputed_baselines,
+                      "timing": dict(source.timing), "seen": {k: sorted(v) for k, v in source.intake.seen.items()}})

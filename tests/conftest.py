@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from common import data_path
+from tests.helpers import small_config
 
 DATA = Path(__file__).parent / "data"
 # The instances the tests read, from the data the package ships (common/data/instances)
@@ -30,3 +31,13 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
                     (out / src.name).write_bytes(src.read_bytes())
     (out / "bks.csv").write_bytes((DATA / "bks.csv").read_bytes())
     return out
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder with the checkpoint of one short epoch of a small kool-cvrp20 model."""
+    from learner.trainer import Trainer
+
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    Trainer(small_config("kool-cvrp20", epochs=1), run_dir, progress=False).run()
+    return run_dir

@@ -18,6 +18,8 @@ from common.vrp import generate
 from common.wire.messages import RolloutBatch
 from launch.supervisor import pids_matching
 
+ROOT = Path(__file__).resolve().parent.parent  # the repository
+
 
 def small_config(preset: str = "kool-cvrp20", **train: object) -> Config:
     """A preset shrunk for tests: tiny model, few small batches."""
@@ -86,3 +88,28 @@ def check_curves(run_dir: Path, rec: dict) -> None:
         assert len(got) == len(rows)
         for r in rows:  # one value per epoch, at the epoch's last version
             assert abs(got[int(r["version"])] - float(r[name])) <= 1e-6 * max(1.0, abs(float(r[name])))
+
+
+# Malformed VRPLIB files: {name: (text, what the error must say)}
+BAD_INSTANCES = {
+    "missing_depot": ("NAME : x\nTYPE : CVRP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\n"
+                      "NODE_COORD_SECTION\n1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 3\n3 4\nEOF\n", "DEPOT"),
+    "negative": ("NAME : x\nTYPE : CVRP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\n"
+                 "NODE_COORD_SECTION\n1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 -3\n3 4\n"
+                 "DEPOT_SECTION\n1\n-1\nEOF\n", "negative"),
+    "nan": ("NAME : x\nTYPE : CVRP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\n"
+            "NODE_COORD_SECTION\n1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 nan\n3 4\n"
+            "DEPOT_SECTION\n1\n-1\nEOF\n", "NaN"),
+    "over_capacity": ("NAME : x\nTYPE : CVRP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\n"
+                      "NODE_COORD_SECTION\n1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 30\n3 4\n"
+                      "DEPOT_SECTION\n1\n-1\nEOF\n", "exceeds capacity"),
+    "dimension": ("NAME : x\nTYPE : CVRP\nDIMENSION : 4\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\n"
+                  "NODE_COORD_SECTION\n1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 3\n3 4\n"
+                  "DEPOT_SECTION\n1\n-1\nEOF\n", "DIMENSION"),
+    "garbage": ("\x00\x01 this is not vrplib at all {{{\n", "missing|cannot parse"),
+}
+
+
+def run_module(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    """`python *args` in `cwd` (default: the repository), output captured."""
+    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=600)

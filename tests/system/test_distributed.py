@@ -48,8 +48,8 @@ def test_two_actor_run_trains_and_counts_every_batch_once(tmp_path: Path) -> Non
     run = tmp_path / "two"
     rows = _metrics(run)
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
-    untrained = Trainer(config_from_dict(tomllib.loads((run / "config.toml").read_text())), tmp_path / "x",
-                        False).validate()  # the same seed: the learner's initial weights and validation set
+    fresh = Trainer(config_from_dict(tomllib.loads((run / "config.toml").read_text())), tmp_path / "x", False)
+    untrained = fresh.core.validate(fresh.val_set)  # the same seed: the learner's initial weights and validation set
     assert float(rows[-1]["val_cost"]) < 0.8 * untrained, (untrained, rows)
     stats = _check_counting(run)
     assert stats["accepted"] == 60 and stats["version"] == 60
@@ -168,7 +168,7 @@ def test_killed_learner_resumes_with_its_counters_and_optimizer(tmp_path: Path) 
     assert final["version"] == 40 and final["epoch"] == 2
     steps = {int(s["step"]) for s in final["optimizer"]["state"].values()}
     assert steps == {40}  # Adam's step count continued from the checkpoint, not from zero
-    assert final["extra"]["learner"]["accepted"] == 40  # the counters continued too
+    assert final["source"]["accepted"] == 40  # the counters continued too
     assert [int(r["epoch"]) for r in _metrics(tmp_path / "res")] == [0, 1]
     assert saved["baseline"].keys() == final["baseline"].keys()
 

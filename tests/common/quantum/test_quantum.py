@@ -145,6 +145,6 @@ def test_quantum_policy_learns() -> None:
     torch.manual_seed(0)
     with TemporaryDirectory() as d:
         t = Trainer(load_config("paper", overrides=over), Path(d) / "run", progress=False)
-        before = t.validate()
+        before = t.core.validate(t.val_set)
         rows = t.run()
     assert rows[-1]["val_cost"] < 0.92 * before, (before, rows[-1]["val_cost"])

@@ -19,7 +19,7 @@ def test_serial_recording_matches_metrics_and_routes(tmp_path: Path) -> None:
     t = Trainer(cfg, run, progress=False, recorder=open_recording("rr-serial", "learner", "save", run,
                                                                   send_blueprint=True, attention=attention_paths(cfg)))
     t.run()
-    t.recorder.close()
+    t.log.recorder.close()
     rec = read_recording(run / "recording.rrd")
     check_curves(run, rec)
     steps = series(rec, "/train/step/cost")
@@ -27,10 +27,10 @@ def test_serial_recording_matches_metrics_and_routes(tmp_path: Path) -> None:
     # the last logged routes are the final checkpoint's greedy routes, point for point
     policy, _, _ = policy_from_checkpoint(latest_checkpoint(run / "checkpoints"))
     with torch.no_grad():
-        out = policy.decode(t.show, "greedy")
-    for i in range(t.show.batch_size):
+        out = policy.decode(t.log.show, "greedy")
+    for i in range(t.log.show.batch_size):
         strips = rec[f"/routes/{i}/trips"]["LineStrips2D:strips"][-1]
-        xy = t.show.locs[i].numpy()
+        xy = t.log.show.locs[i].numpy()
         trips = route_trips(out.actions[i].tolist())
         assert len(strips) == len(trips)
         for strip, trip in zip(strips, trips):

@@ -22,9 +22,9 @@ from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.pki import make_pki
 from common.wire.session import Tls, free_port, open_session
-from tests.helpers import SMALL
+from tests.helpers import ROOT, SMALL
 
-ACL = Path(__file__).parents[1] / "docs" / "zenoh" / "acl.json5"
+ACL = ROOT / "docs" / "zenoh" / "acl.json5"
 
 
 @pytest.fixture(scope="module")

@@ -22,11 +22,11 @@ def test_resume_equals_straight_run(tmp_path: Path, baseline: str) -> None:
     first = Trainer(small_config("kool-cvrp20", baseline=baseline, epochs=4), tmp_path / "b", progress=False)
     first.run(2)
     resumed = Trainer.resume(tmp_path / "b", progress=False)
-    assert resumed.epoch == 2 and resumed.version == first.version
+    assert resumed.core.epoch == 2 and resumed.core.version == first.core.version
     resumed.run()
-    for (k, va), vb in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().values()):
+    for (k, va), vb in zip(straight.core.policy.state_dict().items(), resumed.core.policy.state_dict().values()):
         assert torch.equal(va, vb), k
-    assert straight.version == resumed.version == 8
+    assert straight.core.version == resumed.core.version == 8
     lines_a = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
     lines_b = (tmp_path / "b" / "metrics.csv").read_text().splitlines()
     assert len(lines_a) == len(lines_b) == 5
@@ -41,7 +41,7 @@ def test_checkpoint_loads_weights_only_and_refuses_garbage(tmp_path: Path) -> No
     t = Trainer(small_config("kool-cvrp20", epochs=1), tmp_path / "r", progress=False)
     t.run()
     state = load_checkpoint(tmp_path / "r")
-    assert state["version"] == t.version
+    assert state["version"] == t.core.version
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="cannot read"):

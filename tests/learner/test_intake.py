@@ -9,9 +9,7 @@ right or wrong shape), not only random bytes."""
 from __future__ import annotations
 
 import math
-import tempfile
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -28,8 +26,8 @@ from common.vrp import generate, stream_seed
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
+from learner.core import LearnerCore, Rollout
 from learner.intake import Intake, cost_bounds
-from learner.trainer import Trainer
 from qpu_gateway.backends import make_backend
 from qpu_gateway.service import Gateway
 from qpu_gateway.topology import load_chip
@@ -162,16 +160,16 @@ def test_cost_bounds_hold_for_every_genuine_route() -> None:
 
 
 # --------------------------------------------------------------------------- fuzzing: rollouts
-_TRAINER: list[Trainer] = []
+_LEARNER: list[tuple[LearnerCore, Intake]] = []
 
 
-def _trainer() -> Trainer:
-    if not _TRAINER:
-        t = Trainer(CFG, Path(tempfile.mkdtemp()) / "fuzz", progress=False)
-        t.intake.auth = AUTH
-        t.begin_epoch()
-        _TRAINER.append(t)
-    return _TRAINER[0]
+def _learner() -> tuple[LearnerCore, Intake]:
+    """The learner's core and intake, as the distributed learner has them (built once)."""
+    if not _LEARNER:
+        core = LearnerCore(CFG)
+        core.begin_epoch()
+        _LEARNER.append((core, Intake(CFG, AUTH, max_lag=CFG.train.max_policy_lag)))
+    return _LEARNER[0]
 
 
 _GENUINE = genuine(5)
@@ -213,13 +211,13 @@ def mutated_rollout(draw) -> bytes:
 @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
 @given(mutated_rollout())
 def test_fuzzed_rollouts_never_raise_and_never_spoil_the_weights(payload: bytes) -> None:
-    t = _trainer()
-    v = t.intake.admit(AUTH.seal(KEY, payload), KEY, t.version)
+    core, intake = _learner()
+    v = intake.admit(AUTH.seal(KEY, payload), KEY, core.version)
     if v.outcome == "accepted":
         assert v.admitted is not None
-        t.apply(v.admitted)
-        t.intake.seen.clear()  # let the next example reuse the sequence number
-    assert t.weights_finite()
+        core.update(Rollout(v.admitted, 0.0))
+        intake.seen.clear()  # let the next example reuse the sequence number
+    assert core.state_finite()
 
 
 # --------------------------------------------------------------------------- fuzzing: weights and acks

@@ -23,7 +23,7 @@ from launch.eval import sol_path
 from learner.checkpoint import checkpoint_files, load_checkpoint_with_path, save_checkpoint, verify
 from learner.runfiles import RunLock, read_metrics
 from learner.trainer import Trainer
-from tests.helpers import small_config
+from tests.helpers import ROOT, small_config
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -41,7 +41,7 @@ def _child(code: str, limit: int | None = None) -> subprocess.CompletedProcess[s
         pre += f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n"
     pre += "from common.process import survive_full_disk\nsurvive_full_disk()\n"
     return subprocess.run([sys.executable, "-c", pre + textwrap.dedent(code)], capture_output=True, text=True,
-                          env=ENV, timeout=600, cwd=Path(__file__).parents[1])
+                          env=ENV, timeout=600, cwd=ROOT)
 
 
 def test_a_full_disk_during_checkpoint_and_metrics_writes_loses_nothing(tmp_path: Path) -> None:
@@ -58,7 +58,7 @@ def test_a_full_disk_during_checkpoint_and_metrics_writes_loses_nothing(tmp_path
         from learner.trainer import Trainer
         t = Trainer.resume({str(run)!r}, False, {{"epochs": 3}})
         rows = t.run()
-        print("rows", len(rows), "write_failures", t.write_failures)
+        print("rows", len(rows), "write_failures", t.log.write_failures)
     """, limit=200)
     assert out.returncode == 0, out.stderr
     assert "rows 2 write_failures 5" in out.stdout  # metrics at resume + 2 epochs x (metrics + checkpoint)
@@ -69,7 +69,7 @@ def test_a_full_disk_during_checkpoint_and_metrics_writes_loses_nothing(tmp_path
     assert not list((run / "checkpoints").glob(".ckpt.*.tmp")) and not list(run.glob(".*.tmp"))
     # with room again, the run resumes from the intact checkpoint and the metrics catch up
     t = Trainer.resume(run, False, {"epochs": 2})
-    assert t.epoch == 1
+    assert t.core.epoch == 1
     t.run()
     assert [int(r["epoch"]) for r in read_metrics(run / "metrics.csv")] == [0, 1]
 
@@ -86,7 +86,7 @@ def test_a_corrupt_or_truncated_newest_checkpoint_falls_back_to_the_previous(tmp
     newest.write_bytes(bytes(data))
     assert verify(newest) is not None and verify(middle) is None
     t = Trainer.resume(run, False)
-    assert t.resumed_from == middle and t.epoch == 2 and t.version == 4
+    assert t.resumed_from == middle and t.core.epoch == 2 and t.core.version == 4
     assert "skipping a damaged checkpoint" in caplog.text and newest.name in caplog.text
     middle.write_bytes(middle.read_bytes()[:1000])  # truncated
     _, path = load_checkpoint_with_path(run)
@@ -119,7 +119,7 @@ def test_kill_9_during_saves_leaves_every_finished_checkpoint_intact(tmp_path: P
     survivors = 0
     for delay in (0.9, 1.3, 1.7):
         p = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], stdout=subprocess.PIPE, text=True, env=ENV,
-                             cwd=Path(__file__).parents[1])
+                             cwd=ROOT)
         assert p.stdout is not None
         p.stdout.readline()  # one save finished
         time.sleep(delay)

@@ -1,0 +1,42 @@
+"""Bad input to every entry point: one line on stderr starting `error:`, exit 2, no traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import BAD_INSTANCES
+from tests.helpers import run_module as run
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["-m", "launch.local", "--preset", "nope"], "unknown preset"),
+        (["-m", "launch.local", "--set", "train.lr=-1"], "train.lr must be positive"),
+        (["-m", "launch.local", "--set", "train.batch_size=abc"], "bad value for train.batch_size"),
+        (["-m", "launch.local", "--set", "model.nonsense=1"], "unknown config field model.nonsense"),
+        (["-m", "launch.eval", "--checkpoint", "/nonexistent.pt", "--instances", "kool-cvrp20", "--out", "x"],
+         "checkpoint not found"),
+        (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "kool-cvrp20", "--decode", "beam",
+          "--out", "x"], "--decode must be"),
+        (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "BAD", "--out", "x"], "negative demand"),
+        (["-m", "launch.local", "--actors", "2", "--set", "train.batch_size=-4"], "train.batch_size"),
+        (["-m", "launch.local", "--actors", "2", "--run-id", "a/b"], "run id 'a/b' must be 1-64"),
+        (["-m", "actors", "--run-id", "r", "--max-inflight", "0"], "--max-inflight must be > 0"),
+        (["-m", "learner", "--run-id", "r", "--publish-every", "0"], "--publish-every must be > 0"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--rounds", "0"], "--rounds must be > 0"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--chip", "square:0x3"], "a lattice needs rows, cols >= 1"),
+        (["-m", "qpu_gateway", "--run-id", "r", "--readout-p01", "0.7"], "noise p01 = 0.7 must be in [0, 0.5)"),
+    ],
+)
+def test_bad_input_one_line_exit_2(tmp_path: Path, checkpoint: Path, args: list[str], needle: str) -> None:
+    bad = tmp_path / "bad.vrp"
+    bad.write_text(BAD_INSTANCES["negative"][0])
+    args = [str(checkpoint) if a == "CKPT" else str(bad) if a == "BAD" else a for a in args]
+    r = run(*args, "--runs-dir", str(tmp_path)) if "launch.local" in args else run(*args)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert "Traceback" not in r.stderr

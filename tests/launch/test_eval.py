@@ -1,0 +1,88 @@
+"""The evaluation CLI (launch.eval): .sol files re-read and re-costed, references and gaps, suites,
+and a corrupt checkpoint left as it was."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from common.vrp.files import read_instance, read_solution
+from common.vrp.validate import routes_to_actions
+from learner.trainer import Trainer
+from tests.helpers import run_module as run
+from tests.helpers import small_config
+
+
+def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
+    inst_dir = tmp_path / "inst"
+    inst_dir.mkdir()
+    for f in ("A-n32-k5.vrp", "A-n32-k5.sol", "SD1.vrp", "P-n16-k8.vrp"):
+        (inst_dir / f).write_bytes((data_dir / f).read_bytes())
+    out = tmp_path / "out"
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir),
+            "--decode", "sample:4", "--out", str(out), "--reference", "pyvrp", "--pyvrp-time", "0.2")
+    assert r.returncode == 0, r.stderr
+    rows = (out / "summary.csv").read_text().splitlines()[1:]
+    assert len(rows) == 3
+    for row in rows:
+        name, n, cost, ref, src, gap, _ = row.split(",")
+        fi = read_instance(inst_dir / f"{name}.vrp")
+        routes, stated = read_solution(out / f"{name}.sol")
+        recost = fi.cost(routes_to_actions(routes))  # the validator: raises if infeasible
+        assert recost == pytest.approx(float(cost)) == pytest.approx(stated)
+        assert float(ref) <= float(cost) + 1e-6  # PyVRP beats an untrained policy
+        assert "pyvrp" in src and (("upper bound" in src) == fi.split)
+        assert float(gap) == pytest.approx(100 * (float(cost) - float(ref)) / float(ref), rel=1e-3)
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
+            "--out", str(tmp_path / "o2"))
+    assert r.returncode == 0 and "A-n32-k5.sol (re-costed)" in (tmp_path / "o2" / "summary.csv").read_text()
+
+
+def test_corrupt_checkpoint_is_not_overwritten(tmp_path: Path) -> None:
+    bad = tmp_path / "ckpt.pt"
+    bad.write_bytes(b"\x80garbage")
+    r = run("-m", "launch.eval", "--checkpoint", str(bad), "--instances", "kool-cvrp20", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "cannot read checkpoint" in r.stderr
+    assert bad.read_bytes() == b"\x80garbage" and not (tmp_path / "o").exists()
+
+
+def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None:
+    """Two small instances of each set (a mini copy of the shared layout): every .sol re-reads with
+    vrplib and re-costs with the validator, and gaps are measured against the shipped references."""
+    import shutil
+
+    import vrplib
+
+    from common.vrp.files import read_instance
+    from common.vrp.validate import check_solution, routes_to_actions
+    from launch.eval import main as eval_main
+
+    root = tmp_path / "instances"
+    for kind, name, files in (("CVRP", "A", ["A-n32-k5", "A-n33-k5"]), ("CVRP", "P", ["P-n16-k8", "P-n19-k2"]),
+                              ("SDVRP", "SET-1", ["SD1", "SD2"])):
+        (root / kind / name).mkdir(parents=True)
+        for f in files:
+            for ext in (".vrp", ".sol"):
+                if (data_dir / f"{f}{ext}").exists():
+                    shutil.copy(data_dir / f"{f}{ext}", root / kind / name)
+    shutil.copy(data_dir / "bks.csv", root / "SDVRP")
+    cfg = small_config("kool-cvrp20")
+    t = Trainer(cfg, tmp_path / "run", progress=False)
+    t.save()
+    out = tmp_path / "eval"
+    for suite, sets in (("cvrplib", "A,P"), ("dimacs-sdvrp", "SET-1")):
+        assert eval_main(["--checkpoint", str(tmp_path / "run"), "--suite", suite, "--sets", sets, "--limit", "2",
+                          "--data-dir", str(root), "--out", str(out)]) == 0
+    for name, kind in (("A", "CVRP"), ("P", "CVRP"), ("SET-1", "SDVRP")):
+        with (out / name / "summary.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 2
+        for r in rows:
+            fi = read_instance(root / kind / name / f"{r['instance']}.vrp")
+            sol = vrplib.read_solution(str(out / name / f"{r['instance']}.sol"))
+            cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(sol["routes"]), fi.split,
+                                  fi.round_distances)
+            assert abs(cost - float(r["cost"])) < 1e-6 * max(1, cost) + 0.5
+            assert r["reference"] and float(r["gap_pct"]) >= 0.0  # never better than the best known

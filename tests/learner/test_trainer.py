@@ -1,0 +1,175 @@
+"""The trainer: serial training measurably learns; the one loop with any rollout source.
+
+(Short seeded runs on 2 cores.)"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from common.config import Config, load_config
+from common.vrp import generate
+from common.wire.messages import RolloutBatch
+from learner.checkpoint import latest_checkpoint, load_checkpoint
+from learner.core import LearnerCore, Rollout, StepStats
+from learner.intake import Admitted, Intake
+from learner.sources import InProcessActor
+from learner.trainer import Trainer
+from tests.helpers import small_config
+
+SMALL = ["model.embed_dim=64", "model.ff_hidden=128", "model.encoder_layers=2", "train.batches_per_epoch=40",
+         "train.batch_size=128", "train.lr=1e-3", "train.val_size=256", "train.ttest_size=512", "train.epochs=3"]
+
+
+def test_classical_policy_learns_kool_cvrp20(tmp_path: Path) -> None:
+    """kool-cvrp20 shrunk (d 64, 2 layers), 3 epochs x 40 batches x 128, t-test baseline, ~20 s here.
+
+    Measured 2026-12-13: greedy validation cost 12.69 untrained -> 7.65 after 15,360 episodes
+    (Kool's fully trained model: 6.40).
+    """
+    torch.set_num_threads(2)
+    t = Trainer(load_config("kool-cvrp20", overrides=SMALL), tmp_path / "run", progress=False)
+    before = t.core.validate(t.val_set)
+    rows = t.run()
+    after = rows[-1]["val_cost"]
+    assert after < 0.75 * before, (before, after)
+    assert rows[-1]["cost"] < rows[0]["cost"]
+    assert rows[-1]["baseline_updates"] >= 1
+    assert (tmp_path / "run" / "metrics.csv").read_text().count("\n") == 4
+
+
+# --------------------------------------------------------------------------- one loop, two sources
+def _weights(t: Trainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in t.core.policy.state_dict().items()}
+
+
+def test_fused_encode_trains_the_same_weights_as_separate_encodes(tmp_path: Path) -> None:
+    """The in-process actor's fused encode (one encoder pass with gradients, sampling from the
+    detached embeddings) is an optimisation only: the same seeds give the same weights as sampling
+    and the update each encoding the batch."""
+    cfg = small_config("kool-cvrp20", epochs=2)
+    fused = Trainer(cfg, tmp_path / "fused", progress=False)
+    fused.run()
+    separate = Trainer(small_config("kool-cvrp20", epochs=2), tmp_path / "separate", progress=False)
+    separate.run(source=InProcessActor(separate.cfg, fused=False))
+    a, b = _weights(fused), _weights(separate)
+    assert fused.core.version == separate.core.version == 4
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6), k
+
+
+class _Interrupted(InProcessActor):
+    """The in-process actor, with Ctrl-C arriving while batch `at` of the run is drawn."""
+
+    def __init__(self, cfg: Config, at: int) -> None:
+        super().__init__(cfg)
+        self.at, self.calls = at, 0
+
+    def next(self) -> Rollout | None:
+        self.calls += 1
+        if self.calls == self.at:
+            raise KeyboardInterrupt
+        return super().next()
+
+
+def test_ctrl_c_mid_epoch_checkpoints_and_resume_gives_the_straight_runs_weights(tmp_path: Path) -> None:
+    """Serial mode, Ctrl-C in the middle of an epoch: the loop's final checkpoint holds the updates
+    so far (and the sampler), and the resumed run ends with the weights of a run never stopped."""
+    cfg = small_config("kool-cvrp20", epochs=2, batches_per_epoch=4)
+    straight = Trainer(cfg, tmp_path / "straight", progress=False)
+    straight.run()
+    run = tmp_path / "stopped"
+    stopped = Trainer(small_config("kool-cvrp20", epochs=2, batches_per_epoch=4), run, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        stopped.run(source=_Interrupted(stopped.cfg, at=7))  # after 4 + 2 updates
+    ck = load_checkpoint(latest_checkpoint(run / "checkpoints"))
+    assert (ck["version"], ck["epoch"], ck["epoch_steps"]) == (6, 1, 2)
+    assert "sampler" in ck["source"]
+    resumed = Trainer.resume(run, progress=False)
+    rows = resumed.run()
+    assert [r["epoch"] for r in rows] == [1] and resumed.core.version == straight.core.version == 8
+    a, b = _weights(straight), _weights(resumed)
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6), k
+
+
+class _Scripted:
+    """A rollout source handing out given admitted batches (as if from an older policy version),
+    recording what the loop tells it, and asking the loop to stop after `stop_after` batches."""
+
+    def __init__(self, batches: list[Admitted], stop_after: int) -> None:
+        self.batches, self.stop_after = batches, stop_after
+        self.handed = 0
+        self.steps: list[str] = []
+        self.epochs = 0
+        self.loaded: dict[str, Any] | None = None
+        self.opened = self.closed = False
+
+    def open(self, core: LearnerCore) -> None:
+        self.opened = True
+
+    def next(self) -> Rollout | None:
+        if self.handed % 3 == 2:  # nothing ready now and then: the loop asks again
+            self.handed += 1
+            return None
+        r = Rollout(self.batches[self.handed % len(self.batches)], time.perf_counter())
+        self.handed += 1
+        return r
+
+    def stopped(self) -> bool:
+        return len(self.steps) >= self.stop_after
+
+    def after_step(self, r: Rollout, s: StepStats) -> None:
+        self.steps.append(s.skipped or "taken")
+
+    def after_epoch(self) -> None:
+        self.epochs += 1
+
+    def epoch_extra(self) -> dict[str, Any]:
+        return {"dropped_batches": 7 * (self.epochs + 1), "rejected_batches": 1}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"handed": self.handed}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loaded = state
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_the_loop_with_any_source_counts_epochs_and_checkpoints_the_sources_state(tmp_path: Path) -> None:
+    """The loop both modes share, fed by a scripted source: an epoch is `batches_per_epoch` updates,
+    the source's columns reach the metrics rows, a stop request ends the loop mid-epoch with a
+    checkpoint holding the source's state, and importance weights apply to off-policy batches."""
+    cfg = small_config("kool-cvrp20", epochs=5, batches_per_epoch=2)
+    intake = Intake(cfg)
+    core0 = LearnerCore(cfg)
+    batches = []
+    for k in range(2):
+        seed = 100 + k
+        inst = generate(cfg.problem, cfg.train.batch_size, seed)
+        with torch.no_grad():
+            roll = core0.policy.decode(inst, "sample", torch.Generator().manual_seed(k))
+        batches.append(intake.check(RolloutBatch("a0", 0, k, 0, None, inst, roll.actions, roll.cost,
+                                                 roll.log_likelihood + 0.5, None, seed)))
+    src = _Scripted(batches, stop_after=5)
+    t = Trainer(cfg, tmp_path / "run", progress=False)
+    rows = t.run(source=src)
+    assert src.opened and src.closed and src.loaded == {}
+    assert src.steps == ["taken"] * 5 and src.epochs == 2 and t.core.version == 5
+    assert [r["epoch"] for r in rows] == [0, 1] and [r["dropped_batches"] for r in rows] == [7, 14]
+    assert all(r["accepted_batches"] == 2 and r["rejected_batches"] == 1 for r in rows)
+    # the batches came from version 0 with a higher likelihood than under the learner: weights < 1
+    assert all(0.0 < r["importance"] < 1.0 for r in rows) and rows[0]["policy_lag"] == 0.5
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))
+    assert (ck["version"], ck["epoch"], ck["epoch_steps"]) == (5, 2, 1)  # stopped one update into epoch 2
+    assert ck["source"] == {"handed": src.handed} and len(ck["metrics"]) == 2
+    again = Trainer.resume(tmp_path / "run", progress=False)
+    src2 = _Scripted(batches, stop_after=1)
+    again.run(source=src2)
+    assert src2.loaded == {"handed": src.handed}
