@@ -43,7 +43,7 @@ class EpochLog:
         self.rows: list[dict[str, Any]] = []  # every epoch's row
         self.best: dict[str, float] = {}  # {"version", "val_cost"} of the best epoch so far
         self.write_failures = 0
-        self._t0 = time.perf_counter()
+        self._t0 = self._t_last = time.perf_counter()
         self._stats: list[StepStats] = []
         self._episodes = 0
 
@@ -51,12 +51,14 @@ class EpochLog:
     def begin(self, started: float) -> None:
         """A new epoch whose clock started at `started` (perf_counter)."""
         self._t0 = started
+        self._t_last = started
         self._stats = []
         self._episodes = 0
 
     def step(self, s: StepStats, episodes: int, version: int) -> None:
         self._stats.append(s)
         self._episodes += episodes
+        self._t_last = time.perf_counter()  # instances/s counts the epoch's training time only
         self.recorder.scalars("train/step", {"cost": s.cost, "baseline_cost": s.baseline_cost, "loss": s.loss,
                                              "grad_norm": s.grad_norm, "importance": s.importance,
                                              "policy_lag": s.lag}, version)
@@ -66,7 +68,7 @@ class EpochLog:
             extra: dict[str, Any]) -> dict[str, Any]:
         """The epoch's metrics row from its steps; `extra` (the rollout source's counts) overrides."""
         stats = self._stats
-        elapsed = time.perf_counter() - self._t0
+        train_s = max(self._t_last - self._t0, 1e-9)  # up to the last step: epoch-end work excluded
         n = max(1, len(stats))
 
         def mean(name: str) -> float:
@@ -77,7 +79,8 @@ class EpochLog:
             "epoch": epoch, "version": version, "cost": cost, "baseline_cost": mean("baseline_cost"),
             "win_rate": win, "loss": mean("loss"), "lr": learning_rate(self.cfg.train, epoch),
             "grad_norm": mean("grad_norm"), "baseline_updates": baseline_updates, "val_cost": val,
-            "instances_per_s": self._episodes / elapsed, "epoch_s": elapsed, "importance": mean("importance"),
+            "instances_per_s": self._episodes / train_s, "epoch_s": time.perf_counter() - self._t0,
+            "importance": mean("importance"),
             "policy_lag": mean("lag"), "accepted_batches": len(stats), "dropped_batches": 0,
             "advantage_std": mean("advantage_std"), "grad_norm_max": max((s.grad_norm for s in stats), default=0.0),
             # km presets (japan-proxy): the costs in km too; None (blank in the csv) for unit-square sources
