@@ -1,6 +1,7 @@
 """Training episodes/s of `launch.local --actors 1` and `--actors 2` against serial mode.
 
     python benchmarks/distributed_throughput.py [--preset paper] [--epochs 3] [--batches 30] [--actors 0 1 2]
+    python benchmarks/distributed_throughput.py --epochs 3 --batches 100 --actors 0 2 --budget-epochs 600
 
 Each mode trains the same configuration from scratch in its own run folder; the figure is the
 learner's accepted instances per second (metrics.csv), averaged over the epochs after the first
@@ -40,6 +41,13 @@ def run_mode(actors: int, a: argparse.Namespace, tmp: Path) -> float:
     ips = sum(steady) / len(steady)
     label = "serial" if actors == 0 else f"{actors} actor(s)"
     print(f"{label:12s}: {ips:7.0f} inst/s (epochs 1..{len(rows) - 1}), run wall {wall:.0f} s")
+    if a.budget_epochs:
+        # an epoch's wall time, its end included (baseline rule, validation, checkpoint), from epoch 1 on
+        # (epoch 0 has the warm-up baseline, no greedy rollouts)
+        epoch_s = [float(r["epoch_s"]) for r in rows[1:]] or [float(rows[0]["epoch_s"])]
+        mean_s = sum(epoch_s) / len(epoch_s)
+        print(f"    epoch wall {mean_s:.1f} s ({a.batches} batches) -> {a.budget_epochs} epochs: "
+              f"{a.budget_epochs * mean_s / 3600:.1f} h")
     if actors:
         ls = json.loads((run / "learner_stats.json").read_text())
         tm = ls["timing"]
@@ -66,6 +74,9 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=30)
     ap.add_argument("--actors", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    ap.add_argument("--budget-epochs", type=int, default=0,
+                    help="also extrapolate the wall time of this many epochs from the measured ones (600: the "
+                         "paper's full budget with --batches 100)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         res = {n: run_mode(n, a, Path(d)) for n in a.actors}

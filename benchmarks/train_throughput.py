@@ -36,10 +36,18 @@ from learner.core import LearnerCore, update  # noqa: E402
 from learner.sources import InProcessActor  # noqa: E402
 
 
+def sync(device: torch.device) -> None:
+    """Wait for the device's queued work (CUDA runs asynchronously), so the clock reads its time."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer: int, infer_bs: int, reps: int,
-          skip_infer: bool, compile_decoder: bool = False, encode: str = "fused") -> dict:
+          skip_infer: bool, compile_decoder: bool = False, encode: str = "fused", precision: str = "fp32",
+          device: str = "cpu") -> dict:
     over = ["model.classical_heads=0", "model.quantum_heads=8"] if heads == "quantum" else []
-    over += [f"train.compile_decoder={compile_decoder}", f"train.batch_size={bs}", "train.lr=1e-4"]
+    over += [f"train.compile_decoder={compile_decoder}", f"train.batch_size={bs}", "train.lr=1e-4",
+             f"train.precision={precision}", f"train.device={device}"]
     cfg = load_config(f"kool-{env}{n}", overrides=over)
     torch.manual_seed(1234)
     core = LearnerCore(cfg)
@@ -47,21 +55,24 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
     bl_policy = copy.deepcopy(policy).eval()
     actor = InProcessActor(cfg, fused=encode == "fused")
     res: dict = {"lib": "qroute", "env": env, "n": n, "heads": heads, "compile_decoder": compile_decoder,
-                 "encode": encode,
+                 "encode": encode, "precision": precision, "device": str(core.device),
+                 "bf16": core.policy.amp_dtype is not None,
                  "threads": torch.get_num_threads(),
                  "torch": torch.__version__, "params": sum(p.numel() for p in policy.parameters())}
     t_bl, t_tr = [], []
     for i in range(warmup + steps):
-        inst = generate(cfg.problem, bs, 1000 + i)
+        inst = generate(cfg.problem, bs, 1000 + i).to(core.device)
         t0 = time.perf_counter()
         with torch.inference_mode():
             bl = bl_policy.decode(inst, "greedy").cost
+        sync(core.device)
         t1 = time.perf_counter()
         # the serial run's step: the in-process actor samples (its intake included: the batch's routes
         # replayed, costs checked), then the update (fused: on the actor's embeddings)
         r = actor.sample(core, inst, 1000 + i, t1)
         b = r.admitted.batch
         update(policy, opt, inst, b.actions, b.cost, bl, 1.0, h=r.h, traj=r.admitted.traj)
+        sync(core.device)
         t2 = time.perf_counter()
         if i >= warmup:
             t_bl.append(t1 - t0)
@@ -71,13 +82,14 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
                train_incl_bl_inst_s=bs / (mt + mb), train_only_inst_s=bs / mt)
     if not skip_infer:
         policy.eval()
-        data = generate(cfg.problem, infer, 99)
+        data = generate(cfg.problem, infer, 99).to(core.device)
         times = []
         for r in range(reps + 1):
             t0 = time.perf_counter()
             with torch.inference_mode():
                 for s in range(0, infer, infer_bs):
                     policy.decode(data.index(slice(s, s + infer_bs)), "greedy")
+            sync(core.device)
             if r > 0:
                 times.append(time.perf_counter() - t0)
         res.update(infer_n=infer, infer_bs=infer_bs, infer_s_median=statistics.median(times),
@@ -91,12 +103,36 @@ def compare_encode(a: argparse.Namespace) -> int:
     times: dict[str, list[float]] = {"fused": [], "separate": []}
     for _ in range(a.rounds):
         for enc in ("fused", "separate"):
-            r = bench(a.env, a.n, "classical", a.bs, a.steps, a.warmup, 0, a.infer_bs, 0, True, a.compile, enc)
+            r = bench(a.env, a.n, "classical", a.bs, a.steps, a.warmup, 0, a.infer_bs, 0, True, a.compile, enc,
+                      "fp32", a.device)
             print(json.dumps(r), flush=True)
             times[enc].append(r["train_step_s_median"])
     f, s = statistics.median(times["fused"]), statistics.median(times["separate"])
     print("RESULT " + json.dumps({"env": a.env, "n": a.n, "bs": a.bs, "fused_step_s": f, "separate_step_s": s,
                                   "separate_over_fused": s / f, "machine": machine_info()}), flush=True)
+    return 0
+
+
+def compare_precision(a: argparse.Namespace) -> int:
+    """fp32 vs bf16 autocast, training and inference, in interleaved rounds on one machine."""
+    runs: dict[str, list[dict]] = {"fp32": [], "bf16": []}
+    for _ in range(a.rounds):
+        for prec in ("fp32", "bf16"):
+            r = bench(a.env, a.n, a.heads if a.heads != "both" else "classical", a.bs, a.steps, a.warmup, a.infer,
+                      a.infer_bs, a.reps, a.memory, a.compile, "fused", prec, a.device)
+            print(json.dumps(r), flush=True)
+            runs[prec].append(r)
+
+    def med(prec: str, key: str) -> float:
+        return statistics.median(r[key] for r in runs[prec])
+
+    out = {"env": a.env, "n": a.n, "bs": a.bs, "heads": a.heads, "machine": machine_info(),
+           **{f"{p}_train_inst_s": med(p, "train_incl_bl_inst_s") for p in runs},
+           "bf16_over_fp32_train": med("bf16", "train_incl_bl_inst_s") / med("fp32", "train_incl_bl_inst_s")}
+    if not a.memory:
+        out.update({f"{p}_infer_inst_s": med(p, "infer_inst_s") for p in runs})
+        out["bf16_over_fp32_infer"] = med("bf16", "infer_inst_s") / med("fp32", "infer_inst_s")
+    print("RESULT " + json.dumps(out), flush=True)
     return 0
 
 
@@ -119,16 +155,22 @@ def main() -> int:
                     help="fused: the serial step encodes once (the in-process actor hands its embeddings to the "
                          "update); separate: sampling and the update encode each (as for an actor's batch); "
                          "both: interleaved rounds of each, compared")
-    ap.add_argument("--rounds", type=int, default=2, help="with --encode both: interleaved rounds")
+    ap.add_argument("--rounds", type=int, default=2, help="with --encode both or --precision both: interleaved rounds")
+    ap.add_argument("--device", default="cpu", help="train.device: cpu, cuda, cuda:N, mps or auto")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto", "both"],
+                    help="train.precision; both: interleaved rounds of fp32 and bf16, compared")
     a = ap.parse_args()
     set_threads(a.threads)
     print(describe(), flush=True)
     if a.encode == "both":
         return compare_encode(a)
+    if a.precision == "both":
+        return compare_precision(a)
     kinds = ["classical", "quantum"] if a.heads == "both" else [a.heads]
     results = []
     for k in kinds:
-        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile, a.encode)
+        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile, a.encode,
+                  a.precision, a.device)
         print(json.dumps(r), flush=True)
         results.append(r)
     out = results[-1] if len(results) == 1 else {

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.device import PRECISIONS, valid_device
 from common.errors import ConfigError
 from common.wire.protocol import ORIENTATIONS
 
@@ -113,6 +114,14 @@ class TrainConfig:
     shape: measured at n = 20, b = 512, the decode loop alone 1.4-1.7x faster on one thread, whole
     training steps 2.6 % and inference 8.7 % faster on two (README, Performance). Routes equal the
     eager ones up to float rounding (a near-tie may resolve differently). Needs a C++ compiler."""
+    device: str = "cpu"
+    """Where the learner's model, data and optimizer live: `cpu`, `cuda`, `cuda:N`, `mps` or `auto`
+    (CUDA when present, else MPS, else CPU). Rollout messages and checkpoints stay on the CPU, so a
+    run's files do not depend on it (common/device.py)."""
+    precision: str = "fp32"
+    """`fp32`, `bf16` (autocast of the encoder and decoder matmuls; costs, masks, softmax of the
+    logits, log-likelihoods and the optimizer in fp32) or `auto` (bf16 only where a start-up probe
+    shows bf16 GEMMs at least 2x faster: CPUs with AMX or AVX512-BF16, GPUs with bf16)."""
 
 
 @dataclass
@@ -158,6 +167,8 @@ class Config:
             (0 < t.ttest_alpha < 1, "train.ttest_alpha must be in (0, 1)"),
             (t.ttest_size >= 2 and t.val_size >= 1, "train.ttest_size >= 2 and val_size >= 1"),
             (t.max_policy_lag >= 0, "train.max_policy_lag must be >= 0"),
+            (valid_device(t.device), f"train.device must be cpu, cuda, cuda:N, mps or auto, got {t.device!r}"),
+            (t.precision in PRECISIONS, f"train.precision must be fp32, bf16 or auto, got {t.precision!r}"),
         ]
         for ok, msg in checks:
             if not ok:

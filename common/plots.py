@@ -66,8 +66,8 @@ def plot_routes(path: Path, locs: torch.Tensor, demand: torch.Tensor, capacity: 
     fig, axes = plt.subplots(1, k, figsize=(4 * k, 4), dpi=110, squeeze=False)
     for i in range(k):
         ax = axes[0, i]
-        xy = locs[i].numpy()
-        dem = (demand[i] / capacity[i]).numpy().astype(float)
+        xy = locs[i].cpu().numpy()
+        dem = (demand[i] / capacity[i]).cpu().numpy().astype(float)
         trips = route_trips([int(a) for a in actions[i].tolist()])
         for t, trip in enumerate(trips):
             pts = xy[[0, *trip, 0]]

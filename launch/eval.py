@@ -182,11 +182,13 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
         inst = take_out_long_hauls(inst, limit)
         if not bool((inst.demand > 0).any()):
             return trips
+    device = policy.embed_depot.weight.device
+    inst = inst.to(device)
     if mode == "greedy":
         roll: Rollout = policy.decode(inst, "greedy")
     else:
         # Ranked by the normalised (unrounded) length, proportional to the file's unrounded length.
-        roll = policy.best_of(inst, k, torch.Generator().manual_seed(seed))
+        roll = policy.best_of(inst, k, torch.Generator(device).manual_seed(seed))
     return trips + [int(a) for a in roll.actions[0].tolist()]
 
 
@@ -285,6 +287,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "problem.max_haul_km; 0: off)")
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the decoder step (~10 s per instance size; pays off for long suites)")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N, mps or auto (default cpu)")
+    ap.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"],
+                    help="the matmuls' precision (default: the training run's train.precision)")
     add_qpu_args(ap)
     add_zenoh_args(ap)
     a = ap.parse_args(argv)
@@ -294,7 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("give exactly one of --instances and --suite")
     if a.limit is not None and a.limit < 1:
         raise ConfigError("--limit must be >= 1")
-    policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile)  # not the run's choice
+    policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile, device=a.device,
+                                            precision=a.precision)  # the decoder's compilation: not the run's choice
     max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
     if max_haul < 0 or max_haul != max_haul:
         raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")

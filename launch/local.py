@@ -28,6 +28,7 @@ from pathlib import Path
 import zenoh
 
 from common.config import Config, add_config_args, load_config, overrides_from_args
+from common.device import resolve_device
 from common.errors import ConfigError, QrouteError, run_main
 from common.process import survive_full_disk
 from common.rerun_log import Recorder, open_recording
@@ -149,6 +150,7 @@ def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path,
             raise ConfigError(f"no run to resume at {run_dir}")
         return run_dir.name, run_dir, None
     cfg = load_config(a.preset, a.config, overrides)
+    resolve_device(cfg.train.device)  # an absent device fails here, before any file or process
     run_id = keys.check_chunk(a.run_id or f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}", "run id")
     run_dir = Path(a.runs_dir) / run_id
     if (run_dir / "checkpoints").exists():

@@ -168,7 +168,7 @@ class RolloutBaseline(Baseline):
         else:
             held, bl = self._held_data()
             cand = self.greedy_costs(policy, held)
-            update, self.last_p = ttest_rule(cand.numpy(), bl.numpy(), self.alpha)
+            update, self.last_p = ttest_rule(cand.cpu().numpy(), bl.cpu().numpy(), self.alpha)
         self.wins = self.episodes = 0
         if update:
             self.policy.load_state_dict(policy.state_dict())

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from common.config import Config
+from common.device import resolve_device
 from common.model.policy import AttentionModel
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances, Trajectory
@@ -30,13 +31,14 @@ from learner.reinforce import importance_weights, learning_rate, reinforce_loss
 log = logging.getLogger(__name__)
 
 
-def build_baseline(cfg: Config, policy: AttentionModel) -> Baseline:
+def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | None = None) -> Baseline:
     t = cfg.train
     if t.baseline == "exponential":
         return ExponentialBaseline(t.exp_beta)
 
     def held(k: int) -> Instances:
-        return generate(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k))
+        inst = generate(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k))
+        return inst if device is None else inst.to(device)
 
     inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha)
     if t.warmup_epochs > 0:
@@ -109,13 +111,14 @@ class LearnerCore:
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
+        self.device = resolve_device(cfg.train.device)
         torch.manual_seed(stream_seed(cfg.train.seed, Stream.INIT))
-        self.policy = AttentionModel(cfg)
+        self.policy = AttentionModel(cfg).to(self.device)  # initialised on the CPU: the same weights anywhere
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
         self.calib_set = generate(cfg.problem, max(cfg.train.batch_size, 512),
-                                  stream_seed(cfg.train.seed, Stream.CALIB))
+                                  stream_seed(cfg.train.seed, Stream.CALIB)).to(self.device)
         self.policy.calibrate_norms(self.calib_set)
-        self.baseline = build_baseline(cfg, self.policy)
+        self.baseline = build_baseline(cfg, self.policy, self.device)
         self.version = 0  # updates taken
         self.epoch = 0  # epochs finished
         self.epoch_steps = 0  # updates taken in the current epoch
@@ -128,14 +131,16 @@ class LearnerCore:
     def update(self, r: Rollout) -> StepStats:
         """The update from one admitted batch. The batch's baseline costs are used when they come
         from the current baseline policy; otherwise (none sent, or the baseline was updated since)
-        the core rolls the baseline out itself. A skipped step leaves the version as it was."""
-        batch = r.admitted.batch
+        the core rolls the baseline out itself. A skipped step leaves the version as it was.
+        Batches from the wire (CPU) move to the core's device here."""
+        admitted = r.admitted.to(self.device)
+        batch = admitted.batch
         use = batch.baseline_cost if batch.baseline_version == self.baseline.updates else None
         if self.baseline.needs_rollout and use is None:
             self.recomputed_baselines += 1
         bl = self.baseline.from_rollout(batch.inst, batch.cost, use)
         s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
-                   h=r.h, behaviour_ll=None if r.on_policy else batch.log_likelihood, traj=r.admitted.traj)
+                   h=r.h, behaviour_ll=None if r.on_policy else batch.log_likelihood, traj=admitted.traj)
         s.lag = self.version - batch.policy_version
         if s.skipped:
             self.count(s.skipped)
@@ -176,6 +181,7 @@ class LearnerCore:
     @torch.no_grad()
     def validate(self, inst: Instances) -> float:
         """Mean greedy cost of `inst` under the current weights."""
+        inst = inst.to(self.device)
         self.policy.eval()
         costs = [self.policy.decode(inst.index(slice(i, i + 1024)), "greedy").cost
                  for i in range(0, inst.batch_size, 1024)]

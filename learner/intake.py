@@ -65,6 +65,11 @@ class Admitted:
     batch: RolloutBatch
     traj: Trajectory
 
+    def to(self, device: torch.device) -> Admitted:
+        if self.batch.cost.device == device:
+            return self
+        return Admitted(self.batch.to(device), self.traj.to(device))
+
 
 @dataclass
 class Verdict:
@@ -176,8 +181,8 @@ class Intake:
     def _check_data(self, batch: RolloutBatch) -> None:
         if batch.data_seed < 0:
             raise Rejected("wrong_data", "no data seed")
-        want = generate(self.cfg.problem, batch.inst.batch_size, batch.data_seed)
         got = batch.inst
+        want = generate(self.cfg.problem, got.batch_size, batch.data_seed).to(got.locs.device)
         same = (torch.equal(got.locs, want.locs.float()) and torch.equal(got.demand, want.demand.float())
                 and torch.equal(got.capacity, want.capacity.float()))
         if same and (want.fixed_cost is None) != (got.fixed_cost is None):

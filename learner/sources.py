@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from common.config import Config
+from common.device import resolve_device
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances
 from common.wire.messages import RolloutBatch
@@ -69,7 +70,9 @@ class InProcessActor:
         self.fused = fused
         self.progress = progress
         self.intake = Intake(cfg, max_lag=cfg.train.max_policy_lag)
-        self.sampler = torch.Generator().manual_seed(stream_seed(cfg.train.seed, Stream.DATA, -1))
+        self.device = resolve_device(cfg.train.device)
+        # the sampler lives where the model samples (a CUDA run draws other routes than a CPU run)
+        self.sampler = torch.Generator(self.device).manual_seed(stream_seed(cfg.train.seed, Stream.DATA, -1))
         self._core: LearnerCore | None = None
         self._bar: Any = None
         self._epoch = -1
@@ -96,7 +99,7 @@ class InProcessActor:
         self._drawn += 1
         started = time.perf_counter()  # the batch's time includes drawing its instances
         try:
-            r = self.sample(core, generate(self.cfg.problem, t.batch_size, seed), seed, started)
+            r = self.sample(core, generate(self.cfg.problem, t.batch_size, seed).to(self.device), seed, started)
         except Rejected as exc:
             # our own batch refused: a bug of the policy or the env, not of a peer; counted, and the
             # run stops rather than loop on it

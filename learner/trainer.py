@@ -23,7 +23,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from common.config import Config, config_from_dict
+from common.device import resolve_device
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
@@ -49,8 +52,9 @@ class Trainer:
         self.progress = progress
         self.core = LearnerCore(cfg)
         # the validation set (default: drawn from the run's seed); its first instances are drawn each epoch
-        self.val_set = val_set if val_set is not None else generate(cfg.problem, cfg.train.val_size,
-                                                                    stream_seed(cfg.train.seed, Stream.VAL))
+        val = val_set if val_set is not None else generate(cfg.problem, cfg.train.val_size,
+                                                           stream_seed(cfg.train.seed, Stream.VAL))
+        self.val_set = val.to(self.core.device)
         show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))
         self.log = EpochLog(cfg, self.run_dir, recorder or Recorder(), show)
         self.resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
@@ -144,8 +148,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        return {**self.core.state_dict(), **self.log.state_dict(), "config": self.cfg.to_dict(),
-                "source": self.source.state_dict() if self.source is not None else self.source_state}
+        """Everything a checkpoint holds, every tensor on the CPU (a CUDA run's checkpoint loads anywhere)."""
+        state = {**self.core.state_dict(), **self.log.state_dict(), "config": self.cfg.to_dict(),
+                 "source": self.source.state_dict() if self.source is not None else self.source_state}
+        return on_cpu(state)
 
     def save(self) -> Path | None:
         """A checkpoint of the current state, or None when it was refused (non-finite weights: the
@@ -195,6 +201,17 @@ class Trainer:
         return trainer
 
 
+def on_cpu(obj: Any) -> Any:
+    """`obj` (nested dicts and lists) with every tensor on the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(on_cpu(v) for v in obj)
+    return obj
+
+
 def source_state(state: dict[str, Any]) -> dict[str, Any]:
     """The rollout source's part of a checkpoint; checkpoints from before the sources had one kept
     the serial sampler under `rng` and the distributed learner's counters under `extra`."""
@@ -215,15 +232,20 @@ def attention_paths(cfg: Config) -> list[str]:
     return [f"layer{k}/{h:02d}-{kind}" for k in range(cfg.model.encoder_layers) for h, kind in enumerate(kinds)]
 
 
-def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None
-                           ) -> tuple[AttentionModel, Config, dict[str, Any]]:
-    """(policy in eval mode, config, state) of a checkpoint; `compile_decoder` overrides the
-    training run's choice (compiling pays off only for many instances)."""
+def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None, device: str = "cpu",
+                           precision: str | None = None) -> tuple[AttentionModel, Config, dict[str, Any]]:
+    """(policy in eval mode on `device`, config, state) of a checkpoint; `compile_decoder` and
+    `precision` override the training run's choices (compiling pays off only for many instances);
+    the run's `train.device` is not used (a CUDA-trained checkpoint loads on the CPU)."""
     state = load_checkpoint(path)
     cfg = config_from_dict(state["config"])
     if compile_decoder is not None:
         cfg.train.compile_decoder = compile_decoder
+    if precision is not None:
+        cfg.train.precision = precision
+    cfg.train.device = device
+    cfg.validate()
     policy = AttentionModel(cfg)
     policy.load_state_dict(state["model"])
-    policy.eval()
+    policy.to(resolve_device(device)).eval()
     return policy, cfg, state

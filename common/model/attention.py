@@ -73,6 +73,21 @@ class QuantumCompat(nn.Module):
         return (e * self.obs_weights[None, :, None, None, :]).sum(-1)
 
 
+def _at_least_fp32(t: Tensor) -> Tensor:
+    return t.float() if t.dtype in (torch.bfloat16, torch.float16) else t
+
+
+def _quantum_attention(head: QuantumCompat, h: Tensor, vm: Tensor) -> Tensor:
+    """Softmax attention of the quantum heads, always in fp32 (no autocast): the angles and the
+    Pauli features are trigonometric, and bf16's 8 mantissa bits would blur them."""
+    with torch.autocast(h.device.type, enabled=False):
+        h, vm = _at_least_fp32(h), _at_least_fp32(vm)
+        if head.expectations is not None:
+            return torch.softmax(head.external_compatibility(h), -1) @ vm
+        q, k, scale = head.factors(h)
+        return F.scaled_dot_product_attention(q, k, vm, scale=scale)
+
+
 class MultiHeadAttention(nn.Module):
     """MHA over all nodes with `num_classical` dot-product and `num_quantum` circuit heads."""
 
@@ -106,13 +121,19 @@ class MultiHeadAttention(nn.Module):
         outs, start = [], 0
         for head in self.head_modules():
             vm = v[:, start:start + head.num_heads]
-            if isinstance(head, QuantumCompat) and head.expectations is not None:
-                outs.append(torch.softmax(head.external_compatibility(h), -1) @ vm)
+            if isinstance(head, QuantumCompat):
+                outs.append(_quantum_attention(head, h, vm))
             else:
                 q, k, scale = head.factors(h)
-                outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
+                if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+                    # bf16 autocast: torch's CPU bf16 attention kernel is ~10x slower than fp32's in
+                    # the backward pass (torch 2.13, measured), so this head attends in fp32
+                    with torch.autocast("cpu", enabled=False):
+                        outs.append(F.scaled_dot_product_attention(q.float(), k.float(), vm.float(), scale=scale))
+                else:
+                    outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
             start += head.num_heads
-        o = torch.cat(outs, 1) if len(outs) > 1 else outs[0]
+        o = torch.cat([x.to(v.dtype) for x in outs], 1) if len(outs) > 1 else outs[0].to(v.dtype)
         b, _, n, _ = o.shape
         return self.out(o.transpose(1, 2).reshape(b, n, -1))
 

@@ -11,6 +11,7 @@ also what the distributed learner does with the actors' routes. Both paths share
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from collections.abc import Callable
@@ -21,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.config import Config
+from common.device import autocast_dtype
 from common.model.attention import EncoderLayer
 from common.vrp.env import Instances, Trajectory, VRPState, replay
 
@@ -76,6 +78,19 @@ class AttentionModel(nn.Module):
         self.project_dynamic = nn.Linear(1, 2 * hk + d, bias=False) if self.dynamic else None
         self.project_out = nn.Linear(hk, d, bias=False)
         self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
+        self.precision = cfg.train.precision  # fp32, bf16 or auto (resolved for the device the model is on)
+
+    @property
+    def amp_dtype(self) -> torch.dtype | None:
+        """torch.bfloat16 when the matmuls autocast to bf16 on the parameters' device, else None."""
+        return autocast_dtype(self.precision, self.embed_depot.weight.device)
+
+    def _amp(self) -> contextlib.AbstractContextManager[object]:
+        """bf16 autocast on the parameters' device when the precision asks for it."""
+        dtype = self.amp_dtype
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.embed_depot.weight.device.type, dtype=dtype)
 
     # ----------------------------------------------------------------------------- encoder
     def encoder_layers(self) -> list[EncoderLayer]:
@@ -89,9 +104,10 @@ class AttentionModel(nn.Module):
 
     def encode(self, inst: Instances) -> Tensor:
         """h [B, N, d]: embeddings of the depot (node 0) and the customers [x, y, demand/capacity]."""
-        h = self.encode_start(inst)
-        for layer in self.layers:
-            h = layer(h)
+        with self._amp():
+            h = self.encode_start(inst)
+            for layer in self.layers:
+                h = layer(h)
         return h
 
     @torch.no_grad()
@@ -117,6 +133,10 @@ class AttentionModel(nn.Module):
         self.train(was)
 
     def precompute(self, h: Tensor) -> DecoderCache:
+        with self._amp():
+            return self._precompute(h)
+
+    def _precompute(self, h: Tensor) -> DecoderCache:
         b, n, d = h.shape
         hk = self.decoder_heads * self.key_dim
         gk, gv, lk = self.project_nodes(h).split([hk, hk, d], -1)
@@ -161,6 +181,7 @@ class AttentionModel(nn.Module):
         logits = g @ c.logit_k.transpose(-1, -2)  # [B, T, N]
         if self.project_dynamic is not None:
             logits = logits + (g @ wl)[:, :, None] * remaining
+        logits = logits.float()  # the clip, the mask and the softmax over nodes in fp32 whatever the precision
         logits = self.tanh_clip * torch.tanh(logits / math.sqrt(d))
         return logits.masked_fill(~feasible, float("-inf"))
 
@@ -181,10 +202,11 @@ class AttentionModel(nn.Module):
             if state.steps >= limit:
                 raise RuntimeError("decoder exceeded the episode-length bound (env bug)")
             feas = state.feasible()
-            logits = step(
-                self, cache, state.current[:, None], (state.load_left[:, None] / cap),
-                (state.remaining / cap)[:, None], feas[:, None],
-            )[:, 0]
+            with self._amp():
+                logits = step(
+                    self, cache, state.current[:, None], (state.load_left[:, None] / cap),
+                    (state.remaining / cap)[:, None], feas[:, None],
+                )[:, 0]
             logp = torch.log_softmax(logits, -1)
             if mode == "greedy":
                 a = logp.argmax(-1)
@@ -212,8 +234,9 @@ class AttentionModel(nn.Module):
             h = self.encode(inst)
         cache = self.precompute(h)
         cap = inst.capacity[:, None]
-        logits = self._step_logits(cache, traj.current, traj.load_left / cap,
-                                   traj.remaining / cap[:, :, None], traj.feasible)
+        with self._amp():
+            logits = self._step_logits(cache, traj.current, traj.load_left / cap,
+                                       traj.remaining / cap[:, :, None], traj.feasible)
         logp = torch.log_softmax(logits, -1).gather(2, actions[:, :, None]).squeeze(2)
         ll = logp.sum(1)
         return torch.where(traj.valid, ll, torch.full_like(ll, float("-inf")))
@@ -231,7 +254,7 @@ class AttentionModel(nn.Module):
             out = self.decode(rep, "sample", generator)
             cost = out.cost.view(inst.batch_size, r)
             idx = cost.argmin(1)
-            rows = torch.arange(inst.batch_size) * r + idx
+            rows = torch.arange(inst.batch_size, device=idx.device) * r + idx
             cand = Rollout(out.actions[rows], out.log_likelihood[rows], cost.min(1).values)
             best = cand if best is None else _better(best, cand)
             done += r

@@ -166,6 +166,10 @@ class Trajectory:
     cost: Tensor
     valid: Tensor
 
+    def to(self, device: torch.device | str) -> Trajectory:
+        return Trajectory(*(t.to(device) for t in (self.current, self.load_left, self.remaining, self.feasible,
+                                                    self.cost, self.valid)))
+
 
 def replay(inst: Instances, actions: Tensor) -> Trajectory:
     """Replay action sequences [B, T] through the env, recording every step's decoder inputs."""

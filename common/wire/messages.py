@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
@@ -222,6 +222,14 @@ class RolloutBatch:
     @property
     def batch_size(self) -> int:
         return int(self.cost.shape[0])
+
+    def to(self, device: torch.device | str) -> RolloutBatch:
+        """The batch's tensors on `device` (decoded batches are on the CPU)."""
+        def move(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.to(device)
+
+        return replace(self, inst=self.inst.to(device), actions=self.actions.to(device), cost=self.cost.to(device),
+                       log_likelihood=self.log_likelihood.to(device), baseline_cost=move(self.baseline_cost))
 
     def encode(self) -> bytes:
         msg = {"schema": SCHEMA, "type": "rollout", "actor": self.actor, "incarnation": self.incarnation,
