@@ -1,4 +1,4 @@
-"""An actor: samples episodes under the newest policy it has and greedy-rolls the baseline policy.
+"""An actor: samples episodes under the newest policy it has and rolls out the baseline policy (greedy or sampled).
 
 Weights arrive on the run's weights key (and, at start, from a query to it). Every weights and
 acknowledgement payload must carry the run's tag (common/wire/auth.py) for the key it came on;
@@ -240,7 +240,8 @@ class Actor:
 
     # ------------------------------------------------------------------ one batch
     @torch.no_grad()
-    def rollout(self, seq: int, sampler: torch.Generator) -> RolloutBatch:
+    def rollout(self, seq: int, sampler: torch.Generator, bl_sampler: torch.Generator | None = None
+                ) -> RolloutBatch:
         assert self.policy is not None and self.cfg is not None
         seed = stream_seed(self.cfg.train.seed, Stream.ACTOR_DATA, self._num, self.o.incarnation, seq)
         inst = generate(self.cfg.problem, self.cfg.train.batch_size, seed)
@@ -248,7 +249,9 @@ class Actor:
         roll = self.policy.decode(inst, "sample", sampler)
         bl_cost, bl_version = None, None
         if self.baseline_needed and self.baseline is not None:
-            bl_cost = self.baseline.decode(inst, "greedy").cost
+            # the baseline policy's episodes as the learner makes them: greedy, or sampled (the paper)
+            mode = self.cfg.train.baseline_decode
+            bl_cost = self.baseline.decode(inst, mode, bl_sampler if mode == "sample" else None).cost
             bl_version = self.baseline_version
         return RolloutBatch(self.o.actor_id, self.o.incarnation, seq, self.version, bl_version, inst, roll.actions,
                             roll.cost, roll.log_likelihood, bl_cost, seed)
@@ -272,6 +275,9 @@ class Actor:
             sample_seed = stream_seed(self.cfg.train.seed if self.cfg else 0, Stream.ACTOR_SAMPLE, self._num,
                                       o.incarnation)
             sampler = torch.Generator().manual_seed(sample_seed)
+            bl_sampler = torch.Generator().manual_seed(  # the baseline's episodes: their own stream
+                stream_seed(self.cfg.train.seed if self.cfg else 0, Stream.ACTOR_BASELINE_SAMPLE, self._num,
+                            o.incarnation))
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
                 self._confirm_learner_gone()
@@ -284,7 +290,7 @@ class Actor:
                 if seq % o.weights_every == 0:
                     self.apply_pending()
                 t2 = time.perf_counter()
-                batch = self.rollout(seq, sampler)
+                batch = self.rollout(seq, sampler, bl_sampler)
                 t3 = time.perf_counter()
                 pub.put(self.auth.seal(rollout_key, batch.encode()))
                 t4 = time.perf_counter()

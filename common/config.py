@@ -69,6 +69,12 @@ class ModelConfig:
     """Project the remaining demand into the decoder's keys/values (Kool's SDVRP model); None: on for SDVRP."""
     orientation: str = "QK"
     """CNOT orientation of the quantum heads: QK (default), KK, KQ or QQ."""
+    ff_dropout: float = 0.0
+    """Dropout after the encoder feed-forward's ReLU (the paper: "ReLU activation and dropout",
+    no rate given; its presets use 0.1, our choice)."""
+    quantum_weights: str = "learned"
+    """How a quantum head scores: `learned` per-head weights w1, w2 on <S1.S3>, <S2.S4> (ours), or
+    `fixed` equal weights (w1 = w2 = 4.5, the learned ones' mean initial size): the ablation."""
 
 
 @dataclass
@@ -93,6 +99,10 @@ class TrainConfig:
     """Gradient-norm clip."""
     baseline: str = "ttest"
     """`ttest` (rollout, paired one-sided t-test), `paper` (rollout, win-rate rule) or `exponential`."""
+    baseline_decode: str = "greedy"
+    """How the rollout baseline's episodes are made: `greedy` (Kool et al.) or `sample` (the paper:
+    each training episode is compared with one sampled from the baseline policy, on its own
+    sampling stream). Held-set comparisons (the t-test, the warm-up epoch) stay greedy."""
     warmup_epochs: int = 1
     """Epochs of exponential-baseline warm-up before the rollout baseline takes over (0: none)."""
     exp_beta: float = 0.8
@@ -155,6 +165,8 @@ class Config:
             (m.normalization in ("batch", "instance", "layer"), f"model.normalization: {m.normalization!r}"),
             (m.tanh_clip > 0, "model.tanh_clip must be > 0"),
             (m.orientation in ORIENTATIONS, f"model.orientation: {m.orientation!r}"),
+            (0 <= m.ff_dropout < 1, f"model.ff_dropout must be in [0, 1), got {m.ff_dropout}"),
+            (m.quantum_weights in ("learned", "fixed"), f"model.quantum_weights: {m.quantum_weights!r}"),
             (t.epochs >= 0 and t.batches_per_epoch >= 1, "train.epochs >= 0 and batches_per_epoch >= 1"),
             (t.batch_size >= 2, "train.batch_size must be >= 2"),
             (t.lr > 0 and math.isfinite(t.lr), f"train.lr must be positive, got {t.lr}"),
@@ -162,6 +174,8 @@ class Config:
             (0 < t.lr_decay <= 1, "train.lr_decay must be in (0, 1]"),
             (t.grad_clip > 0, "train.grad_clip must be > 0"),
             (t.baseline in ("ttest", "paper", "exponential"), f"train.baseline: {t.baseline!r}"),
+            (t.baseline_decode in ("greedy", "sample"),
+             f"train.baseline_decode must be greedy or sample, got {t.baseline_decode!r}"),
             (t.warmup_epochs >= 0, "train.warmup_epochs must be >= 0"),
             (0 <= t.exp_beta < 1, "train.exp_beta must be in [0, 1)"),
             (0 < t.ttest_alpha < 1, "train.ttest_alpha must be in (0, 1)"),
@@ -205,10 +219,10 @@ def _kool(kind: str, n: int) -> dict[str, Any]:
 _PAPER: dict[str, Any] = {
     # 14 suppliers, demand k/10 with k uniform in 1..23 (capacity 10 units = 1).
     "problem": {"kind": "sdvrp", "num_customers": 14, "demand_low": 1, "demand_high": 23, "capacity": 10},
-    "model": {"classical_heads": 0, "quantum_heads": 6, "ff_hidden": 128, "decoder_heads": 6},
+    "model": {"classical_heads": 0, "quantum_heads": 6, "ff_hidden": 128, "decoder_heads": 6, "ff_dropout": 0.1},
     "train": {"epochs": 600, "batches_per_epoch": 100, "batch_size": 128, "lr": 2.0**-11,
               "lr_schedule": "paper", "lr_decay": 0.99, "lr_decay_epochs": 90, "baseline": "paper",
-              "warmup_epochs": 1, "ttest_size": 2000, "val_size": 512},
+              "baseline_decode": "sample", "warmup_epochs": 1, "ttest_size": 2000, "val_size": 512},
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -216,7 +230,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's real-data protocol on the public proxy: 12 suppliers per episode (capacity 10 units).
     "japan-proxy": {**_PAPER, "problem": {"kind": "sdvrp", "num_customers": 12, "demand_low": 1, "demand_high": 23,
                                            "capacity": 10, "source": "japan-proxy"}},
-    "paper-classical": {**_PAPER, "model": {**_PAPER["model"], "classical_heads": 8, "quantum_heads": 0}},
+    # the paper's comparator differs "only in H1...H6": 6 classical heads
+    "paper-classical": {**_PAPER, "model": {**_PAPER["model"], "classical_heads": 6, "quantum_heads": 0}},
     **{f"kool-{k}{n}": _kool(k, n) for k in ("cvrp", "sdvrp") for n in (20, 50, 100)},
 }
 

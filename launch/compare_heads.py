@@ -3,7 +3,7 @@
     python -m launch.compare_heads --preset paper --seeds 4 --epochs E [--batches B] [--set ...]
 
 Trains `--seeds` runs with the preset's quantum encoder heads and as many with its classical
-counterpart (`paper` -> `paper-classical`: 8 dot-product heads per layer, everything else equal).
+counterpart (`paper` -> `paper-classical`: 6 dot-product heads per layer, everything else equal).
 Run k of either kind uses the same training seed, hence the same instances in the same order,
 the same sampling stream and the same budget; all runs are evaluated each epoch on one common
 greedy validation set. Writes `runs/<id>/compare.csv` (one row per run and epoch),

@@ -109,10 +109,15 @@ class RolloutBaseline(Baseline):
     """
 
     def __init__(self, policy: AttentionModel, rule: str, held_set: Callable[[int], Instances],
-                 alpha: float = 0.05, batch: int = 1024) -> None:
+                 alpha: float = 0.05, batch: int = 1024, decode: str = "greedy",
+                 sampler: torch.Generator | None = None) -> None:
         if rule not in ("paper", "ttest"):
             raise ValueError(f"unknown baseline rule {rule!r}")
+        if decode not in ("greedy", "sample") or (decode == "sample" and sampler is None):
+            raise ValueError(f"baseline decode {decode!r} (sample needs a sampler)")
         self.rule = rule
+        self.decode = decode
+        self.sampler = sampler
         self.alpha = alpha
         self.held_set = held_set
         self.batch = batch
@@ -143,8 +148,16 @@ class RolloutBaseline(Baseline):
     def frozen_policy(self) -> AttentionModel | None:
         return self.policy
 
+    @torch.no_grad()
+    def episode_costs(self, inst: Instances) -> Tensor:
+        """The baseline policy's episodes of the training instances: greedy, or sampled (the paper)."""
+        if self.decode == "greedy":
+            return self.greedy_costs(self.policy, inst)
+        return torch.cat([self.policy.decode(inst.index(slice(i, i + self.batch)), "sample", self.sampler).cost
+                          for i in range(0, inst.batch_size, self.batch)])
+
     def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
-        bl = self.greedy_costs(self.policy, inst) if rollout_cost is None else rollout_cost
+        bl = self.episode_costs(inst) if rollout_cost is None else rollout_cost
         self.wins += int((cost < bl).sum())
         self.episodes += cost.numel()
         return bl
@@ -187,6 +200,7 @@ class RolloutBaseline(Baseline):
             "consecutive": self.consecutive,
             "wins": self.wins,
             "episodes": self.episodes,
+            **({"sampler": self.sampler.get_state()} if self.sampler is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -195,6 +209,8 @@ class RolloutBaseline(Baseline):
         self.consecutive = int(state["consecutive"])
         self.wins = int(state["wins"])
         self.episodes = int(state["episodes"])
+        if self.sampler is not None and "sampler" in state:
+            self.sampler.set_state(state["sampler"])
         self._held = self._held_costs = None
 
 

@@ -40,7 +40,11 @@ def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | N
         inst = generate(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k))
         return inst if device is None else inst.to(device)
 
-    inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha)
+    sampler = None
+    if t.baseline_decode == "sample":
+        sampler = torch.Generator(device or "cpu").manual_seed(stream_seed(t.seed, Stream.BASELINE_SAMPLE))
+    inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha, decode=t.baseline_decode,
+                            sampler=sampler)
     if t.warmup_epochs > 0:
         return WarmupBaseline(inner, t.warmup_epochs, t.exp_beta)
     return inner

@@ -38,7 +38,7 @@ class ClassicalCompat(nn.Module):
 class QuantumCompat(nn.Module):
     """4-qubit circuit heads: u_ij = w1 <S1.S3> + w2 <S2.S4> for key j, query i (docs/design.md, Conventions)."""
 
-    def __init__(self, embed_dim: int, num_heads: int, orientation: str = "QK") -> None:
+    def __init__(self, embed_dim: int, num_heads: int, orientation: str = "QK", weights: str = "learned") -> None:
         super().__init__()
         self.num_heads = num_heads
         self.orientation = orientation
@@ -49,6 +49,8 @@ class QuantumCompat(nn.Module):
         # (each <S.S> lies in [-3/4, 1/4]); random signs.
         sign = torch.where(torch.rand(num_heads, 2) < 0.5, -1.0, 1.0)
         self.obs_weights = nn.Parameter(sign * (3.0 + 3.0 * torch.rand(num_heads, 2)))
+        if weights == "fixed":  # the ablation: equal, constant weights (the same state_dict keys)
+            self.obs_weights = nn.Parameter(torch.full((num_heads, 2), 4.5), requires_grad=False)
         # Hardware-in-the-loop: a callable mapping a batch's key / query angles [B, M, N, 3] to
         # expectation values [B, M, N(query), N(key), 2] (e.g. through the QPU gateway). None:
         # the exact analytic path.
@@ -91,7 +93,8 @@ def _quantum_attention(head: QuantumCompat, h: Tensor, vm: Tensor) -> Tensor:
 class MultiHeadAttention(nn.Module):
     """MHA over all nodes with `num_classical` dot-product and `num_quantum` circuit heads."""
 
-    def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, orientation: str = "QK") -> None:
+    def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, orientation: str = "QK",
+                 quantum_weights: str = "learned") -> None:
         super().__init__()
         m = num_classical + num_quantum
         self.value_dim = embed_dim // m
@@ -99,7 +102,7 @@ class MultiHeadAttention(nn.Module):
         if num_classical:
             self.heads.append(ClassicalCompat(embed_dim, num_classical, embed_dim // m))
         if num_quantum:
-            self.heads.append(QuantumCompat(embed_dim, num_quantum, orientation))
+            self.heads.append(QuantumCompat(embed_dim, num_quantum, orientation, quantum_weights))
         self.num_heads = m
         self.values = nn.Linear(embed_dim, m * self.value_dim, bias=False)
         self.out = nn.Linear(m * self.value_dim, embed_dim, bias=False)
@@ -168,16 +171,21 @@ class Normalization(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    """h <- norm(h + MHA(h)); h <- norm(h + FF(h))."""
+    """h <- norm(h + MHA(h)); h <- norm(h + FF(h)), FF = Linear, ReLU, dropout, Linear."""
 
     def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, ff_hidden: int,
-                 normalization: str, orientation: str) -> None:
+                 normalization: str, orientation: str, ff_dropout: float = 0.0,
+                 quantum_weights: str = "learned") -> None:
         super().__init__()
-        self.mha = MultiHeadAttention(embed_dim, num_classical, num_quantum, orientation)
+        self.mha = MultiHeadAttention(embed_dim, num_classical, num_quantum, orientation, quantum_weights)
         self.norm1 = Normalization(embed_dim, normalization)
         self.ff = nn.Sequential(nn.Linear(embed_dim, ff_hidden), nn.ReLU(), nn.Linear(ff_hidden, embed_dim))
+        self.ff_dropout = ff_dropout  # applied between ReLU and the second Linear (keeps the ff.* keys)
         self.norm2 = Normalization(embed_dim, normalization)
 
     def forward(self, h: Tensor) -> Tensor:
         h = self.norm1(h + self.mha(h))
-        return self.norm2(h + self.ff(h))
+        ff = self.ff[1](self.ff[0](h))
+        if self.ff_dropout > 0:
+            ff = F.dropout(ff, self.ff_dropout, self.training)
+        return self.norm2(h + self.ff[2](ff))

@@ -64,6 +64,7 @@ def test_auto_precision_follows_the_probe(monkeypatch: pytest.MonkeyPatch) -> No
 def _bf16(preset: str) -> AttentionModel:
     cfg = small_config(preset)
     cfg.train.precision = "bf16"
+    cfg.model.ff_dropout = 0.0  # one dropout mask per encoder pass would separate sampling and evaluation
     torch.manual_seed(0)
     return AttentionModel(cfg)
 

@@ -108,3 +108,41 @@ def test_reinforce_loss_and_schedule() -> None:
     cfg = small_config("paper").train
     assert learning_rate(cfg, 0) == cfg.lr
     assert learning_rate(cfg, 90) == learning_rate(cfg, 500) == cfg.lr * cfg.lr_decay**90
+
+
+def test_sampled_baseline_episodes_come_from_the_baseline_policy_on_their_own_stream() -> None:
+    """train.baseline_decode = sample (the paper): each episode's baseline is one route sampled from
+    the baseline policy with the baseline's own generator; its state resumes the stream."""
+    cfg = small_config("paper")
+    assert cfg.train.baseline_decode == "sample"
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg)
+    inst = generate(cfg.problem, 32, 4)
+
+    def held(k: int):
+        return generate(cfg.problem, 64, 100 + k)
+
+    bl = RolloutBaseline(policy, "paper", held, decode="sample", sampler=torch.Generator().manual_seed(5))
+    ref = bl.policy.decode(inst, "sample", torch.Generator().manual_seed(5)).cost
+    cost = torch.full((32,), 1e9)
+    got = bl.from_rollout(inst, cost, None)
+    assert torch.equal(got, ref) and bl.win_share() == 0.0
+    assert not torch.equal(got, bl.greedy_costs(bl.policy, inst))  # not the greedy routes
+    state = bl.state_dict()
+    nxt = bl.episode_costs(inst)
+    other = RolloutBaseline(AttentionModel(cfg), "paper", held, decode="sample",
+                            sampler=torch.Generator().manual_seed(99))
+    other.load_state_dict(state)
+    assert torch.equal(other.episode_costs(inst), nxt)  # weights and sampler state restored
+
+
+def test_paper_presets_follow_the_paper() -> None:
+    q, c = small_config("paper"), small_config("paper-classical")
+    for cfg in (q, c):
+        assert cfg.train.baseline == "paper" and cfg.train.baseline_decode == "sample"
+    from common.config import load_config
+    full_q, full_c = load_config("paper"), load_config("paper-classical")
+    assert (full_q.model.quantum_heads, full_q.model.classical_heads) == (6, 0)
+    assert (full_c.model.quantum_heads, full_c.model.classical_heads) == (0, 6)  # "only in H1...H6"
+    assert full_q.model.ff_dropout == full_c.model.ff_dropout == 0.1
+    assert load_config("kool-cvrp20").train.baseline_decode == "greedy"

@@ -17,6 +17,7 @@ def test_sampled_log_likelihood_equals_evaluation(preset: str, norm: str, mode: 
     """The actor's log p (step by step) equals the learner's (teacher forcing) for the same weights."""
     cfg = small_config(preset)
     cfg.model.normalization = norm
+    cfg.model.ff_dropout = 0.0  # dropout draws a new mask per encoder pass (the fused encode shares one)
     torch.manual_seed(0)
     policy = AttentionModel(cfg).double()
     getattr(policy, mode)()
@@ -94,3 +95,35 @@ def test_attention_paths_from_the_config_follow_the_model_heads() -> None:
                       for h, kind in enumerate(layer.mha.head_kinds())]
         assert from_model == attention_paths(cfg)
         assert len(from_model) == cfg.model.encoder_layers * (cfg.model.classical_heads + cfg.model.quantum_heads)
+
+
+def test_ff_dropout_acts_in_train_mode_only_and_keeps_the_weights_names() -> None:
+    cfg = small_config("kool-cvrp20")
+    torch.manual_seed(0)
+    plain = AttentionModel(cfg)
+    cfg.model.ff_dropout = 0.5
+    dropped = AttentionModel(cfg)
+    assert plain.state_dict().keys() == dropped.state_dict().keys()
+    dropped.load_state_dict(plain.state_dict())
+    inst = generate(cfg.problem, 8, 2)
+    with torch.no_grad():
+        dropped.eval()
+        plain.eval()
+        assert torch.equal(dropped.encode(inst), plain.encode(inst))  # no dropout in eval mode
+        dropped.train()
+        a, b = dropped.encode(inst), dropped.encode(inst)
+        assert not torch.equal(a, b)  # a fresh mask each pass
+
+
+def test_fixed_quantum_weights_are_equal_and_not_trained() -> None:
+    cfg = small_config("paper")
+    cfg.model.quantum_weights = "fixed"
+    policy = AttentionModel(cfg)
+    heads = [m for m in policy.modules() if type(m).__name__ == "QuantumCompat"]
+    assert heads and all(torch.equal(h.obs_weights, torch.full_like(h.obs_weights, 4.5)) for h in heads)
+    inst = generate(cfg.problem, 8, 2)
+    with torch.no_grad():
+        out = policy.decode(inst, "sample", torch.Generator().manual_seed(0))
+    policy.evaluate(inst, out.actions).sum().backward()
+    assert all(h.obs_weights.grad is None for h in heads)
+    assert any(p.grad is not None for p in policy.parameters())
