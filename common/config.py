@@ -371,6 +371,10 @@ def add_config_args(ap: Any) -> None:
 def overrides_from_args(a: Any) -> list[str]:
     """`--set` values plus the shortcut flags (--epochs, --batches, --batch-size, --seed)."""
     out = list(a.overrides)
+    for name in ("epochs", "batches", "batch_size"):
+        value = getattr(a, name)
+        if value is not None and value < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
                       (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
         if flag is not None:

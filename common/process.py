@@ -38,3 +38,11 @@ def survive_full_disk() -> None:
     process with SIGXFSZ, so that the writers' own error handling (nothing saved is lost) runs."""
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
+def file_mode() -> int:
+    """The mode a new file gets under this process's umask (0o644 under the usual 022): files
+    written through a temporary file (mkstemp makes them 0o600) are chmod-ed to it."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask

@@ -32,6 +32,7 @@ from common.device import resolve_device
 from common.errors import ConfigError, QrouteError, run_main
 from common.process import survive_full_disk
 from common.rerun_log import Recorder, open_recording
+from common.role import stop_on_signals
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from learner.sources import InProcessActor
     from learner.trainer import Trainer, attention_paths
 
     a = build_parser().parse_args(argv)
@@ -109,10 +111,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("resuming %s at epoch %d, version %d", run_dir, trainer.core.epoch, trainer.core.version)
     else:
         trainer = Trainer(cfg, run_dir, progress, recorder=recorder_for(cfg))
+    stop = threading.Event()  # SIGTERM or Ctrl-C: the loop ends after its step and checkpoints
+    stop_on_signals(stop, "serial run")
     try:
-        rows = trainer.run()
+        rows = trainer.run(source=InProcessActor(trainer.cfg, progress, stop=stop))
     finally:
         trainer.log.recorder.close()
+    core = trainer.core
+    if stop.is_set():
+        print(f"stopped at epoch {core.epoch} (+{core.epoch_steps} steps), version {core.version}; checkpoint "
+              f"written; continue with: python -m launch.local --resume {run_dir}")
+        return 0
     _keep_serving(viewer, a.serve)
     if rows:
         last = rows[-1]

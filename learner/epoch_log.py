@@ -140,7 +140,8 @@ class EpochLog:
         policy.train()
         s = self.show
         plot_routes(self.run_dir / "routes.png", s.locs, s.demand, s.capacity, out.actions, out.cost, s.split,
-                    f"{self.run_dir.name}: greedy routes after epoch {epochs_done}, version {version}")
+                    f"{self.run_dir.name}: greedy routes after epoch {epochs_done - 1} (metrics.csv numbering), "
+                    f"version {version}")
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
+from common.process import file_mode
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -32,7 +33,7 @@ def write_atomic(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
+        os.chmod(tmp, file_mode())  # readable by others as the umask allows (mkstemp gives 0o600)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

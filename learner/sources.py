@@ -17,6 +17,7 @@ the detached embeddings and hands the embeddings to the update, which then does 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from typing import Any, Protocol
 
@@ -65,8 +66,10 @@ class InProcessActor:
     """The serial run's actor: batch b of epoch e is drawn from data seed (seed, DATA, e, b) and
     sampled with the current weights; every batch passes the intake."""
 
-    def __init__(self, cfg: Config, progress: bool = False, fused: bool = True) -> None:
+    def __init__(self, cfg: Config, progress: bool = False, fused: bool = True,
+                 stop: threading.Event | None = None) -> None:
         self.cfg = cfg
+        self.stop = stop  # set (by a signal handler): the loop ends after the current step
         self.fused = fused
         self.progress = progress
         self.intake = Intake(cfg, max_lag=cfg.train.max_policy_lag)
@@ -83,7 +86,7 @@ class InProcessActor:
         self._core = core
 
     def stopped(self) -> bool:
-        return False
+        return self.stop is not None and self.stop.is_set()
 
     def next(self) -> Rollout | None:
         core = self._core

@@ -18,6 +18,7 @@ import torch
 import vrplib
 
 from common.errors import InstanceError
+from common.process import file_mode
 from common.vrp.env import Instances
 from common.vrp.validate import actions_to_routes, check_solution
 
@@ -163,6 +164,7 @@ def write_solution(path: str | Path, actions: list[int], cost: float, extra: dic
     os.close(fd)
     try:
         vrplib.write_solution(tmp, routes, data)
+        os.chmod(tmp, file_mode())  # as any other file the user writes (mkstemp gives 0o600)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

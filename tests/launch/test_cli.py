@@ -17,6 +17,8 @@ from tests.helpers import run_module as run
         (["-m", "launch.local", "--set", "train.lr=-1"], "train.lr must be positive"),
         (["-m", "launch.local", "--set", "train.batch_size=abc"], "bad value for train.batch_size"),
         (["-m", "launch.local", "--set", "model.nonsense=1"], "unknown config field model.nonsense"),
+        (["-m", "launch.local", "--actors", "0", "--epochs", "0"], "--epochs must be >= 1"),
+        (["-m", "launch.local", "--actors", "0", "--threads", "-1"], "--threads must be >= 0"),
         (["-m", "launch.eval", "--checkpoint", "/nonexistent.pt", "--instances", "kool-cvrp20", "--out", "x"],
          "checkpoint not found"),
         (["-m", "launch.eval", "--checkpoint", "CKPT", "--instances", "kool-cvrp20", "--decode", "beam",

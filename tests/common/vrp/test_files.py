@@ -51,3 +51,22 @@ def test_generated_instances_are_seeded() -> None:
     assert np.array_equal(a.locs.numpy(), b.locs.numpy())
     d = a.demand[:, 1:]
     assert a.split and d.min() >= 1 and d.max() <= 23 and float(a.capacity[0]) == 10
+
+
+def test_written_files_are_readable_as_the_umask_allows(tmp_path: Path) -> None:
+    """.sol files, checkpoints and metrics go through a temporary file (mkstemp: 0o600); they end
+    up with the mode any new file of the user gets."""
+    import os
+
+    from learner.checkpoint import save_checkpoint
+    from learner.runfiles import write_metrics
+
+    old = os.umask(0o027)
+    try:
+        sol = write_solution(tmp_path / "x.sol", routes_to_actions([[1, 2]]), 3.0)
+        ck = save_checkpoint(tmp_path / "checkpoints", 1, {"version": 1})
+        write_metrics(tmp_path / "metrics.csv", [{"epoch": 0}], ["epoch"])
+    finally:
+        os.umask(old)
+    for path in (sol, ck, tmp_path / "metrics.csv"):
+        assert path.stat().st_mode & 0o777 == 0o640, path
