@@ -106,7 +106,7 @@ class Trainer:
                 self.close_run()
         if rows:
             try:
-                self.write_plots()
+                self.log.write_plots(core.policy, core.epoch, core.version)
             except OSError as exc:
                 log.error("curves.png / routes.png not written: %s", exc.strerror or exc)
         return rows
@@ -125,9 +125,6 @@ class Trainer:
         self.save()
         self.source.after_epoch()
         return row
-
-    def write_plots(self) -> None:
-        self.log.write_plots(self.core.policy, self.core.epoch, self.core.version)
 
     # ------------------------------------------------------------------ the run folder
     def open_run(self) -> None:
