@@ -115,7 +115,9 @@ def test_late_joiner_gets_current_weights_at_once_across_ports(tmp_path: Path) -
 
 def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path) -> None:
     port = free_port()
-    p = _launch(tmp_path, "kill", "--actors", "2", "--epochs", "3", "--batches", "20", "--port", str(port), *SMALL)
+    # a budget long enough that the restarted incarnation (1 s backoff, a few s to start) still sends
+    # batches before the end on a fast machine (at 20 batches/s, 60 versions were over before it joined)
+    p = _launch(tmp_path, "kill", "--actors", "2", "--epochs", "3", "--batches", "60", "--port", str(port), *SMALL)
     versions: list[int] = []
     with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as s:
         def seen(m: zenoh.Sample) -> None:  # the launcher's secret is not ours: read the version only
@@ -133,7 +135,7 @@ def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path)
     assert p.returncode == 0, out
     run = tmp_path / "kill"
     stats = _check_counting(run)
-    assert stats["accepted"] == 60 and stats["version"] == 60  # the learner kept stepping to the end
+    assert stats["accepted"] == 180 and stats["version"] == 180  # the learner kept stepping to the end
     assert len([k for k in stats["received"] if k.startswith("a0:")]) == 2  # two incarnations of a0
     log = (run / "logs" / "learner.log").read_text()
     assert log.count("actor a0 joined") == 2 and "actor a0 left" in log
