@@ -1,6 +1,7 @@
 """The paper's comparison: quantum-head against classical-head encoders on the same data and budget.
 
     python -m launch.compare_heads --preset paper --seeds 4 --epochs E [--batches B] [--set ...]
+        [--jobs J] [--run-id ID [--resume]]
 
 Trains `--seeds` runs with the preset's quantum encoder heads and as many with its classical
 counterpart (`paper` -> `paper-classical`: 6 dot-product heads per layer, everything else equal).
@@ -8,7 +9,14 @@ Run k of either kind uses the same training seed, hence the same instances in th
 the same sampling stream and the same budget; all runs are evaluated each epoch on one common
 greedy validation set. Writes `runs/<id>/compare.csv` (one row per run and epoch),
 `runs/<id>/compare.png` (per-epoch validation cost of every run and the two means) and each
-run's own folder (config, metrics, checkpoints) under `runs/<id>/<kind>-s<k>/`.
+run's own folder (config, metrics, checkpoints) under `runs/<id>/<kind>-s<k>/`, and
+`summary.json`: the final costs, baseline updates per run, Welch's t-test and the Mann-Whitney U
+test of the two kinds' final costs.
+
+A study runs in parts: Ctrl-C or SIGTERM checkpoints every run in progress, and `--resume
+--run-id ID` continues each run where it stopped (a larger `--epochs` extends them all). `--jobs J`
+trains J runs at once in worker processes sharing `--threads` (benchmarks/multi_seed.py measures
+what that gains); every run's weights are those of the run trained alone with the same threads.
 """
 
 from __future__ import annotations
@@ -16,14 +24,19 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import logging
+import multiprocessing
+import os
+import signal
 import statistics
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from common.config import PRESETS, Config, load_config
+from common.config import PRESETS, Config, config_from_dict, load_config
 from common.errors import ConfigError, run_main
 from common.threads import set_threads
 from common.vrp import Instances, generate, stream_seed
@@ -54,46 +67,147 @@ def head_configs(preset: str, overrides: list[str]) -> dict[str, Config]:
     return {"quantum": q, "classical": c.validate()}
 
 
-def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],
-                 progress: bool = False, csv_name: str = "compare.csv") -> list[dict[str, Any]]:
-    """Train every variant `seeds` times (run k of each with training seed base + k, so the same
-    instances in the same order and the same budget) and validate each epoch on the variant's
-    greedy validation set; rows also go to `out/csv_name` as they come."""
+def seeded(base: Config, k: int) -> Config:
+    """Run k of a variant: the variant's config with training seed base + k."""
+    cfg = dataclasses.replace(base)
+    cfg.train = dataclasses.replace(cfg.train, seed=base.train.seed + k)
+    return cfg
+
+
+def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = False,
+              threads: int | None = None) -> tuple[float, list[dict[str, Any]]]:
+    """Train (or continue) one run of a study to `cfg.train.epochs` epochs on its common validation
+    set; returns (the untrained weights' validation cost, every epoch's metrics row). A run folder
+    with a checkpoint is resumed (its config must be `cfg` but for the epoch count); one without
+    starts afresh. `threads`: this process's torch threads (a parallel worker's share)."""
+    from learner.checkpoint import load_checkpoint
+    from learner.runfiles import write_json
     from learner.trainer import Trainer
 
+    if threads is not None:
+        set_threads(threads)
+    first = run_dir / "untrained.json"
+    if any((run_dir / "checkpoints").glob("*.pt")):
+        saved = config_from_dict(load_checkpoint(run_dir)["config"])
+        if _without_epochs(saved) != _without_epochs(cfg):
+            raise ConfigError(f"{run_dir} was trained with another configuration than this study's "
+                              "(--preset/--set/--batches/--batch-size differ); resume with the same options")
+        trainer = Trainer.resume(run_dir, progress, {"epochs": cfg.train.epochs}, val_set=val_set)
+    else:
+        trainer = Trainer(cfg, run_dir, progress, val_set=val_set)
+    if not first.exists():  # written before the first step, so a resumed run has it
+        write_json(first, {"val_cost": trainer.core.validate(trainer.val_set)})
+    untrained = float(json.loads(first.read_text())["val_cost"])
+    trainer.run(epochs=cfg.train.epochs)
+    return untrained, list(trainer.log.rows)
+
+
+def _without_epochs(cfg: Config) -> dict[str, Any]:
+    d = cfg.to_dict()
+    d["train"].pop("epochs")
+    return d
+
+
+def _worker_init() -> None:
+    """A parallel worker: SIGTERM ends its run like Ctrl-C (the trainer checkpoints on the way out)."""
+    def stop(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+
+
+def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],
+                 progress: bool = False, csv_name: str = "compare.csv", jobs: int = 1,
+                 threads: int = 0) -> list[dict[str, Any]]:
+    """Train every variant `seeds` times (run k of each with training seed base + k, so the same
+    instances in the same order and the same budget) and validate each epoch on the variant's
+    validation set. Runs already in `out` continue from their checkpoints (a study resumes where it
+    stopped; finished runs are only read). `jobs` > 1: that many runs at once in worker processes,
+    `threads` (0: all cores) shared among them; each run's result is its own, as if run alone.
+    The rows of every run go to `out/csv_name`."""
     out.mkdir(parents=True, exist_ok=True)
+    tasks = [(kind, k) for k in range(seeds) for kind in configs]
+    results: dict[tuple[str, int], tuple[float, list[dict[str, Any]]]] = {}
+    if jobs <= 1:
+        for kind, k in tasks:
+            results[kind, k] = train_one(seeded(configs[kind], k), out / f"{kind}-s{k}", val_sets[kind], progress)
+            log.info("%s seed %d: val cost %.4f -> %.4f", kind, k, results[kind, k][0],
+                     float(results[kind, k][1][-1]["val_cost"]) if results[kind, k][1] else float("nan"))
+    else:
+        cores = os.cpu_count() or 1
+        share = max(1, (threads or cores) // jobs)
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init) as pool:
+            futures = {pool.submit(train_one, seeded(configs[kind], k), out / f"{kind}-s{k}", val_sets[kind],
+                                   False, share): (kind, k) for kind, k in tasks}
+            for fut in as_completed(futures):
+                kind, k = futures[fut]
+                results[kind, k] = fut.result()
+                log.info("%s seed %d done", kind, k)
     rows: list[dict[str, Any]] = []
+    for kind, k in tasks:
+        untrained, metrics = results[kind, k]
+        rows.append({"kind": kind, "seed": k, "epoch": -1, "episodes": 0, "val_cost": untrained})
+        for r in metrics:
+            rows.append({"kind": kind, "seed": k, "epoch": int(r["epoch"]),
+                         "episodes": (int(r["epoch"]) + 1) * configs[kind].train.batches_per_epoch
+                         * configs[kind].train.batch_size,
+                         "val_cost": r["val_cost"], "train_cost": r["cost"], "baseline_cost": r["baseline_cost"],
+                         **{c: r[c] for c in ("win_rate", "baseline_updates", "epoch_s", "advantage_std",
+                                              "grad_norm", "grad_norm_max")}})
     with (out / csv_name).open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
-        for k in range(seeds):
-            for kind, base in configs.items():
-                cfg = dataclasses.replace(base)
-                cfg.train = dataclasses.replace(cfg.train, seed=base.train.seed + k)
-                trainer = Trainer(cfg, out / f"{kind}-s{k}", progress, val_set=val_sets[kind])
-                untrained = trainer.core.validate(trainer.val_set)
-                row0 = {"kind": kind, "seed": k, "epoch": -1, "episodes": 0, "val_cost": untrained}
-                w.writerow(row0)
-                rows.append(row0)
-                for r in trainer.run():
-                    row = {"kind": kind, "seed": k, "epoch": r["epoch"],
-                           "episodes": (r["epoch"] + 1) * cfg.train.batches_per_epoch * cfg.train.batch_size,
-                           "val_cost": r["val_cost"], "train_cost": r["cost"], "baseline_cost": r["baseline_cost"],
-                           **{c: r[c] for c in ("win_rate", "baseline_updates", "epoch_s", "advantage_std",
-                                                "grad_norm", "grad_norm_max")}}
-                    w.writerow(row)
-                    rows.append(row)
-                f.flush()
-                log.info("%s seed %d: val cost %.4f -> %.4f", kind, k, untrained, rows[-1]["val_cost"])
+        w.writerows(rows)
     return rows
 
 
 def run_comparison(preset: str, seeds: int, overrides: list[str], out: Path, val_size: int = 1000,
-                   progress: bool = False) -> list[dict[str, Any]]:
+                   progress: bool = False, jobs: int = 1, threads: int = 0) -> list[dict[str, Any]]:
     """Quantum heads against their classical twin on one common validation set."""
     configs = head_configs(preset, overrides)
     val_set = generate(configs["quantum"].problem, val_size, stream_seed(configs["quantum"].train.seed, VAL_TAG))
-    return run_variants(configs, seeds, out, {kind: val_set for kind in configs}, progress)
+    return run_variants(configs, seeds, out, {kind: val_set for kind in configs}, progress, jobs=jobs,
+                        threads=threads)
+
+
+def final_costs(rows: list[dict[str, Any]], kind: str) -> list[float]:
+    """Each run's validation cost after its last epoch, by seed."""
+    last: dict[int, tuple[int, float]] = {}
+    for r in rows:
+        if r["kind"] == kind and (int(r["seed"]) not in last or int(r["epoch"]) > last[int(r["seed"])][0]):
+            last[int(r["seed"])] = (int(r["epoch"]), float(r["val_cost"]))
+    return [v for _, (_, v) in sorted(last.items())]
+
+
+def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical") -> dict[str, Any]:
+    """The final validation costs of kinds `a` and `b` compared: per-run values and baseline
+    updates, mean and sd, the difference of means with Welch's 95 % interval, Welch's t-test and
+    the Mann-Whitney U test (two-sided; with 4 runs a side the smallest possible p is 0.029)."""
+    from scipy import stats as st
+
+    out: dict[str, Any] = {}
+    for kind in (a, b):
+        v = final_costs(rows, kind)
+        updates = {}
+        for r in rows:
+            if r["kind"] == kind and int(r["epoch"]) >= 0:
+                updates[int(r["seed"])] = int(float(r["baseline_updates"]))
+        out[kind] = {"final_val_cost": v, "mean": statistics.fmean(v), "sd": statistics.stdev(v) if len(v) > 1 else 0.0,
+                     "baseline_updates": [updates.get(s, 0) for s in sorted(updates)]}
+    va, vb = out[a]["final_val_cost"], out[b]["final_val_cost"]
+    diff = out[a]["mean"] - out[b]["mean"]
+    out["difference"] = diff
+    if len(va) > 1 and len(vb) > 1:
+        welch = st.ttest_ind(va, vb, equal_var=False)
+        se2a, se2b = out[a]["sd"] ** 2 / len(va), out[b]["sd"] ** 2 / len(vb)
+        se = (se2a + se2b) ** 0.5
+        dof = (se2a + se2b) ** 2 / ((se2a ** 2 / (len(va) - 1) + se2b ** 2 / (len(vb) - 1)) or float("inf"))
+        half = float(st.t.ppf(0.975, dof)) * se if se > 0 else 0.0
+        out["difference_ci95"] = [diff - half, diff + half]
+        out["welch_p"] = float(welch.pvalue)
+        out["mann_whitney_p"] = float(st.mannwhitneyu(va, vb, alternative="two-sided").pvalue)
+    return out
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[int, tuple[float, float]]]:
@@ -130,7 +244,9 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str, ylabel: str = "gree
         mean = summarize(rows)[kind]
         xs = [e + 1 for e in mean]
         ax.plot(xs, [m for m, _ in mean.values()], color=colors[kind], linewidth=2.5,
-                label=f"{labels[kind]} (mean of {len(seeds)})")
+                label=f"{labels[kind]} (mean ± sd of {len(seeds)})")
+        ax.fill_between(xs, [m - s for m, s in mean.values()], [m + s for m, s in mean.values()],
+                        color=colors[kind], alpha=0.15, linewidth=0)
     ax.set_xlabel("epochs trained")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -156,7 +272,11 @@ def build_parser(prog: str = "python -m launch.compare_heads", description: str 
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     ap.add_argument("--run-id", default=None)
     ap.add_argument("--runs-dir", default="runs")
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads in all (0: all cores), shared by --jobs")
+    ap.add_argument("--jobs", type=int, default=1, help="runs trained at once, in worker processes")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the study in --run-id where it stopped (finished runs are kept; "
+                         "a larger --epochs extends every run)")
     ap.add_argument("--progress", action="store_true")
     return ap
 
@@ -168,6 +288,10 @@ def study_args(ap: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple
         raise ConfigError("--seeds must be >= 1")
     if a.val_size < 1:
         raise ConfigError("--val-size must be >= 1")
+    if a.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {a.jobs}")
+    if a.resume and not a.run_id:
+        raise ConfigError("--resume needs the --run-id of the study to continue")
     set_threads(a.threads)
     overrides = list(a.overrides)
     for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
@@ -177,14 +301,28 @@ def study_args(ap: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple
     return a, overrides
 
 
+def study_folder(a: argparse.Namespace, prefix: str, csv_name: str) -> Path:
+    """The study's folder: a new one, or with --resume the existing one."""
+    out = Path(a.runs_dir) / (a.run_id or f"{prefix}-{a.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if a.resume:
+        if not out.is_dir():
+            raise ConfigError(f"no study to resume at {out}")
+    elif (out / csv_name).exists() or any(out.glob("*/checkpoints")):
+        raise ConfigError(f"{out} already holds a study; continue it with --resume or pick another --run-id")
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     a, overrides = study_args(build_parser(), argv)
-    out = Path(a.runs_dir) / (a.run_id or f"compare-{a.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if (out / "compare.csv").exists():
-        raise ConfigError(f"{out} already holds a comparison; pick another --run-id")
-    print(f"comparison folder: {out}")
+    out = study_folder(a, "compare", "compare.csv")
+    print(f"comparison folder: {out}" + (" (resumed)" if a.resume else ""))
     t0 = time.perf_counter()
-    rows = run_comparison(a.preset, a.seeds, overrides, out, a.val_size, a.progress)
+    try:
+        rows = run_comparison(a.preset, a.seeds, overrides, out, a.val_size, a.progress, a.jobs, a.threads)
+    except KeyboardInterrupt:
+        print(f"stopped; every run checkpointed. Continue with: python -m launch.compare_heads --resume "
+              f"--run-id {out.name} --runs-dir {a.runs_dir} (and the same options)")
+        return 0
     plot(rows, out / "compare.png", f"{a.preset}: quantum vs classical encoder heads, {a.seeds} seeds")
     summary = summarize(rows)
     last = max(summary["quantum"])
@@ -192,7 +330,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         m, s = summary[kind][last]
         m0, _ = summary[kind][-1]
         print(f"{kind:9s}: val cost {m0:.4f} untrained -> {m:.4f} ± {s:.4f} after {last + 1} epochs")
-    print(f"wrote {out / 'compare.csv'} and {out / 'compare.png'} in {time.perf_counter() - t0:.0f} s")
+    rep = report(rows)
+    (out / "summary.json").write_text(json.dumps(rep, indent=1))
+    for kind in KINDS:
+        print(f"{kind:9s}: final {', '.join(f'{v:.4f}' for v in rep[kind]['final_val_cost'])}; "
+              f"baseline updates {rep[kind]['baseline_updates']}")
+    if "welch_p" in rep:
+        lo, hi = rep["difference_ci95"]
+        print(f"quantum - classical: {rep['difference']:+.4f} (95 % CI {lo:+.4f} .. {hi:+.4f}); "
+              f"Welch p = {rep['welch_p']:.3f}, Mann-Whitney p = {rep['mann_whitney_p']:.3f}")
+    print(f"wrote {out / 'compare.csv'}, {out / 'compare.png'} and {out / 'summary.json'} "
+          f"in {time.perf_counter() - t0:.0f} s")
     return 0
 
 

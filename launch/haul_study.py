@@ -31,7 +31,7 @@ from common.errors import ConfigError, run_main
 from common.vrp import Instances, generate, stream_seed
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import far_customers, take_out_long_hauls
-from launch.compare_heads import VAL_TAG, build_parser, plot, run_variants, study_args
+from launch.compare_heads import VAL_TAG, build_parser, plot, run_variants, study_args, study_folder
 
 SUMMARY = ["kind", "seed", "val_km_untrained", "val_km_final", "val_km_best", "val_rise_total_km",
            "val_rise_max_km", "advantage_std_km", "grad_norm_mean", "grad_norm_max", "val_km_with_trips_at_test"]
@@ -85,14 +85,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     val_full = generate(plain.problem, a.val_size, stream_seed(plain.train.seed, VAL_TAG))
     val_sets = {k: (val_full if k == "all" else take_out_long_hauls(val_full, limit)) for k in configs}
     far = far_customers(val_full, limit)
-    out = Path(a.runs_dir) / (a.run_id or f"haul-{a.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if (out / "haul.csv").exists():
-        raise ConfigError(f"{out} already holds a haul study; pick another --run-id")
+    out = study_folder(a, "haul", "haul.csv")
     print(f"haul study folder: {out}")
     print(f"validation: {a.val_size} instances, {int(far.any(1).sum())} with a supplier beyond {a.max_haul_km:g} km "
           f"({int(far.sum())} such suppliers)")
     t0 = time.perf_counter()
-    rows = run_variants(configs, a.seeds, out, val_sets, a.progress, csv_name="haul.csv")
+    rows = run_variants(configs, a.seeds, out, val_sets, a.progress, csv_name="haul.csv", jobs=a.jobs,
+                        threads=a.threads)
     kinds = list(configs)
     plot([{**r, "val_cost": float(r["val_cost"]) * km} for r in rows], out / "haul.png",
          f"{a.preset}: long hauls routed vs on dedicated trips (> {a.max_haul_km:g} km), {a.seeds} seeds",

@@ -182,17 +182,20 @@ class Trainer:
 
     @classmethod
     def resume(cls, run_dir: str | Path, progress: bool = True, overrides: dict[str, Any] | None = None,
-               recorder_for: Callable[[Config], Recorder] | None = None) -> Trainer:
+               recorder_for: Callable[[Config], Recorder] | None = None,
+               val_set: Instances | None = None) -> Trainer:
         """Continue a run from its newest intact checkpoint (same config, RNG, optimizer and
         baseline); metrics.csv is rewritten from the rows the checkpoint holds. `recorder_for`
-        makes the Rerun recorder once the run's configuration is known."""
+        makes the Rerun recorder once the run's configuration is known; `val_set`: the one the
+        run was started with when it was not the run's own (a study's common set)."""
         run_dir = Path(run_dir)
         state, path = load_checkpoint_with_path(run_dir)
         data = state["config"]
         if overrides:
             data = {**data, "train": {**data["train"], **overrides}}
         cfg = config_from_dict(data)
-        trainer = cls(cfg, run_dir, progress, recorder=recorder_for(cfg) if recorder_for else None)
+        trainer = cls(cfg, run_dir, progress, recorder=recorder_for(cfg) if recorder_for else None,
+                      val_set=val_set)
         trainer.load_state_dict(state)
         trainer.resumed_from = path
         return trainer

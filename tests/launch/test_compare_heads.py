@@ -1,0 +1,83 @@
+"""launch.compare_heads: a study in parts (--resume), runs in parallel (--jobs), and its report."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+from scipy import stats
+
+from common.errors import ConfigError
+from launch.compare_heads import main, report
+
+TINY = ["--seeds", "2", "--batches", "2", "--batch-size", "8", "--val-size", "16",
+        "--set", "train.ttest_size=16", "--set", "model.embed_dim=16", "--set", "model.ff_hidden=16",
+        "--set", "model.decoder_heads=2", "--set", "model.encoder_layers=1"]
+
+
+def study(tmp: Path, run_id: str, *extra: str) -> list[dict[str, str]]:
+    assert main([*TINY, "--runs-dir", str(tmp), "--run-id", run_id, *extra]) == 0
+    with (tmp / run_id / "compare.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def costs(rows: list[dict[str, str]]) -> list[tuple[str, str, str, float]]:
+    return [(r["kind"], r["seed"], r["epoch"], float(r["val_cost"])) for r in rows]
+
+
+def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_path: Path) -> None:
+    straight = study(tmp_path, "straight", "--epochs", "2", "--threads", "1")
+    kinds = [(r["kind"], r["seed"], r["epoch"]) for r in straight]
+    assert kinds == [(k, s, e) for s in "01" for k in ("quantum", "classical") for e in ("-1", "0", "1")]
+    # the two kinds differ (other heads), the two seeds differ (other data)
+    finals = {(k, s): v for k, s, e, v in costs(straight) if e == "1"}
+    assert len(set(finals.values())) == 4
+    # in two parts: one epoch, then --resume to two (each run continues from its checkpoint)
+    study(tmp_path, "parts", "--epochs", "1", "--threads", "1")
+    parts = study(tmp_path, "parts", "--epochs", "2", "--threads", "1", "--resume")
+    assert costs(parts) == costs(straight)
+    # two runs at once, one thread each: each run's weights as if trained alone on one thread
+    parallel = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2")
+    assert costs(parallel) == costs(straight)
+    summary = json.loads((tmp_path / "parallel" / "summary.json").read_text())
+    assert summary["quantum"]["final_val_cost"] == [finals["quantum", s] for s in "01"]
+    assert len(summary["classical"]["baseline_updates"]) == 2
+    # a finished study resumed with the same epochs trains nothing more and reports the same
+    again = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume")
+    assert costs(again) == costs(straight)
+
+
+def test_study_options_are_checked(tmp_path: Path) -> None:
+    study(tmp_path, "s", "--epochs", "1", "--threads", "1", "--seeds", "1")
+    with pytest.raises(ConfigError, match="already holds a study"):
+        study(tmp_path, "s", "--epochs", "1")
+    with pytest.raises(ConfigError, match="another configuration"):
+        study(tmp_path, "s", "--epochs", "1", "--seeds", "1", "--resume", "--set", "train.lr=0.01")
+    with pytest.raises(ConfigError, match="no study to resume"):
+        study(tmp_path, "nothing", "--epochs", "1", "--resume")
+    with pytest.raises(ConfigError, match="--run-id"):
+        main([*TINY, "--runs-dir", str(tmp_path), "--resume"])
+    with pytest.raises(ConfigError, match="--jobs"):
+        main([*TINY, "--runs-dir", str(tmp_path), "--jobs", "0"])
+
+
+def test_report_tests_the_final_costs_against_scipy() -> None:
+    rows = []
+    finals = {"quantum": [5.0, 5.2, 5.1, 4.9], "classical": [5.3, 5.4, 5.6, 5.25]}
+    for kind, vals in finals.items():
+        for s, v in enumerate(vals):
+            rows.append({"kind": kind, "seed": s, "epoch": -1, "val_cost": 9.0})
+            rows.append({"kind": kind, "seed": s, "epoch": 0, "val_cost": v + 1.0, "baseline_updates": 0})
+            rows.append({"kind": kind, "seed": s, "epoch": 1, "val_cost": v, "baseline_updates": s})
+    rep = report(rows)
+    assert rep["quantum"]["final_val_cost"] == finals["quantum"]
+    assert rep["classical"]["baseline_updates"] == [0, 1, 2, 3]
+    assert math.isclose(rep["difference"], 5.05 - 5.3875)
+    assert math.isclose(rep["welch_p"], stats.ttest_ind(finals["quantum"], finals["classical"], equal_var=False).pvalue)
+    # every quantum run below every classical run: the exact two-sided U-test's smallest p, 2/70
+    assert math.isclose(rep["mann_whitney_p"], 2 / 70)
+    lo, hi = rep["difference_ci95"]
+    assert lo < rep["difference"] < hi < 0
