@@ -7,13 +7,17 @@
 - Calls for the paper's hardware episode (5 nodes, 3 layers x 6 heads) per layout, from the
   circuit counts and the packing (one call = one program on the chip).
 - Circuits/s of each backend on one layer's jobs (6 heads, 5 nodes), in process (no Zenoh),
-  including compilation to native gates; PyQVM re-runs the program per shot, so it is timed on
-  one head and one node at 100 shots.
+  noiseless and with noise (readout 2 % / 5 %, symmetrised, 1 % depolarising per 2-qubit gate):
+  `sampled` (batched over circuits from the templates), `sampled per slot` (the former path: native
+  programs built and simulated slot by slot, kept for calibration and as the reference) and
+  pyquil's PyQVM, which re-runs the program per shot and is timed on one head and one node at
+  100 shots.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -22,12 +26,44 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
+from benchmarks.machine import describe  # noqa: E402
 from common.wire.messages import QpuJob  # noqa: E402
-from qpu_gateway.backends import make_backend  # noqa: E402
+from qpu_gateway.backends import Noise, make_backend  # noqa: E402
 from qpu_gateway.jobs import expand  # noqa: E402
 from qpu_gateway.packing import pack  # noqa: E402
 from qpu_gateway.service import Gateway  # noqa: E402
-from qpu_gateway.topology import load_chip  # noqa: E402
+from qpu_gateway.topology import Chip, load_chip  # noqa: E402
+
+
+def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tuple[str, str, bool], float]:
+    """circuits/s of each backend and layout, noiseless and noisy (printed as they come)."""
+    print(f"circuits/s per backend (one layer's job, {shots} shots, Aspen-8, in process, median of 5):")
+    noisy = Noise(p01=0.02, p10=0.05, depolarizing=0.01, symmetrize=True)
+    rates: dict[tuple[str, str, bool], float] = {}
+    for name in ("sampled per slot", "sampled", "pyquil"):
+        for lay in ("line6", "factorized"):
+            for noise in ((False, True) if name != "pyquil" else (False,)):
+                job = layer[lay]
+                if name == "pyquil":
+                    job = QpuJob("b", lay, "QK", 100, 1e9, job.keys[:1, :1], job.queries[:1, :1])
+                backend = make_backend("sampled" if name != "pyquil" else "pyquil", noisy if noise else None)
+                if name == "sampled per slot":  # the former path: native programs built, slot by slot
+                    backend.simulates = False
+                gw = Gateway(chip, backend)
+                gw.packing(lay)
+                times = []
+                for _ in range(1 if name == "pyquil" else 5):
+                    t0 = time.perf_counter()
+                    p = gw.submit(job)
+                    gw.process([gw._queue.get()])
+                    times.append(time.perf_counter() - t0)
+                    assert p.reply is not None and p.reply.ok, p.reply
+                dt = statistics.median(times)
+                done = p.reply.stats["circuits"]
+                rates[name, lay, noise] = done / dt
+                print(f"  {name:16s} {lay:10s} {'noisy' if noise else 'exact':5s}: {done} circuits x {job.shots} shots "
+                      f"in {dt:.3f} s = {done / dt:8.1f} circuits/s ({done * job.shots / dt:,.0f} shots/s)")
+    return rates
 
 
 def main() -> None:
@@ -35,6 +71,7 @@ def main() -> None:
     ap.add_argument("--shots", type=int, default=500)
     a = ap.parse_args()
     torch.set_num_threads(1)
+    print(describe(), flush=True)
     print("packing:")
     for chip_name in ("aspen-8", "square:7x12"):
         chip = load_chip(chip_name)
@@ -53,27 +90,16 @@ def main() -> None:
         for rounds in (1, 2):
             calls = 3 * -(-runs // (per * rounds))
             print(f"  {lay:10s}: {3 * runs} circuit runs, {per} placements x {rounds} round(s) per call: {calls} calls")
-    print(f"circuits/s per backend (one layer's job, {a.shots} shots, Aspen-8, in process):")
-    for name in ("sampled", "pyquil"):
-        for lay in ("line6", "factorized"):
-            job = layer[lay]
-            if name == "pyquil":
-                job = QpuJob("b", lay, "QK", 100, 1e9, job.keys[:1, :1], job.queries[:1, :1])
-            gw = Gateway(chip, make_backend(name))
-            gw.packing(lay)
-            t0 = time.perf_counter()
-            p = gw.submit(job)
-            gw.process([gw._queue.get()])
-            dt = time.perf_counter() - t0
-            assert p.reply is not None and p.reply.ok, p.reply
-            done = p.reply.stats["circuits"]
-            print(f"  {name:8s} {lay:10s}: {done} circuits x {job.shots} shots in {dt:.2f} s = "
-                  f"{done / dt:7.1f} circuits/s ({done * job.shots / dt:,.0f} shots/s)")
+    rates = backend_rates(chip, layer, a.shots)
+    for lay in ("line6", "factorized"):
+        for noise in (False, True):
+            print(f"  batched over per slot, {lay}, {'noisy' if noise else 'noiseless'}: "
+                  f"{rates['sampled', lay, noise] / rates['sampled per slot', lay, noise]:.0f}x")
     job = layer["line6"]
     gw = Gateway(chip, make_backend("exact"))
     t0 = time.perf_counter()
     for _ in range(20):
-        p = gw.submit(job)
+        gw.submit(job)
         gw.process([gw._queue.get()])
     dt = (time.perf_counter() - t0) / 20
     print(f"  exact    (closed form): one layer (6 heads x 25 pairs) in {1e3 * dt:.2f} ms")

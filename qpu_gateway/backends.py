@@ -132,8 +132,13 @@ def slot_probabilities_pyquil(slot: Slot) -> np.ndarray:
 class Backend:
     name = "base"
     runs_circuits = True
+    simulates = False  # True: `run_tasks` simulates the circuits from their templates (no programs built)
 
     def run(self, call: Call, shots: int) -> list[Distribution]:
+        raise NotImplementedError
+
+    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip,
+                  shots: int) -> list[Distribution]:
         raise NotImplementedError
 
     def describe(self) -> str:
@@ -167,12 +172,97 @@ class Noise:
         return self
 
 
+@dataclass
+class SlotNoise:
+    """The noise one circuit meets on one placement: it runs free of a depolarising error with
+    probability `keep` (else its outcome is uniform), and qubit k of the placement reads 1 for 0
+    with probability p01[k], 0 for 1 with p10[k]."""
+
+    keep: float
+    p01: np.ndarray
+    p10: np.ndarray
+
+
+def two_qubit_gates(ops: tuple[Any, ...], placement: tuple[int, ...], chip: Chip) -> int:
+    """Native two-qubit gates of a template on a placement: a CNOT is one CZ where the edge offers
+    CZ, else two XY (qpu_gateway/native.py builds it so)."""
+    n = 0
+    for name, qs, _ in ops:
+        if name == "CNOT":
+            n += 1 if "CZ" in chip.edge_gates(placement[qs[0]], placement[qs[1]]) else 2
+    return n
+
+
+def _readout(p: np.ndarray, k: int, p01: np.ndarray, p10: np.ndarray) -> np.ndarray:
+    """Outcome probabilities [C, 2^k] after independent readout flips per circuit and qubit."""
+    t = p.reshape((p.shape[0],) + (2,) * k)
+    for q in range(k):
+        a, b = np.moveaxis(t, q + 1, 1)[:, 0], np.moveaxis(t, q + 1, 1)[:, 1]
+        shape = (-1,) + (1,) * (k - 1)
+        e01, e10 = p01[:, q].reshape(shape), p10[:, q].reshape(shape)
+        t = np.moveaxis(np.stack([(1 - e01) * a + e10 * b, e01 * a + (1 - e10) * b], 1), 1, q + 1)
+    return t.reshape(p.shape[0], -1)
+
+
+def _multinomial(rng: np.random.Generator, shots: int, p: np.ndarray) -> np.ndarray:
+    p = np.clip(p, 0.0, None)
+    return rng.multinomial(shots, p / p.sum(1, keepdims=True))
+
+
 class SampledBackend(Backend):
+    """Simulated shots. `run_tasks` (the gateway's path) simulates all circuits of one template at
+    once (circuits.batched_probabilities on the logical circuit: the native program on the chip
+    equals it up to a global phase, tested), then the slot's noise, then batched multinomial shots;
+    `run` does a packed call's native programs slot by slot (readout calibration, the reference)."""
+
     name = "sampled"
+    simulates = True
 
     def __init__(self, noise: Noise | None = None, seed: int = 0) -> None:
         self.noise = (noise or Noise()).check()
         self.rng = np.random.default_rng(seed)
+        self._noise: dict[tuple[Any, ...], SlotNoise] = {}  # per template, placement and chip
+
+    def slot_noise(self, ops: tuple[Any, ...], placement: tuple[int, ...], chip: Chip) -> SlotNoise:
+        key = (ops, placement, chip.name)
+        if key not in self._noise:
+            n = self.noise
+            keep = (1 - n.depolarizing) ** two_qubit_gates(ops, placement, chip) if n.depolarizing else 1.0
+            k = len(placement)
+            self._noise[key] = SlotNoise(keep, np.full(k, n.p01), np.full(k, n.p10))
+        return self._noise[key]
+
+    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip,
+                  shots: int) -> list[Distribution]:
+        """Distributions of `tasks` (jobs.Task), task i on `placements[i]`, `shots` each."""
+        from common.quantum.circuits import batched_probabilities, template, template_width
+
+        out: list[Distribution | None] = [None] * len(tasks)
+        groups: dict[Any, list[int]] = {}
+        for i, t in enumerate(tasks):
+            groups.setdefault(t.template, []).append(i)
+        for key, idx in groups.items():
+            ops = template(*key)
+            k = template_width(key[0])
+            maps = [tasks[i].angle_map() for i in idx]
+            angles = {role: np.stack([m[role] for m in maps]) for role in maps[0]}
+            p = batched_probabilities(ops, k, angles)
+            noise = [self.slot_noise(ops, placements[i], chip) for i in idx]
+            keep = np.array([x.keep for x in noise])[:, None]
+            p = keep * p + (1 - keep) / p.shape[1]
+            p01, p10 = np.stack([x.p01 for x in noise]), np.stack([x.p10 for x in noise])
+            if p01.any() or p10.any():
+                if self.noise.symmetrize:  # X before readout on half the shots: flips swap roles there
+                    counts = (_multinomial(self.rng, shots // 2, _readout(p, k, p10, p01))
+                              + _multinomial(self.rng, shots - shots // 2, _readout(p, k, p01, p10)))
+                else:
+                    counts = _multinomial(self.rng, shots, _readout(p, k, p01, p10))
+            else:
+                counts = _multinomial(self.rng, shots, p)
+            bits = _bit_table(k)
+            for row, i in enumerate(idx):
+                out[i] = Distribution(bits, counts[row] / shots, shots)
+        return [d for d in out if d is not None]
 
     def describe(self) -> str:
         n = self.noise

@@ -28,7 +28,8 @@ from common.quantum.circuits import (
     factorized_settings,
     pair_program_4q,
     pair_program_line6,
-    state_program,
+    program_from,
+    template,
 )
 from common.quantum.statevector import LINE6_OBSERVABLES
 from common.wire.messages import QpuJob
@@ -41,7 +42,11 @@ WIDTH = LAYOUT_WIDTH
 
 @dataclass(frozen=True)
 class Task:
-    """One circuit of one job: kind `pair` (head, query i, key j) or `key` / `query` (head, node)."""
+    """One circuit of one job: kind `pair` (head, query i, key j) or `key` / `query` (head, node).
+
+    `angles`: [6] (the key's t1, t2, a, then the query's) for a pair, [3] (the state's) for a key
+    or query state. The pyquil program is built only when a backend runs programs (`program`);
+    the simulating backends read the template and the angles."""
 
     job: int
     kind: str
@@ -49,7 +54,23 @@ class Task:
     a: int
     b: int
     setting: str | tuple[str, str]
-    program: Program
+    layout: str
+    orientation: str
+    angles: np.ndarray
+
+    @property
+    def template(self) -> tuple[str, str, str | tuple[str, str]]:
+        """(template layout, orientation, setting): what `circuits.template` takes."""
+        return ("state" if self.kind != "pair" else self.layout), self.orientation, self.setting
+
+    def angle_map(self) -> dict[str, np.ndarray]:
+        if self.kind == "pair":
+            return {"key": self.angles[:3], "query": self.angles[3:]}
+        return {"state": self.angles}
+
+    @property
+    def program(self) -> Program:
+        return program_from(template(*self.template), self.angle_map())
 
 
 @cache
@@ -87,20 +108,21 @@ def circuit_count(job: QpuJob) -> int:
 
 
 def expand(index: int, job: QpuJob) -> list[Task]:
-    keys, queries = job.keys.numpy(), job.queries.numpy()
+    keys, queries = job.keys.double().numpy(), job.queries.double().numpy()
     heads, n, _ = keys.shape
+    lay, o = job.layout, job.orientation
     tasks: list[Task] = []
-    if job.layout == "factorized":
-        st = factorized_settings(job.orientation)
+    if lay == "factorized":
+        st = factorized_settings(o)
         for h, node in itertools.product(range(heads), range(n)):
             for role, angles in (("key", keys[h, node]), ("query", queries[h, node])):
                 for s in st[role]:
-                    tasks.append(Task(index, role, h, node, -1, s, state_program(angles, s)))
+                    tasks.append(Task(index, role, h, node, -1, s, lay, o, angles))
         return tasks
-    build = pair_program_4q if job.layout == "4q" else pair_program_line6
     for h, i, j in itertools.product(range(heads), range(n), range(n)):
-        for basis in active_bases(job.layout, job.orientation):
-            tasks.append(Task(index, "pair", h, i, j, basis, build(keys[h, j], queries[h, i], job.orientation, basis)))
+        pair = np.concatenate([keys[h, j], queries[h, i]])
+        for basis in active_bases(lay, o):
+            tasks.append(Task(index, "pair", h, i, j, basis, lay, o, pair))
     return tasks
 
 
@@ -114,21 +136,24 @@ def estimate(job: QpuJob, tasks: list[Task], dists: list[Distribution]) -> tuple
         grouped: dict[tuple[str, int, int], dict] = {}
         for t, d in zip(tasks, dists):
             grouped.setdefault((t.kind, t.head, t.a), {})[t.setting] = d
-        feats = {}
+        fk, sk = np.zeros((heads, n, 16)), np.zeros((heads, n, 16))
+        fq, sq = np.zeros((heads, n, 16)), np.zeros((heads, n, 16))
         for (role, h, node), ds in grouped.items():
-            feats[(role, h, node)] = estimate_features(ds, ks if role == "key" else qs)
-        for h, i, j in itertools.product(range(heads), range(n), range(n)):
-            fk, sk = feats[("key", h, j)]
-            fq, sq = feats[("query", h, i)]
-            e, se = combine_features(fk, sk, fq, sq, job.orientation)
-            values[h, i, j], var[h, i, j] = e, se**2
+            f, s = estimate_features(ds, ks if role == "key" else qs)
+            if role == "key":
+                fk[h, node], sk[h, node] = f, s
+            else:
+                fq[h, node], sq[h, node] = f, s
+        # e[h, i, j] from key j's and query i's features, all pairs at once
+        e, se = combine_features(fk[:, None, :, :], sk[:, None, :, :], fq[:, :, None, :], sq[:, :, None, :],
+                                 job.orientation)
+        values, var = e, se**2
     else:
         cols = PAIR_COLUMNS[job.layout]
         for t, d in zip(tasks, dists):
-            for k, c in enumerate(cols):
-                mean, err = d.parity_mean(list(c))  # both qubits carry the same basis sign: the product's is +1
-                values[t.head, t.a, t.b, k] += mean / 4
-                var[t.head, t.a, t.b, k] += (err / 4) ** 2
+            mean, err = d.parity_means(cols)  # both qubits carry the same basis sign: the product's is +1
+            values[t.head, t.a, t.b] += mean / 4
+            var[t.head, t.a, t.b] += (err / 4) ** 2
     return torch.from_numpy(values), torch.from_numpy(np.sqrt(var))
 
 

@@ -105,9 +105,9 @@ class _Mitigated(Distribution):
         super().__init__(bits, weights, shots)
         self.scale = scale
 
-    def parity_mean(self, cols: list[int]) -> tuple[float, float]:
-        m, se = super().parity_mean(cols)
-        f = float(np.prod(self.scale[cols])) if cols else 1.0
+    def parity_means(self, col_sets: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, np.ndarray]:
+        m, se = super().parity_means(col_sets)
+        f = np.array([float(np.prod(self.scale[list(c)])) if c else 1.0 for c in col_sets])
         return m / f, se / f
 
 
@@ -318,6 +318,7 @@ class Gateway:
         calls_of: dict[int, set[int]] = {i: set() for i in range(len(group))}
         n_calls = 0
         pos = 0
+        simulated: list[tuple[Task, tuple[int, ...]]] = []  # a simulating backend runs every call at once
         while pos < len(tasks):
             now = time.monotonic()  # deadlines between calls: expired jobs leave the later calls
             dead = {i for i, p in enumerate(group) if self._expired(p, now)}
@@ -328,11 +329,12 @@ class Gateway:
                 pos += 1
             if not chunk:
                 continue
-            call: Call = build_call(layout, [t.program for t in chunk], pk.placements, self.chip)
-            out = self.backend.run(call, shots)
-            if self.correction is not None:
-                out = [self.correction.apply(d, s.placement) for d, s in zip(out, call.slots)]
-            done.extend(zip(chunk, out))
+            if self.backend.simulates:
+                simulated += [(t, pk.placements[n % pk.count]) for n, t in enumerate(chunk)]
+            else:
+                call: Call = build_call(layout, [t.program for t in chunk], pk.placements, self.chip)
+                out = self.backend.run(call, shots)
+                done.extend(zip(chunk, self._mitigate(out, [s.placement for s in call.slots])))
             for t in chunk:
                 calls_of[t.job].add(n_calls)
             n_calls += 1
@@ -342,6 +344,10 @@ class Gateway:
                 self.counters.shots += shots
                 self.counters.slots_used += len(chunk)
                 self.counters.slots_offered += per_call
+        if simulated:
+            placed = [plc for _, plc in simulated]
+            out = self.backend.run_tasks([t for t, _ in simulated], placed, self.chip, shots)
+            done.extend(zip([t for t, _ in simulated], self._mitigate(out, placed)))
         by_job: dict[int, tuple[list[Task], list[Distribution]]] = {i: ([], []) for i in range(len(group))}
         for t, d in done:
             by_job[t.job][0].append(t)
@@ -359,6 +365,11 @@ class Gateway:
                      "utilisation": len(tasks) / (n_calls * per_call) if n_calls else 0.0,
                      "chip": self.chip.name, "mitigated": self.correction is not None}
             self._answer(p, v, se, stats)
+
+    def _mitigate(self, dists: list[Distribution], placements: list[tuple[int, ...]]) -> list[Distribution]:
+        if self.correction is None:
+            return dists
+        return [self.correction.apply(d, plc) for d, plc in zip(dists, placements)]
 
     def _answer(self, p: Pending, values: torch.Tensor, stderr: torch.Tensor, stats: dict[str, Any]) -> None:
         stats["wall_ms"] = 1e3 * (time.monotonic() - p.received)

@@ -15,10 +15,12 @@ Bit order: `bits[:, k]` is the k-th qubit of the program's qubit list.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import warnings
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
 from pyquil import Program
@@ -38,69 +40,161 @@ from common.wire.protocol import LAYOUTS  # noqa: E402  (re-exported: the names 
 BASES = "XYZ"
 
 
-def _rotate_to_z(p: Program, q: int, basis: str) -> None:
-    """Append the rotation after which a Z measurement on q measures `basis` (up to the Y sign)."""
+# A circuit template: its gates in time order as (name, qubits, parameter); the parameter is None
+# (no angle), a float (a fixed angle) or (role, index, factor): factor * angles[role][index], where
+# role is "key", "query" or "state". Templates are the one definition of the layouts' circuits: the
+# pyquil programs (`program_from`) and the batched simulator (`batched_probabilities`) read them.
+Param = float | tuple[str, int, float] | None
+Op = tuple[str, tuple[int, ...], Param]
+
+
+def _rotate_ops(q: int, basis: str) -> list[Op]:
+    """The rotation after which a Z measurement on q measures `basis` (up to the Y sign)."""
     if basis == "X":
-        p += H(q)
-    elif basis == "Y":
-        p += RX(np.pi / 2, q)
-    elif basis not in ("Z", "I"):
-        raise ValueError(f"basis must be X, Y, Z or I, got {basis!r}")
+        return [("H", (q,), None)]
+    if basis == "Y":
+        return [("RX", (q,), float(np.pi / 2))]
+    if basis in ("Z", "I"):
+        return []
+    raise ValueError(f"basis must be X, Y, Z or I, got {basis!r}")
 
 
 def _sign(basis: str) -> float:
     return RX_HALF_PI_Y_SIGN if basis == "Y" else 1.0
 
 
-def prepare_state(p: Program, q1: int, q2: int, angles) -> None:
-    """exp(-i a Z_q1 X_q2) RY_q1(t1) RY_q2(t2) |00>."""
-    t1, t2, a = (float(x) for x in angles)
-    p += RY(t1, q1)
-    p += RY(t2, q2)
-    p += H(q2)
-    p += CNOT(q1, q2)
-    p += RZ(2 * a, q2)
-    p += CNOT(q1, q2)
-    p += H(q2)
+def _state_ops(role: str, q1: int, q2: int) -> list[Op]:
+    """exp(-i a Z_q1 X_q2) RY_q1(t1) RY_q2(t2) |00>, angles (t1, t2, a) of `role`."""
+    return [("RY", (q1,), (role, 0, 1.0)), ("RY", (q2,), (role, 1, 1.0)), ("H", (q2,), None),
+            ("CNOT", (q1, q2), None), ("RZ", (q2,), (role, 2, 2.0)), ("CNOT", (q1, q2), None), ("H", (q2,), None)]
+
+
+@cache
+def template(layout: str, orientation: str = "QK", setting: str | tuple[str, str] | None = None) -> tuple[Op, ...]:
+    """The circuit of `layout` ("4q", "line6", or "state": one key or query state of `factorized`)
+    on logical qubits 0..k-1, rotated for a measurement setting (a basis for the pair layouts, a
+    two-qubit setting for a state; None: no rotation)."""
+    ops: list[Op] = []
+    if layout == "4q":
+        ops += _state_ops("key", 0, 1) + _state_ops("query", 2, 3)
+        ops += [("CNOT", (c - 1, t - 1), None) for c, t in ORIENTATIONS[orientation]]
+        measured: tuple[int, ...] = (0, 1, 2, 3)
+    elif layout == "line6":
+        ops += _state_ops("query", 0, 1) + _state_ops("key", 2, 3) + _state_ops("query", 4, 5)
+        ops += [("CNOT", (c - 1, t - 1), None) for c, t in LINE6_CNOTS[orientation]]
+        measured = (1, 2, 3, 4)
+    elif layout == "state":
+        ops += _state_ops("state", 0, 1)
+        if setting is not None:
+            assert isinstance(setting, tuple)
+            return tuple(ops + _rotate_ops(0, setting[0]) + _rotate_ops(1, setting[1]))
+        return tuple(ops)
+    else:
+        raise ValueError(f"no template for layout {layout!r}")
+    if setting is not None:
+        assert isinstance(setting, str)
+        for q in measured:
+            ops += _rotate_ops(q, setting)
+    return tuple(ops)
+
+
+def template_width(layout: str) -> int:
+    return {"4q": 4, "line6": 6, "state": 2}[layout]
+
+
+def _angle(param: Param, angles: dict[str, Any]) -> float:
+    if isinstance(param, tuple):
+        role, i, factor = param
+        return factor * float(angles[role][i])
+    assert param is not None
+    return float(param)
+
+
+_GATES = {"RX": RX, "RY": RY, "RZ": RZ}
+
+
+def program_from(ops: tuple[Op, ...], angles: dict[str, Any], qubits: tuple[int, ...] | None = None) -> Program:
+    """The pyquil program of a template with these angles, on `qubits` (default 0..k-1)."""
+    p = Program()
+    for name, qs, param in ops:
+        on = [q if qubits is None else qubits[q] for q in qs]
+        if name == "H":
+            p += H(on[0])
+        elif name == "CNOT":
+            p += CNOT(on[0], on[1])
+        else:
+            p += _GATES[name](_angle(param, angles), on[0])
+    return p
 
 
 def pair_program_4q(key, query, orientation: str = "QK", basis: str | None = None,
                     qubits: tuple[int, int, int, int] = (0, 1, 2, 3)) -> Program:
     """The 4-qubit pair circuit on `qubits` (logical 1..4), optionally rotated for a setting."""
-    p = Program()
-    prepare_state(p, qubits[0], qubits[1], key)
-    prepare_state(p, qubits[2], qubits[3], query)
-    for c, t in ORIENTATIONS[orientation]:
-        p += CNOT(qubits[c - 1], qubits[t - 1])
-    if basis is not None:
-        for q in qubits:
-            _rotate_to_z(p, q, basis)
-    return p
+    return program_from(template("4q", orientation, basis), {"key": key, "query": query}, qubits)
 
 
 def pair_program_line6(key, query, orientation: str = "QK", basis: str | None = None,
                        qubits: tuple[int, ...] = (0, 1, 2, 3, 4, 5)) -> Program:
     """The paper's 6-qubit line layout on `qubits` (positions 1..6)."""
-    p = Program()
-    prepare_state(p, qubits[0], qubits[1], query)
-    prepare_state(p, qubits[2], qubits[3], key)
-    prepare_state(p, qubits[4], qubits[5], query)
-    for c, t in LINE6_CNOTS[orientation]:
-        p += CNOT(qubits[c - 1], qubits[t - 1])
-    if basis is not None:
-        for q in qubits[1:5]:
-            _rotate_to_z(p, q, basis)
-    return p
+    return program_from(template("line6", orientation, basis), {"key": key, "query": query}, qubits)
 
 
 def state_program(angles, setting: tuple[str, str] | None = None, qubits: tuple[int, int] = (0, 1)) -> Program:
     """A key or query state alone (factorized layout), rotated for a two-qubit setting."""
-    p = Program()
-    prepare_state(p, qubits[0], qubits[1], angles)
-    if setting is not None:
-        _rotate_to_z(p, qubits[0], setting[0])
-        _rotate_to_z(p, qubits[1], setting[1])
-    return p
+    return program_from(template("state", "QK", setting), {"state": angles}, qubits)
+
+
+# ----------------------------------------------------------------------------- batched simulation
+
+_H_MAT = np.array([[1, 1], [1, -1]], dtype=complex) / np.sqrt(2)
+
+
+def _rotation(name: str, t: np.ndarray) -> np.ndarray:
+    """[C, 2, 2] matrices of RX, RY or RZ at angles t [C]."""
+    c, s = np.cos(t / 2), np.sin(t / 2)
+    m = np.zeros((t.shape[0], 2, 2), dtype=complex)
+    if name == "RX":
+        m[:, 0, 0] = m[:, 1, 1] = c
+        m[:, 0, 1] = m[:, 1, 0] = -1j * s
+    elif name == "RY":
+        m[:, 0, 0] = m[:, 1, 1] = c
+        m[:, 0, 1], m[:, 1, 0] = -s, s
+    else:
+        m[:, 0, 0], m[:, 1, 1] = np.exp(-0.5j * t), np.exp(0.5j * t)
+    return m
+
+
+@cache
+def _cnot_permutation(n: int, control: int, target: int) -> np.ndarray:
+    idx = np.arange(2**n)
+    cbit, tbit = 1 << (n - 1 - control), 1 << (n - 1 - target)
+    return np.where(idx & cbit, idx ^ tbit, idx)
+
+
+def batched_probabilities(ops: tuple[Op, ...], n: int, angles: dict[str, np.ndarray]) -> np.ndarray:
+    """Outcome probabilities [C, 2^n] of C circuits of one template at once (angles[role]: [C, 3]);
+    qubit 0 the most significant bit, as `wavefunction` and `Distribution.bits` order them."""
+    count = next(iter(angles.values())).shape[0]
+    psi = np.zeros((count, 2**n), dtype=complex)
+    psi[:, 0] = 1.0
+    for name, qs, param in ops:
+        if name == "CNOT":
+            psi = psi[:, _cnot_permutation(n, qs[0], qs[1])]
+            continue
+        q = qs[0]
+        view = psi.reshape(count, 2**q, 2, 2 ** (n - q - 1))
+        if name == "H":
+            view = np.einsum("ij,cajb->caib", _H_MAT, view)
+        else:
+            if isinstance(param, tuple):
+                role, i, factor = param
+                t = factor * np.asarray(angles[role][:, i], dtype=float)
+            else:
+                t = np.full(count, float(param))  # type: ignore[arg-type]
+            view = np.einsum("cij,cajb->caib", _rotation(name, t), view)
+        psi = view.reshape(count, 2**n)
+    p = np.abs(psi) ** 2
+    return p / p.sum(1, keepdims=True)
 
 
 @cache
@@ -147,12 +241,27 @@ class Distribution:
 
     def parity_mean(self, cols: list[int]) -> tuple[float, float]:
         """<prod Z> over `cols` and its standard error (0 when exact)."""
-        if not cols:
-            return 1.0, 0.0
-        signs = 1 - 2 * (self.bits[:, cols].sum(1) % 2)
-        m = float((signs * self.weights).sum())
-        se = 0.0 if self.shots is None else float(np.sqrt(max(0.0, 1 - m * m) / self.shots))
+        m, se = self.parity_means((tuple(cols),))
+        return float(m[0]), float(se[0])
+
+    def parity_means(self, col_sets: tuple[tuple[int, ...], ...]) -> tuple[np.ndarray, np.ndarray]:
+        """<prod Z> over each set of columns at once, and the standard errors (0 when exact)."""
+        bits = np.ascontiguousarray(self.bits, dtype=np.int64)
+        m = self.weights @ _parity_signs(bits.tobytes(), bits.shape, col_sets)
+        se = np.zeros_like(m) if self.shots is None else np.sqrt(np.maximum(1 - m * m, 0.0) / self.shots)
         return m, se
+
+
+@functools.lru_cache(maxsize=4096)
+def _parity_signs(bits: bytes, shape: tuple[int, int], col_sets: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """[outcomes, sets] signs (-1)^(sum of the set's bits) of each outcome (cached: the simulators'
+    outcome tables repeat)."""
+    table = np.frombuffer(bits, dtype=np.int64).reshape(shape)
+    signs = np.ones((shape[0], len(col_sets)))
+    for f, cols in enumerate(col_sets):
+        if cols:
+            signs[:, f] = 1 - 2 * (table[:, list(cols)].sum(1) % 2)
+    return signs
 
 
 def exact_distribution(program: Program, n_qubits: int) -> Distribution:
@@ -194,21 +303,31 @@ def estimate_spin_dots(dists: dict[str, Distribution], pairs: tuple[tuple[int, i
     return np.array(vals), np.array(ses)
 
 
+@cache
+def _feature_plan(feats: tuple[int, ...], settings: tuple[tuple[str, str], ...]
+                  ) -> tuple[tuple[tuple[str, str], tuple[int, ...], tuple[tuple[int, ...], ...], np.ndarray], ...]:
+    """Per setting: the features it measures, their columns and their basis-rotation signs."""
+    plan: dict[tuple[str, str], list[tuple[int, tuple[int, ...], float]]] = {}
+    for idx in feats:
+        if idx == 0:
+            continue
+        pauli = ("IXYZ"[idx // 4], "IXYZ"[idx % 4])
+        setting = next(s for s in settings if covers(s, pauli))
+        cols = tuple(k for k in range(2) if pauli[k] != "I")
+        plan.setdefault(setting, []).append((idx, cols, float(np.prod([_sign(pauli[k]) for k in cols]))))
+    return tuple((s, tuple(i for i, _, _ in v), tuple(c for _, c, _ in v), np.array([g for _, _, g in v]))
+                 for s, v in plan.items())
+
+
 def estimate_features(dists: dict[tuple[str, str], Distribution], feats: tuple[int, ...]
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Pauli expectations [16] (and standard errors) of a 2-qubit state from its settings."""
     f = np.zeros(16)
     se = np.zeros(16)
     f[0] = 1.0
-    for idx in feats:
-        if idx == 0:
-            continue
-        pauli = ("IXYZ"[idx // 4], "IXYZ"[idx % 4])
-        setting = next(s for s in dists if covers(s, pauli))
-        cols = [k for k in range(2) if pauli[k] != "I"]
-        m, s = dists[setting].parity_mean(cols)
-        sign = np.prod([_sign(pauli[k]) for k in cols])
-        f[idx], se[idx] = sign * m, s
+    for setting, idx, cols, sign in _feature_plan(tuple(feats), tuple(sorted(dists))):
+        m, s = dists[setting].parity_means(cols)
+        f[list(idx)], se[list(idx)] = sign * m, s
     return f, se
 
 
@@ -241,10 +360,11 @@ def run_pair(key, query, layout: str, orientation: str = "QK", shots: int | None
 
 def combine_features(fk: np.ndarray, sk: np.ndarray, fq: np.ndarray, sq: np.ndarray, orientation: str = "QK"
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """e_k = fK^T C_k fQ, with first-order error propagation (features treated as independent)."""
+    """e_k = fK^T C_k fQ, with first-order error propagation (features treated as independent);
+    features [..., 16] with any matching leading dims give [..., 2]."""
     c = coupling_matrices(orientation)
-    e = np.einsum("a,kab,b->k", fk, c, fq)
-    grad_k = np.einsum("kab,b->ka", c, fq)
-    grad_q = np.einsum("a,kab->kb", fk, c)
-    var = (grad_k**2 * sk**2).sum(1) + (grad_q**2 * sq**2).sum(1)
+    e = np.einsum("...a,kab,...b->...k", fk, c, fq)
+    grad_k = np.einsum("kab,...b->...ka", c, fq)
+    grad_q = np.einsum("...a,kab->...kb", fk, c)
+    var = (grad_k**2 * sk[..., None, :] ** 2).sum(-1) + (grad_q**2 * sq[..., None, :] ** 2).sum(-1)
     return e, np.sqrt(var)
