@@ -3,8 +3,11 @@
     python -m qpu_gateway --run-id RUN [--chip aspen-8|square:7x12|line:N|FILE] [--backend sampled]
                           [--target pyqvm|QPU-NAME] [--window-ms 5] [--rounds 1] [--listen ENDPOINT]
 
-Backends: `exact` (closed form), `sampled` (exact probabilities + shots, optional noise),
+Backends: `exact` (closed form), `sampled` (exact probabilities + shots, optional noise:
+`--readout-p01/--readout-p10/--depolarizing`, or `--noise chip` from the chip's calibration),
 `pyquil` (pyquil's QuantumComputer: `--target pyqvm` offline, or a QCS QPU name with credentials).
+Packing: `--objective count|fidelity|threshold [--threshold F]` (qpu_gateway/packing.py); see the
+plan with `python -m qpu_gateway.plan --layout L --json`.
 """
 
 from __future__ import annotations
@@ -44,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--readout-p01", type=float, default=0.0, help="sampled: P(read 1 | 0)")
     ap.add_argument("--readout-p10", type=float, default=0.0, help="sampled: P(read 0 | 1)")
     ap.add_argument("--depolarizing", type=float, default=0.0, help="sampled: depolarising error per 2q gate")
+    ap.add_argument("--noise", default="manual", choices=("manual", "chip"),
+                    help="sampled: the --readout-*/--depolarizing values (manual), or the chip's calibration: readout "
+                         "from fRO, gates from fRB/fCZ/fXY, reset from fAR (qpu_gateway/fidelity.py)")
+    ap.add_argument("--objective", default="count", choices=("count", "fidelity", "threshold"),
+                    help="packing: most placements (count), then the best estimated success (fidelity), or only "
+                         "placements scoring >= --threshold")
+    ap.add_argument("--threshold", type=float, default=0.0, help="with --objective threshold: the least score")
     ap.add_argument("--mitigate-readout", action="store_true",
                     help="symmetrised readout + calibrated correction of parity means")
     ap.add_argument("--calibration-shots", type=int, default=20000)
@@ -67,13 +77,27 @@ def make_gateway(a: argparse.Namespace, auth: RunAuth | None = None, recorder: R
         raise ConfigError(f"--max-job-work must be >= 1, got {a.max_job_work!r}")
     if not 0 < a.client_share <= 1:
         raise ConfigError(f"--client-share must be in (0, 1], got {a.client_share!r}")
+    if not 0.0 <= a.threshold <= 1.0:
+        raise ConfigError(f"--threshold must be in [0, 1], got {a.threshold!r}")
     chip = load_chip(a.chip)
-    noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout)
+    if a.noise == "chip":
+        if a.backend != "sampled":
+            raise ConfigError("--noise chip is for the sampled backend")
+        if not chip.calibrated:
+            raise ConfigError(f"--noise chip: {chip.name} carries no calibration (an ISA, or a chip file with "
+                              "fidelities)")
+        if a.readout_p01 or a.readout_p10 or a.depolarizing:
+            raise ConfigError("--noise chip takes the noise from the calibration: drop --readout-*/--depolarizing")
+    if a.objective != "count" and not chip.calibrated:
+        log.warning("--objective %s on %s, which carries no calibration: every placement scores 1", a.objective,
+                    chip.name)
+    noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout, chip=a.noise == "chip")
     backend = make_backend(a.backend, noise, a.seed, a.target)
     correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
     work = int(a.max_job_work) if a.max_job_work is not None else MAX_JOB_WORK
     return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction, max_job_work=work,
-                   client_share=a.client_share, auth=auth, recorder=recorder)
+                   client_share=a.client_share, auth=auth, recorder=recorder, objective=a.objective,
+                   threshold=a.threshold)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,6 +19,7 @@ separated by an active RESET. Every slot's readout lands in its own `ro` bits.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 from functools import cache
@@ -33,6 +34,7 @@ from pyquil.quilbase import Declare, Gate
 from common.errors import ConfigError
 from common.quantum.circuits import Distribution, counts_distribution, wavefunction
 from common.quantum.statevector import Statevector
+from qpu_gateway.fidelity import chip_noise, template_native_ops, two_qubit_choice
 from qpu_gateway.native import NativeProgram, compile_native, qubit_index, xy_matrix
 from qpu_gateway.topology import Chip
 
@@ -99,13 +101,16 @@ def _bit_table(k: int) -> np.ndarray:
     return np.array(list(itertools.product((0, 1), repeat=k)), dtype=np.int64)
 
 
-def slot_probabilities(slot: Slot) -> np.ndarray:
+def slot_probabilities(slot: Slot, initial: int = 0) -> np.ndarray:
     """Exact outcome probabilities [2^k] of a slot's native program (bit 0 = its first qubit),
     gate by gate with the NumPy statevector (pyquil's simulator gives the same, tested, at ~5x the
-    cost: its per-gate deprecation wrappers dominate)."""
+    cost: its per-gate deprecation wrappers dominate), from basis state `initial` (0: all |0>)."""
     k = len(slot.placement)
     pos = {q: i + 1 for i, q in enumerate(slot.placement)}
     sv = Statevector(k)
+    if initial:
+        sv.psi[:] = 0
+        sv.psi[initial] = 1.0
     for name, t, qubits in slot.native.ops:
         qs = [pos[q] for q in qubits]
         if name == "RZ":
@@ -133,12 +138,13 @@ class Backend:
     name = "base"
     runs_circuits = True
     simulates = False  # True: `run_tasks` simulates the circuits from their templates (no programs built)
+    chip: Chip | None = None  # the chip whose calls `run` gets (set by the gateway and the calibration)
 
     def run(self, call: Call, shots: int) -> list[Distribution]:
         raise NotImplementedError
 
-    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip,
-                  shots: int) -> list[Distribution]:
+    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip, shots: int,
+                  rounds: list[int] | None = None) -> list[Distribution]:
         raise NotImplementedError
 
     def describe(self) -> str:
@@ -163,6 +169,7 @@ class Noise:
     p10: float = 0.0  # readout: P(read 0 | 1)
     depolarizing: float = 0.0  # per two-qubit gate
     symmetrize: bool = False  # X before readout on half the shots (readout-error mitigation)
+    chip: bool = False  # the chip's calibration instead (qpu_gateway/fidelity.py `chip_noise`)
 
     def check(self) -> Noise:
         for name in ("p01", "p10", "depolarizing"):
@@ -175,21 +182,42 @@ class Noise:
 @dataclass
 class SlotNoise:
     """The noise one circuit meets on one placement: it runs free of a depolarising error with
-    probability `keep` (else its outcome is uniform), and qubit k of the placement reads 1 for 0
-    with probability p01[k], 0 for 1 with p10[k]."""
+    probability `keep` (else its outcome is uniform), qubit k of the placement reads 1 for 0 with
+    probability p01[k] and 0 for 1 with p10[k], and (after an active RESET: rounds after the
+    first) starts in |1> with probability reset[k]."""
 
     keep: float
     p01: np.ndarray
     p10: np.ndarray
+    reset: np.ndarray
+
+
+def with_reset_errors(probabilities: Any, p0: np.ndarray, reset: np.ndarray) -> np.ndarray:
+    """Outcome probabilities [C, 2^k] when qubit q of circuit c starts in |1> with reset[c, q]:
+    to first order (at most one failed reset per circuit; the rest of the mass uniform).
+    `probabilities(initial)` gives the circuits' probabilities from basis state `initial`."""
+    if not reset.any():
+        return p0
+    k = reset.shape[1]
+    ok = np.prod(1 - reset, axis=1, keepdims=True)
+    p = ok * p0
+    total = ok.copy()
+    for q in range(k):
+        if not reset[:, q].any():
+            continue
+        w = reset[:, q:q + 1] * ok / (1 - reset[:, q:q + 1])
+        p = p + w * probabilities(1 << (k - 1 - q))
+        total = total + w
+    return p + (1 - total) / p0.shape[1]
 
 
 def two_qubit_gates(ops: tuple[Any, ...], placement: tuple[int, ...], chip: Chip) -> int:
-    """Native two-qubit gates of a template on a placement: a CNOT is one CZ where the edge offers
-    CZ, else two XY (qpu_gateway/native.py builds it so)."""
+    """Native two-qubit gates of a template on a placement: a CNOT is one CZ or two XY, as
+    qpu_gateway/native.py builds it on that edge (fidelity.two_qubit_choice)."""
     n = 0
     for name, qs, _ in ops:
         if name == "CNOT":
-            n += 1 if "CZ" in chip.edge_gates(placement[qs[0]], placement[qs[1]]) else 2
+            n += 1 if two_qubit_choice(chip, placement[qs[0]], placement[qs[1]]) == "CZ" else 2
     return n
 
 
@@ -213,7 +241,9 @@ class SampledBackend(Backend):
     """Simulated shots. `run_tasks` (the gateway's path) simulates all circuits of one template at
     once (circuits.batched_probabilities on the logical circuit: the native program on the chip
     equals it up to a global phase, tested), then the slot's noise, then batched multinomial shots;
-    `run` does a packed call's native programs slot by slot (readout calibration, the reference)."""
+    `run` does a packed call's native programs slot by slot (readout calibration, the reference).
+    The noise of a slot comes from its native gates: the manual `Noise` parameters, or with
+    `Noise(chip=True)` the chip's calibration (qpu_gateway/fidelity.py)."""
 
     name = "sampled"
     simulates = True
@@ -221,20 +251,52 @@ class SampledBackend(Backend):
     def __init__(self, noise: Noise | None = None, seed: int = 0) -> None:
         self.noise = (noise or Noise()).check()
         self.rng = np.random.default_rng(seed)
-        self._noise: dict[tuple[Any, ...], SlotNoise] = {}  # per template, placement and chip
+        self._noise: dict[tuple[Any, ...], SlotNoise] = {}  # per template, placement, chip and round > 0
 
-    def slot_noise(self, ops: tuple[Any, ...], placement: tuple[int, ...], chip: Chip) -> SlotNoise:
-        key = (ops, placement, chip.name)
+    def describe(self) -> str:
+        n = self.noise
+        if n.chip:
+            return f"sampled (noise from the chip's calibration{', symmetrised readout' if n.symmetrize else ''})"
+        return (f"sampled (readout p01={n.p01}, p10={n.p10}, depolarizing {n.depolarizing}/2q gate"
+                f"{', symmetrised' if n.symmetrize else ''})")
+
+    @property
+    def noiseless(self) -> bool:
+        n = self.noise
+        return not (n.chip or n.p01 or n.p10 or n.depolarizing)
+
+    def slot_noise(self, native: list[tuple[str, float, tuple[int, ...]]], placement: tuple[int, ...], chip: Chip,
+                   round_: int = 0) -> SlotNoise:
+        """The noise of native gates `native` on `placement` in round `round_` of a call."""
+        k = len(placement)
+        n = self.noise
+        if n.chip:
+            if not chip.calibrated:
+                raise ConfigError(f"--noise chip: {chip.name} carries no calibration (an ISA or a chip file with "
+                                  "fidelities)")
+            keep, p01, p10, reset = chip_noise(native, placement, chip)
+            return SlotNoise(keep, p01, p10, reset if round_ > 0 else np.zeros(k))
+        g = sum(1 for name, _, _ in native if name in ("CZ", "XY"))
+        return SlotNoise((1 - n.depolarizing) ** g, np.full(k, n.p01), np.full(k, n.p10), np.zeros(k))
+
+    def _template_noise(self, tkey: Any, placement: tuple[int, ...], chip: Chip, round_: int) -> SlotNoise:
+        key = (tkey, placement, chip.name, id(chip), round_ > 0)
         if key not in self._noise:
-            n = self.noise
-            keep = (1 - n.depolarizing) ** two_qubit_gates(ops, placement, chip) if n.depolarizing else 1.0
-            k = len(placement)
-            self._noise[key] = SlotNoise(keep, np.full(k, n.p01), np.full(k, n.p10))
+            self._noise[key] = self.slot_noise(template_native_ops(tkey, placement, chip), placement, chip, round_)
         return self._noise[key]
 
-    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip,
-                  shots: int) -> list[Distribution]:
-        """Distributions of `tasks` (jobs.Task), task i on `placements[i]`, `shots` each."""
+    def _shots(self, p: np.ndarray, k: int, p01: np.ndarray, p10: np.ndarray, shots: int) -> np.ndarray:
+        """Counts [C, 2^k] of `shots` readouts of probabilities p with readout flips."""
+        if not (p01.any() or p10.any()):
+            return _multinomial(self.rng, shots, p)
+        if self.noise.symmetrize:  # X before readout on half the shots: flips swap roles there
+            return (_multinomial(self.rng, shots // 2, _readout(p, k, p10, p01))
+                    + _multinomial(self.rng, shots - shots // 2, _readout(p, k, p01, p10)))
+        return _multinomial(self.rng, shots, _readout(p, k, p01, p10))
+
+    def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip, shots: int,
+                  rounds: list[int] | None = None) -> list[Distribution]:
+        """Distributions of `tasks` (jobs.Task), task i on `placements[i]` in round `rounds[i]`."""
         from common.quantum.circuits import batched_probabilities, template, template_width
 
         out: list[Distribution | None] = [None] * len(tasks)
@@ -247,50 +309,48 @@ class SampledBackend(Backend):
             maps = [tasks[i].angle_map() for i in idx]
             angles = {role: np.stack([m[role] for m in maps]) for role in maps[0]}
             p = batched_probabilities(ops, k, angles)
-            noise = [self.slot_noise(ops, placements[i], chip) for i in idx]
-            keep = np.array([x.keep for x in noise])[:, None]
-            p = keep * p + (1 - keep) / p.shape[1]
-            p01, p10 = np.stack([x.p01 for x in noise]), np.stack([x.p10 for x in noise])
-            if p01.any() or p10.any():
-                if self.noise.symmetrize:  # X before readout on half the shots: flips swap roles there
-                    counts = (_multinomial(self.rng, shots // 2, _readout(p, k, p10, p01))
-                              + _multinomial(self.rng, shots - shots // 2, _readout(p, k, p01, p10)))
-                else:
-                    counts = _multinomial(self.rng, shots, _readout(p, k, p01, p10))
-            else:
-                counts = _multinomial(self.rng, shots, p)
             bits = _bit_table(k)
+            if self.noiseless:
+                counts = _multinomial(self.rng, shots, p)
+            else:
+                noise = [self._template_noise(key, placements[i], chip, rounds[i] if rounds else 0) for i in idx]
+                p = with_reset_errors(functools.partial(batched_probabilities, ops, k, angles), p,
+                                      np.stack([x.reset for x in noise]))
+                keep = np.array([x.keep for x in noise])[:, None]
+                p = keep * p + (1 - keep) / p.shape[1]
+                counts = self._shots(p, k, np.stack([x.p01 for x in noise]), np.stack([x.p10 for x in noise]), shots)
             for row, i in enumerate(idx):
                 out[i] = Distribution(bits, counts[row] / shots, shots)
         return [d for d in out if d is not None]
-
-    def describe(self) -> str:
-        n = self.noise
-        return (f"sampled (readout p01={n.p01}, p10={n.p10}, depolarizing {n.depolarizing}/2q gate"
-                f"{', symmetrised' if n.symmetrize else ''})")
 
     def run(self, call: Call, shots: int) -> list[Distribution]:
         return [self._sample(s, shots) for s in call.slots]
 
     def _sample(self, slot: Slot, shots: int) -> Distribution:
-        n = self.noise
+        """One slot, shot by shot: the per-shot reference of `run_tasks`' batched noise."""
         k = len(slot.placement)
         p = slot_probabilities(slot)
-        if n.depolarizing > 0:
-            g = sum(slot.native.two_qubit.values())
-            keep = (1 - n.depolarizing) ** g
-            p = keep * p + (1 - keep) / p.size
-        outcomes = self.rng.choice(p.size, size=shots, p=p)
-        bits = _bit_table(k)[outcomes]
-        if n.p01 or n.p10:
+        bits = _bit_table(k)
+        if self.noiseless:
+            return counts_distribution(bits[self.rng.choice(p.size, size=shots, p=p)])
+        x = self.slot_noise(slot.native.ops, slot.placement, self._chip(), slot.round)
+        p = with_reset_errors(lambda b: slot_probabilities(slot, b)[None], p[None], x.reset[None])[0]
+        p = x.keep * p + (1 - x.keep) / p.size
+        bits = bits[self.rng.choice(p.size, size=shots, p=p / p.sum())]
+        if x.p01.any() or x.p10.any():
             flip_mask = np.zeros_like(bits)
-            if n.symmetrize:
+            if self.noise.symmetrize:
                 flip_mask[: shots // 2] = 1  # X before readout on half the shots, undone after
             physical = bits ^ flip_mask
             u = self.rng.random(bits.shape)
-            err = np.where(physical == 1, u < n.p10, u < n.p01)
+            err = np.where(physical == 1, u < x.p10[None, :], u < x.p01[None, :])
             bits = (physical ^ err) ^ flip_mask
         return counts_distribution(bits)
+
+    def _chip(self) -> Chip:
+        if self.chip is None:
+            raise ConfigError("the sampled backend's noisy per-slot path needs its chip (SampledBackend.chip)")
+        return self.chip
 
 
 class PyquilBackend(Backend):

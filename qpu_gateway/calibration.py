@@ -23,6 +23,7 @@ log = logging.getLogger(__name__)
 def calibrate_readout(backend: Backend, chip: Chip, shots: int) -> ReadoutCorrection | None:
     if not backend.runs_circuits:
         return None
+    backend.chip = chip
     edges = pack(chip, "factorized").placements
     flips: dict[int, list[float]] = {}
     for state in (0, 1):

@@ -8,7 +8,8 @@ two-qubit gate the ISA offers there, CZ or XY(theta).
   angles U ~ RZ(phi) RY(theta) RZ(lam), using RY(theta) = RX(pi/2) RZ(-theta) RX(-pi/2)
   (conjugating Z by RX(pi/2) gives -Y). Diagonal unitaries become one RZ.
 - CNOT(c, t) = H_t CZ(c, t) H_t.
-- On an XY-only edge, CZ is built from two XY(pi/2): with XY(theta) = exp(i theta/4 (XX + YY)),
+- On an XY-only edge (or where the chip's calibration rates two XY gates above one CZ:
+  qpu_gateway/fidelity.py `two_qubit_choice`), CZ is built from two XY(pi/2): with XY(theta) = exp(i theta/4 (XX + YY)),
   X_b XY(theta) X_b = exp(i theta/4 (XX - YY)), so K = X_b XY(pi/2) X_b XY(pi/2) = exp(i pi/4 XX);
   (H x H) K (H x H) = exp(i pi/4 ZZ), and exp(i pi/4 ZZ) (RZ(pi/2) x RZ(pi/2)) = e^{-i pi/4} CZ.
   The tests check every identity numerically and the compiled programs' wavefunctions.
@@ -26,6 +27,7 @@ from pyquil.gates import CZ, MEASURE, RX, RZ, XY
 from pyquil.quilbase import Declare, Gate
 
 from common.errors import ConfigError
+from qpu_gateway.fidelity import two_qubit_choice
 from qpu_gateway.topology import Chip
 
 _I = np.eye(2, dtype=complex)
@@ -141,11 +143,11 @@ class _Builder:
             raise ConfigError(f"no coupler between qubits {a} and {b} on {self.chip.name}")
         self.flush(a)
         self.flush(b)
-        if "CZ" in gates:
+        if two_qubit_choice(self.chip, a, b) == "CZ":
             self._two(CZ(a, b), "CZ", 0.0, a, b)
             self.counts["CZ"] += 1
             return
-        for q in (a, b):  # no CZ on this edge: two XY(pi/2) with one-qubit rotations around them
+        for q in (a, b):  # no CZ on this edge (or two XY rate better): two XY(pi/2) with rotations around them
             self.one(q, rz(math.pi / 2))
             self.one(q, _H)
         self.flush(a)

@@ -12,11 +12,22 @@ uncovered qubit is left idle, or covered by one of its placements", pruning with
 `found + free coverable qubits // size`. Within `node_budget` it proves optimality (`optimal`);
 beyond, it returns the best packing found. Utilisation is reported against the upper bound
 `usable qubits // size`; `optimal` says whether the count is proven maximal.
+
+Objectives (`pack(..., objective=...)`), from a calibrated chip's estimated success probability
+of each placement (qpu_gateway/fidelity.py `placement_score`):
+- `count`: the most placements (the above);
+- `fidelity`: the most placements, then the largest product of their scores;
+- `threshold`: only placements scoring at least `threshold`, then as `fidelity`;
+and `count=K`: exactly K placements with the largest product (a call that needs K < the maximum
+uses the best K). The scored search is the same branch and bound on (count, sum of log scores)
+lexicographically, placements tried best first, pruned also by `found + needed * best log score
+left`; placements come sorted by score, best first.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 from common.errors import ConfigError
 from common.wire.protocol import LAYOUT_WIDTH
@@ -76,6 +87,13 @@ class Packing:
     optimal: bool
     upper_bound: int
     nodes: int
+    objective: str = "count"
+    scores: list[float] = field(default_factory=list)  # each placement's estimated success probability
+
+    @property
+    def score(self) -> float:
+        """The product of the placements' scores (1.0 when none)."""
+        return math.prod(self.scores) if self.scores else 1.0
 
     @property
     def count(self) -> int:
@@ -91,9 +109,13 @@ class Packing:
         return self.count / self.upper_bound if self.upper_bound else 1.0
 
     def describe(self) -> str:
-        return (f"{self.layout} on {self.chip}: {self.count} disjoint placements "
+        text = (f"{self.layout} on {self.chip}: {self.count} disjoint placements "
                 f"({self.qubits_used}/{self.usable_qubits} qubits), upper bound {self.upper_bound}"
                 f"{' (optimal)' if self.optimal else ''}, {self.candidates} candidate placements")
+        if self.scores and any(s < 1.0 for s in self.scores):
+            text += (f"; objective {self.objective}, scores {min(self.scores):.3f}..{max(self.scores):.3f}, "
+                     f"product {self.score:.3g}")
+        return text
 
 
 class _Search:
@@ -162,3 +184,119 @@ def pack(chip: Chip, layout: str, node_budget: int = 200_000) -> Packing:
         search.run()
     return Packing(layout, chip.name, [cands[k] for k in search.best], len(chip.qubits), len(cands),
                    not search.exhausted, len(chip.qubits) // size, search.nodes)
+
+
+class _ScoredSearch:
+    """Branch and bound for (most placements, largest sum of log scores), or with `target` exactly
+    that many placements and the largest sum of log scores."""
+
+    def __init__(self, masks: list[int], logs: list[float], by_qubit: dict[int, list[int]], size: int,
+                 target: int | None, node_budget: int) -> None:
+        self.masks, self.logs, self.size, self.target, self.node_budget = masks, logs, size, target, node_budget
+        self.by_qubit = {q: sorted(ks, key=lambda k: -logs[k]) for q, ks in by_qubit.items()}
+        self.order = sorted(range(len(masks)), key=lambda k: -logs[k])
+        self.coverable = 0
+        for m in masks:
+            self.coverable |= m
+        self.best: list[int] = []
+        self.best_key = (-1, -math.inf)
+        self.nodes = 0
+        self.exhausted = False
+        self._greedy()
+
+    def _greedy(self) -> None:
+        used, chosen = 0, list[int]()
+        for k in self.order:
+            if not self.masks[k] & used and (self.target is None or len(chosen) < self.target):
+                used |= self.masks[k]
+                chosen.append(k)
+        if self.target is None or len(chosen) == self.target:
+            self.best, self.best_key = chosen, (len(chosen), sum(self.logs[k] for k in chosen))
+
+    def _best_log_left(self, free: int) -> float:
+        for k in self.order:  # best first: the first candidate inside the free qubits bounds them all
+            if not self.masks[k] & ~free:
+                return self.logs[k]
+        return -math.inf
+
+    def _done(self, rest: int, chosen: list[int], logsum: float) -> bool:
+        """Record `chosen` if it is a better solution; whether this node needs no branching."""
+        more = bin(rest).count("1") // self.size
+        if self.target is not None:
+            if len(chosen) == self.target:
+                if logsum > self.best_key[1]:
+                    self.best, self.best_key = list(chosen), (len(chosen), logsum)
+                return True
+            need = self.target - len(chosen)
+            return more < need or logsum + need * self._best_log_left(rest) <= self.best_key[1]
+        top = len(chosen) + more
+        need = self.best_key[0] - len(chosen)
+        if top < self.best_key[0] or (top == self.best_key[0] and need > 0
+                                       and logsum + need * self._best_log_left(rest) <= self.best_key[1]):
+            return True
+        if not rest and (len(chosen), logsum) > self.best_key:
+            self.best, self.best_key = list(chosen), (len(chosen), logsum)
+        return not rest
+
+    def run(self, used: int = 0, idle: int = 0, chosen: list[int] | None = None, logsum: float = 0.0) -> None:
+        chosen = [] if chosen is None else chosen
+        self.nodes += 1
+        if self.nodes > self.node_budget:
+            self.exhausted = True
+            return
+        rest = self.coverable & ~used & ~idle
+        if self._done(rest, chosen, logsum):
+            return
+        if not rest:
+            return
+        v = (rest & -rest).bit_length() - 1
+        for k in self.by_qubit[v]:
+            if not self.masks[k] & (used | idle):
+                chosen.append(k)
+                self.run(used | self.masks[k], idle, chosen, logsum + self.logs[k])
+                chosen.pop()
+                if self.exhausted:
+                    return
+        self.run(used, idle | (1 << v), chosen, logsum)
+
+
+OBJECTIVES = ("count", "fidelity", "threshold")
+
+
+def pack_scored(chip: Chip, layout: str, objective: str = "fidelity", threshold: float = 0.0,
+                count: int | None = None, node_budget: int = 200_000) -> Packing:
+    """`pack` by an objective of the placements' scores (module doc); `count`: exactly that many."""
+    from qpu_gateway.fidelity import placement_score
+
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"unknown packing objective {objective!r} (count, fidelity or threshold)")
+    size = SIZES.get(layout)
+    if size is None:
+        raise ConfigError(f"unknown layout {layout!r} (line6, 4q or factorized)")
+    if count is not None and count < 1:
+        raise ConfigError(f"--count must be >= 1, got {count}")
+    if objective == "count" and count is None:
+        pk = pack(chip, layout, node_budget)
+        pk.scores = [placement_score(chip, layout, p) for p in pk.placements]
+        return pk
+    every = placements(chip, layout)
+    scores = {p: placement_score(chip, layout, p) for p in every}
+    cands = [p for p in every if objective != "threshold" or scores[p] >= threshold]
+    index = {q: i for i, q in enumerate(sorted(chip.qubits))}
+    masks = [sum(1 << index[q] for q in p) for p in cands]
+    logs = [math.log(scores[p]) if scores[p] > 0 else -1e9 for p in cands]
+    by_qubit: dict[int, list[int]] = {i: [] for i in index.values()}
+    for k, cand in enumerate(cands):
+        for q in cand:
+            by_qubit[index[q]].append(k)
+    search = _ScoredSearch(masks, logs, by_qubit, size, count, node_budget)
+    if cands:
+        search.run()
+    chosen = sorted((cands[k] for k in search.best), key=lambda p: -scores[p])
+    if count is not None and len(chosen) < count:
+        above = f" scoring >= {threshold}" if objective == "threshold" else ""
+        raise ConfigError(f"{chip.name} cannot hold {count} disjoint {layout} placements{above}"
+                          + (" (search budget exhausted)" if search.exhausted else ""))
+    return Packing(layout, chip.name, chosen, len(chip.qubits), len(cands), not search.exhausted,
+                   len(chip.qubits) // size, search.nodes, objective if count is None else f"{objective}, {count}",
+                   [scores[p] for p in chosen])

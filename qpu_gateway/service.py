@@ -41,7 +41,7 @@ from common.wire.messages import QpuJob, QpuReply, WireError
 from common.wire.protocol import LAYOUTS
 from qpu_gateway.backends import Backend, Call, build_call
 from qpu_gateway.jobs import Task, circuit_count, estimate, exact_values, expand, settings_per_circuit
-from qpu_gateway.packing import Packing, pack
+from qpu_gateway.packing import Packing, pack, pack_scored
 from qpu_gateway.topology import Chip, chip_coords
 
 log = logging.getLogger(__name__)
@@ -115,8 +115,12 @@ class Gateway:
     def __init__(self, chip: Chip, backend: Backend, window_ms: float = 5.0, max_batch: int = 64,
                  max_queue: int = 256, rounds: int = 1, correction: ReadoutCorrection | None = None,
                  max_job_work: int = MAX_JOB_WORK, max_pending_work: int | None = None, client_share: float = 0.5,
-                 auth: RunAuth | None = None, recorder: Recorder | None = None) -> None:
+                 auth: RunAuth | None = None, recorder: Recorder | None = None, objective: str = "count",
+                 threshold: float = 0.0) -> None:
         self.chip = chip
+        self.objective = objective  # packing by count, fidelity or threshold (qpu_gateway/packing.py)
+        self.threshold = threshold
+        backend.chip = chip
         self.max_job_work = max_job_work
         self.max_pending_work = max_pending_work if max_pending_work is not None else 4 * max_job_work
         self.client_share = client_share
@@ -129,6 +133,7 @@ class Gateway:
         self.rounds = max(1, rounds)
         self.correction = correction
         self.packings: dict[str, Packing] = {}
+        self._best: dict[tuple[str, int], list[tuple[int, ...]]] = {}  # the best k placements per layout
         self.counters = Counters()
         self._queue: queue.Queue[Pending] = queue.Queue(maxsize=max_queue)
         self._lock = threading.Lock()
@@ -151,9 +156,25 @@ class Gateway:
 
     def packing(self, layout: str) -> Packing:
         if layout not in self.packings:
-            self.packings[layout] = pack(self.chip, layout)
+            if self.objective == "count":
+                self.packings[layout] = pack(self.chip, layout)
+            else:
+                self.packings[layout] = pack_scored(self.chip, layout, self.objective, self.threshold)
+            if not self.packings[layout].count:
+                log.warning("no %s placement on %s%s", layout, self.chip.name,
+                            " above the threshold" if self.objective == "threshold" else "")
             log.info("%s", self.packings[layout].describe())
         return self.packings[layout]
+
+    def placements_for(self, layout: str, k: int) -> list[tuple[int, ...]]:
+        """The placements of a call of `k` circuits: the packing's; when k is less than its count
+        and the packing goes by fidelity, the best k disjoint placements (exact, cached per k)."""
+        pk = self.packing(layout)
+        if self.objective == "count" or k >= pk.count or not self.chip.calibrated:
+            return pk.placements
+        if (layout, k) not in self._best:
+            self._best[layout, k] = pack_scored(self.chip, layout, self.objective, self.threshold, count=k).placements
+        return self._best[layout, k]
 
     # ------------------------------------------------------------------ intake (zenoh thread)
     def _reply(self, query: zenoh.Query | None, key: str, reply: QpuReply, pending: Pending | None = None) -> None:
@@ -318,7 +339,7 @@ class Gateway:
         calls_of: dict[int, set[int]] = {i: set() for i in range(len(group))}
         n_calls = 0
         pos = 0
-        simulated: list[tuple[Task, tuple[int, ...]]] = []  # a simulating backend runs every call at once
+        simulated: list[tuple[Task, tuple[int, ...], int]] = []  # (task, placement, round): every call at once
         while pos < len(tasks):
             now = time.monotonic()  # deadlines between calls: expired jobs leave the later calls
             dead = {i for i, p in enumerate(group) if self._expired(p, now)}
@@ -329,10 +350,11 @@ class Gateway:
                 pos += 1
             if not chunk:
                 continue
+            plcs = self.placements_for(layout, len(chunk))
             if self.backend.simulates:
-                simulated += [(t, pk.placements[n % pk.count]) for n, t in enumerate(chunk)]
+                simulated += [(t, plcs[n % len(plcs)], n // len(plcs)) for n, t in enumerate(chunk)]
             else:
-                call: Call = build_call(layout, [t.program for t in chunk], pk.placements, self.chip)
+                call: Call = build_call(layout, [t.program for t in chunk], plcs, self.chip)
                 out = self.backend.run(call, shots)
                 done.extend(zip(chunk, self._mitigate(out, [s.placement for s in call.slots])))
             for t in chunk:
@@ -345,9 +367,10 @@ class Gateway:
                 self.counters.slots_used += len(chunk)
                 self.counters.slots_offered += per_call
         if simulated:
-            placed = [plc for _, plc in simulated]
-            out = self.backend.run_tasks([t for t, _ in simulated], placed, self.chip, shots)
-            done.extend(zip([t for t, _ in simulated], self._mitigate(out, placed)))
+            placed = [plc for _, plc, _ in simulated]
+            out = self.backend.run_tasks([t for t, _, _ in simulated], placed, self.chip, shots,
+                                         [r for _, _, r in simulated])
+            done.extend(zip([t for t, _, _ in simulated], self._mitigate(out, placed)))
         by_job: dict[int, tuple[list[Task], list[Distribution]]] = {i: ([], []) for i in range(len(group))}
         for t, d in done:
             by_job[t.job][0].append(t)

@@ -171,12 +171,14 @@ def _cnot_permutation(n: int, control: int, target: int) -> np.ndarray:
     return np.where(idx & cbit, idx ^ tbit, idx)
 
 
-def batched_probabilities(ops: tuple[Op, ...], n: int, angles: dict[str, np.ndarray]) -> np.ndarray:
-    """Outcome probabilities [C, 2^n] of C circuits of one template at once (angles[role]: [C, 3]);
-    qubit 0 the most significant bit, as `wavefunction` and `Distribution.bits` order them."""
+def batched_probabilities(ops: tuple[Op, ...], n: int, angles: dict[str, np.ndarray], initial: int = 0
+                          ) -> np.ndarray:
+    """Outcome probabilities [C, 2^n] of C circuits of one template at once (angles[role]: [C, 3]),
+    started in basis state `initial` (0: all |0>); qubit 0 the most significant bit, as
+    `wavefunction` and `Distribution.bits` order them."""
     count = next(iter(angles.values())).shape[0]
     psi = np.zeros((count, 2**n), dtype=complex)
-    psi[:, 0] = 1.0
+    psi[:, initial] = 1.0
     for name, qs, param in ops:
         if name == "CNOT":
             psi = psi[:, _cnot_permutation(n, qs[0], qs[1])]

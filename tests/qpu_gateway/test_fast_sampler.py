@@ -86,6 +86,7 @@ def _noisy_parities(layout: str, noise: Noise, shots: int, seed: int) -> tuple[n
     placements = pack(chip, layout).placements
     placed = [placements[n % len(placements)] for n in range(len(tasks))]
     backend = SampledBackend(noise, seed=seed)
+    backend.chip = chip
     fast = backend.run_tasks(tasks, placed, chip, shots)
     call = build_call(layout, [t.program for t in tasks], placements, chip)
     slow = backend.run(call, shots)
