@@ -2,6 +2,7 @@
 
     python -m launch.hardware_episode [--checkpoint RUN_OR_CKPT] [--layout line6 factorized]
                                       [--backend sampled|pyquil|exact] [--shots 500] [--chip aspen-8]
+                                      [--noise chip] [--mitigate-readout] [--objective count|fidelity]
 
 A depot and 4 suppliers whose demands (0.6, 0.5, 0.4, 0.3 of a truck) need two depot visits; a
 `paper`-style model (3 encoder layers x 6 quantum heads); every head of every layer evaluated by a
@@ -71,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--target", default="pyqvm")
     ap.add_argument("--chip", default="aspen-8")
     ap.add_argument("--shots", type=int, default=500)
+    ap.add_argument("--noise", default="none", choices=("none", "chip"),
+                    help="sampled: noiseless, or the chip's calibrated noise (readout, gates, reset)")
+    ap.add_argument("--mitigate-readout", action="store_true",
+                    help="symmetrised readout and the correction calibrated on the same noisy backend")
+    ap.add_argument("--objective", default="count", choices=("count", "fidelity"),
+                    help="packing: most placements, or then the best estimated success")
     ap.add_argument("--rounds", type=int, default=None, help="rounds per call (default: 1 line6/4q, 2 factorized)")
     ap.add_argument("--train-epochs", type=int, default=3)
     ap.add_argument("--runs-dir", default="runs")
@@ -80,16 +87,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from qpu_gateway.backends import make_backend
+    from qpu_gateway.backends import Noise, make_backend
+    from qpu_gateway.calibration import calibrate_readout
     from qpu_gateway.service import Gateway
     from qpu_gateway.topology import load_chip
 
     a = build_parser().parse_args(argv)
     if a.shots < 1 and a.backend != "exact":
         raise ConfigError("--shots must be >= 1")
+    if (a.noise == "chip" or a.mitigate_readout) and a.backend != "sampled":
+        raise ConfigError("--noise chip and --mitigate-readout are for the sampled backend")
     set_threads(2)
     torch.manual_seed(a.seed)
     chip = load_chip(a.chip)
+    if a.noise == "chip" and not chip.calibrated:
+        raise ConfigError(f"--noise chip: {chip.name} carries no calibration")
     policy, origin = get_policy(a, Path(a.runs_dir) / f"hardware-{time.strftime('%Y%m%d-%H%M%S')}")
     policy.eval()
     inst = episode_instance()
@@ -109,7 +121,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures: dict[str, dict] = {}
     for layout in a.layout:
         rounds = a.rounds or ROUNDS[layout]
-        gw = Gateway(chip, make_backend(a.backend, seed=a.seed, target=a.target), window_ms=2.0, rounds=rounds)
+        backend = make_backend(a.backend, Noise(symmetrize=a.mitigate_readout, chip=a.noise == "chip"), seed=a.seed,
+                               target=a.target)
+        correction = calibrate_readout(backend, chip, 20000) if a.mitigate_readout else None
+        gw = Gateway(chip, backend, window_ms=2.0, rounds=rounds, correction=correction, objective=a.objective)
         with open_session(listen=[endpoint]) as gs, open_session(connect=[endpoint]) as cs:
             worker = threading.Thread(target=gw.serve, args=(gs, "hardware"), daemon=True)
             worker.start()
@@ -145,6 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         figures[layout] = {"pair_circuits": pair_circuits, "state_circuits": layers * heads * n * 2,
                            "settings": settings, "circuit_runs": runs, "calls": calls, "rounds": rounds,
                            "placements_per_call": gw.packing(layout).count, "route": route,
+                           "cost": float(hw.cost[0]), "exact_cost": float(exact.cost[0]), "noise": a.noise,
+                           "mitigated": a.mitigate_readout, "objective": a.objective,
                            "equals_exact_route": route == exact_route, "wall_s": wall}
     if a.json:
         Path(a.json).write_text(json.dumps(figures, indent=1))

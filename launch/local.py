@@ -37,6 +37,7 @@ from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
+from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 from launch.supervisor import Child, python_module, wait_port
 from learner.checkpoint import checkpoint_files
@@ -78,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gateway", action="store_true",
                    help="also start the QPU gateway; actors evaluate their quantum heads through it")
     g.add_argument("--gateway-arg", action="append", default=[], metavar="ARG", help="extra argument for the gateway")
+    g.add_argument("--qpu-layout", default="factorized", choices=LAYOUTS,
+                   help="with --gateway: the actors' circuit layout (factorized: O(n) circuits per head, the "
+                        "fast default; line6: the paper's pair circuits, O(n^2))")
+    g.add_argument("--qpu-shots", type=int, default=500, help="with --gateway: shots per circuit")
     g.add_argument("--learner-arg", action="append", default=[], metavar="ARG", help="extra argument for the learner")
     return ap
 
@@ -187,7 +192,8 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
                     logs / "gateway.log", env=secret) if a.gateway else None
-    qpu_args = ["--qpu-gateway", run_id] if a.gateway else []
+    qpu_args = ["--qpu-gateway", run_id, "--qpu-layout", a.qpu_layout, "--qpu-shots", str(a.qpu_shots)] \
+        if a.gateway else []
     actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
                                            "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
                                            "--stats", str(run_dir / "actors" / f"a{i}.json"),
@@ -239,11 +245,59 @@ def _keep_serving(viewer: Child | None, serve: bool) -> None:
             viewer.stop()
 
 
+def gateway_cost(cfg: Config, layout: str, shots: int) -> str:
+    """What the gateway's work per batch will be: its circuits (each instance's encoder, one job per
+    layer, for the sampled routes and again for the baseline's), and the time the sampled backend
+    takes for them here, from one such job run now on Aspen-8."""
+    import torch
+
+    from common.wire.messages import QpuJob
+    from qpu_gateway.backends import make_backend
+    from qpu_gateway.jobs import circuit_count
+    from qpu_gateway.service import Gateway
+    from qpu_gateway.topology import load_chip
+
+    m, n = cfg.model, cfg.problem.num_customers + 1
+    if m.quantum_heads == 0:
+        return "QPU gateway: this model has no quantum encoder heads; the gateway will get no jobs"
+    g = torch.Generator().manual_seed(0)
+
+    def job(lay: str) -> QpuJob:
+        return QpuJob("probe", lay, m.orientation, shots, 1e9, torch.rand(m.quantum_heads, n, 3, generator=g) * 6 - 3,
+                      torch.rand(m.quantum_heads, n, 3, generator=g) * 6 - 3)
+
+    jobs_per_batch = 2 * cfg.train.batch_size * m.encoder_layers
+    per_batch = {lay: jobs_per_batch * circuit_count(job(lay)) for lay in (layout, "line6")}
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled"))
+    rate, ok = {}, True
+    for lay in dict.fromkeys((layout, "line6")):
+        probe = job(lay)
+        for _ in range(2):  # 8 jobs in one batch, as an actor sends them; the second round is timed
+            t0 = time.perf_counter()
+            pending = [gw.submit(probe) for _ in range(8)]
+            gw.process([gw._queue.get() for _ in pending])
+        rate[lay] = 8 * circuit_count(probe) / max(time.perf_counter() - t0, 1e-6)
+        ok = ok and all(p.reply is not None and p.reply.ok for p in pending)
+    text = (f"QPU gateway: {layout}, {shots} shots: {per_batch[layout]:,} circuits per batch of {cfg.train.batch_size} "
+            f"(sampled routes and baseline, {m.encoder_layers} layers x {m.quantum_heads} heads, {n} nodes), about "
+            f"{per_batch[layout] / rate[layout]:.0f} s per batch with the sampled backend here "
+            f"({rate[layout]:,.0f} circuits/s measured now{'' if ok else ', probe failed'})")
+    if layout != "line6":
+        text += (f"; the paper's line6 layout (--qpu-layout line6): {per_batch['line6']:,} circuits, about "
+                 f"{per_batch['line6'] / rate['line6']:.0f} s")
+    return text
+
+
 def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
     if a.max_restarts < 0:
         raise ConfigError("--max-restarts must be >= 0")
-    run_id, run_dir, _ = _run_folder(a, overrides)  # bad input fails before the viewer starts
+    run_id, run_dir, cfg = _run_folder(a, overrides)  # bad input fails before the viewer starts
+    if a.gateway:
+        if a.qpu_shots < 1:
+            raise ConfigError(f"--qpu-shots must be >= 1, got {a.qpu_shots}")
+        if cfg is not None:
+            print(gateway_cost(cfg, a.qpu_layout, a.qpu_shots))
     viewer, mode, url = start_viewer(a)
     plan = plan_run(a, overrides, ["--rerun", mode] + (["--rerun-url", url] if url else []), run_id, run_dir)
     stop = threading.Event()

@@ -2,6 +2,7 @@
 
     python -m launch.qpu_study [--instances 6] [--shots 50 100 200 500 1000 2000 5000]
                                [--noise 0 0.005 0.01 0.02 0.05] [--layout factorized] [--out runs/qpu-study]
+    python -m launch.qpu_study --chip-study [--instances 6] [--noise-shots 500]
 
 A fixed set of 5-node SDVRP instances (the paper distribution with 4 suppliers) and one
 `paper`-style model (from --checkpoint, or trained here briefly as in launch.hardware_episode).
@@ -9,7 +10,9 @@ Each configuration decodes every instance greedily with its heads evaluated by a
 gateway on Aspen-8 (sampled backend): first with noiseless sampling at each shot count, then at
 `--noise-shots` shots with depolarising error p per two-qubit gate and readout error p (both
 directions). Writes study.csv (one row per configuration: mean cost, gap to the exact heads, share
-of routes equal to the exact heads' routes) and study.png.
+of routes equal to the exact heads' routes) and study.png. `--chip-study`: instead Aspen-8's own
+calibrated noise (qpu_gateway/fidelity.py), `line6` against `factorized`, readout mitigation off
+and on, packing by count against by fidelity (chip_study.csv).
 """
 
 from __future__ import annotations
@@ -32,11 +35,12 @@ from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 
 
-def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, rounds: int):  # -> Rollout
+def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, rounds: int,  # -> Rollout
+                        correction=None, objective: str = "count"):
     from qpu_gateway.service import Gateway
 
     port = free_port()
-    gw = Gateway(chip, backend, window_ms=5.0, rounds=rounds)
+    gw = Gateway(chip, backend, window_ms=5.0, rounds=rounds, correction=correction, objective=objective)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
         t = threading.Thread(target=gw.serve, args=(gs, "study"), daemon=True)
         t.start()
@@ -70,6 +74,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/qpu-study")
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chip-study", action="store_true",
+                    help="instead: Aspen-8's calibrated noise, line6 against factorized, with and without readout "
+                         "mitigation, packing by count against by fidelity (chip_study.csv)")
     a = ap.parse_args(argv)
     set_threads(2)
     torch.manual_seed(a.seed)
@@ -81,6 +88,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with torch.no_grad():
         exact = policy.decode(inst, "greedy")
     chip = load_chip("aspen-8")
+    if a.chip_study:
+        return chip_study(policy, inst, exact, chip, a, out, origin)
     rounds = 2 if a.layout == "factorized" else 1
     rows = []
     configs = [("shots", s, 0.0) for s in a.shots] + [("noise", a.noise_shots, p) for p in a.noise]
@@ -89,8 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         backend = make_backend("sampled", Noise(p01=p, p10=p, depolarizing=p), seed=a.seed)
         t0 = time.perf_counter()
         hw, calls = decode_with_gateway(policy, inst, chip, backend, a.layout, shots, rounds)
-        same = sum(torch.equal(hw.actions[i][hw.actions[i] > 0], exact.actions[i][exact.actions[i] > 0])
-                   for i in range(a.instances))
+        same = same_routes(hw, exact)
         row = {"study": study, "shots": shots, "noise": p, "mean_cost": float(hw.cost.mean()),
                "exact_cost": float(exact.cost.mean()),
                "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / a.instances,
@@ -104,6 +112,53 @@ def main(argv: Sequence[str] | None = None) -> int:
         w.writerows(rows)
     plot(rows, out / "study.png", a)
     print(f"wrote {out / 'study.csv'} and {out / 'study.png'}")
+    return 0
+
+
+def same_routes(hw, exact) -> int:  # Rollouts
+    """Instances whose whole action sequence (depot visits included, the padding after the final
+    return dropped) equals the exact heads'."""
+    def route(a: torch.Tensor) -> list[int]:
+        seq = a.tolist()
+        while seq and seq[-1] == 0:
+            seq.pop()
+        return seq
+
+    return sum(route(hw.actions[i]) == route(exact.actions[i]) for i in range(exact.actions.shape[0]))
+
+
+def chip_study(policy, inst, exact, chip, a: argparse.Namespace, out: Path, origin: str) -> int:
+    """Route agreement and cost gap under the chip's calibrated noise (qpu_gateway/fidelity.py)."""
+    from qpu_gateway.backends import Noise, make_backend
+    from qpu_gateway.calibration import calibrate_readout
+
+    rows = []
+    print(f"model: {origin}; {a.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}; "
+          f"{chip.describe()}; {a.noise_shots} shots")
+    configs = [(layout, noise, mitigate, objective) for layout in ("line6", "factorized")
+               for noise, mitigate, objective in (("none", False, "count"), *(("chip", m, o) for m in (False, True)
+                                                                             for o in ("count", "fidelity")))]
+    for layout, noise, mitigate, objective in configs:
+        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip"), seed=a.seed)
+        correction = calibrate_readout(backend, chip, 20000) if mitigate else None
+        t0 = time.perf_counter()
+        hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, a.noise_shots,
+                                        2 if layout == "factorized" else 1, correction, objective)
+        same = same_routes(hw, exact)
+        row = {"layout": layout, "noise": noise, "mitigated": mitigate, "objective": objective,
+               "shots": a.noise_shots,
+               "mean_cost": float(hw.cost.mean()), "exact_cost": float(exact.cost.mean()),
+               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / a.instances,
+               "calls": calls, "wall_s": time.perf_counter() - t0}
+        rows.append(row)
+        print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: cost "
+              f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{a.instances} routes as exact, "
+              f"{calls} calls, {row['wall_s']:.1f} s", flush=True)
+    with (out / "chip_study.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {out / 'chip_study.csv'}")
     return 0
 
 

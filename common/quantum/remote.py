@@ -34,6 +34,7 @@ from common.wire.protocol import LAYOUTS
 
 log = logging.getLogger(__name__)
 RETRYABLE = ("busy", "timeout")
+PROGRESS_EVERY_S = 5.0  # a batch of jobs that takes longer logs its progress and an estimate this often
 
 
 class GatewayError(QrouteError):
@@ -70,7 +71,15 @@ class GatewayClient:
         tries = [0] * len(jobs)
         first_sent = [0.0] * len(jobs)
         inflight: dict[int, tuple[str, Any]] = {}
+        started = last_note = time.monotonic()
+        done = 0
         while todo or inflight:
+            now = time.monotonic()
+            if now - last_note >= PROGRESS_EVERY_S and done:  # a slow gateway: say how far, and how long yet
+                last_note = now
+                left = (now - started) / done * (len(jobs) - done)
+                log.info("gateway (%s, %d shots): %d/%d jobs answered in %.0f s, about %.0f s left", self.layout,
+                         self.shots, done, len(jobs), now - started, left)
             while todo and len(inflight) < self.max_inflight:
                 i = todo.popleft()
                 if tries[i] == 0:
@@ -82,6 +91,7 @@ class GatewayClient:
             outcome, value = self._collect(job_id, handle, shape)
             if outcome == "ok":
                 results[i] = value
+                done += 1
                 continue
             tries[i] += 1
             spent = time.monotonic() - first_sent[i]

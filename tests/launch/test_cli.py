@@ -42,3 +42,22 @@ def test_bad_input_one_line_exit_2(tmp_path: Path, checkpoint: Path, args: list[
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and needle in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_local_states_the_gateway_cost_per_batch() -> None:
+    import re
+
+    from common.config import load_config
+    from launch.local import gateway_cost
+    from qpu_gateway.jobs import settings_per_circuit
+
+    cfg = load_config("paper", overrides=["train.batch_size=16"])
+    text = gateway_cost(cfg, "factorized", 500)
+    n, heads, layers = cfg.problem.num_customers + 1, cfg.model.quantum_heads, cfg.model.encoder_layers
+    per_state = settings_per_circuit("factorized", "QK")
+    per_job = heads * n * (per_state["key"] + per_state["query"])  # one circuit per node, role and setting
+    pairs = heads * n * n * settings_per_circuit("line6", "QK")["pair"]
+    nums = [int(x.replace(",", "")) for x in re.findall(r"([\d,]+) circuits", text)]
+    assert nums[0] == 2 * 16 * layers * per_job and nums[-1] == 2 * 16 * layers * pairs
+    assert "s per batch" in text and "probe failed" not in text
+    assert "no quantum" in gateway_cost(load_config("kool-cvrp20"), "factorized", 500)
