@@ -394,8 +394,10 @@ def test_one_client_cannot_take_the_whole_gateway() -> None:
 
 def test_a_deadline_is_checked_between_calls() -> None:
     """A job whose deadline passes while its batch runs is answered 'timeout' before the batch
-    ends and its remaining circuits are dropped from the later calls."""
+    ends and its remaining circuits are dropped from the later calls. (The call-by-call path, as
+    for a QPU: a simulating backend runs all of a batch's calls at once, in milliseconds.)"""
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    gw.backend.simulates = False
     calls = []
     run = gw.backend.run
 
