@@ -240,7 +240,9 @@ def _apply(target: Any, values: dict[str, Any], where: str) -> None:
     names = {f.name: f for f in dataclasses.fields(target)}
     for key, value in values.items():
         if key not in names:
-            raise ConfigError(f"unknown config field {where}{key}")
+            section = f"[{where.rstrip('.')}]" if where else "the top level"
+            raise ConfigError(f"unknown config field {where}{key} (the fields of {section}: "
+                              f"{', '.join(sorted(names))})")
         current = getattr(target, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
@@ -314,7 +316,10 @@ def load_config(
     cfg.preset = name
     _apply(cfg, PRESETS[name], "")
     if file is not None:
-        _apply(cfg, {k: v for k, v in data.items() if k != "preset"}, "")
+        try:
+            _apply(cfg, {k: v for k, v in data.items() if k != "preset"}, "")
+        except ConfigError as exc:
+            raise ConfigError(f"{file}: {exc}") from None
     for text in overrides or []:
         _apply(cfg, parse_override(text), "")
     return cfg.validate()

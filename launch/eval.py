@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from common import data_path
-from common.config import PRESETS, load_config
+from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, InstanceError, run_main
 from common.model.policy import AttentionModel, Rollout
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
@@ -54,6 +54,7 @@ class EvalRow:
     reference_source: str
     gap_pct: float | None
     time_s: float
+    unmodelled: tuple[str, ...] = ()  # constraints the instance states that the routes ignore
 
 
 def parse_decode(text: str) -> tuple[str, int]:
@@ -212,11 +213,15 @@ def sol_path(out: Path, name: str, used: set[str]) -> Path:
 
 
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
-             reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0) -> list[EvalRow]:
+             reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0,
+             meta: dict | None = None) -> list[EvalRow]:
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
     for fi in instances:
+        if fi.unmodelled:
+            log.warning("%s states %s, which qroute does not model: its routes may break them, and the gap to a "
+                        "reference that respects them means little", fi.name, " and ".join(fi.unmodelled))
         t0 = time.perf_counter()
         actions = solve(policy, fi, mode, k, seed, max_haul)
         dt = time.perf_counter() - t0
@@ -229,19 +234,20 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
             ref, src = file_reference(fi)
         write_solution(sol_path(out, fi.name, used), actions, cost)
         gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
-        rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt))
+        rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt, fi.unmodelled))
     write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference,
-                              "max_haul": max_haul})
+                              "max_haul": max_haul, **(meta or {})})
     return rows
 
 
 def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
     with (out / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s"])
+        w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s", "unmodelled"])
         for r in rows:
             w.writerow([r.name, r.n, f"{r.cost:.6g}", "" if r.reference is None else f"{r.reference:.6g}",
-                        r.reference_source, "" if r.gap_pct is None else f"{r.gap_pct:.3f}", f"{r.time_s:.4f}"])
+                        r.reference_source, "" if r.gap_pct is None else f"{r.gap_pct:.3f}", f"{r.time_s:.4f}",
+                        "; ".join(r.unmodelled)])
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     summary = {
         **meta,
@@ -249,6 +255,7 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
         "mean_cost": float(np.mean([r.cost for r in rows])) if rows else None,
         "mean_gap_pct": float(np.mean(gaps)) if gaps else None,
         "mean_time_s": float(np.mean([r.time_s for r in rows])) if rows else None,
+        "instances_with_unmodelled_constraints": sum(1 for r in rows if r.unmodelled),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
@@ -263,6 +270,20 @@ def print_table(rows: list[EvalRow]) -> None:
     print(f"mean cost {np.mean([r.cost for r in rows]):.6g}" + (f", mean gap {np.mean(gaps):.2f} %" if gaps else ""))
 
 
+def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInstance]]) -> dict:
+    """What summary.json records of the run (the checkpoint, its problem, the gateway's settings);
+    warns when the instances are not of the problem the model was trained on."""
+    kinds = {fi.split for insts in suite.values() for fi in insts}
+    if kinds - {cfg.problem.split}:
+        model, other = ("SDVRP", "CVRP") if cfg.problem.split else ("CVRP", "SDVRP")
+        log.warning("the model was trained on %s and some instances are %s: it routes them as the instances state, "
+                    "outside its training", model, other)
+    gw = a.qpu_gateway is not None
+    return {"checkpoint": str(a.checkpoint), "model_problem": "sdvrp" if cfg.problem.split else "cvrp",
+            "qpu_gateway": a.qpu_gateway, "qpu_layout": a.qpu_layout if gw else None,
+            "qpu_shots": a.qpu_shots if gw else None}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from learner.trainer import policy_from_checkpoint
 
@@ -274,7 +295,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="at most this many instances per set, smallest first")
     ap.add_argument("--data-dir", default=str(DATA), help="folder with CVRP/ and SDVRP/ instance sets")
     ap.add_argument("--decode", default="greedy", help="greedy or sample:K")
-    ap.add_argument("--out", required=True, help="output folder for .sol files and the summary")
+    ap.add_argument("--out", default=None,
+                    help="output folder for .sol files and the summary (default: runs/eval-<time>)")
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],
                     help="auto: shipped .sol / bks.csv; pyvrp: solve with PyVRP")
     ap.add_argument("--pyvrp-time", type=float, default=2.0, help="PyVRP time limit per instance (s)")
@@ -301,6 +323,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("--limit must be >= 1")
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile, device=a.device,
                                             precision=a.precision)  # the decoder's compilation: not the run's choice
+    a.out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
     max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
     if max_haul < 0 or max_haul != max_haul:
         raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")
@@ -321,12 +344,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             attach_gateway(policy, client)
             print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
                   f"{a.qpu_shots} shots)")
+        meta = run_meta(a, cfg, suite)
         results = {}
         for name, instances in suite.items():
             if name:
                 print(f"\n== {name}: {len(instances)} instances")
             rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
-                            max_haul)
+                            max_haul, meta)
             print_table(rows)
             results[name] = rows
     for line in skipped:

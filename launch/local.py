@@ -103,6 +103,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(a.threads)
     progress = not a.no_progress
     run_id, run_dir, cfg = _run_folder(a, overrides)
+    if cfg is None and (done := _already_complete(run_dir, a.epochs)):
+        print(done)
+        return 0
     print(f"run folder: {run_dir}")
     viewer, mode, url = start_viewer(a)
 
@@ -162,6 +165,12 @@ def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path,
         keys.check_chunk(run_dir.name, "run id")  # the folder's name is the run id on the wire too
         if not (run_dir / "checkpoints").is_dir():
             raise ConfigError(f"no run to resume at {run_dir}")
+        given = [flag for flag, value in (("--preset", a.preset), ("--config", a.config), ("--set", a.overrides),
+                                          ("--batches", a.batches), ("--batch-size", a.batch_size),
+                                          ("--seed", a.seed), ("--run-id", a.run_id)) if value]
+        if given:
+            raise ConfigError(f"--resume continues {run_dir.name} with its saved configuration; only --epochs may "
+                              f"change (got {', '.join(given)})")
         return run_dir.name, run_dir, None
     cfg = load_config(a.preset, a.config, overrides)
     resolve_device(cfg.train.device)  # an absent device fails here, before any file or process
@@ -170,6 +179,18 @@ def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path,
     if (run_dir / "checkpoints").exists():
         raise ConfigError(f"run {run_dir} exists; use --resume {run_id} or another --run-id")
     return run_id, run_dir, cfg
+
+
+def _already_complete(run_dir: Path, epochs: int | None) -> str | None:
+    """What to say when a resumed run has nothing left to do (its epochs, or --epochs, all done)."""
+    from learner.checkpoint import load_checkpoint
+
+    state = load_checkpoint(run_dir)
+    done, total = int(state["epoch"]), int(state["config"]["train"]["epochs"]) if epochs is None else epochs
+    if done < total:
+        return None
+    return (f"run {run_dir.name} is complete: {done} of {total} epochs done; nothing to train. Extend it with "
+            f"python -m launch.local --resume {run_dir} --epochs {done + 10} (or any count above {done})")
 
 
 def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str], run_id: str, run_dir: Path
@@ -293,6 +314,9 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     if a.max_restarts < 0:
         raise ConfigError("--max-restarts must be >= 0")
     run_id, run_dir, cfg = _run_folder(a, overrides)  # bad input fails before the viewer starts
+    if cfg is None and (done := _already_complete(run_dir, a.epochs)):
+        print(done)
+        return 0
     if a.gateway:
         if a.qpu_shots < 1:
             raise ConfigError(f"--qpu-shots must be >= 1, got {a.qpu_shots}")

@@ -35,7 +35,7 @@ from common.wire.protocol import Stream
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.core import LearnerCore
 from learner.epoch_log import EpochLog
-from learner.runfiles import RunLock
+from learner.runfiles import RunLock, write_atomic
 from learner.sources import InProcessActor, RolloutSource
 
 log = logging.getLogger(__name__)
@@ -135,8 +135,9 @@ class Trainer:
         if removed:
             log.info("removed %d temp file(s) left by an interrupted write", removed)
         path = self.run_dir / "config.toml"
-        if not path.exists():
-            path.write_text(self.cfg.to_toml())
+        text = self.cfg.to_toml()  # a resumed run's own (its epochs extended, if they were)
+        if not path.exists() or path.read_text() != text:
+            write_atomic(path, text.encode())
         if self.resumed_from is not None:  # rows of epochs after the checkpoint (a crash in between) go
             self.log.write_metrics()
 

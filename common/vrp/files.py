@@ -35,6 +35,7 @@ class FileInstance:
     round_distances: bool = True
     path: Path | None = None
     frame: tuple[np.ndarray, float] | None = None  # fixed (offset, span) of the model's frame, e.g. a preset's
+    unmodelled: tuple[str, ...] = ()  # constraints the file states that the env does not model (DISTANCE, ...)
 
 
     @property
@@ -78,7 +79,26 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
     capacity = _capacity(path, data, demand, is_split)
     rounding = (ewt == "EUC_2D") if round_distances is None else round_distances
     return FileInstance(str(data.get("name", path.stem)), coords, demand.astype(np.int64), int(capacity), is_split,
-                        rounding, path)
+                        rounding, path, unmodelled=unmodelled_constraints(data))
+
+
+# VRPLIB fields that constrain routes beyond capacity, which the env does not model
+UNMODELLED = {"distance": "DISTANCE (a route-length limit)", "service_time": "SERVICE_TIME (time at each customer)",
+              "time_window": "TIME_WINDOW_SECTION", "vehicles": "VEHICLES (a fleet size)"}
+
+
+def unmodelled_constraints(data: dict) -> tuple[str, ...]:
+    """The constraints a parsed VRPLIB file states that qroute's routes ignore (a zero DISTANCE or
+    SERVICE_TIME states none)."""
+    out = []
+    for key, what in UNMODELLED.items():
+        value = data.get(key)
+        if value is None:
+            continue
+        if key in ("distance", "service_time") and np.all(np.asarray(value, dtype=float) == 0):
+            continue
+        out.append(what)
+    return tuple(out)
 
 
 def _parse(path: Path) -> dict:

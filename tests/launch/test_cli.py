@@ -61,3 +61,29 @@ def test_local_states_the_gateway_cost_per_batch() -> None:
     assert nums[0] == 2 * 16 * layers * per_job and nums[-1] == 2 * 16 * layers * pairs
     assert "s per batch" in text and "probe failed" not in text
     assert "no quantum" in gateway_cost(load_config("kool-cvrp20"), "factorized", 500)
+
+
+def test_resume_takes_only_epochs_and_says_when_there_is_nothing_to_do(tmp_path, capsys) -> None:
+    import tomllib
+
+    import pytest
+
+    from common.errors import ConfigError
+    from launch.local import main
+
+    tiny = ["--set", "train.val_size=8", "--set", "train.ttest_size=8", "--set", "model.embed_dim=16",
+            "--set", "model.ff_hidden=16", "--no-rerun", "--no-progress", "--runs-dir", str(tmp_path)]
+    assert main(["--preset", "kool-cvrp20", "--epochs", "1", "--batches", "1", "--batch-size", "8", *tiny,
+                 "--run-id", "r"]) == 0
+    with pytest.raises(ConfigError, match=r"only --epochs may change \(got --preset, --set, --batch-size\)"):
+        main(["--resume", "r", "--runs-dir", str(tmp_path), "--preset", "kool-cvrp20", "--batch-size", "32",
+              "--set", "model.embed_dim=64"])
+    capsys.readouterr()
+    assert main(["--resume", "r", "--runs-dir", str(tmp_path), "--no-rerun"]) == 0
+    assert "is complete: 1 of 1 epochs done" in capsys.readouterr().out
+    assert main(["--resume", "r", "--runs-dir", str(tmp_path), "--no-rerun", "--no-progress", "--epochs", "2"]) == 0
+    saved = tomllib.loads((tmp_path / "r" / "config.toml").read_text())
+    assert saved["train"]["epochs"] == 2 and saved["model"]["embed_dim"] == 16  # extended, nothing else changed
+    listed = r"unknown config field train\.nosuch \(the fields of \[train\]: .*batch_size"
+    with pytest.raises(ConfigError, match=listed):
+        main(["--set", "train.nosuch=1", "--runs-dir", str(tmp_path)])

@@ -27,7 +27,8 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     rows = (out / "summary.csv").read_text().splitlines()[1:]
     assert len(rows) == 3
     for row in rows:
-        name, n, cost, ref, src, gap, _ = row.split(",")
+        name, n, cost, ref, src, gap, _, unmodelled = row.split(",")
+        assert unmodelled == ""
         fi = read_instance(inst_dir / f"{name}.vrp")
         routes, stated = read_solution(out / f"{name}.sol")
         recost = fi.cost(routes_to_actions(routes))  # the validator: raises if infeasible
@@ -86,3 +87,30 @@ def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None
                                   fi.round_distances)
             assert abs(cost - float(r["cost"])) < 1e-6 * max(1, cost) + 0.5
             assert r["reference"] and float(r["gap_pct"]) >= 0.0  # never better than the best known
+
+
+def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
+    """A route-duration limit and service times in the file, an SDVRP instance for a CVRP model: a
+    warning each, recorded in the summary; the summary names the checkpoint and the gateway
+    settings; without --out the results go to runs/eval-<time> under the working directory."""
+    import json
+
+    text = (data_dir / "P-n16-k8.vrp").read_text()
+    limited = text.replace("CAPACITY", "DISTANCE : 120\nSERVICE_TIME : 10\nCAPACITY", 1)
+    assert limited != text
+    inst = tmp_path / "inst"
+    inst.mkdir()
+    (inst / "P-n16-k8.vrp").write_text(limited)
+    (inst / "SD1.vrp").write_bytes((data_dir / "SD1.vrp").read_bytes())
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
+            cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "states DISTANCE (a route-length limit) and SERVICE_TIME" in r.stderr
+    assert "trained on CVRP and some instances are SDVRP" in r.stderr
+    (out,) = (tmp_path / "runs").glob("eval-*")
+    with (out / "summary.csv").open() as f:
+        rows = {row["instance"]: row for row in csv.DictReader(f)}
+    assert "DISTANCE" in rows["P-n16-k8"]["unmodelled"] and rows["SD1"]["unmodelled"] == ""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["instances_with_unmodelled_constraints"] == 1 and summary["model_problem"] == "cvrp"
+    assert summary["checkpoint"] == str(checkpoint) and summary["qpu_gateway"] is None
