@@ -70,16 +70,17 @@ def parse_decode(text: str) -> tuple[str, int]:
     raise ConfigError(f"--decode must be greedy or sample:K with K >= 1, got {text!r}")
 
 
-def load_instances(spec: str, split: bool | None, num: int, seed: int) -> list[FileInstance]:
+def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unmodelled: bool = False
+                   ) -> list[FileInstance]:
     """A .vrp file, a folder of them (recursively), or a preset name (random instances)."""
     path = Path(spec)
     if path.is_file():
-        return [read_instance(path, split)]
+        return [read_instance(path, split, allow_unmodelled=allow_unmodelled)]
     if path.is_dir():
         files = sorted(path.rglob("*.vrp"))
         if not files:
             raise InstanceError(f"{path}: no .vrp files")
-        return [read_instance(f, split) for f in files]
+        return [read_instance(f, split, allow_unmodelled=allow_unmodelled) for f in files]
     if spec in PRESETS:
         cfg = load_config(spec)
         inst = generate(cfg.problem, num, stream_seed(seed, Stream.EVAL))
@@ -302,6 +303,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--pyvrp-time", type=float, default=2.0, help="PyVRP time limit per instance (s)")
     ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ignore-unmodelled", action="store_true",
+                    help="route instances that state constraints qroute does not model (DISTANCE, SERVICE_TIME, ...) "
+                         "as if they were absent, with a warning (default: refused)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--max-haul-km", type=float, default=None,
                     help="customers farther than this from the depot (instance units: km for japan-proxy) get "
@@ -333,7 +337,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         suite, skipped = load_suite(a.suite, Path(a.data_dir), a.sets.split(",") if a.sets else None, a.limit, a.num,
                                     a.seed)
     else:
-        suite, skipped = {"": load_instances(a.instances, None, a.num, a.seed)}, []
+        suite, skipped = {"": load_instances(a.instances, None, a.num, a.seed, a.ignore_unmodelled)}, []
     with contextlib.ExitStack() as stack:
         if a.qpu_gateway:
             if not cfg.model.quantum_heads:

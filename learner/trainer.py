@@ -115,6 +115,10 @@ class Trainer:
         """The epoch's bookkeeping: the core's epoch end, validation, the metrics row, a checkpoint.
         The version does not change, so actors keep sampling meanwhile."""
         core = self.core
+        t = self.cfg.train
+        rule = "no rollout" if t.baseline == "exponential" else f"{t.baseline} rule, {t.ttest_size:,} held instances"
+        log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint",
+                 core.epoch, core.epoch_steps, rule, self.val_set.batch_size)
         win = core.end_epoch()
         val = core.validate(self.val_set)
         assert self.source is not None

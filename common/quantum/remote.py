@@ -34,6 +34,7 @@ from common.wire.protocol import LAYOUTS
 
 log = logging.getLogger(__name__)
 RETRYABLE = ("busy", "timeout")
+NO_ANSWER = "no answer from a QPU gateway"
 PROGRESS_EVERY_S = 5.0  # a batch of jobs that takes longer logs its progress and an estimate this often
 
 
@@ -49,6 +50,7 @@ class GatewayClient:
                  auth: RunAuth | None = None, client: str = "anon", max_inflight: int = 32, retries: int = 60,
                  backoff_s: float = 0.05) -> None:
         self.session = session
+        self.run_id = run_id
         self.key = wire_keys.qpu_jobs(run_id)
         self.layout, self.orientation, self.shots = layout, orientation, shots
         self.deadline_ms, self.timeout_s = deadline_ms, timeout_s
@@ -96,6 +98,10 @@ class GatewayClient:
             tries[i] += 1
             spent = time.monotonic() - first_sent[i]
             if tries[i] > self.retries or spent > self.timeout_s:
+                if value == NO_ANSWER:
+                    raise GatewayError(f"no QPU gateway serves run {self.run_id} (nothing answered on {self.key} in "
+                                       f"{spent:.0f} s, {tries[i]} tries; start python -m qpu_gateway --run-id "
+                                       f"{self.run_id})")
                 raise GatewayError(f"gateway on {self.key}: {value} (after {tries[i]} tries in {spent:.0f} s)")
             self.retried += 1
             delay = min(2.0, self.backoff_s * 2 ** (tries[i] - 1))
@@ -133,7 +139,7 @@ class GatewayClient:
                                    f"{n} nodes")
             self.history.append({**(rep.stats or {}), "backend": rep.backend})
             return "ok", (rep.values, rep.stderr, rep.stats or {})
-        return "retry", "no answer from a QPU gateway"
+        return "retry", NO_ANSWER
 
 
 def attach_gateway(policy: torch.nn.Module, client: GatewayClient | None) -> int:

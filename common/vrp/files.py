@@ -67,9 +67,11 @@ class FileInstance:
                               self.round_distances)
 
 
-def read_instance(path: str | Path, split: bool | None = None, round_distances: bool | None = None
-                  ) -> FileInstance:
-    """Read a VRPLIB file; `split` defaults to TYPE == SDVRP. Raises InstanceError on bad files."""
+def read_instance(path: str | Path, split: bool | None = None, round_distances: bool | None = None,
+                  allow_unmodelled: bool = False) -> FileInstance:
+    """Read a VRPLIB file; `split` defaults to TYPE == SDVRP. Raises InstanceError on bad files and
+    on files stating constraints the env does not model (a route-length limit, service times, time
+    windows, a fleet size), unless `allow_unmodelled` (the instance then records them)."""
     path = Path(path)
     data = _parse(path)
     kind = str(data.get("type", "CVRP")).upper()
@@ -78,8 +80,12 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
     coords, demand = _arrays(path, data)
     capacity = _capacity(path, data, demand, is_split)
     rounding = (ewt == "EUC_2D") if round_distances is None else round_distances
+    unmodelled = unmodelled_constraints(data)
+    if unmodelled and not allow_unmodelled:
+        raise InstanceError(f"{path}: states {' and '.join(unmodelled)}, which qroute does not model (its routes "
+                            "could break them); --ignore-unmodelled routes it anyway")
     return FileInstance(str(data.get("name", path.stem)), coords, demand.astype(np.int64), int(capacity), is_split,
-                        rounding, path, unmodelled=unmodelled_constraints(data))
+                        rounding, path, unmodelled=unmodelled)
 
 
 # VRPLIB fields that constrain routes beyond capacity, which the env does not model

@@ -90,9 +90,10 @@ def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None
 
 
 def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
-    """A route-duration limit and service times in the file, an SDVRP instance for a CVRP model: a
-    warning each, recorded in the summary; the summary names the checkpoint and the gateway
-    settings; without --out the results go to runs/eval-<time> under the working directory."""
+    """A route-duration limit and service times in the file: refused with one line, or with
+    --ignore-unmodelled a warning, recorded in the summary; an SDVRP instance for a CVRP model: a
+    warning; the summary names the checkpoint and the gateway settings; without --out the results
+    go to runs/eval-<time> under the working directory."""
     import json
 
     text = (data_dir / "P-n16-k8.vrp").read_text()
@@ -104,6 +105,10 @@ def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data
     (inst / "SD1.vrp").write_bytes((data_dir / "SD1.vrp").read_bytes())
     r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
             cwd=tmp_path)
+    assert r.returncode == 2 and "states DISTANCE (a route-length limit) and SERVICE_TIME" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
+            "--ignore-unmodelled", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "states DISTANCE (a route-length limit) and SERVICE_TIME" in r.stderr
     assert "trained on CVRP and some instances are SDVRP" in r.stderr
