@@ -1,7 +1,7 @@
 """Evaluate a trained policy on instance files or a preset's random instances.
 
     python -m launch.eval --checkpoint runs/RUN --instances common/data/instances/CVRP/A \\
-        --decode greedy|sample:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
+        --decode greedy|sample:K|greedy-aug:A|sample-aug:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
     python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
         [--sets A,P] [--limit K] --out DIR
 
@@ -29,7 +29,7 @@ import torch
 from common import data_path
 from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, InstanceError, run_main
-from common.model.policy import AttentionModel, Rollout
+from common.model.policy import AttentionModel, Rollout, best_augmented
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import generate, stream_seed
@@ -58,16 +58,23 @@ class EvalRow:
 
 
 def parse_decode(text: str) -> tuple[str, int]:
+    """`greedy`, `sample:K` (best of K samples), `greedy-aug:A` (best greedy route over A of the 8
+    symmetries of the unit square) or `sample-aug:K` (best of K samples, K/8 on each symmetry)."""
     if text == "greedy":
         return "greedy", 1
-    if text.startswith("sample:"):
-        try:
-            k = int(text.split(":", 1)[1])
-        except ValueError:
-            k = 0
-        if k >= 1:
-            return "sample", k
-    raise ConfigError(f"--decode must be greedy or sample:K with K >= 1, got {text!r}")
+    name, _, num = text.partition(":")
+    try:
+        k = int(num)
+    except ValueError:
+        k = 0
+    if name == "sample" and k >= 1:
+        return "sample", k
+    if name == "greedy-aug" and 1 <= k <= 8:
+        return "greedy-aug", k
+    if name == "sample-aug" and k >= 8 and k % 8 == 0:
+        return "sample-aug", k
+    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8) or sample-aug:K "
+                      f"(K a multiple of 8), got {text!r}")
 
 
 def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unmodelled: bool = False
@@ -188,6 +195,10 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
     inst = inst.to(device)
     if mode == "greedy":
         roll: Rollout = policy.decode(inst, "greedy")
+    elif mode == "greedy-aug":
+        roll = best_augmented(policy, inst, k)
+    elif mode == "sample-aug":
+        roll = best_augmented(policy, inst, 8, k // 8, torch.Generator(device).manual_seed(seed))
     else:
         # Ranked by the normalised (unrounded) length, proportional to the file's unrounded length.
         roll = policy.best_of(inst, k, torch.Generator(device).manual_seed(seed))
@@ -236,7 +247,7 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         write_solution(sol_path(out, fi.name, used), actions, cost)
         gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
         rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt, fi.unmodelled))
-    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"sample:{k}", "reference": reference,
+    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"{mode}:{k}", "reference": reference,
                               "max_haul": max_haul, **(meta or {})})
     return rows
 
@@ -295,7 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--sets", default=None, help="suite sets to run, comma-separated (e.g. A,P or SET-1)")
     ap.add_argument("--limit", type=int, default=None, help="at most this many instances per set, smallest first")
     ap.add_argument("--data-dir", default=str(DATA), help="folder with CVRP/ and SDVRP/ instance sets")
-    ap.add_argument("--decode", default="greedy", help="greedy or sample:K")
+    ap.add_argument("--decode", default="greedy",
+                    help="greedy, sample:K, greedy-aug:A (A of the 8 symmetries) or sample-aug:K")
     ap.add_argument("--out", default=None,
                     help="output folder for .sol files and the summary (default: runs/eval-<time>)")
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],

@@ -263,6 +263,18 @@ class AttentionModel(nn.Module):
         return best
 
 
+@torch.no_grad()
+def best_augmented(policy: AttentionModel, inst: Instances, augment: int, samples: int = 0,
+                   generator: torch.Generator | None = None) -> Rollout:
+    """The best route per instance over `augment` symmetries of its coordinates (Instances.augment):
+    greedy on each (samples 0), or the best of `samples` sampled routes on each."""
+    aug = inst.augment(augment)
+    out = policy.decode(aug, "greedy") if samples == 0 else policy.best_of(aug, samples, generator)
+    cost = out.cost.view(inst.batch_size, augment)
+    rows = torch.arange(inst.batch_size, device=cost.device) * augment + cost.argmin(1)
+    return Rollout(out.actions[rows], out.log_likelihood[rows], cost.min(1).values)
+
+
 @functools.cache
 def _decoder_step() -> Callable[..., Tensor]:
     """`AttentionModel._step_logits` compiled for one decoder step (static shapes: one compilation

@@ -64,6 +64,22 @@ class Instances:
         """Each instance k times in a row (for best-of-k sampling): [B] -> [B * k]."""
         return self._map(lambda t: t.repeat_interleave(k, 0))
 
+    def augment(self, k: int) -> Instances:
+        """Each instance under the first k of the 8 symmetries of the unit square (identity first),
+        k in a row: [B] -> [B * k]. The symmetries are isometries of [0, 1]^2, so a route has the
+        same length on every copy (POMO's augmentation; Kwon et al. 2020)."""
+        if not 1 <= k <= 8:
+            raise ValueError(f"augmentation takes 1 to 8 symmetries, got {k}")
+        rep = self.repeat(k)
+        x, y = rep.locs[..., 0], rep.locs[..., 1]
+        views = [(x, y), (1 - x, y), (x, 1 - y), (1 - x, 1 - y), (y, x), (1 - y, x), (y, 1 - x), (1 - y, 1 - x)]
+        which = torch.arange(rep.batch_size, device=x.device) % k
+        nx, ny = torch.zeros_like(x), torch.zeros_like(y)
+        for v, (vx, vy) in enumerate(views[:k]):
+            pick = (which == v)[:, None]
+            nx, ny = torch.where(pick, vx, nx), torch.where(pick, vy, ny)
+        return replace(rep, locs=torch.stack([nx, ny], -1))
+
     def with_fixed(self, length: Tensor) -> Tensor:
         """Route lengths [B] plus the instances' fixed costs."""
         return length if self.fixed_cost is None else length + self.fixed_cost.to(length.dtype)

@@ -119,3 +119,20 @@ def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data
     summary = json.loads((out / "summary.json").read_text())
     assert summary["instances_with_unmodelled_constraints"] == 1 and summary["model_problem"] == "cvrp"
     assert summary["checkpoint"] == str(checkpoint) and summary["qpu_gateway"] is None
+
+
+def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, checkpoint: Path,
+                                                             data_dir: Path) -> None:
+    costs = {}
+    for decode in ("greedy", "greedy-aug:8", "sample-aug:16"):
+        out = tmp_path / decode.replace(":", "-")
+        r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
+                "--decode", decode, "--reference", "none", "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        routes, stated = read_solution(out / "A-n32-k5.sol")
+        costs[decode] = read_instance(data_dir / "A-n32-k5.vrp").cost(routes_to_actions(routes))
+        assert costs[decode] == pytest.approx(stated)
+    assert costs["greedy-aug:8"] <= costs["greedy"] + 1e-9
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
+            "sample-aug:12", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "multiple of 8" in r.stderr

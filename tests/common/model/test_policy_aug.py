@@ -1,0 +1,33 @@
+"""Augmented decoding: the 8 symmetries of the unit square keep every route's length; the best over
+them is never worse than plain greedy, and one symmetry is plain greedy."""
+
+from __future__ import annotations
+
+import torch
+
+from common.model.policy import AttentionModel, best_augmented
+from common.vrp import generate
+from common.vrp.env import replay, tour_length
+from tests.helpers import small_config
+
+
+def test_symmetries_keep_lengths_and_the_best_is_no_worse_than_greedy() -> None:
+    cfg = small_config("kool-cvrp20")
+    torch.manual_seed(0)
+    policy = AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 12, 5)
+    aug = inst.augment(8)
+    assert aug.batch_size == 96 and torch.equal(aug.demand, inst.demand.repeat_interleave(8, 0))
+    assert float(aug.locs.min()) >= 0.0 and float(aug.locs.max()) <= 1.0
+    assert torch.equal(aug.locs[::8], inst.locs)  # the identity first
+    assert len({tuple(aug.locs[k, 1].tolist()) for k in range(8)}) == 8  # eight different views
+    with torch.no_grad():
+        greedy = policy.decode(inst, "greedy")
+        # one route on all eight copies: one length
+        lengths = tour_length(aug.locs, greedy.actions.repeat_interleave(8, 0)).view(12, 8)
+        assert torch.allclose(lengths, lengths[:, :1].expand(-1, 8), atol=1e-5)
+        one = best_augmented(policy, inst, 1)
+        best = best_augmented(policy, inst, 8)
+    assert torch.equal(one.actions, greedy.actions) and torch.allclose(one.cost, greedy.cost)
+    assert bool((best.cost <= greedy.cost + 1e-6).all())
+    assert torch.allclose(replay(inst, best.actions).cost, best.cost, atol=1e-5)  # the route on the original
