@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from common import data_path
 from common.config import PRESETS, Config, load_config
@@ -230,7 +231,8 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
-    for fi in instances:
+    bar = tqdm(instances, desc=out.name or "instances", unit="inst", leave=False, disable=None, mininterval=1.0)
+    for fi in bar:  # a progress bar with an estimate on a terminal (none in logs and pipes)
         if fi.unmodelled:
             log.warning("%s states %s, which qroute does not model: its routes may break them, and the gap to a "
                         "reference that respects them means little", fi.name, " and ".join(fi.unmodelled))
