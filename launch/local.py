@@ -167,7 +167,9 @@ def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path,
             raise ConfigError(f"no run to resume at {run_dir}")
         given = [flag for flag, value in (("--preset", a.preset), ("--config", a.config), ("--set", a.overrides),
                                           ("--batches", a.batches), ("--batch-size", a.batch_size),
-                                          ("--seed", a.seed), ("--run-id", a.run_id)) if value]
+                                          ("--seed", a.seed)) if value]
+        if a.run_id and a.run_id != run_dir.name:
+            given.append(f"--run-id {a.run_id} (the run's id is {run_dir.name})")
         if given:
             raise ConfigError(f"--resume continues {run_dir.name} with its saved configuration; only --epochs may "
                               f"change (got {', '.join(given)})")

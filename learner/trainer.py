@@ -141,7 +141,11 @@ class Trainer:
         path = self.run_dir / "config.toml"
         text = self.cfg.to_toml()  # a resumed run's own (its epochs extended, if they were)
         if not path.exists() or path.read_text() != text:
-            write_atomic(path, text.encode())
+            try:
+                write_atomic(path, text.encode())
+            except OSError as exc:  # a full disk: the checkpoints hold the configuration too
+                self.log.write_failures += 1
+                log.error("config.toml not written (%s); the checkpoints hold the configuration", exc.strerror or exc)
         if self.resumed_from is not None:  # rows of epochs after the checkpoint (a crash in between) go
             self.log.write_metrics()
 

@@ -161,7 +161,7 @@ def test_killed_learner_resumes_with_its_counters_and_optimizer(tmp_path: Path) 
     v0 = saved["version"]
     assert v0 >= 10
 
-    p = _launch(tmp_path, "ignored", "--actors", "1", "--resume", str(tmp_path / "res"), "--no-progress")
+    p = _launch(tmp_path, "res", "--actors", "1", "--resume", str(tmp_path / "res"), "--no-progress")
     out, _ = p.communicate(timeout=600)
     assert p.returncode == 0, out
     log = (tmp_path / "res" / "logs" / "learner.log").read_text()
