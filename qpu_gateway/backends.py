@@ -32,9 +32,16 @@ from pyquil.quilatom import Qubit
 from pyquil.quilbase import Declare, Gate
 
 from common.errors import ConfigError
-from common.quantum.circuits import Distribution, counts_distribution, wavefunction
+from common.quantum.circuits import (
+    Distribution,
+    batched_probabilities,
+    counts_distribution,
+    template,
+    template_width,
+    wavefunction,
+)
 from common.quantum.statevector import Statevector
-from qpu_gateway.fidelity import chip_noise, template_native_ops, two_qubit_choice
+from qpu_gateway.fidelity import chip_noise, template_native_ops
 from qpu_gateway.native import NativeProgram, compile_native, qubit_index, xy_matrix
 from qpu_gateway.topology import Chip
 
@@ -211,16 +218,6 @@ def with_reset_errors(probabilities: Any, p0: np.ndarray, reset: np.ndarray) -> 
     return p + (1 - total) / p0.shape[1]
 
 
-def two_qubit_gates(ops: tuple[Any, ...], placement: tuple[int, ...], chip: Chip) -> int:
-    """Native two-qubit gates of a template on a placement: a CNOT is one CZ or two XY, as
-    qpu_gateway/native.py builds it on that edge (fidelity.two_qubit_choice)."""
-    n = 0
-    for name, qs, _ in ops:
-        if name == "CNOT":
-            n += 1 if two_qubit_choice(chip, placement[qs[0]], placement[qs[1]]) == "CZ" else 2
-    return n
-
-
 def _readout(p: np.ndarray, k: int, p01: np.ndarray, p10: np.ndarray) -> np.ndarray:
     """Outcome probabilities [C, 2^k] after independent readout flips per circuit and qubit."""
     t = p.reshape((p.shape[0],) + (2,) * k)
@@ -297,8 +294,6 @@ class SampledBackend(Backend):
     def run_tasks(self, tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip, shots: int,
                   rounds: list[int] | None = None) -> list[Distribution]:
         """Distributions of `tasks` (jobs.Task), task i on `placements[i]` in round `rounds[i]`."""
-        from common.quantum.circuits import batched_probabilities, template, template_width
-
         out: list[Distribution | None] = [None] * len(tasks)
         groups: dict[Any, list[int]] = {}
         for i, t in enumerate(tasks):

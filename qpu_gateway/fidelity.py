@@ -21,18 +21,20 @@ an approximation that ignores where in the circuit the error struck); readout fl
 
 from __future__ import annotations
 
-import math
 from functools import cache
 
 import numpy as np
 
 from common.quantum.circuits import program_from, template
+from qpu_gateway.jobs import PAIR_COLUMNS
 from qpu_gateway.topology import Chip
 
 GENERIC = {"key": (0.3, 0.7, 1.1), "query": (0.5, 0.9, 1.3), "state": (0.3, 0.7, 1.1)}
 
-# positions of a placement whose bits the estimates read (jobs.PAIR_COLUMNS, both state qubits)
-READ = {"line6": (1, 2, 3, 4), "4q": (0, 1, 2, 3), "factorized": (0, 1)}
+# positions of a placement whose bits the estimates read (the pair layouts' parity columns; both
+# qubits of a factorized state)
+READ = {**{lay: tuple(sorted({c for pair in cols for c in pair})) for lay, cols in PAIR_COLUMNS.items()},
+        "factorized": (0, 1)}
 
 
 def two_qubit_choice(chip: Chip, a: int, b: int) -> str:
@@ -133,8 +135,3 @@ def chip_noise(ops: list[tuple[str, float, tuple[int, ...]]], placement: tuple[i
     flip = np.array([1.0 - (chip.qubit_fidelity(q, "fRO") or 1.0) for q in placement])
     reset = np.array([1.0 - (chip.qubit_fidelity(q, "fAR") or 1.0) for q in placement])
     return keep, flip, flip.copy(), reset
-
-
-def log_score(chip: Chip, layout: str, placement: tuple[int, ...]) -> float:
-    s = placement_score(chip, layout, placement)
-    return math.log(s) if s > 0 else -math.inf

@@ -168,17 +168,28 @@ def _greedy(cands: list[tuple[int, ...]], masks: list[int], by_qubit: dict[int, 
     return chosen
 
 
-def pack(chip: Chip, layout: str, node_budget: int = 200_000) -> Packing:
+def _size(layout: str) -> int:
     size = SIZES.get(layout)
     if size is None:
         raise ConfigError(f"unknown layout {layout!r} (line6, 4q or factorized)")
-    cands = placements(chip, layout)
+    return size
+
+
+def _bitsets(chip: Chip, cands: list[tuple[int, ...]]) -> tuple[dict[int, int], list[int], dict[int, list[int]]]:
+    """(bit of each qubit, each candidate's qubits as a bit mask, the candidates on each bit)."""
     index = {q: i for i, q in enumerate(sorted(chip.qubits))}
     masks = [sum(1 << index[q] for q in p) for p in cands]
     by_qubit: dict[int, list[int]] = {i: [] for i in index.values()}
     for k, cand in enumerate(cands):
         for q in cand:
             by_qubit[index[q]].append(k)
+    return index, masks, by_qubit
+
+
+def pack(chip: Chip, layout: str, node_budget: int = 200_000) -> Packing:
+    size = _size(layout)
+    cands = placements(chip, layout)
+    index, masks, by_qubit = _bitsets(chip, cands)
     search = _Search(masks, by_qubit, size, _greedy(cands, masks, by_qubit, index), node_budget)
     if cands:
         search.run()
@@ -270,9 +281,7 @@ def pack_scored(chip: Chip, layout: str, objective: str = "fidelity", threshold:
 
     if objective not in OBJECTIVES:
         raise ConfigError(f"unknown packing objective {objective!r} (count, fidelity or threshold)")
-    size = SIZES.get(layout)
-    if size is None:
-        raise ConfigError(f"unknown layout {layout!r} (line6, 4q or factorized)")
+    size = _size(layout)
     if count is not None and count < 1:
         raise ConfigError(f"--count must be >= 1, got {count}")
     if objective == "count" and count is None:
@@ -282,13 +291,8 @@ def pack_scored(chip: Chip, layout: str, objective: str = "fidelity", threshold:
     every = placements(chip, layout)
     scores = {p: placement_score(chip, layout, p) for p in every}
     cands = [p for p in every if objective != "threshold" or scores[p] >= threshold]
-    index = {q: i for i, q in enumerate(sorted(chip.qubits))}
-    masks = [sum(1 << index[q] for q in p) for p in cands]
+    _, masks, by_qubit = _bitsets(chip, cands)
     logs = [math.log(scores[p]) if scores[p] > 0 else -1e9 for p in cands]
-    by_qubit: dict[int, list[int]] = {i: [] for i in index.values()}
-    for k, cand in enumerate(cands):
-        for q in cand:
-            by_qubit[index[q]].append(k)
     search = _ScoredSearch(masks, logs, by_qubit, size, count, node_budget)
     if cands:
         search.run()

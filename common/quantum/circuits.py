@@ -35,7 +35,7 @@ from common.quantum.statevector import LINE6_CNOTS, LINE6_OBSERVABLES
 warnings.filterwarnings("ignore", message="Call to deprecated", module=r"pyquil\..*")
 warnings.filterwarnings("ignore", message="Call to deprecated", module=__name__)
 
-from common.wire.protocol import LAYOUTS  # noqa: E402  (re-exported: the names live in one place)
+from common.wire.protocol import LAYOUT_WIDTH, LAYOUTS  # noqa: E402  (re-exported: the names live in one place)
 
 BASES = "XYZ"
 
@@ -99,7 +99,8 @@ def template(layout: str, orientation: str = "QK", setting: str | tuple[str, str
 
 
 def template_width(layout: str) -> int:
-    return {"4q": 4, "line6": 6, "state": 2}[layout]
+    """Qubits of a template: a layout's width, 2 for one state of `factorized`."""
+    return 2 if layout == "state" else LAYOUT_WIDTH[layout]
 
 
 def _angle(param: Param, angles: dict[str, Any]) -> float:

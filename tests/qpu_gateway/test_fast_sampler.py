@@ -19,14 +19,22 @@ from common.quantum.circuits import (
 )
 from common.quantum.statevector import line6_circuit, pair_circuit_4q
 from common.wire.messages import QpuJob
-from qpu_gateway.backends import Noise, SampledBackend, Slot, build_call, slot_probabilities, two_qubit_gates
+from qpu_gateway.backends import Noise, SampledBackend, Slot, build_call, slot_probabilities
+from qpu_gateway.fidelity import two_qubit_choice
 from qpu_gateway.jobs import PAIR_COLUMNS, exact_values, expand
 from qpu_gateway.native import compile_native
 from qpu_gateway.packing import pack
 from qpu_gateway.service import Gateway
-from qpu_gateway.topology import load_chip
+from qpu_gateway.topology import Chip, load_chip
 
 ORIENTS = ("QK", "KK", "KQ", "QQ")
+
+
+def two_qubit_gates(ops: tuple, placement: tuple[int, ...], chip: Chip) -> int:
+    """Native two-qubit gates of a template on a placement, counted from the template alone: a
+    CNOT is one CZ, or two XY where native.py builds it from XY (an independent count)."""
+    return sum((1 if two_qubit_choice(chip, placement[qs[0]], placement[qs[1]]) == "CZ" else 2)
+               for name, qs, _ in ops if name == "CNOT")
 
 
 @pytest.mark.parametrize("layout", ["4q", "line6"])
