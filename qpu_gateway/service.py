@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import zenoh
 
+from common.errors import ConfigError
 from common.quantum.circuits import Distribution
 from common.rerun_log import Recorder
 from common.wire import keys
@@ -173,7 +174,12 @@ class Gateway:
         if self.objective == "count" or k >= pk.count or not self.chip.calibrated:
             return pk.placements
         if (layout, k) not in self._best:
-            self._best[layout, k] = pack_scored(self.chip, layout, self.objective, self.threshold, count=k).placements
+            try:
+                best = pack_scored(self.chip, layout, self.objective, self.threshold, count=k).placements
+            except ConfigError as exc:  # the search's budget ran out before K: the packing's own serve
+                log.warning("best %d %s placements not found (%s); using the packing's", k, layout, exc)
+                best = pk.placements
+            self._best[layout, k] = best
         return self._best[layout, k]
 
     # ------------------------------------------------------------------ intake (zenoh thread)
