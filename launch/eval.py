@@ -2,12 +2,15 @@
 
     python -m launch.eval --checkpoint runs/RUN --instances common/data/instances/CVRP/A \\
         --decode greedy|sample:K|greedy-aug:A|sample-aug:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
+        [--polish pyvrp:SECONDS]
     python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
         [--sets A,P] [--limit K] --out DIR
 
 Writes one VRPLIB `.sol` per instance (validated, re-readable by vrplib) and `summary.csv` /
 `summary.json`: cost (file units and rounding), the reference cost and its source, the gap, and
-the time per instance.
+the time per instance. With `--polish pyvrp:S`, PyVRP's search runs S seconds from the policy's
+solution and `NAME.polished.sol` holds the better of the two; the summary reports the polished
+cost, gap and time apart from the policy's own (each `.sol` names the routes it holds).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from common.vrp import generate, stream_seed
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
-from common.vrp.reference import solve_pyvrp
+from common.vrp.reference import polish, solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
 from common.wire.auth import RunAuth
 from common.wire.protocol import Stream
@@ -56,6 +59,9 @@ class EvalRow:
     gap_pct: float | None
     time_s: float
     unmodelled: tuple[str, ...] = ()  # constraints the instance states that the routes ignore
+    polished: float | None = None  # the better of the policy's and PyVRP's polished routes (--polish)
+    polished_gap_pct: float | None = None
+    polish_s: float | None = None  # the polish's own time (on top of time_s)
 
 
 def parse_decode(text: str) -> tuple[str, int]:
@@ -76,6 +82,20 @@ def parse_decode(text: str) -> tuple[str, int]:
         return "sample-aug", k
     raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8) or sample-aug:K "
                       f"(K a multiple of 8), got {text!r}")
+
+
+def parse_polish(text: str | None) -> float:
+    """`pyvrp:SECONDS` (SECONDS > 0) -> SECONDS; None -> 0 (no polish)."""
+    if text is None:
+        return 0.0
+    name, _, num = text.partition(":")
+    try:
+        seconds = float(num)
+    except ValueError:
+        seconds = 0.0
+    if name != "pyvrp" or not 0 < seconds < 1e6:
+        raise ConfigError(f"--polish must be pyvrp:SECONDS with SECONDS > 0, got {text!r}")
+    return seconds
 
 
 def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unmodelled: bool = False
@@ -169,13 +189,20 @@ def load_suite(suite: str, data_dir: Path, sets: list[str] | None, limit: int | 
 
 
 def print_suite(results: dict[str, list[EvalRow]], trained_n: int) -> None:
-    print(f"\n{'set':<12}{'instances':>10}{'n range':>12}{'mean gap %':>12}{'mean time s':>13}")
+    pol = any(r.polished is not None for rows in results.values() for r in rows)
+    print(f"\n{'set':<12}{'instances':>10}{'n range':>12}{'mean gap %':>12}{'mean time s':>13}"
+          + (f"{'polished gap %':>16}{'polish s':>10}" if pol else ""))
     for name, rows in results.items():
         gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
         ns = [r.n for r in rows]
         gap = f"{np.mean(gaps):.2f}" if gaps else "-"
         t = np.mean([r.time_s for r in rows])
-        print(f"{name:<12}{len(rows):>10}{f'{min(ns)}-{max(ns)}':>12}{gap:>12}{t:>13.3f}")
+        line = f"{name:<12}{len(rows):>10}{f'{min(ns)}-{max(ns)}':>12}{gap:>12}{t:>13.3f}"
+        if pol:
+            pg = [r.polished_gap_pct for r in rows if r.polished_gap_pct is not None]
+            ps = [r.polish_s for r in rows if r.polish_s is not None]
+            line += f"{f'{np.mean(pg):.2f}' if pg else '-':>16}{f'{np.mean(ps):.3f}' if ps else '-':>10}"
+        print(line)
     print(f"(the model was trained on n = {trained_n}; larger instances measure generalisation)")
 
 
@@ -227,7 +254,7 @@ def sol_path(out: Path, name: str, used: set[str]) -> Path:
 
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
              reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0,
-             meta: dict | None = None) -> list[EvalRow]:
+             meta: dict | None = None, polish_s: float = 0.0) -> list[EvalRow]:
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
@@ -246,23 +273,44 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
             ref, src = r.cost, r.source
         elif reference == "auto":
             ref, src = file_reference(fi)
-        write_solution(sol_path(out, fi.name, used), actions, cost)
-        gap = None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
-        rows.append(EvalRow(fi.name, fi.num_customers, cost, ref, src, gap, dt, fi.unmodelled))
+        decode = mode if mode == "greedy" else f"{mode}:{k}"
+        path = sol_path(out, fi.name, used)
+        write_solution(path, actions, cost, {"Source": f"the policy ({decode})"})
+        row = EvalRow(fi.name, fi.num_customers, cost, ref, src, gap_pct(cost, ref), dt, fi.unmodelled)
+        if polish_s > 0:
+            t0 = time.perf_counter()
+            pol = polish(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, actions, polish_s, seed)
+            row.polish_s = time.perf_counter() - t0
+            row.polished, row.polished_gap_pct = pol.cost, gap_pct(pol.cost, ref)
+            write_solution(path.with_suffix(".polished.sol"), pol.actions, pol.cost,
+                           {"Source": f"{pol.source} ({decode})"})
+        rows.append(row)
     write_summary(out, rows, {"decode": mode if mode == "greedy" else f"{mode}:{k}", "reference": reference,
-                              "max_haul": max_haul, **(meta or {})})
+                              "max_haul": max_haul, "polish": f"pyvrp:{polish_s:g}" if polish_s else None,
+                              **(meta or {})})
     return rows
+
+
+def gap_pct(cost: float, ref: float | None) -> float | None:
+    return None if ref is None or ref == 0 else 100.0 * (cost - ref) / ref
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "" if x is None else format(x, spec)
 
 
 def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
     with (out / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s", "unmodelled"])
+        w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s", "unmodelled",
+                    "polished_cost", "polished_gap_pct", "polish_s"])
         for r in rows:
-            w.writerow([r.name, r.n, f"{r.cost:.6g}", "" if r.reference is None else f"{r.reference:.6g}",
-                        r.reference_source, "" if r.gap_pct is None else f"{r.gap_pct:.3f}", f"{r.time_s:.4f}",
-                        "; ".join(r.unmodelled)])
+            w.writerow([r.name, r.n, f"{r.cost:.6g}", _fmt(r.reference, ".6g"), r.reference_source,
+                        _fmt(r.gap_pct, ".3f"), f"{r.time_s:.4f}", "; ".join(r.unmodelled), _fmt(r.polished, ".6g"),
+                        _fmt(r.polished_gap_pct, ".3f"), _fmt(r.polish_s, ".4f")])
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
+    polished = [r for r in rows if r.polished is not None]
+    pgaps = [r.polished_gap_pct for r in polished if r.polished_gap_pct is not None]
     summary = {
         **meta,
         "instances": len(rows),
@@ -270,18 +318,31 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
         "mean_gap_pct": float(np.mean(gaps)) if gaps else None,
         "mean_time_s": float(np.mean([r.time_s for r in rows])) if rows else None,
         "instances_with_unmodelled_constraints": sum(1 for r in rows if r.unmodelled),
+        "polished_mean_cost": float(np.mean([r.polished for r in polished])) if polished else None,
+        "polished_mean_gap_pct": float(np.mean(pgaps)) if pgaps else None,
+        "polished_mean_time_s": float(np.mean([r.polish_s for r in polished])) if polished else None,
+        "polish_improved": sum(1 for r in polished if r.polished is not None and r.polished < r.cost - 1e-9),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def print_table(rows: list[EvalRow]) -> None:
-    print(f"{'instance':<24}{'n':>5}{'cost':>12}{'reference':>12}{'gap %':>9}{'time s':>9}")
+    pol = any(r.polished is not None for r in rows)
+    print(f"{'instance':<24}{'n':>5}{'cost':>12}{'reference':>12}{'gap %':>9}{'time s':>9}"
+          + (f"{'polished':>12}{'gap %':>9}{'polish s':>9}" if pol else ""))
     for r in rows:
-        ref = "" if r.reference is None else f"{r.reference:.6g}"
-        gap = "" if r.gap_pct is None else f"{r.gap_pct:.2f}"
-        print(f"{r.name:<24}{r.n:>5}{r.cost:>12.6g}{ref:>12}{gap:>9}{r.time_s:>9.3f}")
+        line = (f"{r.name:<24}{r.n:>5}{r.cost:>12.6g}{_fmt(r.reference, '.6g'):>12}{_fmt(r.gap_pct, '.2f'):>9}"
+                f"{r.time_s:>9.3f}")
+        if pol:
+            line += f"{_fmt(r.polished, '.6g'):>12}{_fmt(r.polished_gap_pct, '.2f'):>9}{_fmt(r.polish_s, '.3f'):>9}"
+        print(line)
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     print(f"mean cost {np.mean([r.cost for r in rows]):.6g}" + (f", mean gap {np.mean(gaps):.2f} %" if gaps else ""))
+    pgaps = [r.polished_gap_pct for r in rows if r.polished_gap_pct is not None]
+    if pol:
+        print(f"polished (the better of the policy's and PyVRP's routes): mean cost "
+              f"{np.mean([r.polished for r in rows if r.polished is not None]):.6g}"
+              + (f", mean gap {np.mean(pgaps):.2f} %" if pgaps else ""))
 
 
 def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInstance]]) -> dict:
@@ -315,6 +376,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],
                     help="auto: shipped .sol / bks.csv; pyvrp: solve with PyVRP")
     ap.add_argument("--pyvrp-time", type=float, default=2.0, help="PyVRP time limit per instance (s)")
+    ap.add_argument("--polish", default=None, metavar="pyvrp:SECONDS",
+                    help="PyVRP's search from the policy's solution for SECONDS per instance; the better routes go "
+                         "to NAME.polished.sol and are reported apart from the policy's")
     ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ignore-unmodelled", action="store_true",
@@ -335,6 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     set_threads(a.threads)
     mode, k = parse_decode(a.decode)
+    polish_s = parse_polish(a.polish)
     if (a.instances is None) == (a.suite is None):
         raise ConfigError("give exactly one of --instances and --suite")
     if a.limit is not None and a.limit < 1:
@@ -368,7 +433,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name:
                 print(f"\n== {name}: {len(instances)} instances")
             rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
-                            max_haul, meta)
+                            max_haul, meta, polish_s)
             print_table(rows)
             results[name] = rows
     for line in skipped:

@@ -4,6 +4,7 @@ and a corrupt checkpoint left as it was."""
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import pytest
@@ -27,8 +28,8 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     rows = (out / "summary.csv").read_text().splitlines()[1:]
     assert len(rows) == 3
     for row in rows:
-        name, n, cost, ref, src, gap, _, unmodelled = row.split(",")
-        assert unmodelled == ""
+        name, n, cost, ref, src, gap, _, unmodelled, polished, _, _ = row.split(",")
+        assert unmodelled == "" and polished == ""  # no --polish
         fi = read_instance(inst_dir / f"{name}.vrp")
         routes, stated = read_solution(out / f"{name}.sol")
         recost = fi.cost(routes_to_actions(routes))  # the validator: raises if infeasible
@@ -39,6 +40,43 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
             "--out", str(tmp_path / "o2"))
     assert r.returncode == 0 and "A-n32-k5.sol (re-costed)" in (tmp_path / "o2" / "summary.csv").read_text()
+
+
+def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
+    """--polish pyvrp:S: NAME.sol keeps the policy's routes, NAME.polished.sol the better of those
+    and PyVRP's search from them; both re-read by vrplib, re-costed, and named in the file."""
+    inst_dir = tmp_path / "inst"
+    inst_dir.mkdir()
+    for f in ("A-n32-k5.vrp", "A-n32-k5.sol", "SD1.vrp"):
+        (inst_dir / f).write_bytes((data_dir / f).read_bytes())
+    out = tmp_path / "out"
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out", str(out),
+            "--polish", "pyvrp:0.2")
+    assert r.returncode == 0, r.stderr
+    with (out / "summary.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2
+    for row in rows:
+        fi = read_instance(inst_dir / f"{row['instance']}.vrp")
+        own, _ = read_solution(out / f"{row['instance']}.sol")
+        pol, stated = read_solution(out / f"{row['instance']}.polished.sol")
+        assert fi.cost(routes_to_actions(own)) == pytest.approx(float(row["cost"]))
+        assert fi.cost(routes_to_actions(pol)) == pytest.approx(float(row["polished_cost"])) == pytest.approx(stated)
+        assert float(row["polished_cost"]) <= float(row["cost"]) and float(row["polish_s"]) > 0
+        if row["reference"]:
+            ref = float(row["reference"])
+            assert float(row["polished_gap_pct"]) == pytest.approx(100 * (float(row["polished_cost"]) - ref) / ref,
+                                                                   rel=1e-3)
+        assert "Source: the policy (greedy)" in (out / f"{row['instance']}.sol").read_text()
+        text = (out / f"{row['instance']}.polished.sol").read_text()
+        assert ("pyvrp 0.2s polish" in text) == (float(row["polished_cost"]) < float(row["cost"]))
+    a = next(r for r in rows if r["instance"] == "A-n32-k5")
+    assert float(a["polished_cost"]) < float(a["cost"])  # an untrained policy is easy to improve
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["polish"] == "pyvrp:0.2" and summary["polish_improved"] >= 1
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out",
+            str(tmp_path / "o2"), "--polish", "ortools:1")
+    assert r.returncode == 2 and "--polish must be pyvrp:SECONDS" in r.stderr and not (tmp_path / "o2").exists()
 
 
 def test_corrupt_checkpoint_is_not_overwritten(tmp_path: Path) -> None:
