@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from benchmarks.machine import describe  # noqa: E402
+from common.machine import describe  # noqa: E402
 from common.wire.messages import QpuJob  # noqa: E402
 from qpu_gateway.backends import Noise, make_backend  # noqa: E402
 from qpu_gateway.jobs import expand  # noqa: E402

@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
 
-from benchmarks.machine import describe, machine_info  # noqa: E402
 from common.config import load_config  # noqa: E402
+from common.machine import describe, machine_info  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate, replay, stream_seed  # noqa: E402
 from common.wire import keys  # noqa: E402

@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.machine import describe, machine_info  # noqa: E402
 from common.config import load_config  # noqa: E402
+from common.machine import describe, machine_info  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from learner.trainer import Trainer  # noqa: E402
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.machine import describe  # noqa: E402
+from common.machine import describe  # noqa: E402
 from launch.supervisor import pids_matching as pids  # noqa: E402
 from learner.checkpoint import checkpoint_files, load_checkpoint  # noqa: E402
 

@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
 
-from benchmarks.machine import describe, machine_info  # noqa: E402
 from common.config import load_config  # noqa: E402
+from common.machine import describe, machine_info  # noqa: E402
 from common.threads import set_threads  # noqa: E402
 from common.vrp import generate  # noqa: E402
 from learner.core import LearnerCore, update  # noqa: E402

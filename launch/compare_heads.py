@@ -31,6 +31,7 @@ import os
 import signal
 import statistics
 import time
+import tomllib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -87,6 +88,9 @@ def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = F
     if threads is not None:
         set_threads(threads)
     first = run_dir / "untrained.json"
+    done = finished_without_checkpoint(cfg, run_dir)
+    if done is not None:
+        return done
     if any((run_dir / "checkpoints").glob("*.pt")):
         saved = config_from_dict(load_checkpoint(run_dir)["config"])
         if _without_epochs(saved) != _without_epochs(cfg):
@@ -100,6 +104,38 @@ def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = F
     untrained = float(json.loads(first.read_text())["val_cost"])
     trainer.run(epochs=cfg.train.epochs)
     return untrained, list(trainer.log.rows)
+
+
+def finished_without_checkpoint(cfg: Config, run_dir: Path) -> tuple[float, list[dict[str, Any]]] | None:
+    """A finished run carried as text alone (config.toml, metrics.csv, untrained.json; its
+    checkpoints left behind, e.g. a study committed to git): its results, read back. None when the
+    folder holds a checkpoint or is not such a run; refused when it needs training it cannot do."""
+    from learner.runfiles import read_metrics
+
+    files = [run_dir / n for n in ("config.toml", "metrics.csv", "untrained.json")]
+    if any((run_dir / "checkpoints").glob("*.pt")) or not all(f.is_file() for f in files):
+        return None
+    try:
+        saved = config_from_dict(tomllib.loads(files[0].read_text()))
+        rows = [{k: _number(v) for k, v in r.items()} for r in read_metrics(files[1])]
+        untrained = float(json.loads(files[2].read_text())["val_cost"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{run_dir}: a run without checkpoints whose files cannot be read ({exc})") from None
+    if _without_epochs(saved) != _without_epochs(cfg):
+        raise ConfigError(f"{run_dir} was trained with another configuration than this study's "
+                          "(--preset/--set/--batches/--batch-size differ); resume with the same options")
+    if [int(r["epoch"]) for r in rows] != list(range(saved.train.epochs)) or cfg.train.epochs > saved.train.epochs:
+        raise ConfigError(f"{run_dir} has no checkpoint to continue from ({len(rows)} of {cfg.train.epochs} epochs "
+                          "in its metrics.csv)")
+    return untrained, rows[: cfg.train.epochs]
+
+
+def _number(text: str | None) -> float | int:
+    """A metrics.csv value as the trainer wrote it: an int, a float, or NaN for an empty cell."""
+    if text in ("", None):
+        return float("nan")
+    assert text is not None
+    return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
 def _without_epochs(cfg: Config) -> dict[str, Any]:

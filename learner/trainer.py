@@ -18,7 +18,9 @@ before is touched, and the next epoch writes again.
 
 from __future__ import annotations
 
+import json
 import logging
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,7 @@ import torch
 
 from common.config import Config, config_from_dict
 from common.device import resolve_device
+from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
@@ -35,7 +38,7 @@ from common.wire.protocol import Stream
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.core import LearnerCore
 from learner.epoch_log import EpochLog
-from learner.runfiles import RunLock, write_atomic
+from learner.runfiles import RunLock, write_atomic, write_json
 from learner.sources import InProcessActor, RolloutSource
 
 log = logging.getLogger(__name__)
@@ -148,6 +151,23 @@ class Trainer:
                 log.error("config.toml not written (%s); the checkpoints hold the configuration", exc.strerror or exc)
         if self.resumed_from is not None:  # rows of epochs after the checkpoint (a crash in between) go
             self.log.write_metrics()
+        self.note_machine()
+
+    def note_machine(self) -> None:
+        """Append to `machines.json` the machine this part of the run trains on (model cards quote it)."""
+        path = self.run_dir / "machines.json"
+        try:
+            parts = json.loads(path.read_text()) if path.exists() else []
+            if not isinstance(parts, list):
+                parts = []
+        except (OSError, ValueError):
+            parts = []
+        parts.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "epoch": self.core.epoch,
+                      "machine": describe()})
+        try:
+            write_json(path, parts)
+        except OSError as exc:
+            log.error("machines.json not written (%s)", exc.strerror or exc)
 
     def close_run(self) -> None:
         self._lock.release()

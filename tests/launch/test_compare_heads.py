@@ -50,6 +50,25 @@ def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_pat
     assert costs(again) == costs(straight)
 
 
+def test_finished_runs_carried_as_text_alone_report_the_same(tmp_path: Path) -> None:
+    """A study moved without its finished runs' checkpoints (as one committed to git) resumes from
+    their config.toml, metrics.csv and untrained.json; it cannot extend them."""
+    import shutil
+
+    straight = study(tmp_path, "straight", "--epochs", "2", "--threads", "1", "--seeds", "1")
+    carried = tmp_path / "carried"
+    shutil.copytree(tmp_path / "straight", carried)
+    for ckpts in carried.glob("*/checkpoints"):
+        shutil.rmtree(ckpts)
+    (carried / "compare.csv").unlink()
+    again = study(tmp_path, "carried", "--epochs", "2", "--threads", "1", "--seeds", "1", "--resume")
+    assert again == straight  # every column, to the last digit
+    with pytest.raises(ConfigError, match="no checkpoint to continue from"):
+        study(tmp_path, "carried", "--epochs", "3", "--threads", "1", "--seeds", "1", "--resume")
+    with pytest.raises(ConfigError, match="another configuration"):
+        study(tmp_path, "carried", "--epochs", "2", "--seeds", "1", "--resume", "--set", "train.lr=0.01")
+
+
 def test_study_options_are_checked(tmp_path: Path) -> None:
     study(tmp_path, "s", "--epochs", "1", "--threads", "1", "--seeds", "1")
     with pytest.raises(ConfigError, match="already holds a study"):

@@ -1,0 +1,185 @@
+"""Ship a trained run as a model: a slim checkpoint (configuration and weights) and a model card.
+
+    python -m launch.export runs/RUN --name kool-cvrp20 [--out pretrained] [--command "..."] [--eval-num 1000]
+
+Writes `OUT/NAME/ckpt_<version>.pt` with its `.sha256` (loadable wherever a checkpoint is taken:
+`python -m launch.eval --checkpoint OUT/NAME ...`; it holds no optimizer or baseline state, so it
+does not resume training), `OUT/NAME/README.md` (the model card) and `OUT/NAME/card.json`: the
+command that trained it, the episodes and the training time (the sum of the run's epoch times)
+with the machines the run recorded, its validation curve's last and best values, and its greedy
+and augmented-greedy (8 symmetries) mean costs on `--eval-num` instances of the preset's
+distribution, the instances `launch.eval --instances PRESET --num N --seed 0` draws.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common.config import PRESETS, Config, config_from_dict, load_config
+from common.errors import CheckpointError, ConfigError, run_main
+from common.machine import describe
+from common.model.policy import AttentionModel, best_augmented
+from common.threads import set_threads
+from common.vrp import generate, stream_seed
+from common.vrp.generate import km_per_unit
+from common.wire.protocol import Stream
+
+MAX_BYTES = 5 * 2**20  # a shipped model's size limit
+
+
+def equivalent_command(cfg: Config) -> str:
+    """A `launch.local` command that trains this configuration (the preset and every field that differs)."""
+    base = load_config(cfg.preset) if cfg.preset in PRESETS else None
+    parts = ["python -m launch.local --actors 0", f"--preset {cfg.preset}", f"--epochs {cfg.train.epochs}",
+             f"--batches {cfg.train.batches_per_epoch}", f"--batch-size {cfg.train.batch_size}"]
+    shown = {"epochs", "batches_per_epoch", "batch_size"}
+    mine, theirs = cfg.to_dict(), base.to_dict() if base is not None else {}
+    for section, fields in mine.items():
+        if not isinstance(fields, dict):
+            continue
+        for key, value in fields.items():
+            if (section == "train" and key in shown) or theirs.get(section, {}).get(key) == value:
+                continue
+            parts.append(f"--set {section}.{key}={value}")
+    return " ".join(parts)
+
+
+@torch.no_grad()
+def figures(policy: AttentionModel, cfg: Config, num: int, batch: int = 500) -> dict[str, Any]:
+    """Greedy and greedy-aug:8 mean costs on `num` instances of the preset's evaluation stream."""
+    inst = generate(cfg.problem, num, stream_seed(0, Stream.EVAL))
+    km = km_per_unit(cfg.problem)
+    greedy, aug = [], []
+    t0 = time.perf_counter()
+    for lo in range(0, num, batch):
+        part = inst.index(slice(lo, min(num, lo + batch)))
+        greedy.append(policy.decode(part, "greedy").cost.double())
+        aug.append(best_augmented(policy, part, 8).cost.double())
+    return {"instances": num, "distribution": f"preset {cfg.preset} (launch.eval --instances {cfg.preset} "
+                                              f"--num {num} --seed 0)",
+            "units": "km" if km != 1.0 else "unit square",
+            "greedy": float(torch.cat(greedy).mean()) * km, "greedy_aug8": float(torch.cat(aug).mean()) * km,
+            "seconds": time.perf_counter() - t0}
+
+
+def training_record(state: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    cfg = state["config"]["train"]
+    rows = state.get("metrics") or []
+    vals = [float(r["val_cost"]) for r in rows if isinstance(r.get("val_cost"), (int, float))
+            and math.isfinite(r["val_cost"])]
+    machines_file = run_dir / "machines.json"
+    machines = []
+    if machines_file.is_file():
+        try:
+            machines = sorted({m["machine"] for m in json.loads(machines_file.read_text())})
+        except (ValueError, KeyError, TypeError):
+            machines = []
+    return {
+        "epochs": int(state.get("epoch", len(rows))),
+        "updates": int(state["version"]),
+        "episodes": int(state["version"]) * int(cfg["batch_size"]),
+        "training_hours": sum(float(r.get("epoch_s", 0.0)) for r in rows) / 3600,
+        "baseline_updates": int(rows[-1]["baseline_updates"]) if rows else 0,
+        "val_cost_last": vals[-1] if vals else None,
+        "val_cost_best": min(vals) if vals else None,
+        "val_cost_first": vals[0] if vals else None,
+        "machines": machines or [f"{describe()} (the exporting machine; the run recorded none)"],
+    }
+
+
+def card_text(name: str, card: dict[str, Any]) -> str:
+    t, f = card["training"], card["figures"]
+    lines = [
+        f"# qroute pretrained model `{name}`", "",
+        f"- Preset `{card['preset']}`: {card['problem']}; encoder {card['encoder']}.",
+        (f"- Trained by: `{card['command']}`" if card["command"] else
+         "- Trained by the equivalent of (reconstructed from its configuration):"),
+        f"- Equivalent `launch.local` command: `{card['equivalent_command']}`",
+        f"- Budget: {t['epochs']} epochs, {t['updates']:,} updates, {t['episodes']:,} episodes; "
+        f"{t['baseline_updates']} baseline updates.",
+        f"- Training time: {t['training_hours']:.2f} h (the sum of the epochs' times) on "
+        + "; ".join(t["machines"]) + ".",
+    ]
+    if t["val_cost_last"] is not None:
+        lines.append(f"- Validation (greedy, the run's validation set, each epoch): {t['val_cost_first']:.4f} after "
+                     f"epoch 0, {t['val_cost_last']:.4f} at the end, best {t['val_cost_best']:.4f}.")
+    if f:
+        lines.append(f"- On {f['instances']:,} instances of {f['distribution']}, {f['units']} units: greedy "
+                     f"{f['greedy']:.4f}, greedy-aug:8 {f['greedy_aug8']:.4f} (mean cost; {f['seconds']:.1f} s).")
+    lines += [
+        f"- File: `{card['file']}`, {card['bytes']:,} bytes, sha256 `{card['sha256']}` (the checkpoint's "
+        "configuration and weights; no optimizer or baseline state, so it evaluates but does not resume).",
+        "", "Use:", "", "```", f"python -m launch.eval --checkpoint pretrained/{name} --instances {card['example']}",
+        "```", "",
+    ]
+    return "\n".join(lines)
+
+
+def export(run: Path, name: str, out: Path, command: str | None, eval_num: int) -> Path:
+    from learner.checkpoint import load_checkpoint_with_path, save_checkpoint
+
+    state, source = load_checkpoint_with_path(run)
+    cfg = config_from_dict(state["config"])
+    policy = AttentionModel(cfg)
+    policy.load_state_dict(state["model"])
+    policy.eval()
+    folder = out / name
+    training = training_record(state, run if run.is_dir() else source.parent.parent)
+    slim = {"config": state["config"], "model": state["model"], "version": state["version"],
+            "exported": {"from": str(source), "name": name}}
+    path = save_checkpoint(folder, int(state["version"]), slim, keep=1)
+    data = path.read_bytes()
+    if len(data) > MAX_BYTES:
+        raise CheckpointError(f"{path}: {len(data):,} bytes, over the {MAX_BYTES:,} a shipped model may have")
+    m = cfg.model
+    card = {
+        "name": name, "preset": cfg.preset,
+        "problem": (f"{cfg.problem.kind.upper()}, {cfg.problem.num_customers} customers, demand "
+                    f"{cfg.problem.demand_low}..{cfg.problem.demand_high}, capacity {cfg.problem.capacity}, "
+                    f"{cfg.problem.source}"),
+        "encoder": (f"{m.encoder_layers} layers x ({m.quantum_heads} quantum + {m.classical_heads} classical heads), "
+                    f"d = {m.embed_dim}"),
+        "command": command, "equivalent_command": equivalent_command(cfg),
+        "training": training,
+        "figures": figures(policy, cfg, eval_num) if eval_num > 0 else {},
+        "file": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+        "example": "common/data/instances/SDVRP/SET-1/SD1.vrp" if cfg.problem.split
+        else "common/data/instances/CVRP/A/A-n32-k5.vrp",
+        "config": state["config"],
+    }
+    (folder / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+    (folder / "README.md").write_text(card_text(name, card))
+    return folder
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m launch.export", description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path, help="a run folder or checkpoint file")
+    ap.add_argument("--name", required=True, help="the model's name (its folder under --out)")
+    ap.add_argument("--out", type=Path, default=Path("pretrained"))
+    ap.add_argument("--command", default=None, help="the command that trained the run (default: an equivalent one)")
+    ap.add_argument("--eval-num", type=int, default=1000, help="instances for the card's figures (0: none)")
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args(argv)
+    if not a.name or "/" in a.name or a.name.startswith("."):
+        raise ConfigError(f"--name must be a plain folder name, got {a.name!r}")
+    if a.eval_num < 0:
+        raise ConfigError("--eval-num must be >= 0")
+    set_threads(a.threads)
+    folder = export(a.run, a.name, a.out, a.command, a.eval_num)
+    print((folder / "README.md").read_text())
+    print(f"model in {folder}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))

@@ -1,0 +1,58 @@
+"""launch.export: a shipped model is the run's weights in a small checkpoint whose card tells the truth."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from launch import eval as evaluate
+from launch.export import main as export
+from learner.checkpoint import load_checkpoint
+from learner.trainer import policy_from_checkpoint
+from tests.helpers import run_module
+
+
+def test_export_ships_the_runs_weights_with_a_true_card(tmp_path: Path, checkpoint: Path) -> None:
+    assert export([str(checkpoint), "--name", "m", "--out", str(tmp_path), "--eval-num", "24", "--threads", "1"]) == 0
+    folder = tmp_path / "m"
+    card = json.loads((folder / "card.json").read_text())
+    ckpt = folder / card["file"]
+    data = ckpt.read_bytes()
+    assert len(data) == card["bytes"] <= 5 * 2**20
+    digest = (folder / f"{card['file']}.sha256").read_text().split()[0]
+    assert hashlib.sha256(data).hexdigest() == card["sha256"] == digest
+    run_state, slim = load_checkpoint(checkpoint), load_checkpoint(folder)
+    assert set(slim) == {"config", "model", "version", "exported"} and slim["config"] == run_state["config"]
+    assert all(torch.equal(slim["model"][k], v) for k, v in run_state["model"].items())
+    rows = run_state["metrics"]
+    t = card["training"]
+    assert t["episodes"] == run_state["version"] * run_state["config"]["train"]["batch_size"]
+    assert t["val_cost_last"] == pytest.approx(rows[-1]["val_cost"])
+    assert t["training_hours"] == pytest.approx(sum(r["epoch_s"] for r in rows) / 3600)
+    assert any("cores" in m for m in t["machines"])  # the trainer recorded its machine
+    text = (folder / "README.md").read_text()
+    assert card["sha256"] in text and f"{t['episodes']:,} episodes" in text
+    # the card's greedy figure is launch.eval's mean cost on the instances it names
+    out = tmp_path / "ev"
+    policy_from_checkpoint(folder)  # loads as any checkpoint
+    assert evaluate.main(["--checkpoint", str(folder), "--instances", "kool-cvrp20", "--num", "24", "--out", str(out),
+                          "--reference", "none", "--threads", "1"]) == 0
+    with (out / "summary.csv").open() as f:
+        costs = [float(r["cost"]) for r in csv.DictReader(f)]
+    assert card["figures"]["greedy"] == pytest.approx(sum(costs) / len(costs), rel=1e-5)
+    assert card["figures"]["greedy_aug8"] <= card["figures"]["greedy"] + 1e-9
+
+
+def test_export_refuses_bad_input(tmp_path: Path, checkpoint: Path) -> None:
+    r = run_module("-m", "launch.export", str(checkpoint), "--name", "../x", "--out", str(tmp_path))
+    assert r.returncode == 2 and "--name must be a plain folder name" in r.stderr
+    not_ckpt = tmp_path / "notes.txt"
+    not_ckpt.write_text("hello")
+    r = run_module("-m", "launch.export", str(not_ckpt), "--name", "x", "--out", str(tmp_path))
+    assert r.returncode == 2 and "not a checkpoint" in r.stderr and "weights_only" not in r.stderr
+    assert not (tmp_path / "x").exists()
