@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import logging
 import os
 import signal
@@ -24,6 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -413,10 +415,12 @@ class Watch:
         self.run_dir, self.actors_alive, self.learner_alive = run_dir, actors_alive, learner_alive
         self.printed = 0
         self.last_actor = time.monotonic()
+        self.progress = ProgressPrinter(run_dir / "progress.json")
 
     def run(self) -> int:
         while True:
             self.printed = _print_epochs(self.run_dir / "metrics.csv", self.printed)
+            self.progress.poll()
             if self.stop.is_set():
                 log.info("interrupted: stopping the run")
                 self.learner.stop(timeout=120.0)
@@ -472,6 +476,49 @@ def _resume_hint(run_dir: Path) -> str:
     if not ckpts:
         return "no checkpoint was written yet: start the run again."
     return f"its newest checkpoint is {ckpts[-1]}: continue with --resume {run_dir.name}."
+
+
+class ProgressPrinter:
+    """The learner's progress.json (learner.trainer.Heartbeat) as a line every `every` seconds and
+    at each phase change: the epoch's batches, the rate and the time left, or the epoch end."""
+
+    def __init__(self, path: Path, every: float = 10.0) -> None:
+        self.path, self.every = path, every
+        self._last = 0.0
+        self._seen: tuple[Any, ...] = ()
+
+    def poll(self) -> str | None:
+        now = time.monotonic()
+        try:
+            p = json.loads(self.path.read_text())
+            key = (p["phase"], int(p["epoch"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if key == self._seen[:2] and now - self._last < self.every:
+            return None
+        if key + (p.get("batches_done"),) == self._seen:
+            return None  # nothing new since the last line
+        try:
+            line = progress_line(p)
+        except (KeyError, TypeError, ValueError):  # a file from another version: no line, no crash
+            return None
+        self._last, self._seen = now, key + (p.get("batches_done"),)
+        print(line, flush=True)
+        return line
+
+
+def progress_line(p: dict[str, Any]) -> str:
+    def secs(x: Any) -> str:
+        return f"{float(x):.0f} s" if isinstance(x, (int, float)) else "?"
+
+    if p["phase"] == "epoch end":
+        last = p.get("epoch_end_s")
+        return (f"epoch {p['epoch']}: epoch end (baseline test, validation, checkpoint)"
+                + (f", about {secs(last)} (the last one's time)" if last is not None else ""))
+    rate = p.get("instances_per_s")
+    return (f"epoch {p['epoch']}: {p['batches_done']}/{p['batches']} batches"
+            + (f", {float(rate):.0f} inst/s" if isinstance(rate, (int, float)) else "")
+            + f", about {secs(p.get('epoch_left_s'))} left in the epoch")
 
 
 def _print_epochs(path: Path, printed: int) -> int:

@@ -64,6 +64,8 @@ class Trainer:
         self.source_state: dict[str, Any] = {}  # the rollout source's state from that checkpoint
         self.source: RolloutSource | None = None  # the source of the running (or last) loop
         self._lock = RunLock(self.run_dir)
+        self.beat = Heartbeat(self.run_dir / "progress.json", cfg.train.batches_per_epoch, cfg.train.batch_size,
+                              log_lines=not progress)
 
     # ------------------------------------------------------------------ the loop
     def run(self, epochs: int | None = None, source: RolloutSource | None = None,
@@ -89,11 +91,13 @@ class Trainer:
                 if fresh:  # the epoch's clock starts with its first batch (not while actors start)
                     core.begin_epoch()
                     self.log.begin(r.started)
+                    self.beat.begin(core.epoch, core.epoch_steps)
                     fresh = False
                 s = core.update(r)
                 src.after_step(r, s)
                 if not s.skipped:
                     self.log.step(s, r.episodes, core.version)
+                self.beat.step(core.epoch, core.epoch_steps + core.epoch_skips)
                 if core.epoch_done():
                     rows.append(self.end_epoch())
                     last_ckpt, fresh = core.version, True
@@ -120,8 +124,9 @@ class Trainer:
         core = self.core
         t = self.cfg.train
         rule = "no rollout" if t.baseline == "exponential" else f"{t.baseline} rule, {t.ttest_size:,} held instances"
-        log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint",
-                 core.epoch, core.epoch_steps, rule, self.val_set.batch_size)
+        log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint%s",
+                 core.epoch, core.epoch_steps, rule, self.val_set.batch_size, self.beat.epoch_end_estimate())
+        self.beat.epoch_end(core.epoch)
         win = core.end_epoch()
         val = core.validate(self.val_set)
         assert self.source is not None
@@ -131,6 +136,7 @@ class Trainer:
         core.next_epoch()
         self.save()
         self.source.after_epoch()
+        self.beat.epoch_end_done()
         return row
 
     # ------------------------------------------------------------------ the run folder
@@ -278,3 +284,57 @@ def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None
     policy.load_state_dict(state["model"])
     policy.to(resolve_device(device)).eval()
     return policy, cfg, state
+
+
+class Heartbeat:
+    """The run's progress for whoever watches it: `progress.json` (epoch, batches done, the rate,
+    the time left, the phase), rewritten at most every `every` seconds and at each phase change
+    (launch.local's distributed supervisor prints it), and a log line every `log_every` seconds
+    when no progress bar shows it. The epoch end's estimate is the previous epoch end's duration."""
+
+    def __init__(self, path: Path, batches: int, batch_size: int, log_lines: bool, every: float = 2.0,
+                 log_every: float = 30.0) -> None:
+        self.path, self.batches, self.batch_size = path, batches, batch_size
+        self.log_lines, self.every, self.log_every = log_lines, every, log_every
+        self._t0 = self._written = self._logged = 0.0
+        self._first = 0  # batches already done when this epoch's clock started (a resumed epoch)
+        self._end_t0: float | None = None
+        self.last_epoch_end_s: float | None = None
+
+    def begin(self, epoch: int, done: int) -> None:
+        self._t0 = self._logged = time.monotonic()
+        self._first = done
+
+    def step(self, epoch: int, done: int) -> None:
+        now = time.monotonic()
+        if now - self._written < self.every and done < self.batches:
+            return
+        rate = (done - self._first) / max(1e-9, now - self._t0)  # batches per second
+        left = (self.batches - done) / rate if rate > 0 else None
+        self._write({"phase": "training", "epoch": epoch, "batches_done": done, "batches": self.batches,
+                     "instances_per_s": rate * self.batch_size, "epoch_left_s": left,
+                     "epoch_end_s": self.last_epoch_end_s})
+        if self.log_lines and now - self._logged >= self.log_every:
+            self._logged = now
+            log.info("epoch %d: %d/%d batches, %.0f inst/s, about %s left in the epoch", epoch, done, self.batches,
+                     rate * self.batch_size, "?" if left is None else f"{left:.0f} s")
+
+    def epoch_end_estimate(self) -> str:
+        return "" if self.last_epoch_end_s is None else f" (the last took {self.last_epoch_end_s:.0f} s)"
+
+    def epoch_end(self, epoch: int) -> None:
+        self._end_t0 = time.monotonic()
+        self._write({"phase": "epoch end", "epoch": epoch, "batches_done": self.batches, "batches": self.batches,
+                     "epoch_end_s": self.last_epoch_end_s})
+
+    def epoch_end_done(self) -> None:
+        if self._end_t0 is not None:
+            self.last_epoch_end_s = time.monotonic() - self._end_t0
+            self._end_t0 = None
+
+    def _write(self, data: dict[str, Any]) -> None:
+        self._written = time.monotonic()
+        try:
+            write_json(self.path, {**data, "time": time.time()})
+        except OSError:  # progress is a courtesy: a full disk must not stop training
+            pass

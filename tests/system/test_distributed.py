@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -59,6 +60,7 @@ def test_two_actor_run_trains_and_counts_every_batch_once(tmp_path: Path) -> Non
     for src, seqs in stats["seen"].items():
         assert max(seqs) < sent[src]  # nothing received that was never sent
     assert "epoch 3:" in out
+    assert re.search(r"^epoch \d: \d+/15 batches, \d+ inst/s, about \d+ s left in the epoch$", out, re.M), out
     assert not _pids("--run-id two")  # no orphans
     # one recording id across processes: the learner's curves equal metrics.csv; each actor's
     # latest sampled route is a set of depot-to-depot strips over its instance's nodes
