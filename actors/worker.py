@@ -186,6 +186,14 @@ class Actor:
         """The QPU gateway client for the model's orientation (made once the configuration is known)."""
         if self.gateway is None and self.gateway_for is not None and self.cfg is not None:
             self.gateway = self.gateway_for(self.cfg.model.orientation)
+            if self.recorder.enabled:
+                path = f"actors/{self.o.actor_id}/gateway"
+
+                def show(done: int, total: int, seconds: float) -> None:  # the batch in flight, in Rerun
+                    self.recorder.scalars(path, {"answered_share": done / max(1, total), "jobs_answered": done,
+                                                 "seconds": seconds}, None)
+
+                self.gateway.on_progress = show
         return self.gateway
 
     def _fits(self, msg: WeightsMessage, model: AttentionModel) -> str | None:

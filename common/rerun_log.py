@@ -14,9 +14,12 @@ no-op); only entry points choose the sink with :func:`open_recording`:
   connects to it);
 - `none`: log nothing.
 
-Entities: `train/*` and `train/step/*` scalars on the `policy_version` timeline (plus wall time),
+Entities: `train/<group>/*` and `train/step/<group>/*` scalars (grouped by scale: costs,
+throughput, signals, ...; `metric_path`) on the `policy_version` timeline (plus wall time),
 `routes/<instance>` (depot, customers sized by demand, each visit's delivery, one strip per trip,
-the cost as a label), `actors/<id>/route`, `attention/<layer>/<head>` images, `qpu/*` scalars and
+the cost as a label; split deliveries labelled, the rest on hover), `actors/<id>/route` and
+`actors/<id>/gateway/*` (the share of a batch's jobs the gateway has answered, while it is in
+flight), `attention/<layer>/<head>` images, `qpu/*` scalars and
 `qpu/chip` (qubits, couplers, current placements).
 """
 
@@ -43,19 +46,51 @@ TRIP_COLORS = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39,
                        dtype=np.uint8)
 
 
-def blueprint(attention: list[str] | None = None) -> rrb.Blueprint:
-    """Curves on the left, routes and attention (heads side by side, layers stacked) in the middle,
-    the gateway on the right. The same for every process, so any file of a run can carry it."""
+# The per-epoch and per-update curves by scale, one plot each (costs ~ 10, instances/s ~ 100s,
+# lr ~ 1e-4 would flatten one another): `train/<group>/<name>`, `train/step/<group>/<name>`.
+GROUPS = {"cost": "costs", "baseline_cost": "costs", "val_cost": "costs", "cost_km": "costs_km",
+          "val_cost_km": "costs_km", "instances_per_s": "throughput", "epoch_s": "throughput",
+          "accepted_batches": "batches", "dropped_batches": "batches", "rejected_batches": "batches",
+          "skipped_steps": "batches", "lr": "learning_rate", "win_rate": "shares", "importance": "shares",
+          "policy_lag": "shares"}  # the rest (loss, grad norms, advantage sd, baseline updates): signals
+
+
+def metric_path(prefix: str, name: str) -> str:
+    return f"{prefix}/{GROUPS.get(name, 'signals')}/{name}"
+
+
+def _curves(prefix: str, groups: list[tuple[str, str]]) -> list[rrb.TimeSeriesView]:
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
+    return [rrb.TimeSeriesView(origin=f"{prefix}/{g}", name=name, plot_legend=legend) for g, name in groups]
+
+
+def blueprint(attention: list[str] | None = None, actors: list[str] | None = None) -> rrb.Blueprint:
+    """Curves on the left (costs, throughput and optimisation signals apart), routes and attention
+    (heads side by side, layers stacked) in the middle, one view per actor (`actors`; None: one
+    view of them all) with its batch in flight at the gateway, the gateway on the right. The same
+    for every process of a run, so any file of it can carry it."""
+    epoch = _curves("/train", [("costs", "costs (per epoch)"), ("throughput", "throughput (per epoch)"),
+                               ("signals", "optimisation (per epoch)"), ("learning_rate", "learning rate"),
+                               ("shares", "win rate, importance, lag")])
+    step = _curves("/train/step", [("costs", "costs (per update)"), ("signals", "optimisation (per update)"),
+                                   ("shares", "importance, lag (per update)")])
+    if actors:
+        actor_views: list[Any] = [rrb.Spatial2DView(origin=f"/actors/{a}/route", name=f"actor {a}: latest route")
+                                  for a in actors]
+        in_flight = rrb.TimeSeriesView(origin="/actors", name="actors' batches at the gateway (share answered)",
+                                       contents=[f"/actors/{a}/gateway/answered_share" for a in actors])
+    else:
+        actor_views = [rrb.Spatial2DView(origin="/actors", name="actors' latest sampled routes")]
+        in_flight = rrb.TimeSeriesView(origin="/actors", name="actors' batches at the gateway (share answered)",
+                                       contents=["/actors/**/answered_share"])
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.TimeSeriesView(origin="/train", name="training (per epoch)",
-                                            contents=["/train/**", "- /train/step/**"]),
-                         rrb.TimeSeriesView(origin="/train/step", name="training (per update)")),
+            rrb.Vertical(rrb.Tabs(*epoch, name="per epoch"), rrb.Tabs(*step, name="per update")),
             rrb.Vertical(rrb.Grid(*[rrb.Spatial2DView(origin=f"/routes/{i}", name=f"greedy route {i}")
                                     for i in range(4)], name="greedy routes (evaluation set)"),
-                         rrb.Spatial2DView(origin="/actors", name="actors' latest sampled routes"),
+                         rrb.Grid(*actor_views, name="actors"),
                          rrb.Spatial2DView(origin="/attention", name="attention (rows: layers, columns: heads)")),
-            rrb.Vertical(rrb.TimeSeriesView(origin="/qpu/stats", name="QPU gateway"),
+            rrb.Vertical(in_flight, rrb.TimeSeriesView(origin="/qpu/stats", name="QPU gateway"),
                          rrb.Spatial2DView(origin="/qpu/chip", name="chip and placements")),
             column_shares=[2, 3, 2],
         ),
@@ -80,7 +115,8 @@ class Recorder:
             self.rec.set_time("policy_version", sequence=int(version))
         self.rec.set_time("wall_time", duration=time.time() - self.t0)
 
-    def scalars(self, prefix: str, values: dict[str, Any], version: int | None) -> None:
+    def scalars(self, prefix: str, values: dict[str, Any], version: int | None, grouped: bool = False) -> None:
+        """Finite values as `prefix/name` (`grouped`: `prefix/<group>/name`, by `metric_path`)."""
         if self.rec is None:
             return
         t = time.perf_counter()
@@ -90,7 +126,7 @@ class Recorder:
                 continue
             f = float(v)
             if np.isfinite(f):
-                self.rec.log(f"{prefix}/{k}", rr.Scalars(f))
+                self.rec.log(metric_path(prefix, k) if grouped else f"{prefix}/{k}", rr.Scalars(f))
         self.seconds += time.perf_counter() - t
 
     def route(self, path: str, locs: torch.Tensor, demand: torch.Tensor, capacity: float, actions: torch.Tensor,
@@ -109,13 +145,21 @@ class Recorder:
                                                       labels=[f"{i}: {dem[i]:.2f}" for i in range(1, len(xy))]))
         strips = [xy[[0, *trip, 0]] for trip in trips]
         self.rec.log(f"{path}/trips", rr.LineStrips2D(strips, colors=TRIP_COLORS[np.arange(len(strips)) % 10],
-                                                      labels=[f"trip {k + 1}" for k in range(len(strips))]))
+                                                      labels=[f"trip {k + 1}" for k in range(len(strips))],
+                                                      show_labels=False))  # on hover
         visits, amounts = deliveries(trips, dem, split)
         if visits:
             pos = xy[[v for v, _ in visits]]
-            self.rec.log(f"{path}/deliveries", rr.Points2D(pos, radii=0.006, colors=TRIP_COLORS[[k % 10 for _, k in
-                                                                                               visits]],
+            colors = TRIP_COLORS[[k % 10 for _, k in visits]]
+            self.rec.log(f"{path}/deliveries", rr.Points2D(pos, radii=0.006, colors=colors, show_labels=False,
                                                            labels=[f"{a:.2f}" for a in amounts]))
+            parts: dict[int, list[str]] = {}
+            for (v, k), amount in zip(visits, amounts):
+                parts.setdefault(v, []).append(f"{amount:.2f} (trip {k + 1})")
+            split_at = [v for v, p in parts.items() if len(p) > 1]  # customers served by several trips: one label each
+            self.rec.log(f"{path}/split_deliveries", rr.Points2D(
+                xy[split_at].reshape(-1, 2), radii=0.004, colors=[[0, 0, 0]],
+                labels=[" + ".join(parts[v]) for v in split_at], show_labels=True))
         self.rec.log(f"{path}/cost", rr.TextDocument(f"cost {cost:.4f}, {len(trips)} trips"))
         self.seconds += time.perf_counter() - t
 
@@ -201,7 +245,7 @@ def attention_paths(layers: int, kinds: list[str]) -> list[str]:
 
 def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Path | None = None,
                    url: str | None = None, send_blueprint: bool = True,
-                   attention: list[str] | None = None) -> Recorder:
+                   attention: list[str] | None = None, actors: list[str] | None = None) -> Recorder:
     """The process's part of the run's recording (see the module doc)."""
     if mode not in MODES:
         raise ConfigError(f"--rerun must be one of {', '.join(MODES)}, got {mode!r}")
@@ -218,11 +262,11 @@ def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Pa
         while path.exists():  # a resumed run or a restarted actor: never overwrite what was saved
             path = Path(run_dir) / f"{stem}.{k}.rrd"
             k += 1
-        rec.save(str(path), default_blueprint=blueprint(attention) if send_blueprint else None)
+        rec.save(str(path), default_blueprint=blueprint(attention, actors) if send_blueprint else None)
     else:
         if not url:
             raise ConfigError("--rerun connect needs --rerun-url (e.g. rerun+http://127.0.0.1:9876/proxy)")
-        rec.connect_grpc(url, default_blueprint=blueprint(attention) if send_blueprint else None)
+        rec.connect_grpc(url, default_blueprint=blueprint(attention, actors) if send_blueprint else None)
     return Recorder(rec, role)
 
 

@@ -213,6 +213,7 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
         config += [x for o in overrides for x in ("--set", o)]
     learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir), "--listen",
                                              endpoint, "--threads", str(threads), *config, *rerun_args,
+                                             "--rerun-actors", ",".join(f"a{i}" for i in range(a.actors)),
                                              *a.learner_arg), logs / "learner.log", env=secret)
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),

@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--publish-every", type=int, default=1, help="publish weights every K versions")
     ap.add_argument("--checkpoint-every", type=int, default=100, help="checkpoint every K versions")
     ap.add_argument("--progress", action="store_true", help="a progress bar per epoch")
+    ap.add_argument("--rerun-actors", default="", help="actor ids, comma-separated: one Rerun view each")
     add_rerun_args(ap)
     add_zenoh_args(ap)
     add_auth_args(ap)
@@ -52,8 +53,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     run_dir = Path(a.runs_dir) / run_id
 
     def recorder_for(cfg: Config) -> Recorder:
+        actors = [x for x in a.rerun_actors.split(",") if x] or None
         return open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
-                              attention=attention_paths(cfg))
+                              attention=attention_paths(cfg), actors=actors)
 
     if a.resume:
         extra = {"epochs": a.epochs} if a.epochs is not None else None

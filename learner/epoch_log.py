@@ -61,7 +61,7 @@ class EpochLog:
         self._t_last = time.perf_counter()  # instances/s counts the epoch's training time only
         self.recorder.scalars("train/step", {"cost": s.cost, "baseline_cost": s.baseline_cost, "loss": s.loss,
                                              "grad_norm": s.grad_norm, "importance": s.importance,
-                                             "policy_lag": s.lag}, version)
+                                             "policy_lag": s.lag}, version, grouped=True)
 
     # ------------------------------------------------------------------ the epoch's row
     def row(self, epoch: int, version: int, val: float, win: float, baseline_updates: int, skipped: int,
@@ -119,7 +119,7 @@ class EpochLog:
         if not r.enabled:
             return
         version = row["version"]
-        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version")}, version)
+        r.scalars("train", {k: v for k, v in row.items() if k not in ("epoch", "version")}, version, grouped=True)
         policy.eval()
         out = policy.decode(self.show, "greedy")
         for i in range(self.show.batch_size):

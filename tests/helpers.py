@@ -14,6 +14,7 @@ import torch
 
 from common.config import Config, load_config
 from common.model.policy import AttentionModel
+from common.rerun_log import metric_path
 from common.vrp import generate
 from common.wire.messages import RolloutBatch
 from launch.supervisor import pids_matching
@@ -84,7 +85,7 @@ def check_curves(run_dir: Path, rec: dict) -> None:
     with (run_dir / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     for name in ("cost", "baseline_cost", "val_cost", "loss", "lr"):
-        got = series(rec, f"/train/{name}")
+        got = series(rec, metric_path("/train", name))
         assert len(got) == len(rows)
         for r in rows:  # one value per epoch, at the epoch's last version
             assert abs(got[int(r["version"])] - float(r[name])) <= 1e-6 * max(1.0, abs(float(r[name])))

@@ -21,6 +21,7 @@ import logging
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -59,6 +60,9 @@ class GatewayClient:
         self.max_inflight, self.retries, self.backoff_s = max(1, max_inflight), max(0, retries), backoff_s
         self.history: deque[dict[str, Any]] = deque(maxlen=1024)  # stats of the latest answered jobs
         self.retried = 0
+        # called about once a second during a batch of jobs: (answered, total, seconds so far); the
+        # actors show it in Rerun (a batch in flight at the gateway)
+        self.on_progress: Callable[[int, int, float], None] | None = None
 
     def evaluate(self, key_angles: torch.Tensor, query_angles: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -73,10 +77,13 @@ class GatewayClient:
         tries = [0] * len(jobs)
         first_sent = [0.0] * len(jobs)
         inflight: dict[int, tuple[str, Any]] = {}
-        started = last_note = time.monotonic()
+        started = last_note = last_shown = time.monotonic()
         done = 0
         while todo or inflight:
             now = time.monotonic()
+            if self.on_progress is not None and now - last_shown >= 1.0:
+                last_shown = now
+                self._progress(done, len(jobs), now - started)
             if now - last_note >= PROGRESS_EVERY_S and done:  # a slow gateway: say how far, and how long yet
                 last_note = now
                 left = (now - started) / done * (len(jobs) - done)
@@ -108,7 +115,16 @@ class GatewayClient:
             log.info("gateway job %s: %s; retrying in %.2f s (%d/%d)", job_id, value, delay, tries[i], self.retries)
             time.sleep(delay)
             todo.append(i)
+        if self.on_progress is not None:
+            self._progress(len(jobs), len(jobs), time.monotonic() - started)
         return results
+
+    def _progress(self, done: int, total: int, seconds: float) -> None:
+        assert self.on_progress is not None
+        try:
+            self.on_progress(done, total, seconds)
+        except Exception as exc:  # a display must never fail a batch
+            log.warning("gateway progress display: %s", exc)
 
     def _send(self, key_angles: torch.Tensor, query_angles: torch.Tensor) -> tuple[str, Any]:
         job_id = f"{self.client}-{os.getpid()}-{next(self._ids)}"

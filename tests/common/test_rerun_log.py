@@ -22,7 +22,7 @@ def test_serial_recording_matches_metrics_and_routes(tmp_path: Path) -> None:
     t.log.recorder.close()
     rec = read_recording(run / "recording.rrd")
     check_curves(run, rec)
-    steps = series(rec, "/train/step/cost")
+    steps = series(rec, "/train/step/costs/cost")
     assert sorted(steps) == list(range(1, 2 * cfg.train.batches_per_epoch + 1))  # one value per update
     # the last logged routes are the final checkpoint's greedy routes, point for point
     policy, _, _ = policy_from_checkpoint(latest_checkpoint(run / "checkpoints"))
@@ -57,3 +57,37 @@ def test_a_second_recording_never_overwrites_the_first(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["recording.1.rrd", "recording.rrd"]
     assert series(read_recording(tmp_path / "recording.rrd"), "/train/cost") == {0: 0.0}
     assert series(read_recording(tmp_path / "recording.1.rrd"), "/train/cost") == {1: 1.0}
+
+
+def test_route_labels_split_deliveries_only(tmp_path: Path) -> None:
+    """Trip and delivery labels are on hover; a customer served by several trips gets one label."""
+    r = open_recording("labels", "learner", "save", tmp_path)
+    locs = torch.tensor([[0.5, 0.5], [0.1, 0.1], [0.9, 0.2], [0.4, 0.9]])
+    demand = torch.tensor([0.0, 0.6, 0.7, 0.3])
+    r.route("routes/0", locs, demand, 1.0, torch.tensor([1, 2, 0, 2, 3, 0]), 3.0, 0, True)
+    r.close()
+    rec = read_recording(tmp_path / "recording.rrd")
+    split = rec["/routes/0/split_deliveries"]
+    assert split["Points2D:labels"][-1] == ["0.40 (trip 1) + 0.30 (trip 2)"]
+    assert np.allclose(split["Points2D:positions"][-1], [[0.9, 0.2]])
+    assert rec["/routes/0/deliveries"]["Points2D:labels"][-1] == ["0.60", "0.40", "0.30", "0.30"]
+    for entity in ("/routes/0/deliveries", "/routes/0/trips"):
+        kind = "LineStrips2D" if entity.endswith("trips") else "Points2D"
+        assert rec[entity][f"{kind}:show_labels"][-1] == [False]
+
+
+def test_curves_are_grouped_by_scale() -> None:
+    from common.rerun_log import blueprint, metric_path
+
+    assert metric_path("/train", "val_cost") == "/train/costs/val_cost"
+    assert metric_path("/train", "instances_per_s") == "/train/throughput/instances_per_s"
+    assert metric_path("/train", "lr") == "/train/learning_rate/lr"
+    assert metric_path("/train/step", "grad_norm") == "/train/step/signals/grad_norm"
+    left, middle, _ = blueprint(None, ["a0", "a1"]).root_container.contents
+    epoch, step = left.contents
+    assert [v.origin for v in epoch.contents] == [f"/train/{g}" for g in
+                                                  ("costs", "throughput", "signals", "learning_rate", "shares")]
+    assert [v.origin for v in step.contents] == [f"/train/step/{g}" for g in ("costs", "signals", "shares")]
+    actors = middle.contents[1]
+    assert [(v.origin, v.name) for v in actors.contents] == [("/actors/a0/route", "actor a0: latest route"),
+                                                              ("/actors/a1/route", "actor a1: latest route")]

@@ -382,6 +382,8 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
         t.start()
         time.sleep(0.3)
         client = GatewayClient(cs, "hil", "4q", cfg.model.orientation, 0)
+        shown: list[tuple[int, int]] = []
+        client.on_progress = lambda done, total, s: shown.append((done, total))
         assert attach_gateway(policy, client) == cfg.model.encoder_layers
         with torch.no_grad():
             out = policy.decode(inst, "greedy")
@@ -390,6 +392,8 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
     assert torch.equal(out.actions, ref.actions) and torch.allclose(out.cost, ref.cost)
     assert len(client.history) == 3 * cfg.model.encoder_layers  # one job per instance and layer
     assert all(h["calls"] == 0 and h["backend"] == "exact" for h in client.history)
+    # the batch in flight, as the actors show it in Rerun: each layer's batch of 3 jobs ends answered
+    assert shown.count((3, 3)) == cfg.model.encoder_layers and all(0 <= d <= t == 3 for d, t in shown)
 
 
 def test_hardware_episode_call_counts(tmp_path) -> None:
