@@ -19,7 +19,7 @@ from pathlib import Path
 from common.config import PRESETS, load_config
 from common.errors import require_positive, run_main
 from common.quantum.remote import GatewayClient, add_qpu_args
-from common.rerun_log import add_rerun_args, open_recording
+from common.rerun_log import actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
 from common.wire.auth import add_auth_args
 from common.wire.keys import check_chunk
@@ -75,7 +75,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          orientation, a.qpu_shots)
                 return GatewayClient(session, qpu_run, a.qpu_layout, orientation, a.qpu_shots,
                                      timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
-        recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url)
+        recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
+                                  actors=actor_ids(a.rerun_actors))
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder)
         stop_on_signals(actor.stop, f"actor {a.actor_id}")
         try:

@@ -55,6 +55,9 @@ GROUPS = {"cost": "costs", "baseline_cost": "costs", "val_cost": "costs", "cost_
           "policy_lag": "shares"}  # the rest (loss, grad norms, advantage sd, baseline updates): signals
 
 
+SHOWN_SPLITS = 5  # split customers labelled on a route; more go to hover (labels would pile up)
+
+
 def metric_path(prefix: str, name: str) -> str:
     return f"{prefix}/{GROUPS.get(name, 'signals')}/{name}"
 
@@ -67,8 +70,8 @@ def _curves(prefix: str, groups: list[tuple[str, str]]) -> list[rrb.TimeSeriesVi
 def blueprint(attention: list[str] | None = None, actors: list[str] | None = None) -> rrb.Blueprint:
     """Curves on the left (costs, throughput and optimisation signals apart), routes and attention
     (heads side by side, layers stacked) in the middle, one view per actor (`actors`; None: one
-    view of them all) with its batch in flight at the gateway, the gateway on the right. The same
-    for every process of a run, so any file of it can carry it."""
+    view of them all) with its batch in flight at the gateway, the gateway on the right. Every
+    process of a run sends the same one (a viewer shown several files takes the last file's)."""
     epoch = _curves("/train", [("costs", "costs (per epoch)"), ("throughput", "throughput (per epoch)"),
                                ("signals", "optimisation (per epoch)"), ("learning_rate", "learning rate"),
                                ("shares", "win rate, importance, lag")])
@@ -159,8 +162,12 @@ class Recorder:
             split_at = [v for v, p in parts.items() if len(p) > 1]  # customers served by several trips: one label each
             self.rec.log(f"{path}/split_deliveries", rr.Points2D(
                 xy[split_at].reshape(-1, 2), radii=0.004, colors=[[0, 0, 0]],
-                labels=[" + ".join(parts[v]) for v in split_at], show_labels=True))
-        self.rec.log(f"{path}/cost", rr.TextDocument(f"cost {cost:.4f}, {len(trips)} trips"))
+                labels=[" + ".join(parts[v]) for v in split_at], show_labels=len(split_at) <= SHOWN_SPLITS))
+        else:
+            split_at = []
+        hover = " (hover for the amounts)" if len(split_at) > SHOWN_SPLITS else ""
+        note = f", {len(split_at)} split customers{hover}"
+        self.rec.log(f"{path}/cost", rr.TextDocument(f"cost {cost:.4f}, {len(trips)} trips{note if split else ''}"))
         self.seconds += time.perf_counter() - t
 
     def attention(self, layer: int, mats: torch.Tensor, kinds: list[str], version: int | None) -> None:
@@ -274,6 +281,13 @@ def add_rerun_args(ap: Any) -> None:
     g = ap.add_argument_group("rerun")
     g.add_argument("--rerun", default="save", choices=MODES, help="save (default) to the run folder, connect, none")
     g.add_argument("--rerun-url", default=None, help="gRPC URL of a viewer/server for --rerun connect")
+    g.add_argument("--rerun-actors", default="",
+                   help="the run's actor ids, comma-separated: one view each in the layout every process sends")
+
+
+def actor_ids(text: str) -> list[str] | None:
+    """`--rerun-actors a0,a1` -> ["a0", "a1"]; "" -> None (one view of all actors)."""
+    return [x for x in text.split(",") if x] or None
 
 
 # ----------------------------------------------------------------------------- reading back

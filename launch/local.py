@@ -213,7 +213,6 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
         config += [x for o in overrides for x in ("--set", o)]
     learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir), "--listen",
                                              endpoint, "--threads", str(threads), *config, *rerun_args,
-                                             "--rerun-actors", ",".join(f"a{i}" for i in range(a.actors)),
                                              *a.learner_arg), logs / "learner.log", env=secret)
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
@@ -328,7 +327,8 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         if cfg is not None:
             print(gateway_cost(cfg, a.qpu_layout, a.qpu_shots))
     viewer, mode, url = start_viewer(a)
-    plan = plan_run(a, overrides, ["--rerun", mode] + (["--rerun-url", url] if url else []), run_id, run_dir)
+    rerun_args = ["--rerun", mode, "--rerun-actors", ",".join(f"a{i}" for i in range(a.actors))]
+    plan = plan_run(a, overrides, rerun_args + (["--rerun-url", url] if url else []), run_id, run_dir)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {plan.run_dir} (logs in {plan.run_dir / 'logs'})")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from common.config import Config, add_config_args, load_config, overrides_from_args
 from common.errors import ConfigError, require_positive, run_main
-from common.rerun_log import Recorder, add_rerun_args, open_recording
+from common.rerun_log import Recorder, actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
 from common.vrp.generate import km_per_unit
 from common.wire.auth import add_auth_args
@@ -35,7 +35,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--publish-every", type=int, default=1, help="publish weights every K versions")
     ap.add_argument("--checkpoint-every", type=int, default=100, help="checkpoint every K versions")
     ap.add_argument("--progress", action="store_true", help="a progress bar per epoch")
-    ap.add_argument("--rerun-actors", default="", help="actor ids, comma-separated: one Rerun view each")
     add_rerun_args(ap)
     add_zenoh_args(ap)
     add_auth_args(ap)
@@ -53,9 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     run_dir = Path(a.runs_dir) / run_id
 
     def recorder_for(cfg: Config) -> Recorder:
-        actors = [x for x in a.rerun_actors.split(",") if x] or None
         return open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
-                              attention=attention_paths(cfg), actors=actors)
+                              attention=attention_paths(cfg), actors=actor_ids(a.rerun_actors))
 
     if a.resume:
         extra = {"epochs": a.epochs} if a.epochs is not None else None

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from common.errors import ConfigError, require_positive, run_main
-from common.rerun_log import Recorder, add_rerun_args, open_recording
+from common.rerun_log import Recorder, actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
 from common.wire.auth import RunAuth, add_auth_args
 from common.wire.session import add_zenoh_args, session_from_args
@@ -104,7 +104,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     role = start_role(a, "gateway", 1)
     run_id = role.run_id
-    gw = make_gateway(a, role.auth, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url))
+    gw = make_gateway(a, role.auth, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url,
+                                                   actors=actor_ids(a.rerun_actors)))
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
     gw.log_chip()
     with session_from_args(a) as session:

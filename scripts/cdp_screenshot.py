@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--wait", type=float, default=35.0)
     ap.add_argument("--port", type=int, default=9333)
     a = ap.parse_args()
-    with tempfile.TemporaryDirectory() as profile:
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:  # Chromium may still write it
         proc = subprocess.Popen(["chromium", "--headless=new", "--no-sandbox", "--use-gl=angle",
                                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--window-size=1600,1000",
                                  f"--remote-debugging-port={a.port}", "--remote-debugging-address=127.0.0.1",

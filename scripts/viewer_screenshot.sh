@@ -22,7 +22,7 @@ for _ in $(seq 100); do
     (echo > /dev/tcp/127.0.0.1/"$web") 2>/dev/null && break
     sleep 0.2
 done
-url="http://127.0.0.1:$web/?url=rerun%2Bhttp://127.0.0.1:$grpc/proxy"
+url="http://127.0.0.1:$web/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A$grpc%2Fproxy"
 echo "web viewer: $url"
 "$here/.venv/bin/python" "$here/scripts/cdp_screenshot.py" "$url" "$out" --wait "${WAIT:-40}"
 echo "screenshot: $out"

@@ -69,6 +69,7 @@ def test_route_labels_split_deliveries_only(tmp_path: Path) -> None:
     rec = read_recording(tmp_path / "recording.rrd")
     split = rec["/routes/0/split_deliveries"]
     assert split["Points2D:labels"][-1] == ["0.40 (trip 1) + 0.30 (trip 2)"]
+    assert split["Points2D:show_labels"][-1] == [True]  # few split customers: labelled
     assert np.allclose(split["Points2D:positions"][-1], [[0.9, 0.2]])
     assert rec["/routes/0/deliveries"]["Points2D:labels"][-1] == ["0.60", "0.40", "0.30", "0.30"]
     for entity in ("/routes/0/deliveries", "/routes/0/trips"):
