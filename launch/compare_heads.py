@@ -81,6 +81,18 @@ def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = F
     set; returns (the untrained weights' validation cost, every epoch's metrics row). A run folder
     with a checkpoint is resumed (its config must be `cfg` but for the epoch count); one without
     starts afresh. `threads`: this process's torch threads (a parallel worker's share)."""
+    if _STOPPING:
+        raise KeyboardInterrupt
+    try:
+        return _train_one(cfg, run_dir, val_set, progress, threads)
+    except KeyboardInterrupt:
+        if _PARENT is not None and os.getppid() != _PARENT:  # an orphan, its run checkpointed: nobody to answer
+            os._exit(0)
+        raise
+
+
+def _train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool, threads: int | None
+               ) -> tuple[float, list[dict[str, Any]]]:
     from learner.checkpoint import load_checkpoint
     from learner.runfiles import write_json
     from learner.trainer import Trainer
@@ -144,12 +156,50 @@ def _without_epochs(cfg: Config) -> dict[str, Any]:
     return d
 
 
-def _worker_init() -> None:
-    """A parallel worker: SIGTERM ends its run like Ctrl-C (the trainer checkpoints on the way out)."""
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM to every worker: each ends its run like Ctrl-C (a checkpoint) and fails its queued
+    runs at once, so the pool's shutdown (leaving the `with`) waits only for those checkpoints."""
+    for p in list(getattr(pool, "_processes", {}).values()):  # the executor keeps no public handle on them
+        if p.is_alive():
+            os.kill(p.pid, signal.SIGTERM)
+
+
+def _interrupt_on_sigterm() -> None:
+    """SIGTERM ends the study like Ctrl-C (the main process and, through it, every worker)."""
     def stop(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
+
+
+_STOPPING = False  # a worker told to stop starts no further run of the queue
+_PARENT: int | None = None  # a worker's parent, the study's process
+
+
+def _worker_init() -> None:
+    """A parallel worker: SIGTERM ends its run like Ctrl-C (the trainer checkpoints on the way out)
+    and every run still queued for it returns at once, untrained."""
+    def stop(signum: int, frame: Any) -> None:
+        global _STOPPING
+        _STOPPING = True
+        raise KeyboardInterrupt
+
+    global _PARENT
+    _PARENT = os.getppid()
+    signal.signal(signal.SIGTERM, stop)
+    _term_with_parent()
+
+
+def _term_with_parent() -> None:
+    """Linux: SIGTERM to this worker when the study's process dies (even by SIGKILL), so an orphan
+    checkpoints its run and stops instead of training on unwatched."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: Ctrl-C and SIGTERM to the study still stop the workers
+        pass
 
 
 def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],
@@ -176,10 +226,16 @@ def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: di
         with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init) as pool:
             futures = {pool.submit(train_one, seeded(configs[kind], k), out / f"{kind}-s{k}", val_sets[kind],
                                    False, share): (kind, k) for kind, k in tasks}
-            for fut in as_completed(futures):
-                kind, k = futures[fut]
-                results[kind, k] = fut.result()
-                log.info("%s seed %d done", kind, k)
+            try:
+                for fut in as_completed(futures):
+                    kind, k = futures[fut]
+                    results[kind, k] = fut.result()
+                    log.info("%s seed %d done", kind, k)
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM here: each worker checkpoints its run and stops
+                for pending in futures:
+                    pending.cancel()
+                _stop_workers(pool)
+                raise
     rows: list[dict[str, Any]] = []
     for kind, k in tasks:
         untrained, metrics = results[kind, k]
@@ -351,8 +407,9 @@ def study_folder(a: argparse.Namespace, prefix: str, csv_name: str) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     a, overrides = study_args(build_parser(), argv)
     out = study_folder(a, "compare", "compare.csv")
-    print(f"comparison folder: {out}" + (" (resumed)" if a.resume else ""))
+    print(f"comparison folder: {out}" + (" (resumed)" if a.resume else ""), flush=True)
     t0 = time.perf_counter()
+    _interrupt_on_sigterm()
     try:
         rows = run_comparison(a.preset, a.seeds, overrides, out, a.val_size, a.progress, a.jobs, a.threads)
     except KeyboardInterrupt:

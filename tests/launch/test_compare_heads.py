@@ -100,3 +100,85 @@ def test_report_tests_the_final_costs_against_scipy() -> None:
     assert math.isclose(rep["mann_whitney_p"], 2 / 70)
     lo, hi = rep["difference_ci95"]
     assert lo < rep["difference"] < hi < 0
+
+
+def test_sigterm_checkpoints_every_run_in_progress_and_leaves_no_worker(tmp_path: Path) -> None:
+    """SIGTERM to a parallel study: each worker checkpoints its run mid-epoch, queued runs never
+    start, the study says how to continue and exits 0; --resume continues from those checkpoints."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from learner.checkpoint import checkpoint_files, version_of
+    from tests.helpers import ENV, pids
+
+    args = [*TINY, "--batches", "400", "--epochs", "3", "--runs-dir", str(tmp_path), "--run-id", "term",
+            "--jobs", "2", "--threads", "2"]
+    p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, env=ENV)
+    runs = [tmp_path / "term" / f"{kind}-s0" for kind in ("quantum", "classical")]
+    deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
+    while not all((r / "untrained.json").exists() for r in runs) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(3)  # some steps into epoch 0
+    workers = children(p.pid)
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0 and "stopped; every run checkpointed" in out, out
+    for r in runs:
+        versions = [version_of(f) for f in checkpoint_files(r / "checkpoints")]
+        assert versions and 0 < versions[-1] < 400, (r, versions)  # mid-epoch 0
+    assert not (tmp_path / "term" / "quantum-s1").exists()  # queued runs never started
+    assert not pids("--run-id term") and len(workers) >= 2
+    gone(workers)
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(x) for x in (task / "children").read_text().split()]
+    return out
+
+
+def gone(pids: list[int]) -> None:
+    import time
+
+    def running(q: int) -> bool:  # a zombie (exited, not yet reaped by whoever adopted it) has stopped
+        try:
+            return "zombie" not in Path(f"/proc/{q}/status").read_text()
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 120  # a bound against hangs, not a timing assertion
+    while any(running(q) for q in pids) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    alive = [q for q in pids if running(q)]
+    assert not alive, f"workers left running: {alive}"
+
+
+def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
+    """SIGKILL to the study (no handler runs): its workers get SIGTERM from the kernel (the parent's
+    death signal), checkpoint their runs and stop instead of training on as orphans."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from learner.checkpoint import checkpoint_files
+    from tests.helpers import ENV
+
+    args = [*TINY, "--batches", "400", "--epochs", "3", "--runs-dir", str(tmp_path), "--run-id", "kill",
+            "--jobs", "2", "--threads", "2"]
+    p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, env=ENV)
+    runs = [tmp_path / "kill" / f"{kind}-s0" for kind in ("quantum", "classical")]
+    deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
+    while not all((r / "untrained.json").exists() for r in runs) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(3)
+    workers = children(p.pid)
+    p.send_signal(signal.SIGKILL)
+    p.wait(60)
+    gone(workers)
+    assert all(checkpoint_files(r / "checkpoints") for r in runs)  # each checkpointed on the way out
