@@ -38,9 +38,17 @@ def require_positive(args: object, *names: str) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)!r}")
 
 
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
+def setup_logging() -> None:
+    """Every process's log lines: INFO and up, one format (entry points and study workers)."""
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+
+
 def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
     """Run an entry point, turning QrouteError into one line on stderr and exit code 2."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging()
     try:
         return main(argv)
     except QrouteError as exc:

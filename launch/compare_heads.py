@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import PRESETS, Config, config_from_dict, load_config
-from common.errors import ConfigError, run_main
+from common.errors import ConfigError, run_main, setup_logging
 from common.threads import set_threads
 from common.vrp import Instances, generate, stream_seed
 from common.wire.protocol import Stream
@@ -186,6 +186,7 @@ def _worker_init() -> None:
 
     global _PARENT
     _PARENT = os.getppid()
+    setup_logging()  # a spawned worker starts with none: its runs' progress lines would be lost
     signal.signal(signal.SIGTERM, stop)
     _term_with_parent()
 

@@ -316,8 +316,8 @@ class Heartbeat:
                      "epoch_end_s": self.last_epoch_end_s})
         if self.log_lines and now - self._logged >= self.log_every:
             self._logged = now
-            log.info("epoch %d: %d/%d batches, %.0f inst/s, about %s left in the epoch", epoch, done, self.batches,
-                     rate * self.batch_size, "?" if left is None else f"{left:.0f} s")
+            log.info("%s: epoch %d: %d/%d batches, %.0f inst/s, about %s left in the epoch", self.path.parent.name,
+                     epoch, done, self.batches, rate * self.batch_size, "?" if left is None else f"{left:.0f} s")
 
     def epoch_end_estimate(self) -> str:
         return "" if self.last_epoch_end_s is None else f" (the last took {self.last_epoch_end_s:.0f} s)"
