@@ -35,7 +35,12 @@ class ProblemConfig:
     """Vehicle capacity in the same units; the model sees demand / capacity."""
     source: str = "uniform"
     """`uniform`: depot and customers uniform in the unit square; `japan-proxy`: `num_customers` of
-    the 288 suppliers of common/data/japan-proxy (factory at Anjo as depot, demands and capacity from the file)."""
+    the 288 suppliers of common/data/japan-proxy (factory at Anjo as depot, demands and capacity from the file);
+    `uchoa`: CVRPLIB-like instances by Uchoa et al.'s X recipe (common/vrp/uchoa.py: depot, customer and
+    demand types and the capacity drawn per instance; demand_low/high and capacity are not used)."""
+    num_customers_max: int = 0
+    """> num_customers: each generated batch (or set) has one size, drawn uniformly in
+    [num_customers, num_customers_max] from its seed (training across sizes); 0: always num_customers."""
     max_haul_km: float = 0.0
     """japan-proxy: suppliers farther than this from the factory (km) are served by dedicated trips
     and taken out of the policy's routing (common/vrp/haul.py); 0: the policy routes every supplier."""
@@ -152,7 +157,9 @@ class Config:
             (1 <= p.demand_low <= p.demand_high, "problem.demand_low/high must satisfy 1 <= low <= high"),
             (p.capacity >= 1, f"problem.capacity must be >= 1, got {p.capacity}"),
             (p.split or p.demand_high <= p.capacity, "cvrp: problem.demand_high must not exceed capacity"),
-            (p.source in ("uniform", "japan-proxy"), f"problem.source unknown: {p.source!r}"),
+            (p.source in ("uniform", "japan-proxy", "uchoa"), f"problem.source unknown: {p.source!r}"),
+            (p.num_customers_max == 0 or p.num_customers_max >= p.num_customers,
+             "problem.num_customers_max must be 0 or >= num_customers"),
             (p.max_haul_km >= 0, f"problem.max_haul_km must be >= 0, got {p.max_haul_km}"),
             (p.max_haul_km == 0 or p.source == "japan-proxy", "problem.max_haul_km applies to the japan-proxy source"),
             (m.embed_dim >= 8, "model.embed_dim must be >= 8"),
@@ -233,6 +240,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the paper's comparator differs "only in H1...H6": 6 classical heads
     "paper-classical": {**_PAPER, "model": {**_PAPER["model"], "classical_heads": 6, "quantum_heads": 0}},
     **{f"kool-{k}{n}": _kool(k, n) for k in ("cvrp", "sdvrp") for n in (20, 50, 100)},
+    # issue 18: CVRPLIB-like instances (the X recipe), one size per batch drawn in 20..100
+    **{f"general-{k}": {**_kool(k, 50), "problem": {"kind": k, "num_customers": 20, "num_customers_max": 100,
+                                                     "source": "uchoa"}} for k in ("cvrp", "sdvrp")},
 }
 
 

@@ -117,7 +117,7 @@ def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unm
         for i in range(num):
             out.append(FileInstance(
                 name=f"{spec}-{i:05d}", coords=inst.locs[i].double().numpy() * km,
-                demand=inst.demand[i].numpy().astype(np.int64), capacity=int(cfg.problem.capacity),
+                demand=inst.demand[i].numpy().astype(np.int64), capacity=int(inst.capacity[i]),
                 split=cfg.problem.split, round_distances=False, frame=(np.zeros(2), km)))
         return out
     raise InstanceError(f"--instances {spec!r} is neither a file, a folder nor a preset")

@@ -147,10 +147,12 @@ class Intake:
         inst = batch.inst
         if key_actor is not None and batch.actor != key_actor:
             raise Rejected("wrong_actor", f"batch of actor {batch.actor!r} on the key of {key_actor!r}")
-        if inst.num_nodes != p.num_customers + 1 or inst.split != p.split or inst.batch_size != t.batch_size:
+        sizes = range(p.num_customers + 1, max(p.num_customers, p.num_customers_max) + 2)  # nodes, depot included
+        if inst.num_nodes not in sizes or inst.split != p.split or inst.batch_size != t.batch_size:
+            nodes = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]}..{sizes[-1]}"
             raise Rejected("wrong_problem", f"{inst.batch_size} instances of {inst.num_nodes} nodes, "
                                             f"split={inst.split}; this run trains {t.batch_size} of "
-                                            f"{p.num_customers + 1}, split={p.split}")
+                                            f"{nodes}, split={p.split}")
         self._check_data(batch)
         bound = max_steps(inst)
         if batch.actions.shape[1] > bound:

@@ -11,6 +11,7 @@ from common import data_path
 from common.config import ProblemConfig
 from common.vrp.env import Instances
 from common.vrp.haul import take_out_long_hauls
+from common.vrp.uchoa import generate_uchoa
 
 
 def stream_seed(base: int, *parts: int) -> int:
@@ -39,14 +40,26 @@ def km_per_unit(problem: ProblemConfig) -> float:
     return _japan_proxy()[3] if problem.source == "japan-proxy" else 1.0
 
 
+def batch_size_n(problem: ProblemConfig, seed: int) -> int:
+    """The customers of the instances drawn from `seed`: `num_customers`, or with
+    `num_customers_max` one size per seed, uniform in [num_customers, num_customers_max]."""
+    lo, hi = problem.num_customers, problem.num_customers_max
+    if hi <= lo:
+        return lo
+    return lo + stream_seed(seed, 0x512E) % (hi - lo + 1)
+
+
 def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | torch.device = "cpu") -> Instances:
     """`batch_size` instances of `problem`'s distribution, reproducibly from `seed`.
 
     uniform: depot and customers uniform in the unit square; demand integers uniform in
-    [demand_low, demand_high]; capacity `capacity` units.
+    [demand_low, demand_high]; capacity `capacity` units. uchoa: common/vrp/uchoa.py. With
+    `num_customers_max`, the size is drawn from the seed (`batch_size_n`).
     """
     g = torch.Generator().manual_seed(seed)
-    n = problem.num_customers
+    n = batch_size_n(problem, seed)
+    if problem.source == "uchoa":
+        return generate_uchoa(n, batch_size, g, problem.split).to(device)
     if problem.source == "japan-proxy":  # n of the 288 suppliers per episode, the factory as depot
         coords, demand_all, cap, km = _japan_proxy()
         pick = torch.rand(batch_size, coords.shape[0] - 1, generator=g).argsort(1)[:, :n] + 1

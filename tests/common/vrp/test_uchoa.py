@@ -1,0 +1,83 @@
+"""CVRPLIB-like instances (the X recipe) and training across sizes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import load_config
+from common.vrp import generate
+from common.vrp.files import FileInstance
+from common.vrp.generate import batch_size_n
+from common.vrp.uchoa import generate_uchoa
+from learner.trainer import Trainer
+from tests.helpers import small_config
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_the_recipe_and_the_test_time_frame(split: bool) -> None:
+    raw = generate_uchoa(60, 400, torch.Generator().manual_seed(3), split, raw=True)
+    inst = generate_uchoa(60, 400, torch.Generator().manual_seed(3), split)
+    assert torch.equal(raw.demand, inst.demand) and torch.equal(raw.capacity, inst.capacity)
+    xy = raw.locs
+    assert xy.min() >= 0 and xy.max() <= 1000 and torch.equal(xy, xy.round())  # the integer grid
+    d = raw.demand[:, 1:]
+    assert (raw.demand[:, 0] == 0).all() and d.min() >= 1 and d.max() <= 100 and torch.equal(d, d.round())
+    # capacity: ceil(r * sum d / n) with r in [3, 25]; CVRP: at least the largest demand
+    r = raw.capacity * 60 / d.sum(1)
+    free = raw.capacity > d.max(1).values
+    assert (r[free] >= 3 - 1e-9).all() and (r[free] <= 25 + 60 / d.sum(1)[free] + 1e-9).all()
+    if not split:
+        assert (raw.capacity >= d.max(1).values).all()
+    # every instance in the frame a file gets at test time (FileInstance.normalised)
+    for i in range(0, 400, 37):
+        fi = FileInstance("x", xy[i].double().numpy(), raw.demand[i].long().numpy(), int(raw.capacity[i]), split)
+        assert np.allclose(fi.normalised()[0], inst.locs[i].double().numpy(), atol=1e-6)
+    # the recipe's variety: unitary demands, large demands, depots at a corner and in the centre
+    assert bool((d == 1).all(1).any()) and bool((d.max(1).values > 50).any())
+    assert bool((xy[:, 0] == 0).all(1).any())  # an eccentric depot
+    assert bool((xy[:, 0] == 500).all(1).any())  # a central one
+
+
+def test_clustered_customers_are_close_to_their_seeds() -> None:
+    """Clustered instances have far shorter nearest-neighbour distances than uniform ones."""
+    raw = generate_uchoa(100, 300, torch.Generator().manual_seed(5), False, raw=True)
+    c = raw.locs[:, 1:]
+    nn = torch.cdist(c, c).add(torch.eye(100) * 1e9).min(-1).values.mean(-1)  # mean nearest-neighbour distance
+    uniform_nn = 0.5 * 1000 / math.sqrt(100)  # the expectation for 100 uniform points on the square
+    assert float(nn.max()) > 0.8 * uniform_nn and float(nn.min()) < 0.4 * uniform_nn
+
+
+def test_one_size_per_batch_drawn_from_its_seed() -> None:
+    p = load_config("general-cvrp").problem
+    sizes = {batch_size_n(p, s) for s in range(200)}
+    assert min(sizes) >= 20 and max(sizes) <= 100 and len(sizes) > 40
+    a, b = generate(p, 4, 11), generate(p, 4, 11)
+    assert a.num_nodes == batch_size_n(p, 11) + 1 and torch.equal(a.locs, b.locs)
+    fixed = load_config("kool-cvrp20").problem
+    assert {batch_size_n(fixed, s) for s in range(20)} == {20}
+
+
+def test_a_run_trains_across_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A small general-cvrp run: batches of several sizes pass the intake and train."""
+    import learner.sources as sources
+
+    cfg = small_config("general-cvrp", epochs=1)
+    cfg.problem.num_customers, cfg.problem.num_customers_max = 8, 16
+    seen: list[int] = []
+    real = sources.generate
+
+    def spy(problem, batch_size, seed, device="cpu"):  # type: ignore[no-untyped-def]
+        inst = real(problem, batch_size, seed, device)
+        seen.append(inst.num_nodes - 1)
+        return inst
+
+    monkeypatch.setattr(sources, "generate", spy)
+    rows = Trainer(cfg.validate(), tmp_path / "r", progress=False).run()
+    assert len(rows) == 1 and math.isfinite(rows[0]["val_cost"])
+    assert rows[0]["accepted_batches"] == cfg.train.batches_per_epoch
+    assert len(set(seen)) > 1 and all(8 <= n <= 16 for n in seen)  # training batches of several sizes
