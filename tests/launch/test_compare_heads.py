@@ -119,9 +119,8 @@ def test_sigterm_checkpoints_every_run_in_progress_and_leaves_no_worker(tmp_path
                          stderr=subprocess.STDOUT, text=True, env=ENV)
     runs = [tmp_path / "term" / f"{kind}-s0" for kind in ("quantum", "classical")]
     deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
-    while not all((r / "untrained.json").exists() for r in runs) and time.monotonic() < deadline:
-        time.sleep(0.5)
-    time.sleep(3)  # some steps into epoch 0
+    while not all((r / "progress.json").exists() for r in runs) and time.monotonic() < deadline:
+        time.sleep(0.5)  # each run has taken a step (the trainer's heartbeat): there is something to save
     workers = children(p.pid)
     p.send_signal(signal.SIGTERM)
     out, _ = p.communicate(timeout=300)
@@ -174,9 +173,8 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
                          stderr=subprocess.DEVNULL, env=ENV)
     runs = [tmp_path / "kill" / f"{kind}-s0" for kind in ("quantum", "classical")]
     deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
-    while not all((r / "untrained.json").exists() for r in runs) and time.monotonic() < deadline:
-        time.sleep(0.5)
-    time.sleep(3)
+    while not all((r / "progress.json").exists() for r in runs) and time.monotonic() < deadline:
+        time.sleep(0.5)  # each run has taken a step: there is something to save
     workers = children(p.pid)
     p.send_signal(signal.SIGKILL)
     p.wait(60)
