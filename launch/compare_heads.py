@@ -10,8 +10,10 @@ the same sampling stream and the same budget; all runs are evaluated each epoch 
 greedy validation set. Writes `runs/<id>/compare.csv` (one row per run and epoch),
 `runs/<id>/compare.png` (per-epoch validation cost of every run and the two means) and each
 run's own folder (config, metrics, checkpoints) under `runs/<id>/<kind>-s<k>/`, and
-`summary.json`: the final costs, baseline updates per run, Welch's t-test and the Mann-Whitney U
-test of the two kinds' final costs.
+`summary.json`: the final costs, curve means and baseline updates per run, Welch's t-test and the
+Mann-Whitney U test of the two kinds' final costs and curve means, and the verdict on the paper's
+claim (quantum heads converge as well as or faster) at a non-inferiority `--margin` (`report`).
+`--docs DIR` also writes the rows and curves for the docs (`write_docs`).
 
 A study runs in parts: Ctrl-C or SIGTERM checkpoints every run in progress, and `--resume
 --run-id ID` continues each run where it stopped (a larger `--epochs` extends them all). `--jobs J`
@@ -273,12 +275,54 @@ def final_costs(rows: list[dict[str, Any]], kind: str) -> list[float]:
     return [v for _, (_, v) in sorted(last.items())]
 
 
-def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical") -> dict[str, Any]:
-    """The final validation costs of kinds `a` and `b` compared: per-run values and baseline
-    updates, mean and sd, the difference of means with Welch's 95 % interval, Welch's t-test and
-    the Mann-Whitney U test (two-sided; with 4 runs a side the smallest possible p is 0.029)."""
+def curve_means(rows: list[dict[str, Any]], kind: str) -> list[float]:
+    """Each run's mean validation cost over its trained epochs (the area under its curve divided
+    by the epochs, untrained point left out), by seed: lower means it got there faster."""
+    by_seed: dict[int, list[float]] = {}
+    for r in rows:
+        if r["kind"] == kind and int(r["epoch"]) >= 0:
+            by_seed.setdefault(int(r["seed"]), []).append(float(r["val_cost"]))
+    return [statistics.fmean(v) for _, v in sorted(by_seed.items())]
+
+
+def two_samples(va: list[float], vb: list[float]) -> dict[str, Any]:
+    """mean(va) - mean(vb) with Welch's 95 % interval, Welch's t-test and the two-sided
+    Mann-Whitney U test (with 4 values a side the smallest possible p is 0.029)."""
     from scipy import stats as st
 
+    diff = statistics.fmean(va) - statistics.fmean(vb)
+    out: dict[str, Any] = {"difference": diff}
+    if len(va) > 1 and len(vb) > 1:
+        se2a, se2b = statistics.variance(va) / len(va), statistics.variance(vb) / len(vb)
+        se = (se2a + se2b) ** 0.5
+        dof = (se2a + se2b) ** 2 / ((se2a ** 2 / (len(va) - 1) + se2b ** 2 / (len(vb) - 1)) or float("inf"))
+        half = float(st.t.ppf(0.975, dof)) * se if se > 0 else 0.0
+        out["difference_ci95"] = [diff - half, diff + half]
+        out["welch_p"] = float(st.ttest_ind(va, vb, equal_var=False).pvalue) if se > 0 else 1.0
+        out["mann_whitney_p"] = float(st.mannwhitneyu(va, vb, alternative="two-sided").pvalue)
+    return out
+
+
+def verdict(test: dict[str, Any], margin: float) -> str:
+    """Non-inferiority of `a` against `b` (lower is better) from the 95 % interval of
+    mean(a) - mean(b): "supported" when its upper end is below +margin (a is at worst `margin`
+    worse), "contradicted" when its lower end is above 0 (a is worse, with 95 % confidence) and
+    the interval reaches past the margin, "undecided" otherwise (too few runs, or too wide)."""
+    if "difference_ci95" not in test:
+        return "undecided"
+    lo, hi = test["difference_ci95"]
+    if hi < margin:
+        return "supported"
+    return "contradicted" if lo > 0 else "undecided"
+
+
+def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical",
+           margin_pct: float = 1.0) -> dict[str, Any]:
+    """Kinds `a` and `b` compared: per-run final validation costs, curve means and baseline
+    updates, mean and sd; both tested (`two_samples`), and the claim "`a` converges as well as or
+    faster than `b`" judged (`verdict`) at a margin of `margin_pct` % of `b`'s mean final cost:
+    on the final costs ("as well as") and on the curve means ("as fast as"). The claim as a whole
+    is supported when both are, contradicted when either is, undecided otherwise."""
     out: dict[str, Any] = {}
     for kind in (a, b):
         v = final_costs(rows, kind)
@@ -287,19 +331,18 @@ def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical")
             if r["kind"] == kind and int(r["epoch"]) >= 0:
                 updates[int(r["seed"])] = int(float(r["baseline_updates"]))
         out[kind] = {"final_val_cost": v, "mean": statistics.fmean(v), "sd": statistics.stdev(v) if len(v) > 1 else 0.0,
+                     "curve_mean": curve_means(rows, kind),
                      "baseline_updates": [updates.get(s, 0) for s in sorted(updates)]}
-    va, vb = out[a]["final_val_cost"], out[b]["final_val_cost"]
-    diff = out[a]["mean"] - out[b]["mean"]
-    out["difference"] = diff
-    if len(va) > 1 and len(vb) > 1:
-        welch = st.ttest_ind(va, vb, equal_var=False)
-        se2a, se2b = out[a]["sd"] ** 2 / len(va), out[b]["sd"] ** 2 / len(vb)
-        se = (se2a + se2b) ** 0.5
-        dof = (se2a + se2b) ** 2 / ((se2a ** 2 / (len(va) - 1) + se2b ** 2 / (len(vb) - 1)) or float("inf"))
-        half = float(st.t.ppf(0.975, dof)) * se if se > 0 else 0.0
-        out["difference_ci95"] = [diff - half, diff + half]
-        out["welch_p"] = float(welch.pvalue)
-        out["mann_whitney_p"] = float(st.mannwhitneyu(va, vb, alternative="two-sided").pvalue)
+    final = two_samples(out[a]["final_val_cost"], out[b]["final_val_cost"])
+    out.update(final)
+    margin = margin_pct / 100 * out[b]["mean"]
+    speed = two_samples(out[a]["curve_mean"], out[b]["curve_mean"])
+    judged = {"final": verdict(final, margin), "speed": verdict(speed, margin)}
+    overall = ("contradicted" if "contradicted" in judged.values()
+               else "supported" if set(judged.values()) == {"supported"} else "undecided")
+    out["curve_mean_test"] = speed
+    out["claim"] = {"statement": f"{a} heads converge as well as or faster than {b} heads",
+                    "margin_pct": margin_pct, "margin": margin, **judged, "overall": overall}
     return out
 
 
@@ -405,8 +448,35 @@ def study_folder(a: argparse.Namespace, prefix: str, csv_name: str) -> Path:
     return out
 
 
+DOC_COLUMNS = ["kind", "seed", "epoch", "val_cost", "baseline_updates"]
+
+
+def write_docs(rows: list[dict[str, Any]], folder: Path, title: str) -> None:
+    """`compare_heads.csv` (one row per kind, seed and epoch, DOC_COLUMNS; the untrained point is
+    epoch -1 with 0 updates) and `compare_heads.png` in `folder`, for the docs."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / "compare_heads.csv.tmp"
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(DOC_COLUMNS)
+        for r in sorted(rows, key=lambda r: (KINDS.index(r["kind"]), int(r["seed"]), int(r["epoch"]))):
+            updates = r.get("baseline_updates")
+            w.writerow([r["kind"], int(r["seed"]), int(r["epoch"]), r["val_cost"],
+                        int(float(updates)) if updates not in (None, "") else 0])
+    tmp.replace(folder / "compare_heads.csv")
+    plot(rows, folder / "compare_heads.png", title)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    a, overrides = study_args(build_parser(), argv)
+    ap = build_parser()
+    ap.add_argument("--margin", type=float, default=1.0,
+                    help="non-inferiority margin of the verdict, in %% of the classical mean final cost")
+    ap.add_argument("--docs", type=Path, default=None,
+                    help="also write compare_heads.csv (kind, seed, epoch, val_cost, baseline_updates) "
+                         "and compare_heads.png into this folder")
+    a, overrides = study_args(ap, argv)
+    if not 0 < a.margin < 100:
+        raise ConfigError(f"--margin must be a percentage in (0, 100), got {a.margin}")
     out = study_folder(a, "compare", "compare.csv")
     print(f"comparison folder: {out}" + (" (resumed)" if a.resume else ""), flush=True)
     t0 = time.perf_counter()
@@ -417,14 +487,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"stopped; every run checkpointed. Continue with: python -m launch.compare_heads --resume "
               f"--run-id {out.name} --runs-dir {a.runs_dir} (and the same options)")
         return 0
-    plot(rows, out / "compare.png", f"{a.preset}: quantum vs classical encoder heads, {a.seeds} seeds")
+    title = f"{a.preset}: quantum vs classical encoder heads, {a.seeds} seeds"
+    plot(rows, out / "compare.png", title)
+    if a.docs is not None:
+        write_docs(rows, a.docs, title)
     summary = summarize(rows)
     last = max(summary["quantum"])
     for kind in KINDS:
         m, s = summary[kind][last]
         m0, _ = summary[kind][-1]
         print(f"{kind:9s}: val cost {m0:.4f} untrained -> {m:.4f} ± {s:.4f} after {last + 1} epochs")
-    rep = report(rows)
+    rep = report(rows, margin_pct=a.margin)
     (out / "summary.json").write_text(json.dumps(rep, indent=1))
     for kind in KINDS:
         print(f"{kind:9s}: final {', '.join(f'{v:.4f}' for v in rep[kind]['final_val_cost'])}; "
@@ -433,6 +506,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         lo, hi = rep["difference_ci95"]
         print(f"quantum - classical: {rep['difference']:+.4f} (95 % CI {lo:+.4f} .. {hi:+.4f}); "
               f"Welch p = {rep['welch_p']:.3f}, Mann-Whitney p = {rep['mann_whitney_p']:.3f}")
+    claim = rep["claim"]
+    print(f"claim \"{claim['statement']}\" at a {a.margin:g} % margin ({claim['margin']:.4f}): final cost "
+          f"{claim['final']}, curve mean {claim['speed']}; overall {claim['overall']}")
     print(f"wrote {out / 'compare.csv'}, {out / 'compare.png'} and {out / 'summary.json'} "
           f"in {time.perf_counter() - t0:.0f} s")
     return 0

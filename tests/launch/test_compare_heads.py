@@ -5,13 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import math
+import statistics
 from pathlib import Path
 
 import pytest
 from scipy import stats
 
 from common.errors import ConfigError
-from launch.compare_heads import main, report
+from launch.compare_heads import main, report, two_samples, verdict, write_docs
 
 TINY = ["--seeds", "2", "--batches", "2", "--batch-size", "8", "--val-size", "16",
         "--set", "train.ttest_size=16", "--set", "model.embed_dim=16", "--set", "model.ff_hidden=16",
@@ -46,8 +47,13 @@ def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_pat
     assert summary["quantum"]["final_val_cost"] == [finals["quantum", s] for s in "01"]
     assert len(summary["classical"]["baseline_updates"]) == 2
     # a finished study resumed with the same epochs trains nothing more and reports the same
-    again = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume")
+    again = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume",
+                  "--docs", str(tmp_path / "docs"))
     assert costs(again) == costs(straight)
+    with (tmp_path / "docs" / "compare_heads.csv").open() as f:
+        docs = list(csv.DictReader(f))
+    assert sorted((r["kind"], r["seed"], r["epoch"], float(r["val_cost"])) for r in docs) == sorted(costs(straight))
+    assert summary["claim"]["overall"] in ("supported", "contradicted", "undecided")
 
 
 def test_finished_runs_carried_as_text_alone_report_the_same(tmp_path: Path) -> None:
@@ -81,6 +87,8 @@ def test_study_options_are_checked(tmp_path: Path) -> None:
         main([*TINY, "--runs-dir", str(tmp_path), "--resume"])
     with pytest.raises(ConfigError, match="--jobs"):
         main([*TINY, "--runs-dir", str(tmp_path), "--jobs", "0"])
+    with pytest.raises(ConfigError, match="--margin"):
+        main([*TINY, "--runs-dir", str(tmp_path), "--margin", "0"])
 
 
 def test_report_tests_the_final_costs_against_scipy() -> None:
@@ -100,6 +108,72 @@ def test_report_tests_the_final_costs_against_scipy() -> None:
     assert math.isclose(rep["mann_whitney_p"], 2 / 70)
     lo, hi = rep["difference_ci95"]
     assert lo < rep["difference"] < hi < 0
+
+
+def rows_of(curves: dict[str, list[list[float]]]) -> list[dict[str, float | int | str]]:
+    """Study rows from per-kind, per-seed validation curves (untrained point 9.0)."""
+    rows: list[dict[str, float | int | str]] = []
+    for kind, runs in curves.items():
+        for s, curve in enumerate(runs):
+            rows.append({"kind": kind, "seed": s, "epoch": -1, "val_cost": 9.0, "baseline_updates": ""})
+            rows += [{"kind": kind, "seed": s, "epoch": e, "val_cost": v, "baseline_updates": e}
+                     for e, v in enumerate(curve)]
+    return rows
+
+
+def test_two_samples_interval_is_welchs_by_hand() -> None:
+    va, vb = [5.0, 5.2, 5.1, 4.9], [5.3, 5.4, 5.6, 5.25]
+    t = two_samples(va, vb)
+    # by hand: variances 0.016667 and 0.025625, Welch-Satterthwaite degrees of freedom
+    sa, sb = 0.05 / 3 / 4, (0.0875 ** 2 + 0.0125 ** 2 + 0.2125 ** 2 + 0.1375 ** 2) / 3 / 4
+    dof = (sa + sb) ** 2 / (sa ** 2 / 3 + sb ** 2 / 3)
+    half = stats.t.ppf(0.975, dof) * math.sqrt(sa + sb)
+    assert t["difference_ci95"] == pytest.approx([-0.3375 - half, -0.3375 + half])
+    # the interval excludes 0 exactly when Welch's two-sided p is below 0.05
+    assert (t["difference_ci95"][1] < 0) == (t["welch_p"] < 0.05)
+    assert "difference_ci95" not in two_samples([5.0], [5.1, 5.2])
+
+
+@pytest.mark.parametrize(("lo", "hi", "expected"), [
+    (-0.3, -0.1, "supported"),     # better, surely
+    (-0.1, 0.15, "supported"),     # at worst 0.15 worse, inside the margin of 0.2
+    (0.05, 0.15, "supported"),     # worse, but surely within the margin
+    (0.05, 0.4, "contradicted"),   # surely worse, and possibly by more than the margin
+    (-0.1, 0.4, "undecided"),      # too wide to say
+])
+def test_verdict_reads_the_interval_against_the_margin(lo: float, hi: float, expected: str) -> None:
+    assert verdict({"difference_ci95": [lo, hi]}, margin=0.2) == expected
+    assert verdict({"difference": lo}, margin=0.2) == "undecided"
+
+
+def test_the_claim_is_judged_on_final_costs_and_on_curve_means() -> None:
+    # quantum ends level with classical but gets there later: "as well as" holds, "as fast" fails
+    classical = [[7.0 + d, 6.0 + d, 5.0 + d] for d in (0.0, 0.02, -0.02, 0.01)]
+    slow = [[8.0 + d, 7.0 + d, 5.0 + d] for d in (0.01, -0.01, 0.02, 0.0)]
+    rep = report(rows_of({"quantum": slow, "classical": classical}), margin_pct=1.0)
+    assert rep["quantum"]["curve_mean"] == pytest.approx([sum(c) / 3 for c in slow])
+    assert rep["claim"]["margin"] == pytest.approx(0.01 * statistics.fmean(c[-1] for c in classical))
+    assert (rep["claim"]["final"], rep["claim"]["speed"], rep["claim"]["overall"]) == \
+        ("supported", "contradicted", "contradicted")
+    # the same curves a side: supported; one noisy run a side: undecided
+    rep = report(rows_of({"quantum": classical, "classical": classical}))
+    assert rep["claim"]["overall"] == "supported"
+    noisy = [[7.0, 6.0, 5.0], [7.5, 6.5, 6.0], [7.0, 6.0, 4.6], [7.2, 5.5, 5.4]]
+    rep = report(rows_of({"quantum": noisy, "classical": classical}))
+    assert rep["claim"]["final"] == "undecided"
+    assert rep["claim"]["overall"] == "undecided"
+
+
+def test_docs_rows_have_the_issues_columns(tmp_path: Path) -> None:
+    rows = rows_of({"quantum": [[6.0, 5.0]], "classical": [[6.5, 5.5]]})
+    write_docs(list(reversed(rows)), tmp_path, "t")
+    with (tmp_path / "compare_heads.csv").open() as f:
+        got = list(csv.reader(f))
+    assert got[0] == ["kind", "seed", "epoch", "val_cost", "baseline_updates"]
+    assert got[1:] == [["quantum", "0", "-1", "9.0", "0"], ["quantum", "0", "0", "6.0", "0"],
+                       ["quantum", "0", "1", "5.0", "1"], ["classical", "0", "-1", "9.0", "0"],
+                       ["classical", "0", "0", "6.5", "0"], ["classical", "0", "1", "5.5", "1"]]
+    assert (tmp_path / "compare_heads.png").stat().st_size > 0
 
 
 def test_sigterm_checkpoints_every_run_in_progress_and_leaves_no_worker(tmp_path: Path) -> None:
