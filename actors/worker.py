@@ -32,7 +32,7 @@ import zenoh
 from common.config import Config, config_from_dict
 from common.errors import ConfigError
 from common.model.policy import AttentionModel
-from common.quantum.remote import GatewayClient, attach_gateway
+from common.quantum.remote import GatewayCancelled, GatewayClient, attach_gateway
 from common.rerun_log import Recorder
 from common.vrp import generate, stream_seed
 from common.wire import keys
@@ -186,6 +186,7 @@ class Actor:
         """The QPU gateway client for the model's orientation (made once the configuration is known)."""
         if self.gateway is None and self.gateway_for is not None and self.cfg is not None:
             self.gateway = self.gateway_for(self.cfg.model.orientation)
+            self.gateway.cancel = self.stop  # a stop ends the batch in flight at the gateway
             if self.recorder.enabled:
                 path = f"actors/{self.o.actor_id}/gateway"
 
@@ -298,7 +299,11 @@ class Actor:
                 if seq % o.weights_every == 0:
                     self.apply_pending()
                 t2 = time.perf_counter()
-                batch = self.rollout(seq, sampler, bl_sampler)
+                try:
+                    batch = self.rollout(seq, sampler, bl_sampler)
+                except GatewayCancelled:
+                    log.info("stopping: batch %d abandoned at the gateway", seq)
+                    break
                 t3 = time.perf_counter()
                 pub.put(self.auth.seal(rollout_key, batch.encode()))
                 t4 = time.perf_counter()

@@ -9,7 +9,8 @@ expectation values from the gateway instead of the analytic path (inference only
 At most `max_inflight` jobs are outstanding at once (below the gateway's queue limit, 256 by
 default); a `busy` or `timeout` answer, or none at all (a gateway restarting), is retried with
 exponential backoff (50 ms doubling to 2 s; at most `retries` times and `timeout_s` seconds per
-job); any other error reply is a GatewayError. Jobs and
+job); any other error reply is a GatewayError. Setting the `cancel` event (an actor's stop)
+ends a batch in flight within a tenth of a second with GatewayCancelled. Jobs and
 replies carry the run's tag (common/wire/auth.py) when the run has a secret; a reply must answer
 the job's id with finite values of the job's shape.
 """
@@ -19,6 +20,8 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -43,6 +46,34 @@ class GatewayError(QrouteError):
     """The gateway answered with an error, or did not answer in time."""
 
 
+class GatewayCancelled(GatewayError):
+    """The client's `cancel` event was set while jobs were in flight."""
+
+
+class _Replies:
+    """One query's replies, handed over by a zenoh callback so that waiting for them can be cut
+    short (iterating zenoh's own channel blocks in native code, where no signal handler runs)."""
+
+    _END = object()
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+
+    def handler(self) -> zenoh.handlers.Callback[Any]:
+        return zenoh.handlers.Callback(self._q.put, lambda: self._q.put(self._END))
+
+    def next(self, cancel: threading.Event | None) -> Any:
+        """The next reply, None when the query is over; GatewayCancelled once `cancel` is set."""
+        while True:
+            if cancel is not None and cancel.is_set():
+                raise GatewayCancelled("gateway batch abandoned: the client is stopping")
+            try:
+                item = self._q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            return None if item is self._END else item
+
+
 class GatewayClient:
     _ids = itertools.count()
 
@@ -63,6 +94,7 @@ class GatewayClient:
         # called about once a second during a batch of jobs: (answered, total, seconds so far); the
         # actors show it in Rerun (a batch in flight at the gateway)
         self.on_progress: Callable[[int, int, float], None] | None = None
+        self.cancel: threading.Event | None = None  # set: the batch in flight ends with GatewayCancelled
 
     def evaluate(self, key_angles: torch.Tensor, query_angles: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -113,7 +145,10 @@ class GatewayClient:
             self.retried += 1
             delay = min(2.0, self.backoff_s * 2 ** (tries[i] - 1))
             log.info("gateway job %s: %s; retrying in %.2f s (%d/%d)", job_id, value, delay, tries[i], self.retries)
-            time.sleep(delay)
+            if self.cancel is not None and self.cancel.wait(delay):
+                raise GatewayCancelled("gateway batch abandoned: the client is stopping")
+            if self.cancel is None:
+                time.sleep(delay)
             todo.append(i)
         if self.on_progress is not None:
             self._progress(len(jobs), len(jobs), time.monotonic() - started)
@@ -131,11 +166,13 @@ class GatewayClient:
         job = QpuJob(job_id, self.layout, self.orientation, self.shots, self.deadline_ms,
                      key_angles.detach().double().cpu(), query_angles.detach().double().cpu(), self.client)
         payload = self.auth.seal(self.key, job.encode())
-        return job_id, self.session.get(self.key, payload=payload, timeout=self.timeout_s)
+        replies = _Replies()
+        self.session.get(self.key, replies.handler(), payload=payload, timeout=self.timeout_s)
+        return job_id, replies
 
-    def _collect(self, job_id: str, handle: Any, shape: tuple[int, ...]) -> tuple[str, Any]:
+    def _collect(self, job_id: str, replies: _Replies, shape: tuple[int, ...]) -> tuple[str, Any]:
         """("ok", (values, stderr, stats)) or ("retry", why); GatewayError for a final error."""
-        for r in handle:
+        while (r := replies.next(self.cancel)) is not None:
             if r.ok is None:
                 continue
             try:

@@ -413,3 +413,26 @@ def test_hardware_episode_call_counts(tmp_path) -> None:
     assert fact["state_circuits"] == 180 and fact["circuit_runs"] == 720  # 4 settings per state
     assert fact["calls"] == 24 and fact["rounds"] == 2 and fact["placements_per_call"] == 15
     assert fact["calls"] == -(-fact["circuit_runs"] // (15 * 2))
+
+
+def test_a_stopping_client_abandons_its_batch_in_flight() -> None:
+    """An actor stopped while the gateway holds its jobs ends its batch at once with
+    GatewayCancelled, not after the job timeout (nor, as before, a SIGKILL from its supervisor)."""
+    from common.quantum.remote import GatewayCancelled, GatewayClient
+
+    port = free_port()
+    held: list[object] = []  # the gateway that never answers: queries kept open, unanswered
+    got = threading.Event()
+    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, \
+            open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
+        q = gs.declare_queryable(keys.qpu_jobs("slow"), lambda query: (held.append(query), got.set()))
+        time.sleep(0.3)
+        client = GatewayClient(cs, "slow", "4q", "QK", 100, timeout_s=30.0)
+        client.cancel = threading.Event()
+        threading.Thread(target=lambda: got.wait(60) and client.cancel.set(), daemon=True).start()
+        job = _job("4q", heads=1, nodes=2)
+        with pytest.raises(GatewayCancelled, match="stopping"):
+            client.evaluate(job.keys, job.queries)
+        assert got.is_set() and len(held) == 1  # the job reached the gateway, and was still unanswered
+        held.clear()
+        q.undeclare()

@@ -160,6 +160,7 @@ def test_a_killed_gateway_is_restarted_and_the_actors_carry_on(tmp_path: Path) -
     out, _ = p.communicate(timeout=600)
     assert p.returncode == 0, out
     assert "gateway exited with code -9" in out and "gateway exited while the learner runs: restarting it" in out
+    assert "did not stop" not in out  # every role stopped when asked (an actor no longer waits out a gateway batch)
     stats = json.loads((ckdir / "learner_stats.json").read_text())
     assert stats["accepted"] == 24
     gw_log = (ckdir / "logs" / "gateway.log").read_text()
