@@ -9,7 +9,8 @@
 Writes one VRPLIB `.sol` per instance (validated, re-readable by vrplib) and `summary.csv` /
 `summary.json`: cost (file units and rounding), the reference cost and its source, the gap, and
 the time per instance. With `--polish pyvrp:S`, PyVRP's search runs S seconds from the policy's
-solution and `NAME.polished.sol` holds the better of the two; the summary reports the polished
+solution (SDVRP: two searches of S seconds, on the policy's own pieces and on capacity-sized ones;
+common/vrp/reference.py) and `NAME.polished.sol` holds the best; the summary reports the polished
 cost, gap and time apart from the policy's own (each `.sol` names the routes it holds).
 """
 

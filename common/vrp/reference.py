@@ -4,13 +4,20 @@ PyVRP has no split delivery. For SDVRP each demand is pre-split into capacity-si
 same location (plus a remainder): every PyVRP solution of that CVRP is a feasible SDVRP solution,
 so its cost is an upper bound on the SDVRP optimum, not the optimum itself.
 
-`polish` starts PyVRP's search from the policy's own solution and keeps the better of the two
-(costs recomputed by the independent validator). For SDVRP the policy's routes are first mapped
-onto the same pieces: a customer's full-load pieces become out-and-back trips and its remaining
-piece takes the place of the policy's largest delivery to it (its other visits are dropped), so a
-route may start over capacity, which PyVRP's penalties repair. The polished routes therefore
-split a demand only into capacity-sized loads and one remainder; the policy's other splits are
-kept only when the policy's routes win.
+`polish` starts PyVRP's search from the policy's own solution and keeps the best it has
+(costs recomputed by the independent validator). For SDVRP it runs two searches of the given time:
+- on the policy's own pieces (split-aware): each of the policy's deliveries becomes a client at its
+  customer's location with that amount, so the warm start is exactly the policy's solution and
+  the search may move, reorder and merge the policy's splits (two pieces of a customer on one
+  route are one visit) but not make new ones. PyVRP's routes are then written as actions under the
+  env's delivery rule (each visit delivers min(left, load)) by `to_actions`: routes turned so that
+  their split customers come last, routes without splits first, visits with nothing left to
+  deliver dropped, and any demand still unserved added at the ends of routes with load to spare
+  (or by trips of its own);
+- on capacity-sized pieces (full loads plus one remainder per customer): the policy's routes are
+  mapped onto them (a customer's full-load pieces become out-and-back trips, its remaining piece
+  takes the place of the policy's largest delivery to it, its other visits are dropped), so a
+  route may start over capacity, which PyVRP's penalties repair.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import numpy as np
 import pyvrp
 from pyvrp.stop import MaxRuntime
 
-from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
+from common.vrp.validate import actions_to_routes, check_solution, edge_length, routes_to_actions
 
 
 @dataclass
@@ -78,21 +85,177 @@ def _model(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, rou
     return m
 
 
+Visit = tuple[int, int]  # (customer node, amount delivered there)
+
+
+def _search(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
+            time_limit: float, seed: int, initial: list[list[int]] | None) -> list[list[Visit]]:
+    """PyVRP's best routes over `pieces`, as visits, warm-started from `initial` (routes of piece
+    indices) if given."""
+    m = _model(coords, pieces, capacity, round_distances)
+    start = None if initial is None else pyvrp.Solution(m.data(), initial)
+    res = m.solve(MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False, initial_solution=start)
+    return [r for r in (_route_visits(route, pieces) for route in res.best.routes()) if r]
+
+
 def _solve(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, round_distances: bool,
            time_limit: float, seed: int, start: list[int] | None) -> tuple[list[int], float]:
-    """PyVRP's best solution (actions, validated cost), warm-started from `start` actions if given."""
+    """PyVRP's best solution on one client per customer (CVRP) or capacity-sized pieces (SDVRP),
+    warm-started from `start` actions if given: (actions, validated cost)."""
     coords = np.asarray(coords, dtype=float)
     pieces = _pieces(demand, capacity, split)
-    m = _model(coords, pieces, capacity, round_distances)
-    initial = None
-    if start is not None:
-        initial = pyvrp.Solution(m.data(), warm_start(start, demand, capacity, pieces))
-    res = m.solve(MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False, initial_solution=initial)
-    routes = [_route_nodes(route, pieces) for route in res.best.routes()]
+    initial = None if start is None else warm_start(start, demand, capacity, pieces)
+    routes = [[c for c, _ in r] for r in _search(coords, pieces, capacity, round_distances, time_limit, seed, initial)]
     # Full-load trips first, so the validator's greedy delivery rule delivers exactly the pieces.
     routes.sort(key=lambda r: 0 if len(r) == 1 else 1)
-    actions = routes_to_actions([r for r in routes if r])
+    actions = routes_to_actions(routes)
     return actions, check_solution(coords, demand, capacity, actions, split, round_distances)
+
+
+def _solve_own_pieces(coords: np.ndarray, demand: np.ndarray, capacity: int, round_distances: bool,
+                      time_limit: float, seed: int, start: list[int]) -> tuple[list[int], float]:
+    """The split-aware SDVRP search: PyVRP on the policy's own deliveries (`own_pieces`)."""
+    coords = np.asarray(coords, dtype=float)
+    pieces, initial = own_pieces(start, demand, capacity)
+    routes = _search(coords, pieces, capacity, round_distances, time_limit, seed, initial)
+    actions = to_actions(routes, coords, demand, capacity, round_distances)
+    return actions, check_solution(coords, demand, capacity, actions, True, round_distances)
+
+
+def own_pieces(actions: list[int], demand: np.ndarray, capacity: int
+               ) -> tuple[list[tuple[int, int]], list[list[int]]]:
+    """The policy's deliveries under the env's rule as (node, amount) pieces, and its routes as
+    routes of piece indices (in visit order: the warm start that is the policy's solution)."""
+    remaining = np.asarray(demand, dtype=float).copy()
+    pieces: list[tuple[int, int]] = []
+    routes: list[list[int]] = []
+    for route in actions_to_routes(actions):
+        load = float(capacity)
+        ks = []
+        for c in route:
+            amount = min(remaining[c], load)
+            remaining[c] -= amount
+            load -= amount
+            if amount > 0:
+                ks.append(len(pieces))
+                pieces.append((c, int(round(amount))))
+        if ks:
+            routes.append(ks)
+    return pieces, routes
+
+
+def to_actions(routes: list[list[Visit]], coords: np.ndarray, demand: np.ndarray, capacity: int,
+               round_distances: bool) -> list[int]:
+    """Routes planned as visits (customer, amount; amounts summing to each demand, each route
+    within the capacity) as actions under the env's rule: each visit delivers min(left, load).
+
+    Under that rule every visit but a customer's last delivers less than the customer has left,
+    so it must empty the vehicle: it ends a full route. Each split customer with k visits thus
+    needs k - 1 full routes that end at it: matched (augmenting paths) among the full routes whose
+    first or last visit it is, the route turned to end there (a turned route costs the same); the
+    routes then go in an order where those come before the customer's other visit (topological,
+    a cycle broken at the route with the fewest unmet predecessors). The rule then reproduces
+    the plan exactly where this succeeds; elsewhere visits with nothing left are dropped and
+    demand left unserved goes to the ends of later routes with load to spare (or to trips of
+    its own), which may cost more: the caller compares costs."""
+    remaining = np.asarray(demand, dtype=float).copy()
+    out: list[list[int]] = []
+    spare: list[float] = []
+    for r in _arrange(routes, capacity):
+        load, kept = float(capacity), []
+        for c, _ in r:
+            if remaining[c] > 0 and load > 0:
+                amount = min(remaining[c], load)
+                remaining[c] -= amount
+                load -= amount
+                kept.append(c)
+        if kept:
+            out.append(kept)
+            spare.append(load)
+
+    def d(a: int, b: int) -> float:
+        return edge_length(coords[a], coords[b], round_distances)
+
+    # What the rule left unserved goes at the end of a route with load to spare that comes after
+    # the customer's last visit (so it finds exactly its leftover there), else on a trip of its own.
+    for c in np.nonzero(remaining > 0)[0].tolist():
+        after = max((k for k, r in enumerate(out) if c in r), default=0)
+        while remaining[c] > 0:
+            fits = [k for k in range(after, len(out)) if spare[k] > 0 and out[k][-1] != c]
+            if fits:
+                k = min(fits, key=lambda k: d(out[k][-1], c) + d(c, 0) - d(out[k][-1], 0))
+                out[k].append(c)
+            else:
+                k = len(out)
+                out.append([c])
+                spare.append(float(capacity))
+            amount = min(remaining[c], spare[k])
+            remaining[c] -= amount
+            spare[k] -= amount
+    return routes_to_actions(out)
+
+
+def _arrange(routes: list[list[Visit]], capacity: int) -> list[list[Visit]]:
+    """The routes turned and ordered for the env's rule (see `to_actions`)."""
+    visits: dict[int, list[int]] = {}
+    for i, r in enumerate(routes):
+        for c, _ in r:
+            visits.setdefault(c, []).append(i)
+    need = {c: len(rs) - 1 for c, rs in visits.items() if len(rs) > 1}
+    full = [sum(a for _, a in r) >= capacity for r in routes]
+    ends = {i: [x for x in dict.fromkeys((r[0][0], r[-1][0])) if x in need] for i, r in enumerate(routes) if full[i]}
+    end_at = _match_ends(ends, need)
+    turned = [r[::-1] if i in end_at and r[-1][0] != end_at[i] else r for i, r in enumerate(routes)]
+    before: dict[int, set[int]] = {i: set() for i in range(len(routes))}  # route -> routes that must precede it
+    for i, c in end_at.items():
+        for j in visits[c]:
+            if j != i and end_at.get(j) != c:
+                before[j].add(i)
+    return [turned[i] for i in _topological(before)]
+
+
+def _match_ends(ends: dict[int, list[int]], need: dict[int, int]) -> dict[int, int]:
+    """A maximum assignment of routes to customers (route i to one of `ends[i]`, customer c to at
+    most `need[c]` routes) by augmenting paths: route -> the customer it ends at."""
+    of: dict[int, list[int]] = {c: [] for c in need}  # customer -> routes assigned to it
+    end_at: dict[int, int] = {}
+
+    def place(i: int, seen: set[int]) -> bool:
+        for c in ends[i]:
+            if c in seen:
+                continue
+            seen.add(c)
+            if len(of[c]) < need[c]:
+                of[c].append(i)
+                end_at[i] = c
+                return True
+            for j in list(of[c]):  # move a route already at c to another of its ends
+                of[c].remove(j)
+                if place(j, seen):
+                    of[c].append(i)
+                    end_at[i] = c
+                    return True
+                of[c].append(j)
+                end_at[j] = c
+        return False
+
+    for i in ends:
+        place(i, set())
+    return end_at
+
+
+def _topological(before: dict[int, set[int]]) -> list[int]:
+    """The routes in an order that puts each after the routes in its `before` set, where there
+    is one; a cycle is broken at the route with the fewest predecessors not yet placed."""
+    left = {i: set(b) for i, b in before.items()}
+    order: list[int] = []
+    while left:
+        i = min(left, key=lambda i: (len(left[i]), i))
+        order.append(i)
+        del left[i]
+        for b in left.values():
+            b.discard(i)
+    return order
 
 
 def solve_pyvrp(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool,
@@ -107,15 +270,27 @@ def solve_pyvrp(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bo
 
 def polish(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, round_distances: bool,
            actions: list[int], time_limit: float, seed: int = 0) -> Polished:
-    """PyVRP's search for `time_limit` seconds from the policy's `actions`; the better of the two."""
+    """PyVRP's search for `time_limit` seconds from the policy's `actions` (SDVRP: two searches,
+    on the policy's own pieces and on capacity-sized ones); the best of the policy's and theirs."""
     own = check_solution(coords, demand, capacity, actions, split, round_distances)
-    try:
-        found, cost = _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions)
-    except Exception as exc:  # an infeasible PyVRP answer (never seen): keep the policy's routes, say why
-        return Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s failed: {exc})")
-    if cost < own - 1e-9:
-        return Polished(found, cost, True, f"pyvrp {time_limit:g}s polish of the policy's routes")
-    return Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s found none shorter)")
+    best = Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s found none shorter)")
+    searches = [("", lambda: _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions))]
+    if split:
+        searches = [(" on the policy's own pieces", lambda: _solve_own_pieces(
+            coords, demand, capacity, round_distances, time_limit, seed, actions)),
+            (" on capacity-sized pieces", searches[0][1])]
+    failed = []
+    for what, search in searches:
+        try:
+            found, cost = search()
+        except Exception as exc:  # an infeasible PyVRP answer (never seen): keep what we have, say why
+            failed.append(f"pyvrp {time_limit:g}s{what} failed: {exc}")
+            continue
+        if cost < best.cost - 1e-9:
+            best = Polished(found, cost, True, f"pyvrp {time_limit:g}s polish{what} of the policy's routes")
+    if failed and not best.improved:
+        best.source = f"the policy's routes ({'; '.join(failed)})"
+    return best
 
 
 def warm_start(actions: list[int], demand: np.ndarray, capacity: int, pieces: list[tuple[int, int]]
@@ -149,12 +324,15 @@ def warm_start(actions: list[int], demand: np.ndarray, capacity: int, pieces: li
     return extra + [r for r in placed if r] + missing
 
 
-def _route_nodes(route: pyvrp.Route, pieces: list[tuple[int, int]]) -> list[int]:
-    """Customer nodes of a PyVRP route. Client activity idx is the client's index (0-based, depots excluded)."""
-    out: list[int] = []
+def _route_visits(route: pyvrp.Route, pieces: list[tuple[int, int]]) -> list[Visit]:
+    """A PyVRP route's visits; two pieces of one customer in a row are one visit. Client activity
+    idx is the client's index (0-based, depots excluded)."""
+    out: list[Visit] = []
     for act in route:
         if act.is_client():
-            node = pieces[act.idx][0]
-            if not out or out[-1] != node:  # two pieces of one customer in a row: one visit
-                out.append(node)
+            node, amount = pieces[act.idx]
+            if out and out[-1][0] == node:
+                out[-1] = (node, out[-1][1] + amount)
+            else:
+                out.append((node, amount))
     return out

@@ -10,7 +10,7 @@ import pytest
 import pyvrp
 
 from common.vrp.files import read_instance
-from common.vrp.reference import _model, _pieces, polish, warm_start
+from common.vrp.reference import _model, _pieces, own_pieces, polish, to_actions, warm_start
 from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
 from tests.common.vrp.test_bruteforce import cvrp_optimum, sdvrp_optimum, tiny
 
@@ -92,3 +92,85 @@ def test_pieces_of_one_customer_in_a_row_are_one_visit() -> None:
     routes = actions_to_routes(pol.actions)
     assert sum(r.count(1) for r in routes) == 4 and all(r.count(1) <= 1 for r in routes)
     assert pol.cost == pytest.approx(check_solution(c, d, 10, pol.actions, True))
+
+
+def chopped(order: list[int], d: np.ndarray, cap: int) -> list[int]:
+    """A split solution: one tour through `order`, back to the depot whenever the vehicle is empty."""
+    start, rem, load = [], d.astype(float).copy(), float(cap)
+    for node in order:
+        while rem[node] > 0:
+            if load == 0:
+                start.append(0)
+                load = float(cap)
+            start.append(node)
+            x = min(rem[node], load)
+            rem[node] -= x
+            load -= x
+    start.append(0)
+    return start
+
+
+def split_rich(seed: int, n: int = 5, cap: int = 9) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Demands of 5-7 for a capacity of 9 (splits pay) and a chopped tour in a random order."""
+    rng = np.random.default_rng(seed)
+    c = rng.random((n + 1, 2))
+    d = rng.integers(5, 8, n + 1)
+    d[0] = 0
+    return c, d, chopped(rng.permutation(np.arange(1, n + 1)).tolist(), d, cap)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_policys_own_plan_turned_and_shuffled_is_rewritten_at_its_own_cost(seed: int) -> None:
+    """The env's rule fixes what each visit delivers; a plan's routes given in any order and
+    direction are put back into one the rule reproduces (same visits, same cost)."""
+    c, d, start = split_rich(seed, n=4 + seed % 5)
+    pieces, routes = own_pieces(start, d, 9)
+    assert all(sum(a for cu, a in pieces if cu == i) == d[i] for i in range(1, len(d)))
+    plan = [[pieces[k] for k in r] for r in routes]
+    rng = np.random.default_rng(seed)
+    rng.shuffle(plan)
+    plan = [r[::-1] if rng.random() < 0.5 else r for r in plan]
+    actions = to_actions(plan, c, d, 9, False)
+    assert check_solution(c, d, 9, actions, True) == pytest.approx(check_solution(c, d, 9, start, True), abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_any_feasible_plan_becomes_valid_actions(seed: int) -> None:
+    """Random splits packed into random routes (no order the rule reproduces need exist): the
+    actions are valid, deliver everything and visit only the plan's customers."""
+    rng = np.random.default_rng(100 + seed)
+    n, cap = 6, 10
+    c = rng.random((n + 1, 2))
+    d = rng.integers(1, 16, n + 1)
+    d[0] = 0
+    parts = []
+    for i in range(1, n + 1):
+        cuts = sorted(rng.choice(np.arange(1, d[i]), size=min(int(d[i]) - 1, rng.integers(0, 3)), replace=False)) \
+            if d[i] > 1 else []
+        parts += [(i, int(b - a)) for a, b in zip([0, *cuts], [*cuts, int(d[i])])]
+    rng.shuffle(parts)
+    plan: list[list[tuple[int, int]]] = []
+    for piece in parts:  # first fit, routes in random order
+        for r in plan:
+            if sum(a for _, a in r) + piece[1] <= cap and r[-1][0] != piece[0]:
+                r.append(piece)
+                break
+        else:
+            plan.append([piece])
+    actions = to_actions(plan, c, d, cap, False)
+    check_solution(c, d, cap, actions, True)  # raises if infeasible
+    assert set(actions) - {0} == set(range(1, n + 1))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_split_aware_polish_goes_below_what_unsplit_pieces_can_reach(seed: int) -> None:
+    """With demands of 5-7 and a capacity of 9 the capacity-sized pieces are whole demands, so
+    that search cannot beat the CVRP optimum; the search on the policy's own pieces can."""
+    c, d, start = split_rich(seed)
+    cvrp, _ = cvrp_optimum(c, d, 9)
+    opt = sdvrp_optimum(c, d, 9)
+    assert opt < cvrp - 1e-6  # splits pay here
+    pol = polish(c, d, 9, True, False, start, 0.2, seed)
+    assert pol.improved and "own pieces" in pol.source
+    assert opt - 1e-9 <= pol.cost < cvrp - 1e-6
+    assert check_solution(c, d, 9, pol.actions, True) == pytest.approx(pol.cost)
