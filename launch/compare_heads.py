@@ -166,30 +166,28 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
             os.kill(p.pid, signal.SIGTERM)
 
 
-def _interrupt_on_sigterm() -> None:
-    """SIGTERM ends the study like Ctrl-C (the main process and, through it, every worker)."""
-    def stop(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop)
-
-
 _STOPPING = False  # a worker told to stop starts no further run of the queue
 _PARENT: int | None = None  # a worker's parent, the study's process
 
 
-def _worker_init() -> None:
-    """A parallel worker: SIGTERM ends its run like Ctrl-C (the trainer checkpoints on the way out)
-    and every run still queued for it returns at once, untrained."""
+def _interrupt_on_sigterm(worker: bool = False) -> None:
+    """SIGTERM ends the study like Ctrl-C: the main process (and, through it, every worker), or a
+    parallel worker's run (the trainer checkpoints on the way out), after which every run still
+    queued for that worker returns at once, untrained."""
     def stop(signum: int, frame: Any) -> None:
         global _STOPPING
-        _STOPPING = True
+        _STOPPING = _STOPPING or worker
         raise KeyboardInterrupt
 
+    signal.signal(signal.SIGTERM, stop)
+
+
+def _worker_init() -> None:
+    """A parallel worker: stops on SIGTERM (`_interrupt_on_sigterm`) and with its study's process."""
     global _PARENT
     _PARENT = os.getppid()
     setup_logging()  # a spawned worker starts with none: its runs' progress lines would be lost
-    signal.signal(signal.SIGTERM, stop)
+    _interrupt_on_sigterm(worker=True)
     _term_with_parent()
 
 

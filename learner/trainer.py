@@ -91,7 +91,7 @@ class Trainer:
                 if fresh:  # the epoch's clock starts with its first batch (not while actors start)
                     core.begin_epoch()
                     self.log.begin(r.started)
-                    self.beat.begin(core.epoch, core.epoch_steps)
+                    self.beat.begin(core.epoch_steps)
                     fresh = False
                 s = core.update(r)
                 src.after_step(r, s)
@@ -301,7 +301,7 @@ class Heartbeat:
         self._end_t0: float | None = None
         self.last_epoch_end_s: float | None = None
 
-    def begin(self, epoch: int, done: int) -> None:
+    def begin(self, done: int) -> None:
         self._t0 = self._logged = time.monotonic()
         self._first = done
 

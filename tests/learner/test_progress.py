@@ -28,7 +28,7 @@ def test_heartbeat_rate_and_time_left(tmp_path: Path, monkeypatch: pytest.Monkey
     monkeypatch.setattr(trainer_mod.time, "monotonic", clock)
     path = tmp_path / "progress.json"
     hb = Heartbeat(path, batches=100, batch_size=64, log_lines=True, every=2.0, log_every=30.0)
-    hb.begin(epoch=3, done=20)  # a resumed epoch: 20 batches were done before this clock started
+    hb.begin(done=20)  # a resumed epoch: 20 batches were done before this clock started
     clock.t += 10.0
     with caplog.at_level(logging.INFO, logger="learner.trainer"):
         hb.step(3, 40)  # 20 batches in 10 s: 2 per second, 60 left -> 30 s
