@@ -157,7 +157,8 @@ class Trainer:
                 log.error("config.toml not written (%s); the checkpoints hold the configuration", exc.strerror or exc)
         if self.resumed_from is not None:  # rows of epochs after the checkpoint (a crash in between) go
             self.log.write_metrics()
-        self.note_machine()
+        if self.core.epoch < self.cfg.train.epochs:  # a finished run only read trains on no machine
+            self.note_machine()
 
     def note_machine(self) -> None:
         """Append to `machines.json` the machine this part of the run trains on (model cards quote it)."""

@@ -47,9 +47,11 @@ def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_pat
     assert summary["quantum"]["final_val_cost"] == [finals["quantum", s] for s in "01"]
     assert len(summary["classical"]["baseline_updates"]) == 2
     # a finished study resumed with the same epochs trains nothing more and reports the same
+    machines = (tmp_path / "parallel" / "quantum-s0" / "machines.json").read_text()
     again = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume",
                   "--docs", str(tmp_path / "docs"))
     assert costs(again) == costs(straight)
+    assert (tmp_path / "parallel" / "quantum-s0" / "machines.json").read_text() == machines  # no machine trained it
     with (tmp_path / "docs" / "compare_heads.csv").open() as f:
         docs = list(csv.DictReader(f))
     assert sorted((r["kind"], r["seed"], r["epoch"], float(r["val_cost"])) for r in docs) == sorted(costs(straight))
