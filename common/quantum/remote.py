@@ -59,6 +59,15 @@ class _Replies:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
 
+    @classmethod
+    def of(cls, replies: list[Any]) -> _Replies:
+        """A query over with these replies (for tests of the client's intake)."""
+        r = cls()
+        for x in replies:
+            r._q.put(x)
+        r._q.put(cls._END)
+        return r
+
     def handler(self) -> zenoh.handlers.Callback[Any]:
         return zenoh.handlers.Callback(self._q.put, lambda: self._q.put(self._END))
 

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from actors.worker import Actor, ActorOptions
 from common.model.policy import AttentionModel, max_steps
-from common.quantum.remote import GatewayClient, GatewayError
+from common.quantum.remote import GatewayClient, GatewayError, _Replies
 from common.vrp import generate, stream_seed
 from common.wire import keys
 from common.wire.auth import RunAuth
@@ -446,7 +446,7 @@ def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> Non
         obj["error"] = 5
         body = msgpack.packb(obj, use_bin_type=True)
     try:
-        outcome, value = client._collect("j", [_Reply(AUTH.seal(JOBS, body))], (2, 5, 3))
+        outcome, value = client._collect("j", _Replies.of([_Reply(AUTH.seal(JOBS, body))]), (2, 5, 3))
     except GatewayError:
         assert how in ("values_shape", "bad")
         return
