@@ -39,6 +39,7 @@ from common.wire.protocol import LAYOUTS
 log = logging.getLogger(__name__)
 RETRYABLE = ("busy", "timeout")
 NO_ANSWER = "no answer from a QPU gateway"
+CANCELLED = "gateway batch abandoned: the client is stopping"
 PROGRESS_EVERY_S = 5.0  # a batch of jobs that takes longer logs its progress and an estimate this often
 
 
@@ -75,7 +76,7 @@ class _Replies:
         """The next reply, None when the query is over; GatewayCancelled once `cancel` is set."""
         while True:
             if cancel is not None and cancel.is_set():
-                raise GatewayCancelled("gateway batch abandoned: the client is stopping")
+                raise GatewayCancelled(CANCELLED)
             try:
                 item = self._q.get(timeout=0.1)
             except queue.Empty:
@@ -154,10 +155,10 @@ class GatewayClient:
             self.retried += 1
             delay = min(2.0, self.backoff_s * 2 ** (tries[i] - 1))
             log.info("gateway job %s: %s; retrying in %.2f s (%d/%d)", job_id, value, delay, tries[i], self.retries)
-            if self.cancel is not None and self.cancel.wait(delay):
-                raise GatewayCancelled("gateway batch abandoned: the client is stopping")
             if self.cancel is None:
                 time.sleep(delay)
+            elif self.cancel.wait(delay):
+                raise GatewayCancelled(CANCELLED)
             todo.append(i)
         if self.on_progress is not None:
             self._progress(len(jobs), len(jobs), time.monotonic() - started)

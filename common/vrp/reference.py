@@ -122,20 +122,31 @@ def _solve_own_pieces(coords: np.ndarray, demand: np.ndarray, capacity: int, rou
     return actions, check_solution(coords, demand, capacity, actions, True, round_distances)
 
 
-def own_pieces(actions: list[int], demand: np.ndarray, capacity: int
-               ) -> tuple[list[tuple[int, int]], list[list[int]]]:
-    """The policy's deliveries under the env's rule as (node, amount) pieces, and its routes as
-    routes of piece indices (in visit order: the warm start that is the policy's solution)."""
+def _delivered(routes: list[list[int]], demand: np.ndarray, capacity: int) -> list[list[float]]:
+    """What each visit of `routes` delivers under the env's rule (min of what is left and the load)."""
     remaining = np.asarray(demand, dtype=float).copy()
-    pieces: list[tuple[int, int]] = []
-    routes: list[list[int]] = []
-    for route in actions_to_routes(actions):
-        load = float(capacity)
-        ks = []
+    out = []
+    for route in routes:
+        load, amounts = float(capacity), []
         for c in route:
             amount = min(remaining[c], load)
             remaining[c] -= amount
             load -= amount
+            amounts.append(amount)
+        out.append(amounts)
+    return out
+
+
+def own_pieces(actions: list[int], demand: np.ndarray, capacity: int
+               ) -> tuple[list[tuple[int, int]], list[list[int]]]:
+    """The policy's deliveries under the env's rule as (node, amount) pieces, and its routes as
+    routes of piece indices (in visit order: the warm start that is the policy's solution)."""
+    pieces: list[tuple[int, int]] = []
+    routes: list[list[int]] = []
+    policy = actions_to_routes(actions)
+    for route, amounts in zip(policy, _delivered(policy, demand, capacity)):
+        ks = []
+        for c, amount in zip(route, amounts):
             if amount > 0:
                 ks.append(len(pieces))
                 pieces.append((c, int(round(amount))))
@@ -274,11 +285,14 @@ def polish(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, r
     on the policy's own pieces and on capacity-sized ones); the best of the policy's and theirs."""
     own = check_solution(coords, demand, capacity, actions, split, round_distances)
     best = Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s found none shorter)")
-    searches = [("", lambda: _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions))]
-    if split:
-        searches = [(" on the policy's own pieces", lambda: _solve_own_pieces(
-            coords, demand, capacity, round_distances, time_limit, seed, actions)),
-            (" on capacity-sized pieces", searches[0][1])]
+    def pieces_search() -> tuple[list[int], float]:
+        return _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions)
+
+    def own_search() -> tuple[list[int], float]:
+        return _solve_own_pieces(coords, demand, capacity, round_distances, time_limit, seed, actions)
+
+    searches = ([(" on the policy's own pieces", own_search), (" on capacity-sized pieces", pieces_search)]
+                if split else [("", pieces_search)])
     failed = []
     for what, search in searches:
         try:
@@ -303,15 +317,10 @@ def warm_start(actions: list[int], demand: np.ndarray, capacity: int, pieces: li
     of: dict[int, list[int]] = {}
     for k, (node, _) in enumerate(pieces):
         of.setdefault(node, []).append(k)
-    remaining = np.asarray(demand, dtype=float).copy()
     best: dict[int, tuple[float, int, int]] = {}  # customer -> (delivery, route, position)
     routes = actions_to_routes(actions)
-    for r, route in enumerate(routes):
-        load = float(capacity)
-        for p, c in enumerate(route):
-            amount = min(remaining[c], load)
-            remaining[c] -= amount
-            load -= amount
+    for r, (route, amounts) in enumerate(zip(routes, _delivered(routes, demand, capacity))):
+        for p, (c, amount) in enumerate(zip(route, amounts)):
             if c not in best or amount > best[c][0]:
                 best[c] = (amount, r, p)
     placed: list[list[int]] = [[] for _ in routes]
