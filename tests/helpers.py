@@ -3,7 +3,10 @@ finding its processes, waiting with a bound, reading its metrics and recordings.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import importlib
+import io
 import os
 import subprocess
 import sys
@@ -13,6 +16,7 @@ from pathlib import Path
 import torch
 
 from common.config import Config, load_config
+from common.errors import run_main
 from common.model.policy import AttentionModel
 from common.rerun_log import metric_path
 from common.vrp import generate
@@ -114,3 +118,18 @@ BAD_INSTANCES = {
 def run_module(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     """`python *args` in `cwd` (default: the repository), output captured."""
     return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def call_module(module: str, *args: str) -> subprocess.CompletedProcess:
+    """`python -m module *args` run in this process: `run_main(main, argv)`, which is what the
+    module's `__main__` runs, with the same exit code and printed output, and no Python and torch
+    start-up to pay. Log records go to pytest's capture, not to the returned stderr: a test of
+    logged warnings, of the working directory or of the process itself uses `run_module`."""
+    entry = importlib.import_module(module if "." in module else f"{module}.__main__")
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = run_main(entry.main, list(args))
+        except SystemExit as exc:  # argparse's own errors leave this way, as in the process
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess([module, *args], code, out.getvalue(), err.getvalue())

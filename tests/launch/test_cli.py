@@ -1,4 +1,8 @@
-"""Bad input to every entry point: one line on stderr starting `error:`, exit 2, no traceback."""
+"""Bad input to every entry point: one line on stderr starting `error:`, exit 2, no traceback.
+
+Each entry point is run once as a process (`python -m ...`: its `__main__` wiring and the exit code
+the shell sees); the other cases call the same `run_main(main, argv)` in this process (`call_module`).
+"""
 
 from __future__ import annotations
 
@@ -6,8 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import BAD_INSTANCES
+from tests.helpers import BAD_INSTANCES, call_module
 from tests.helpers import run_module as run
+
+# the cases run as processes: one per entry point
+AS_PROCESS = {"unknown preset", "checkpoint not found", "--max-inflight must be > 0", "--publish-every must be > 0",
+              "--rounds must be > 0"}
 
 
 @pytest.mark.parametrize(
@@ -37,7 +45,9 @@ def test_bad_input_one_line_exit_2(tmp_path: Path, checkpoint: Path, args: list[
     bad = tmp_path / "bad.vrp"
     bad.write_text(BAD_INSTANCES["negative"][0])
     args = [str(checkpoint) if a == "CKPT" else str(bad) if a == "BAD" else a for a in args]
-    r = run(*args, "--runs-dir", str(tmp_path)) if "launch.local" in args else run(*args)
+    if "launch.local" in args:
+        args += ["--runs-dir", str(tmp_path)]
+    r = run(*args) if needle in AS_PROCESS else call_module(*args[1:])
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and needle in lines[0], r.stderr

@@ -36,22 +36,20 @@ def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_pat
     # the two kinds differ (other heads), the two seeds differ (other data)
     finals = {(k, s): v for k, s, e, v in costs(straight) if e == "1"}
     assert len(set(finals.values())) == 4
-    # in two parts: one epoch, then --resume to two (each run continues from its checkpoint)
-    study(tmp_path, "parts", "--epochs", "1", "--threads", "1")
+    # in two parts: one epoch with two runs at once, one thread each (each run's weights as if trained
+    # alone on one thread), then --resume to two in this process (each run continues from its checkpoint)
+    study(tmp_path, "parts", "--epochs", "1", "--threads", "2", "--jobs", "2")
     parts = study(tmp_path, "parts", "--epochs", "2", "--threads", "1", "--resume")
     assert costs(parts) == costs(straight)
-    # two runs at once, one thread each: each run's weights as if trained alone on one thread
-    parallel = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2")
-    assert costs(parallel) == costs(straight)
-    summary = json.loads((tmp_path / "parallel" / "summary.json").read_text())
+    summary = json.loads((tmp_path / "parts" / "summary.json").read_text())
     assert summary["quantum"]["final_val_cost"] == [finals["quantum", s] for s in "01"]
     assert len(summary["classical"]["baseline_updates"]) == 2
     # a finished study resumed with the same epochs trains nothing more and reports the same
-    machines = (tmp_path / "parallel" / "quantum-s0" / "machines.json").read_text()
-    again = study(tmp_path, "parallel", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume",
+    machines = (tmp_path / "parts" / "quantum-s0" / "machines.json").read_text()
+    again = study(tmp_path, "parts", "--epochs", "2", "--threads", "2", "--jobs", "2", "--resume",
                   "--docs", str(tmp_path / "docs"))
     assert costs(again) == costs(straight)
-    assert (tmp_path / "parallel" / "quantum-s0" / "machines.json").read_text() == machines  # no machine trained it
+    assert (tmp_path / "parts" / "quantum-s0" / "machines.json").read_text() == machines  # no machine trained it
     with (tmp_path / "docs" / "compare_heads.csv").open() as f:
         docs = list(csv.DictReader(f))
     assert sorted((r["kind"], r["seed"], r["epoch"], float(r["val_cost"])) for r in docs) == sorted(costs(straight))

@@ -12,8 +12,8 @@ import pytest
 from common.vrp.files import read_instance, read_solution
 from common.vrp.validate import routes_to_actions
 from learner.trainer import Trainer
+from tests.helpers import call_module, small_config
 from tests.helpers import run_module as run
-from tests.helpers import small_config
 
 
 def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
@@ -22,8 +22,8 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     for f in ("A-n32-k5.vrp", "A-n32-k5.sol", "SD1.vrp", "P-n16-k8.vrp"):
         (inst_dir / f).write_bytes((data_dir / f).read_bytes())
     out = tmp_path / "out"
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir),
-            "--decode", "sample:4", "--out", str(out), "--reference", "pyvrp", "--pyvrp-time", "0.2")
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir),
+                    "--decode", "sample:4", "--out", str(out), "--reference", "pyvrp", "--pyvrp-time", "0.2")
     assert r.returncode == 0, r.stderr
     rows = (out / "summary.csv").read_text().splitlines()[1:]
     assert len(rows) == 3
@@ -37,8 +37,8 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
         assert float(ref) <= float(cost) + 1e-6  # PyVRP beats an untrained policy
         assert "pyvrp" in src and (("upper bound" in src) == fi.split)
         assert float(gap) == pytest.approx(100 * (float(cost) - float(ref)) / float(ref), rel=1e-3)
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
-            "--out", str(tmp_path / "o2"))
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
+                    "--out", str(tmp_path / "o2"))
     assert r.returncode == 0 and "A-n32-k5.sol (re-costed)" in (tmp_path / "o2" / "summary.csv").read_text()
 
 
@@ -50,8 +50,8 @@ def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Pa
     for f in ("A-n32-k5.vrp", "A-n32-k5.sol", "SD1.vrp"):
         (inst_dir / f).write_bytes((data_dir / f).read_bytes())
     out = tmp_path / "out"
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out", str(out),
-            "--polish", "pyvrp:0.2")
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out", str(out),
+                    "--polish", "pyvrp:0.2")
     assert r.returncode == 0, r.stderr
     with (out / "summary.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -74,8 +74,8 @@ def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Pa
     assert float(a["polished_cost"]) < float(a["cost"])  # an untrained policy is easy to improve
     summary = json.loads((out / "summary.json").read_text())
     assert summary["polish"] == "pyvrp:0.2" and summary["polish_improved"] >= 1
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out",
-            str(tmp_path / "o2"), "--polish", "ortools:1")
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out",
+                    str(tmp_path / "o2"), "--polish", "ortools:1")
     assert r.returncode == 2 and "--polish must be pyvrp:SECONDS" in r.stderr and not (tmp_path / "o2").exists()
 
 
@@ -164,13 +164,13 @@ def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, che
     costs = {}
     for decode in ("greedy", "greedy-aug:8", "sample-aug:16"):
         out = tmp_path / decode.replace(":", "-")
-        r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
-                "--decode", decode, "--reference", "none", "--out", str(out))
+        r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
+                        "--decode", decode, "--reference", "none", "--out", str(out))
         assert r.returncode == 0, r.stderr
         routes, stated = read_solution(out / "A-n32-k5.sol")
         costs[decode] = read_instance(data_dir / "A-n32-k5.vrp").cost(routes_to_actions(routes))
         assert costs[decode] == pytest.approx(stated)
     assert costs["greedy-aug:8"] <= costs["greedy"] + 1e-9
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
-            "sample-aug:12", "--out", str(tmp_path / "bad"))
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
+                    "sample-aug:12", "--out", str(tmp_path / "bad"))
     assert r.returncode == 2 and "multiple of 8" in r.stderr

@@ -19,7 +19,7 @@ from tests.helpers import ENV, ROOT, SMALL, metrics, wait_for
 def test_a_signal_stops_a_serial_run_with_a_checkpoint_and_resume_finishes_it(tmp_path: Path, sig: int) -> None:
     run = tmp_path / "r"
     args = [sys.executable, "-m", "launch.local", "--actors", "0", "--runs-dir", str(tmp_path), "--run-id", "r",
-            "--no-progress", "--no-rerun", *SMALL, "--epochs", "3", "--batches", "40"]
+            "--no-progress", "--no-rerun", *SMALL, "--epochs", "2", "--batches", "40"]
     p = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     wait_for(lambda: (run / "metrics.csv").exists(), timeout=600)  # the first epoch is done
     p.send_signal(sig)
@@ -35,5 +35,5 @@ def test_a_signal_stops_a_serial_run_with_a_checkpoint_and_resume_finishes_it(tm
                        cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     final = load_checkpoint(latest_checkpoint(run / "checkpoints"))
-    assert final["version"] == 120 and final["epoch"] == 3
-    assert [int(row["epoch"]) for row in metrics(run)] == [0, 1, 2]
+    assert final["version"] == 80 and final["epoch"] == 2
+    assert [int(row["epoch"]) for row in metrics(run)] == [0, 1]

@@ -22,14 +22,15 @@ from learner.trainer import Trainer
 from tests.helpers import small_config
 
 SMALL = ["model.embed_dim=64", "model.ff_hidden=128", "model.encoder_layers=2", "train.batches_per_epoch=40",
-         "train.batch_size=128", "train.lr=1e-3", "train.val_size=256", "train.ttest_size=512", "train.epochs=3"]
+         "train.batch_size=128", "train.lr=1e-3", "train.val_size=256", "train.ttest_size=512", "train.epochs=2"]
 
 
 def test_classical_policy_learns_kool_cvrp20(tmp_path: Path) -> None:
-    """kool-cvrp20 shrunk (d 64, 2 layers), 3 epochs x 40 batches x 128, t-test baseline, ~20 s here.
+    """kool-cvrp20 shrunk (d 64, 2 layers), 2 epochs x 40 batches x 128, t-test baseline.
 
     Measured 2026-12-13: greedy validation cost 12.69 untrained -> 7.65 after 15,360 episodes
-    (Kool's fully trained model: 6.40).
+    (Kool's fully trained model: 6.40); 2026-12-16: 12.69 -> 7.69 -> 7.62 in the 2 epochs tested here
+    (sampled cost 9.21 -> 8.19, one baseline update per epoch).
     """
     torch.set_num_threads(2)
     t = Trainer(load_config("kool-cvrp20", overrides=SMALL), tmp_path / "run", progress=False)
@@ -39,7 +40,7 @@ def test_classical_policy_learns_kool_cvrp20(tmp_path: Path) -> None:
     assert after < 0.75 * before, (before, after)
     assert rows[-1]["cost"] < rows[0]["cost"]
     assert rows[-1]["baseline_updates"] >= 1
-    assert (tmp_path / "run" / "metrics.csv").read_text().count("\n") == 4
+    assert (tmp_path / "run" / "metrics.csv").read_text().count("\n") == 3
 
 
 # --------------------------------------------------------------------------- one loop, two sources

@@ -130,7 +130,8 @@ def test_quantum_policy_learns() -> None:
     """The paper preset's quantum heads (shrunk: d 64, 2 layers x 4 quantum heads) train like classical ones.
 
     Measured 2026-12-13 (3 epochs x 40 x 128): greedy validation cost 23.62 -> 20.91 (-11.5 %); the same
-    budget with 4 classical heads: 23.33 -> 20.78 (-10.9 %).
+    budget with 4 classical heads: 23.33 -> 20.78 (-10.9 %). The test runs the first 2 of those epochs
+    (measured 2026-12-16: 23.66 -> 22.83 -> 21.09, 0.891 of the untrained cost).
     """
     from pathlib import Path
     from tempfile import TemporaryDirectory
@@ -140,7 +141,7 @@ def test_quantum_policy_learns() -> None:
 
     over = ["model.embed_dim=64", "model.ff_hidden=128", "model.encoder_layers=2", "model.quantum_heads=4",
             "model.decoder_heads=4", "train.batches_per_epoch=40", "train.batch_size=128", "train.lr=1e-3",
-            "train.val_size=256", "train.epochs=3", "train.lr_schedule=constant", "train.baseline=ttest",
+            "train.val_size=256", "train.epochs=2", "train.lr_schedule=constant", "train.baseline=ttest",
             "train.ttest_size=512"]
     torch.manual_seed(0)
     with TemporaryDirectory() as d:
