@@ -41,7 +41,7 @@ from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
-from launch.supervisor import Child, python_module, wait_port
+from launch.supervisor import Child, python_module, stop_all, wait_port
 from learner.checkpoint import checkpoint_files
 
 log = logging.getLogger("launch.local")
@@ -254,10 +254,7 @@ def _stop_roles(plan: Plan) -> None:
     if plan.learner.running:
         log.info("stopping the learner (it writes a final checkpoint)")
         plan.learner.stop(timeout=120.0)
-    for c in plan.actors:
-        c.stop(timeout=10.0)
-    if plan.gateway is not None:
-        plan.gateway.stop(timeout=10.0)
+    stop_all([*plan.actors, *([plan.gateway] if plan.gateway is not None else [])], timeout=10.0)
 
 
 def _keep_serving(viewer: Child | None, serve: bool) -> None:

@@ -87,13 +87,14 @@ class Child:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout: float = 10.0) -> int | None:
-        """SIGTERM, then SIGKILL after `timeout` seconds; the exit code."""
+    def stop(self, timeout: float = 10.0, deadline: float | None = None) -> int | None:
+        """SIGTERM, then SIGKILL after `timeout` seconds (or at `deadline`, a `time.monotonic()`
+        that several children share: `stop_all`); the exit code."""
         if self.proc is None:
             return None
         self.signal(signal.SIGTERM)
         try:
-            return self.proc.wait(timeout)
+            return self.proc.wait(timeout if deadline is None else max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop in %.0f s: killing it", self.name, timeout)
             self.proc.kill()
@@ -106,6 +107,16 @@ class Child:
             return ""
         errors = [x for x in lines if x.startswith("error:") or "Error" in x]
         return (errors or lines or [""])[-1]
+
+
+def stop_all(children: list[Child], timeout: float = 10.0) -> None:
+    """Stop several children at once: SIGTERM to each, then SIGKILL to those still running
+    `timeout` seconds later. N hung children take `timeout` to stop, not N times it."""
+    for c in children:
+        c.signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for c in children:
+        c.stop(timeout, deadline)
 
 
 def pids_matching(*needles: str) -> list[int]:

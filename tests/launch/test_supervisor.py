@@ -1,0 +1,59 @@
+"""launch.supervisor: stopping children that do not stop when asked."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from launch.supervisor import Child, stop_all
+from tests.helpers import wait_for
+
+# A child that ignores SIGTERM but writes, when it gets one, whether its sibling (pid on argv; 0 for
+# none) still existed at that moment. A sibling that was killed and reaped no longer exists.
+HUNG = r"""
+import os, signal, sys, time
+sibling, out = int(sys.argv[1]), sys.argv[2]
+def on_term(*_):
+    try:
+        os.kill(sibling, 0) if sibling else None
+        seen = "alive"
+    except ProcessLookupError:
+        seen = "gone"
+    with open(out, "w") as f:
+        f.write(seen)
+signal.signal(signal.SIGTERM, on_term)
+open(out + ".ready", "w").close()
+while True:
+    time.sleep(0.05)
+"""
+
+
+def _hung(tmp: Path, name: str, sibling: int) -> Child:
+    c = Child(name, [sys.executable, "-c", HUNG, str(sibling), str(tmp / name)], tmp / f"{name}.log")
+    c.start()
+    return c
+
+
+def test_hung_children_all_get_sigterm_before_any_is_killed(tmp_path: Path) -> None:
+    a = _hung(tmp_path, "a", 0)
+    wait_for(lambda: (tmp_path / "a.ready").exists(), 60)
+    b = _hung(tmp_path, "b", a.pid)
+    wait_for(lambda: (tmp_path / "b.ready").exists(), 60)
+    stop_all([a, b], timeout=1.0)
+    assert a.poll() == b.poll() == -9  # neither stopped on SIGTERM: both killed
+    # b was asked to stop while a still ran (one deadline for all), not after a's SIGKILL as a
+    # child-by-child stop does; its handler ran before it was killed
+    assert (tmp_path / "b").read_text() == "alive"
+
+
+def test_stopping_child_by_child_is_what_the_check_above_tells_apart(tmp_path: Path) -> None:
+    """The same pair stopped one after the other: b hears of it only when a is gone (the check
+    in the test above can fail)."""
+    a = _hung(tmp_path, "a", 0)
+    wait_for(lambda: (tmp_path / "a.ready").exists(), 60)
+    b = _hung(tmp_path, "b", a.pid)
+    wait_for(lambda: (tmp_path / "b.ready").exists(), 60)
+    for c in (a, b):
+        c.stop(timeout=1.0)
+    wait_for(lambda: (tmp_path / "b").exists(), 60)
+    assert (tmp_path / "b").read_text() == "gone"
