@@ -16,7 +16,7 @@ from common.model.policy import AttentionModel
 from common.vrp import generate, replay
 from learner.checkpoint import latest_checkpoint, load_checkpoint
 from learner.trainer import Trainer, policy_from_checkpoint
-from tests.helpers import run_module, small_config
+from tests.helpers import call_module, small_config
 
 HAS_CUDA = torch.cuda.is_available()
 
@@ -42,7 +42,7 @@ def test_devices_resolve_or_are_refused_clearly() -> None:
 
 @pytest.mark.skipif(HAS_CUDA, reason="this machine has CUDA")
 def test_an_absent_device_is_one_line_and_exit_2(tmp_path: Path) -> None:
-    r = run_module("-m", "launch.local", "--runs-dir", str(tmp_path), "--set", "train.device=cuda")
+    r = call_module("launch.local", "--runs-dir", str(tmp_path), "--set", "train.device=cuda")
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
     assert r.returncode == 2 and len(lines) == 1 and "no CUDA device here" in lines[0], r.stderr
     assert "Traceback" not in r.stderr and not any(tmp_path.iterdir())  # nothing written

@@ -14,7 +14,7 @@ from launch import eval as evaluate
 from launch.export import main as export
 from learner.checkpoint import load_checkpoint
 from learner.trainer import policy_from_checkpoint
-from tests.helpers import run_module
+from tests.helpers import call_module
 
 
 def test_export_ships_the_runs_weights_with_a_true_card(tmp_path: Path, checkpoint: Path) -> None:
@@ -49,10 +49,10 @@ def test_export_ships_the_runs_weights_with_a_true_card(tmp_path: Path, checkpoi
 
 
 def test_export_refuses_bad_input(tmp_path: Path, checkpoint: Path) -> None:
-    r = run_module("-m", "launch.export", str(checkpoint), "--name", "../x", "--out", str(tmp_path))
+    r = call_module("launch.export", str(checkpoint), "--name", "../x", "--out", str(tmp_path))
     assert r.returncode == 2 and "--name must be a plain folder name" in r.stderr
     not_ckpt = tmp_path / "notes.txt"
     not_ckpt.write_text("hello")
-    r = run_module("-m", "launch.export", str(not_ckpt), "--name", "x", "--out", str(tmp_path))
+    r = call_module("launch.export", str(not_ckpt), "--name", "x", "--out", str(tmp_path))
     assert r.returncode == 2 and "not a checkpoint" in r.stderr and "weights_only" not in r.stderr
     assert not (tmp_path / "x").exists()
