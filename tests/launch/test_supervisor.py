@@ -28,17 +28,20 @@ while True:
 """
 
 
-def _hung(tmp: Path, name: str, sibling: int) -> Child:
-    c = Child(name, [sys.executable, "-c", HUNG, str(sibling), str(tmp / name)], tmp / f"{name}.log")
-    c.start()
-    return c
+def _hung_pair(tmp: Path) -> tuple[Child, Child]:
+    """Two hung children, both ready; b watches a."""
+    pair = []
+    for name in ("a", "b"):
+        sibling = pair[0].pid if pair else 0
+        c = Child(name, [sys.executable, "-c", HUNG, str(sibling), str(tmp / name)], tmp / f"{name}.log")
+        c.start()
+        wait_for(lambda name=name: (tmp / f"{name}.ready").exists(), 60)
+        pair.append(c)
+    return pair[0], pair[1]
 
 
 def test_hung_children_all_get_sigterm_before_any_is_killed(tmp_path: Path) -> None:
-    a = _hung(tmp_path, "a", 0)
-    wait_for(lambda: (tmp_path / "a.ready").exists(), 60)
-    b = _hung(tmp_path, "b", a.pid)
-    wait_for(lambda: (tmp_path / "b.ready").exists(), 60)
+    a, b = _hung_pair(tmp_path)
     stop_all([a, b], timeout=1.0)
     assert a.poll() == b.poll() == -9  # neither stopped on SIGTERM: both killed
     # b was asked to stop while a still ran (one deadline for all), not after a's SIGKILL as a
@@ -49,10 +52,7 @@ def test_hung_children_all_get_sigterm_before_any_is_killed(tmp_path: Path) -> N
 def test_stopping_child_by_child_is_what_the_check_above_tells_apart(tmp_path: Path) -> None:
     """The same pair stopped one after the other: b hears of it only when a is gone (the check
     in the test above can fail)."""
-    a = _hung(tmp_path, "a", 0)
-    wait_for(lambda: (tmp_path / "a.ready").exists(), 60)
-    b = _hung(tmp_path, "b", a.pid)
-    wait_for(lambda: (tmp_path / "b.ready").exists(), 60)
+    a, b = _hung_pair(tmp_path)
     for c in (a, b):
         c.stop(timeout=1.0)
     wait_for(lambda: (tmp_path / "b").exists(), 60)
