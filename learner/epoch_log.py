@@ -7,6 +7,7 @@ intact and the next epoch writes again. Costs of km presets (japan-proxy) get km
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -46,14 +47,20 @@ class EpochLog:
         self._t0 = self._t_last = time.perf_counter()
         self._stats: list[StepStats] = []
         self._episodes = 0
+        # the epoch in progress before a resume (its steps, training and wall seconds): a resumed
+        # epoch's row covers all of its steps, not only those after the checkpoint
+        self._prior_train_s = self._prior_wall_s = 0.0
 
     # ------------------------------------------------------------------ within an epoch
-    def begin(self, started: float) -> None:
-        """A new epoch whose clock started at `started` (perf_counter)."""
+    def begin(self, started: float, new_epoch: bool = True) -> None:
+        """The epoch's clock (re)started at `started` (perf_counter): a new epoch, or (`new_epoch`
+        False) the rest of one a checkpoint carried part of."""
         self._t0 = started
         self._t_last = started
-        self._stats = []
-        self._episodes = 0
+        if new_epoch:
+            self._stats = []
+            self._episodes = 0
+            self._prior_train_s = self._prior_wall_s = 0.0
 
     def step(self, s: StepStats, episodes: int, version: int) -> None:
         self._stats.append(s)
@@ -68,21 +75,22 @@ class EpochLog:
             extra: dict[str, Any]) -> dict[str, Any]:
         """The epoch's metrics row from its steps; `extra` (the rollout source's counts) overrides."""
         stats = self._stats
-        train_s = max(self._t_last - self._t0, 1e-9)  # up to the last step: epoch-end work excluded
+        train_s = max(self._prior_train_s + self._t_last - self._t0, 1e-9)  # up to the last step: no epoch end
         n = max(1, len(stats))
 
         def mean(name: str) -> float:
-            return sum(getattr(s, name) for s in stats) / n
+            return sum(getattr(s, name) for s in stats) / n if stats else float("nan")
 
         cost = mean("cost")
         return {
             "epoch": epoch, "version": version, "cost": cost, "baseline_cost": mean("baseline_cost"),
             "win_rate": win, "loss": mean("loss"), "lr": learning_rate(self.cfg.train, epoch),
             "grad_norm": mean("grad_norm"), "baseline_updates": baseline_updates, "val_cost": val,
-            "instances_per_s": self._episodes / train_s, "epoch_s": time.perf_counter() - self._t0,
+            "instances_per_s": self._episodes / train_s, "epoch_s": self._prior_wall_s + time.perf_counter() - self._t0,
             "importance": mean("importance"),
             "policy_lag": mean("lag"), "accepted_batches": len(stats), "dropped_batches": 0,
-            "advantage_std": mean("advantage_std"), "grad_norm_max": max((s.grad_norm for s in stats), default=0.0),
+            "advantage_std": mean("advantage_std"),
+            "grad_norm_max": max((s.grad_norm for s in stats), default=float("nan")),
             # km presets (japan-proxy): the costs in km too; None (blank in the csv) for unit-square sources
             "cost_km": None if self.km is None else cost * self.km,
             "val_cost_km": None if self.km is None else val * self.km,
@@ -145,10 +153,20 @@ class EpochLog:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        return {"metrics": list(self.rows), "best": dict(self.best)}
+        partial = {"steps": [dataclasses.asdict(s) for s in self._stats], "episodes": self._episodes,
+                   "train_s": self._prior_train_s + self._t_last - self._t0,
+                   "wall_s": self._prior_wall_s + time.perf_counter() - self._t0}
+        return {"metrics": list(self.rows), "best": dict(self.best), "epoch_partial": partial}
 
-    def load_state_dict(self, state: dict[str, Any], epochs_done: int) -> None:
+    def load_state_dict(self, state: dict[str, Any], epochs_done: int, epoch_steps: int = 0) -> None:
+        """The rows and best epoch of a checkpoint and, when it was taken within an epoch
+        (`epoch_steps` > 0), that epoch's steps and seconds so far."""
         self.best = dict(state.get("best", {}))
+        partial = state.get("epoch_partial") or {}
+        if epoch_steps > 0 and partial.get("steps"):
+            self._stats = [StepStats(**s) for s in partial["steps"]]
+            self._episodes = int(partial["episodes"])
+            self._prior_train_s, self._prior_wall_s = float(partial["train_s"]), float(partial["wall_s"])
         if "metrics" in state:
             self.rows = [dict(r) for r in state["metrics"]]
         else:  # a checkpoint from before rows were kept in it: the file's rows of earlier epochs

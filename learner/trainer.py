@@ -61,6 +61,7 @@ class Trainer:
         show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))
         self.log = EpochLog(cfg, self.run_dir, recorder or Recorder(), show)
         self.resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
+        self.ending = False  # within an epoch end (an interrupt there keeps the checkpoint taken before it)
         self.source_state: dict[str, Any] = {}  # the rollout source's state from that checkpoint
         self.source: RolloutSource | None = None  # the source of the running (or last) loop
         self._lock = RunLock(self.run_dir)
@@ -85,12 +86,17 @@ class Trainer:
         try:
             src.open(core)
             while core.epoch < total and not src.stopped():
+                if core.epoch_done():  # resumed from the checkpoint taken before an interrupted epoch end
+                    self.log.begin(time.perf_counter(), new_epoch=False)
+                    rows.append(self.end_epoch())
+                    last_ckpt, fresh = core.version, True
+                    continue
                 r = src.next()
                 if r is None:
                     continue
                 if fresh:  # the epoch's clock starts with its first batch (not while actors start)
                     core.begin_epoch()
-                    self.log.begin(r.started)
+                    self.log.begin(r.started, new_epoch=core.epoch_steps == 0)
                     self.beat.begin(core.epoch_steps)
                     fresh = False
                 s = core.update(r)
@@ -106,7 +112,10 @@ class Trainer:
                     last_ckpt = core.version
         finally:
             try:
-                if core.version != last_ckpt or src.stopped():
+                if self.ending:  # interrupted in the epoch end: the state may be half-updated; no save
+                    log.info("stopped in the epoch end of epoch %d; the checkpoint taken before it stands "
+                             "(a resume runs the epoch end, no further step)", core.epoch)
+                elif core.version != last_ckpt or src.stopped():
                     self.save()
             finally:
                 src.close()
@@ -127,6 +136,8 @@ class Trainer:
         log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint%s",
                  core.epoch, core.epoch_steps, rule, self.val_set.batch_size, self.beat.epoch_end_estimate())
         self.beat.epoch_end(core.epoch)
+        self.save()  # the epoch's steps, before the epoch end changes the norms and the baseline
+        self.ending = True
         win = core.end_epoch()
         val = core.validate(self.val_set)
         assert self.source is not None
@@ -134,7 +145,8 @@ class Trainer:
                            self.source.epoch_extra())
         self.log.add(row, core.policy)
         core.next_epoch()
-        self.save()
+        self.save()  # the same version's file, now with the epoch ended
+        self.ending = False
         self.source.after_epoch()
         self.beat.epoch_end_done()
         return row
@@ -213,7 +225,7 @@ class Trainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.core.load_state_dict(state)
-        self.log.load_state_dict(state, self.core.epoch)
+        self.log.load_state_dict(state, self.core.epoch, self.core.epoch_steps)
         self.source_state = source_state(state)
 
     @classmethod

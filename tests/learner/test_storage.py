@@ -61,8 +61,9 @@ def test_a_full_disk_during_checkpoint_and_metrics_writes_loses_nothing(tmp_path
         print("rows", len(rows), "write_failures", t.log.write_failures)
     """, limit=200)
     assert out.returncode == 0, out.stderr
-    # config.toml (its epochs extended) + metrics at resume + 2 epochs x (metrics + checkpoint)
-    assert "rows 2 write_failures 6" in out.stdout
+    # config.toml (its epochs extended) + metrics at resume + 2 epochs x (the checkpoint before the
+    # epoch end + metrics + the checkpoint after it)
+    assert "rows 2 write_failures 8" in out.stdout
     assert "not written" in out.stderr and "intact" in out.stderr
     after = {p.name: p.read_bytes() for p in checkpoint_files(run / "checkpoints")}
     assert after == before_ckpt  # every earlier checkpoint byte for byte

@@ -98,6 +98,58 @@ def test_ctrl_c_mid_epoch_checkpoints_and_resume_gives_the_straight_runs_weights
         assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6), k
 
 
+def test_ctrl_c_in_the_epoch_end_resumes_to_the_straight_run_without_an_extra_step(tmp_path: Path) -> None:
+    """Ctrl-C while the epoch end runs (its validation here), after the epoch's last step: the
+    checkpoint taken before the epoch end stands, and the resumed run does the epoch end and no
+    further step of that epoch (a study's run once took 51 steps in a 50-step epoch this way).
+    Every resumed row, the interrupted epoch's included, is the straight run's."""
+    cfg = small_config("kool-cvrp20", epochs=2, batches_per_epoch=4)
+    straight = Trainer(cfg, tmp_path / "straight", progress=False)
+    straight_rows = straight.run()
+    run = tmp_path / "stopped"
+    stopped = Trainer(small_config("kool-cvrp20", epochs=2, batches_per_epoch=4), run, progress=False)
+    validate, calls = stopped.core.validate, []
+
+    def interrupted(inst: Any) -> float:
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return validate(inst)
+
+    stopped.core.validate = interrupted  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        stopped.run()
+    ck = load_checkpoint(latest_checkpoint(run / "checkpoints"))
+    assert (ck["version"], ck["epoch"], ck["epoch_steps"]) == (4, 0, 4)
+    assert len(ck["epoch_partial"]["steps"]) == 4 and ck["metrics"] == []
+    resumed = Trainer.resume(run, progress=False)
+    rows = resumed.run()
+    assert [r["epoch"] for r in rows] == [0, 1] and resumed.core.version == straight.core.version == 8
+    for mine, theirs in zip(rows, straight_rows):
+        for key in ("version", "cost", "baseline_cost", "loss", "grad_norm", "val_cost", "baseline_updates",
+                    "accepted_batches", "win_rate"):
+            assert mine[key] == pytest.approx(theirs[key], rel=1e-4, abs=1e-6, nan_ok=True), key
+    assert rows[0]["epoch_s"] > 0 and rows[0]["instances_per_s"] > 0
+    a, b = _weights(straight), _weights(resumed)
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6), k
+
+
+def test_a_resumed_epochs_row_covers_the_steps_before_the_checkpoint(tmp_path: Path) -> None:
+    """Ctrl-C mid-epoch: the resumed epoch's row averages all its steps (the checkpoint carries
+    those taken before it), as the straight run's row does."""
+    cfg = small_config("kool-cvrp20", epochs=1, batches_per_epoch=4)
+    straight_rows = Trainer(cfg, tmp_path / "straight", progress=False).run()
+    run = tmp_path / "stopped"
+    stopped = Trainer(small_config("kool-cvrp20", epochs=1, batches_per_epoch=4), run, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        stopped.run(source=_Interrupted(stopped.cfg, at=3))  # after 2 of the 4 updates
+    rows = Trainer.resume(run, progress=False).run()
+    assert rows[0]["accepted_batches"] == straight_rows[0]["accepted_batches"] == 4
+    for key in ("cost", "baseline_cost", "loss", "grad_norm", "val_cost"):
+        assert rows[0][key] == pytest.approx(straight_rows[0][key], rel=1e-4), key
+
+
 class _Scripted:
     """A rollout source handing out given admitted batches (as if from an older policy version),
     recording what the loop tells it, and asking the loop to stop after `stop_after` batches."""
