@@ -124,6 +124,15 @@ def card_text(name: str, card: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def example_instances(cfg: Config) -> str:
+    """The model card's `--instances` example: a shipped file of the model's problem, or (for a model
+    trained on the japan-proxy suppliers, whose coordinates are km) 100 instances of its preset."""
+    if cfg.problem.source == "japan-proxy":
+        return f"{cfg.preset} --num 100"
+    return ("common/data/instances/SDVRP/SET-1/SD1.vrp" if cfg.problem.split
+            else "common/data/instances/CVRP/A/A-n32-k5.vrp")
+
+
 def export(run: Path, name: str, out: Path, command: str | None, eval_num: int) -> Path:
     from learner.checkpoint import load_checkpoint_with_path, save_checkpoint
 
@@ -152,8 +161,7 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int) 
         "training": training,
         "figures": figures(policy, cfg, eval_num) if eval_num > 0 else {},
         "file": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
-        "example": "common/data/instances/SDVRP/SET-1/SD1.vrp" if cfg.problem.split
-        else "common/data/instances/CVRP/A/A-n32-k5.vrp",
+        "example": example_instances(cfg),
         "config": state["config"],
     }
     (folder / "card.json").write_text(json.dumps(card, indent=2) + "\n")

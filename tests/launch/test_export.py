@@ -56,3 +56,18 @@ def test_export_refuses_bad_input(tmp_path: Path, checkpoint: Path) -> None:
     r = call_module("launch.export", str(not_ckpt), "--name", "x", "--out", str(tmp_path))
     assert r.returncode == 2 and "not a checkpoint" in r.stderr and "weights_only" not in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("preset", ["paper", "paper-classical", "kool-cvrp20", "kool-sdvrp20", "japan-proxy"])
+def test_the_cards_example_names_instances_of_the_models_problem(preset: str) -> None:
+    from common.config import load_config
+    from common.vrp.files import read_instance
+    from launch.export import example_instances
+
+    cfg = load_config(preset)
+    example = example_instances(cfg)
+    if cfg.problem.source == "japan-proxy":  # km coordinates: the preset's own instances, not a unit-square file
+        assert example == f"{preset} --num 100"
+        return
+    inst = read_instance(Path(example))
+    assert inst.split == cfg.problem.split
