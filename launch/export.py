@@ -115,6 +115,7 @@ def card_text(name: str, card: dict[str, Any]) -> str:
     if f:
         lines.append(f"- On {f['instances']:,} instances of {f['distribution']}, {f['units']} units: greedy "
                      f"{f['greedy']:.4f}, greedy-aug:8 {f['greedy_aug8']:.4f} (mean cost; {f['seconds']:.1f} s).")
+    lines += [f"- Note: {n}" for n in card.get("notes", [])]
     lines += [
         f"- File: `{card['file']}`, {card['bytes']:,} bytes, sha256 `{card['sha256']}` (the checkpoint's "
         "configuration and weights; no optimizer or baseline state, so it evaluates but does not resume).",
@@ -133,7 +134,8 @@ def example_instances(cfg: Config) -> str:
             else "common/data/instances/CVRP/A/A-n32-k5.vrp")
 
 
-def export(run: Path, name: str, out: Path, command: str | None, eval_num: int) -> Path:
+def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
+           notes: Sequence[str] = ()) -> Path:
     from learner.checkpoint import load_checkpoint_with_path, save_checkpoint
 
     state, source = load_checkpoint_with_path(run)
@@ -158,7 +160,7 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int) 
         "encoder": (f"{m.encoder_layers} layers x ({m.quantum_heads} quantum + {m.classical_heads} classical heads), "
                     f"d = {m.embed_dim}"),
         "command": command, "equivalent_command": equivalent_command(cfg),
-        "training": training,
+        "training": training, "notes": list(notes),
         "figures": figures(policy, cfg, eval_num) if eval_num > 0 else {},
         "file": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
         "example": example_instances(cfg),
@@ -176,6 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("pretrained"))
     ap.add_argument("--command", default=None, help="the command that trained the run (default: an equivalent one)")
     ap.add_argument("--eval-num", type=int, default=1000, help="instances for the card's figures (0: none)")
+    ap.add_argument("--note", action="append", default=[], metavar="TEXT",
+                    help="a line for the card that its figures cannot say (e.g. what ran beside the training)")
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args(argv)
     if not a.name or "/" in a.name or a.name.startswith("."):
@@ -183,7 +187,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.eval_num < 0:
         raise ConfigError("--eval-num must be >= 0")
     set_threads(a.threads)
-    folder = export(a.run, a.name, a.out, a.command, a.eval_num)
+    folder = export(a.run, a.name, a.out, a.command, a.eval_num, a.note)
     print((folder / "README.md").read_text())
     print(f"model in {folder}")
     return 0

@@ -18,7 +18,8 @@ from tests.helpers import call_module
 
 
 def test_export_ships_the_runs_weights_with_a_true_card(tmp_path: Path, checkpoint: Path) -> None:
-    assert export([str(checkpoint), "--name", "m", "--out", str(tmp_path), "--eval-num", "24", "--threads", "1"]) == 0
+    assert export([str(checkpoint), "--name", "m", "--out", str(tmp_path), "--eval-num", "24", "--threads", "1",
+                   "--note", "trained beside a test run"]) == 0
     folder = tmp_path / "m"
     card = json.loads((folder / "card.json").read_text())
     ckpt = folder / card["file"]
@@ -37,6 +38,7 @@ def test_export_ships_the_runs_weights_with_a_true_card(tmp_path: Path, checkpoi
     assert any("cores" in m for m in t["machines"])  # the trainer recorded its machine
     text = (folder / "README.md").read_text()
     assert card["sha256"] in text and f"{t['episodes']:,} episodes" in text
+    assert card["notes"] == ["trained beside a test run"] and "- Note: trained beside a test run" in text
     # the card's greedy figure is launch.eval's mean cost on the instances it names
     out = tmp_path / "ev"
     policy_from_checkpoint(folder)  # loads as any checkpoint
