@@ -133,6 +133,11 @@ class TrainConfig:
     """Where the learner's model, data and optimizer live: `cpu`, `cuda`, `cuda:N`, `mps` or `auto`
     (CUDA when present, else MPS, else CPU). Rollout messages and checkpoints stay on the CPU, so a
     run's files do not depend on it (common/device.py)."""
+    init: str = ""
+    """A checkpoint (file, run folder or shipped model folder) whose policy weights start a new run
+    (fine-tuning, e.g. `pretrained/kool-cvrp20` on `general-cvrp`); its problem kind and model must
+    be this run's. Optimizer, baseline (a copy of the loaded policy), counters and epochs start
+    afresh; a resumed run reads its own checkpoint, not this one. Empty: random initial weights."""
     precision: str = "fp32"
     """`fp32`, `bf16` (autocast of the encoder and decoder matmuls; costs, masks, softmax of the
     logits, log-likelihoods and the optimizer in fp32) or `auto` (bf16 only where a start-up probe

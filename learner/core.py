@@ -113,11 +113,15 @@ def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Insta
 class LearnerCore:
     """Policy, optimizer, baseline and the counters of the updates (version, epoch, skips)."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, init: dict[str, Any] | None = None) -> None:
+        """`init`: a policy state dict the weights start from (`train.init`'s, read by the trainer)."""
         self.cfg = cfg
         self.device = resolve_device(cfg.train.device)
         torch.manual_seed(stream_seed(cfg.train.seed, Stream.INIT))
-        self.policy = AttentionModel(cfg).to(self.device)  # initialised on the CPU: the same weights anywhere
+        self.policy = AttentionModel(cfg)  # initialised on the CPU: the same weights anywhere
+        if init is not None:
+            self.policy.load_state_dict(init)
+        self.policy.to(self.device)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
         self.calib_set = generate(cfg.problem, max(cfg.train.batch_size, 512),
                                   stream_seed(cfg.train.seed, Stream.CALIB)).to(self.device)

@@ -18,6 +18,7 @@ before is touched, and the next epoch writes again.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -29,6 +30,7 @@ import torch
 
 from common.config import Config, config_from_dict
 from common.device import resolve_device
+from common.errors import ConfigError, QrouteError
 from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
@@ -38,6 +40,7 @@ from common.wire.protocol import Stream
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.core import LearnerCore
 from learner.epoch_log import EpochLog
+from learner.intake import finite_tree
 from learner.runfiles import RunLock, write_atomic, write_json
 from learner.sources import InProcessActor, RolloutSource
 
@@ -49,11 +52,13 @@ class Trainer:
     the run folder (lock, config.toml, checkpoints) and the loop."""
 
     def __init__(self, cfg: Config, run_dir: str | Path, progress: bool = True, recorder: Recorder | None = None,
-                 val_set: Instances | None = None) -> None:
+                 val_set: Instances | None = None, fresh: bool = True) -> None:
+        """`fresh`: a new run (its weights from `train.init` when set); False: a resume, whose
+        checkpoint is loaded next."""
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.progress = progress
-        self.core = LearnerCore(cfg)
+        self.core = LearnerCore(cfg, init=init_weights(cfg) if fresh else None)
         # the validation set (default: drawn from the run's seed); its first instances are drawn each epoch
         val = val_set if val_set is not None else generate(cfg.problem, cfg.train.val_size,
                                                            stream_seed(cfg.train.seed, Stream.VAL))
@@ -243,7 +248,7 @@ class Trainer:
             data = {**data, "train": {**data["train"], **overrides}}
         cfg = config_from_dict(data)
         trainer = cls(cfg, run_dir, progress, recorder=recorder_for(cfg) if recorder_for else None,
-                      val_set=val_set)
+                      val_set=val_set, fresh=False)
         trainer.load_state_dict(state)
         trainer.resumed_from = path
         return trainer
@@ -278,6 +283,28 @@ def attention_paths(cfg: Config) -> list[str]:
     layer, the classical heads then the quantum heads (MultiHeadAttention.head_kinds)."""
     kinds = ["classical"] * cfg.model.classical_heads + ["quantum"] * cfg.model.quantum_heads
     return [f"layer{k}/{h:02d}-{kind}" for k in range(cfg.model.encoder_layers) for h, kind in enumerate(kinds)]
+
+
+def init_weights(cfg: Config) -> dict[str, Any] | None:
+    """The policy weights of `cfg.train.init` (None when unset), checked against `cfg`: the same
+    problem kind and model (parameter shapes) and finite values; ConfigError in one line if not."""
+    if not cfg.train.init:
+        return None
+    try:
+        state, path = load_checkpoint_with_path(cfg.train.init)
+        other = config_from_dict(state["config"])
+    except QrouteError as exc:
+        raise ConfigError(f"train.init: {exc}") from None
+    if other.model_hash() != cfg.model_hash():
+        mine, theirs = dataclasses.asdict(cfg.model), dataclasses.asdict(other.model)
+        diff = [f"model.{k} {theirs[k]!r} (this run: {v!r})" for k, v in mine.items() if theirs.get(k) != v]
+        if other.problem.kind != cfg.problem.kind:
+            diff.insert(0, f"problem.kind {other.problem.kind!r} (this run: {cfg.problem.kind!r})")
+        raise ConfigError(f"train.init: {path} holds another model: {'; '.join(diff)}")
+    if not finite_tree(state["model"]):
+        raise ConfigError(f"train.init: {path} holds non-finite weights")
+    log.info("initial weights from %s (version %d, preset %s)", path, int(state.get("version", 0)), other.preset)
+    return dict(state["model"])
 
 
 def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None, device: str = "cpu",

@@ -226,3 +226,81 @@ def test_the_loop_with_any_source_counts_epochs_and_checkpoints_the_sources_stat
     src2 = _Scripted(batches, stop_after=1)
     again.run(source=src2)
     assert src2.loaded == {"handed": src.handed}
+
+
+# --------------------------------------------------------------------------- train.init (fine-tuning)
+def _params(policy: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in policy.named_parameters()}
+
+
+def test_train_init_starts_a_new_run_from_another_runs_weights_and_a_resume_does_not_reread_it(
+        tmp_path: Path) -> None:
+    """A general-cvrp run (sizes 20..30 here) started from a kool-cvrp20 run's checkpoint: its
+    parameters and its baseline's frozen copy are the source's before the first step, it trains,
+    and its resume continues from its own checkpoint with the source folder gone."""
+    source = Trainer(small_config("kool-cvrp20", epochs=1), tmp_path / "source", progress=False)
+    source.run()
+    want = _params(source.core.policy)
+    cfg = small_config("general-cvrp", epochs=2, init=str(tmp_path / "source"))
+    cfg.problem.num_customers_max = 30
+    tuned = Trainer(cfg, tmp_path / "tuned", progress=False)
+    got = _params(tuned.core.policy)
+    frozen = tuned.core.baseline.frozen_policy()
+    assert frozen is not None and want.keys() == got.keys()
+    for k in want:
+        assert torch.equal(want[k], got[k]), k
+        assert torch.equal(want[k], dict(frozen.named_parameters())[k]), k
+    fresh = Trainer(small_config("general-cvrp", epochs=2), tmp_path / "fresh", progress=False)
+    assert any(not torch.equal(want[k], v) for k, v in _params(fresh.core.policy).items())
+    tuned.run(epochs=1)
+    assert tuned.core.version == 2
+    assert any(not torch.equal(want[k], v) for k, v in _params(tuned.core.policy).items())
+    after = _params(tuned.core.policy)
+    (tmp_path / "source").rename(tmp_path / "moved")
+    resumed = Trainer.resume(tmp_path / "tuned", progress=False)
+    for k, v in _params(resumed.core.policy).items():
+        assert torch.equal(after[k], v), k
+    resumed.run()
+    assert resumed.core.version == 4
+
+
+def test_train_init_without_warmup_baselines_each_episode_with_the_loaded_policys_greedy_route(
+        tmp_path: Path) -> None:
+    """No warm-up (a trained start needs none): the first batch's baseline costs are the source
+    policy's greedy costs (the same preset and seed: the same norm calibration set)."""
+    source = Trainer(small_config("kool-cvrp20", epochs=1), tmp_path / "source", progress=False)
+    source.run()
+    ckpt = latest_checkpoint(tmp_path / "source" / "checkpoints")
+    t = Trainer(small_config("kool-cvrp20", epochs=1, init=str(ckpt), warmup_epochs=0), tmp_path / "t",
+                progress=False)
+    assert t.core.baseline.needs_rollout
+    inst = generate(t.cfg.problem, 32, 99)
+    source.core.policy.eval()
+    with torch.no_grad():
+        want = source.core.policy.decode(inst, "greedy").cost
+    got = t.core.baseline.from_rollout(inst, torch.zeros(32), None)
+    assert torch.allclose(got, want, rtol=1e-5), (got[:4], want[:4])
+
+
+def test_train_init_refuses_another_model_another_kind_a_missing_file_and_nonfinite_weights(
+        tmp_path: Path) -> None:
+    from common.errors import ConfigError
+    from learner.checkpoint import save_checkpoint
+
+    source = Trainer(small_config("kool-cvrp20", epochs=1), tmp_path / "source", progress=False)
+    source.run()
+    src = str(tmp_path / "source")
+    other = small_config("kool-cvrp20", init=src)
+    other.model.embed_dim = 48
+    with pytest.raises(ConfigError, match=r"train.init: .* holds another model: model.embed_dim 32 \(this run: 48\)"):
+        Trainer(other, tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match=r"problem.kind 'cvrp' \(this run: 'sdvrp'\)"):
+        Trainer(small_config("kool-sdvrp20", init=src), tmp_path / "b", progress=False)
+    with pytest.raises(ConfigError, match=r"train.init: checkpoint not found"):
+        Trainer(small_config("kool-cvrp20", init=str(tmp_path / "nothing.pt")), tmp_path / "c", progress=False)
+    state = load_checkpoint(src)
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    state["model"][name] = state["model"][name].clone().fill_(float("nan"))
+    bad = save_checkpoint(tmp_path / "bad", 1, state)
+    with pytest.raises(ConfigError, match=r"non-finite weights"):
+        Trainer(small_config("kool-cvrp20", init=str(bad)), tmp_path / "d", progress=False)
