@@ -64,8 +64,9 @@ def figures(policy: AttentionModel, cfg: Config, num: int, batch: int = 500) -> 
         part = inst.index(slice(lo, min(num, lo + batch)))
         greedy.append(policy.decode(part, "greedy").cost.double())
         aug.append(best_augmented(policy, part, 8).cost.double())
+    n = inst.num_nodes - 1 if cfg.problem.num_customers_max > cfg.problem.num_customers else None
     return {"instances": num, "distribution": f"preset {cfg.preset} (launch.eval --instances {cfg.preset} "
-                                              f"--num {num} --seed 0)",
+                                              f"--num {num} --seed 0){'' if n is None else f', n = {n}'}",
             "units": "km" if km != 1.0 else "unit square",
             "greedy": float(torch.cat(greedy).mean()) * km, "greedy_aug8": float(torch.cat(aug).mean()) * km,
             "seconds": time.perf_counter() - t0}
@@ -96,8 +97,25 @@ def training_record(state: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     }
 
 
+def init_record(cfg: Config) -> dict[str, Any] | None:
+    """Where a fine-tuned run's initial weights came from (`train.init`), with the budget of the
+    model card beside them when there is one (a shipped model's)."""
+    if not cfg.train.init:
+        return None
+    where = Path(cfg.train.init)
+    rec: dict[str, Any] = {"from": cfg.train.init}
+    card = (where if where.is_dir() else where.parent) / "card.json"
+    try:
+        other = json.loads(card.read_text())
+        rec.update(name=str(other["name"]), episodes=int(other["training"]["episodes"]),
+                   training_hours=float(other["training"]["training_hours"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return rec
+
+
 def card_text(name: str, card: dict[str, Any]) -> str:
-    t, f = card["training"], card["figures"]
+    t, f, init = card["training"], card["figures"], card.get("init")
     lines = [
         f"# qroute pretrained model `{name}`", "",
         f"- Preset `{card['preset']}`: {card['problem']}; encoder {card['encoder']}.",
@@ -106,6 +124,15 @@ def card_text(name: str, card: dict[str, Any]) -> str:
         f"- Equivalent `launch.local` command: `{card['equivalent_command']}`",
         f"- Budget: {t['epochs']} epochs, {t['updates']:,} updates, {t['episodes']:,} episodes; "
         f"{t['baseline_updates']} baseline updates.",
+    ]
+    if init and "episodes" in init:
+        lines.append(f"- Started from the weights of `{init['from']}` (its card: {init['episodes']:,} episodes, "
+                     f"{init['training_hours']:.2f} h of training); with them, "
+                     f"{init['episodes'] + t['episodes']:,} episodes in all.")
+    elif init:
+        lines.append(f"- Started from the weights of `{init['from']}` (no model card beside it: their training "
+                     "budget is not counted here).")
+    lines += [
         f"- Training time: {t['training_hours']:.2f} h (the sum of the epochs' times) on "
         + "; ".join(t["machines"]) + ".",
     ]
@@ -151,16 +178,18 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
     data = path.read_bytes()
     if len(data) > MAX_BYTES:
         raise CheckpointError(f"{path}: {len(data):,} bytes, over the {MAX_BYTES:,} a shipped model may have")
-    m = cfg.model
+    m, p = cfg.model, cfg.problem
+    sizes = (f"{p.num_customers}..{p.num_customers_max} customers (one size per batch)"
+             if p.num_customers_max > p.num_customers else f"{p.num_customers} customers")
+    shape = ("demand and capacity by Uchoa et al.'s X recipe" if p.source == "uchoa" else
+             f"demand {p.demand_low}..{p.demand_high}, capacity {p.capacity}")
     card = {
         "name": name, "preset": cfg.preset,
-        "problem": (f"{cfg.problem.kind.upper()}, {cfg.problem.num_customers} customers, demand "
-                    f"{cfg.problem.demand_low}..{cfg.problem.demand_high}, capacity {cfg.problem.capacity}, "
-                    f"{cfg.problem.source}"),
+        "problem": f"{p.kind.upper()}, {sizes}, {shape}, {p.source}",
         "encoder": (f"{m.encoder_layers} layers x ({m.quantum_heads} quantum + {m.classical_heads} classical heads), "
                     f"d = {m.embed_dim}"),
         "command": command, "equivalent_command": equivalent_command(cfg),
-        "training": training, "notes": list(notes),
+        "training": training, "init": init_record(cfg), "notes": list(notes),
         "figures": figures(policy, cfg, eval_num) if eval_num > 0 else {},
         "file": path.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
         "example": example_instances(cfg),

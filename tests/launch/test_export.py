@@ -73,3 +73,30 @@ def test_the_cards_example_names_instances_of_the_models_problem(preset: str) ->
         return
     inst = read_instance(Path(example))
     assert inst.split == cfg.problem.split
+
+
+def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from(tmp_path: Path,
+                                                                                  checkpoint: Path) -> None:
+    """A general-cvrp run started from a shipped model (`train.init`): the card names the start,
+    adds its card's episodes to the run's, and says the sizes it was trained on."""
+    from learner.trainer import Trainer
+    from tests.helpers import small_config
+
+    assert export([str(checkpoint), "--name", "start", "--out", str(tmp_path), "--eval-num", "0"]) == 0
+    start = json.loads((tmp_path / "start" / "card.json").read_text())
+    cfg = small_config("kool-cvrp20", epochs=1, init=str(tmp_path / "start"))
+    cfg.preset, cfg.problem.source, cfg.problem.num_customers_max = "general-cvrp", "uchoa", 24
+    Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert export([str(tmp_path / "run"), "--name", "tuned", "--out", str(tmp_path), "--eval-num", "8",
+                   "--threads", "1"]) == 0
+    card = json.loads((tmp_path / "tuned" / "card.json").read_text())
+    assert card["init"] == {"from": str(tmp_path / "start"), "name": "start",
+                            "episodes": start["training"]["episodes"],
+                            "training_hours": pytest.approx(start["training"]["training_hours"])}
+    total = start["training"]["episodes"] + card["training"]["episodes"]
+    text = (tmp_path / "tuned" / "README.md").read_text()
+    assert f"Started from the weights of `{tmp_path / 'start'}`" in text and f"{total:,} episodes in all" in text
+    assert "20..24 customers (one size per batch)" in card["problem"] and "X recipe" in card["problem"]
+    assert f"--set train.init={tmp_path / 'start'}" in card["equivalent_command"]
+    n = int(card["figures"]["distribution"].rsplit("n = ", 1)[1])
+    assert 20 <= n <= 24
