@@ -189,7 +189,7 @@ def load_suite(suite: str, data_dir: Path, sets: list[str] | None, limit: int | 
     return out, skipped
 
 
-def print_suite(results: dict[str, list[EvalRow]], trained_n: int) -> None:
+def print_suite(results: dict[str, list[EvalRow]], trained_n: str) -> None:
     pol = any(r.polished is not None for rows in results.values() for r in rows)
     print(f"\n{'set':<12}{'instances':>10}{'n range':>12}{'mean gap %':>12}{'mean time s':>13}"
           + (f"{'polished gap %':>16}{'polish s':>10}" if pol else ""))
@@ -204,7 +204,7 @@ def print_suite(results: dict[str, list[EvalRow]], trained_n: int) -> None:
             ps = [r.polish_s for r in rows if r.polish_s is not None]
             line += f"{f'{np.mean(pg):.2f}' if pg else '-':>16}{f'{np.mean(ps):.3f}' if ps else '-':>10}"
         print(line)
-    print(f"(the model was trained on n = {trained_n}; larger instances measure generalisation)")
+    print(f"(the model was trained on n = {trained_n}; other sizes and shapes measure generalisation)")
 
 
 @torch.no_grad()
@@ -440,7 +440,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for line in skipped:
         print(f"skipped {line}")
     if a.suite:
-        print_suite(results, cfg.problem.num_customers)
+        p = cfg.problem
+        print_suite(results, f"{p.num_customers}..{p.num_customers_max}" if p.num_customers_max > p.num_customers
+                    else str(p.num_customers))
     print(f"results in {a.out}")
     return 0
 

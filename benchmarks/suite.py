@@ -1,0 +1,125 @@
+"""Issue 18's figures: a model on a standard suite, per set, with every decode the issue asks for.
+
+    python benchmarks/suite.py --checkpoint pretrained/general-cvrp --suite cvrplib
+    python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
+                               [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
+
+Runs `launch.eval` on the suite three times, one instance at a time: `greedy`, `sample:K`
+(best of K) and `greedy-aug:A` with `--polish pyvrp:S` (the polish starts from the augmented greedy
+routes and is reported apart from them). Gaps are to the suite's reference values (CVRPLIB: the
+shipped `.sol` files re-costed by the validator; DIMACS SDVRP: `bks.csv`'s best DIMACS-2022 values,
+upper bounds). Prints, per set, the mean gap and the mean time per instance of each decode, checks
+issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
+augmented greedy <= 8 %) and writes every instance's rows to `--csv`
+(suite, set, decode, instance, n, cost, reference, reference_source, gap_pct, time_s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.machine import describe  # noqa: E402
+
+TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
+FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s"]
+
+
+def run_eval(args: list[str]) -> None:
+    from launch.eval import main
+
+    print("python -m launch.eval " + " ".join(args), flush=True)
+    rc = main(args)
+    if rc:
+        raise SystemExit(f"launch.eval failed (exit {rc})")
+
+
+def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[dict[str, str]]:
+    """Rows of every set's summary.csv in `out`; with `polished` also the polish's rows under that name."""
+    rows = []
+    for f in sorted(out.glob("*/summary.csv")):
+        for r in csv.DictReader(f.open()):
+            base = {"suite": suite, "set": f.parent.name, "instance": r["instance"], "n": r["n"],
+                    "reference": r["reference"], "reference_source": r["reference_source"]}
+            rows.append({**base, "decode": decode, "cost": r["cost"], "gap_pct": r["gap_pct"], "time_s": r["time_s"]})
+            if polished is not None and r["polished_cost"]:
+                # the polish's time per instance includes the policy's routes it starts from
+                t = float(r["time_s"]) + float(r["polish_s"])
+                rows.append({**base, "decode": polished, "cost": r["polished_cost"], "gap_pct": r["polished_gap_pct"],
+                             "time_s": f"{t:.4f}"})
+    return rows
+
+
+def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
+    sets = list(dict.fromkeys(r["set"] for r in rows))
+    lines = ["| set | instances | n | " + " | ".join(decodes) + " |", "| --- " * (3 + len(decodes)) + "|"]
+    failed = []
+    for s in sets:
+        mine = [r for r in rows if r["set"] == s]
+        ns = sorted({int(r["n"]) for r in mine})
+        cells = []
+        for d in decodes:
+            got = [r for r in mine if r["decode"] == d]
+            gaps = [float(r["gap_pct"]) for r in got if r["gap_pct"]]
+            if not gaps:
+                cells.append("")
+                continue
+            gap, t = statistics.mean(gaps), statistics.mean(float(r["time_s"]) for r in got)
+            target = next((v for k, v in TARGETS.get(s, {}).items() if d.startswith(k)), None)
+            mark = "" if target is None else (" ✓" if gap <= target else f" (target ≤ {target:g} %)")
+            if target is not None and gap > target:
+                failed.append(f"{s} {d}: {gap:.2f} % > {target:g} %")
+            cells.append(f"{gap:.2f} %, {t:.3f} s{mark}")
+        count = len({r["instance"] for r in mine})
+        lines.append(f"| {s} | {count} | {ns[0]}–{ns[-1]} | " + " | ".join(cells) + " |")
+    lines.append("targets missed: " + ("; ".join(failed) if failed else "none"))
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--suite", required=True, choices=["cvrplib", "dimacs-sdvrp"])
+    ap.add_argument("--sets", default=None)
+    ap.add_argument("--limit", type=int, default=0)
+    ap.add_argument("--samples", type=int, default=128)
+    ap.add_argument("--aug", type=int, default=8)
+    ap.add_argument("--polish", type=float, default=1.0, help="PyVRP seconds per instance (0: no polish)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default="runs/suite", help="folder for the three evaluations")
+    ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads)]
+    common += (["--sets", a.sets] if a.sets else []) + (["--limit", str(a.limit)] if a.limit else [])
+    aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
+    polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
+    rows: list[dict[str, str]] = []
+    for decode in ["greedy", aug, sample]:
+        folder = out / decode.replace(":", "")
+        extra = ["--polish", f"pyvrp:{a.polish:g}"] if decode == aug and polished else []
+        run_eval(common + ["--decode", decode, "--out", str(folder)] + extra)
+        rows += read_rows(folder, a.suite, decode, polished if extra else None)
+    path = Path(a.csv) if a.csv else out / "suite.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    decodes = ["greedy", aug, sample] + ([polished] if polished else [])
+    print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
+          f"(one instance at a time, {a.threads} threads)")
+    print(describe())
+    for line in table(rows, decodes):
+        print(line)
+    print(f"every instance: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
