@@ -87,12 +87,14 @@ class Child:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout: float = 10.0, deadline: float | None = None) -> int | None:
-        """SIGTERM, then SIGKILL after `timeout` seconds (or at `deadline`, a `time.monotonic()`
-        that several children share: `stop_all`); the exit code."""
+    def stop(self, timeout: float = 10.0, deadline: float | None = None, term: bool = True) -> int | None:
+        """SIGTERM (unless `term` is False: the caller sent it), then SIGKILL after `timeout`
+        seconds (or at `deadline`, a `time.monotonic()` that several children share: `stop_all`);
+        the exit code."""
         if self.proc is None:
             return None
-        self.signal(signal.SIGTERM)
+        if term:
+            self.signal(signal.SIGTERM)
         try:
             return self.proc.wait(timeout if deadline is None else max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
@@ -111,12 +113,13 @@ class Child:
 
 def stop_all(children: list[Child], timeout: float = 10.0) -> None:
     """Stop several children at once: SIGTERM to each, then SIGKILL to those still running
-    `timeout` seconds later. N hung children take `timeout` to stop, not N times it."""
+    `timeout` seconds later. N hung children take `timeout` to stop, not N times it; each gets
+    one SIGTERM (a second, sent after a sibling's SIGKILL, would run its handler again)."""
     for c in children:
         c.signal(signal.SIGTERM)
     deadline = time.monotonic() + timeout
     for c in children:
-        c.stop(timeout, deadline)
+        c.stop(timeout, deadline, term=False)
 
 
 def pids_matching(*needles: str) -> list[int]:

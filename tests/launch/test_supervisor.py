@@ -8,8 +8,8 @@ from pathlib import Path
 from launch.supervisor import Child, stop_all
 from tests.helpers import wait_for
 
-# A child that ignores SIGTERM but writes, when it gets one, whether its sibling (pid on argv; 0 for
-# none) still existed at that moment. A sibling that was killed and reaped no longer exists.
+# A child that ignores SIGTERM but appends, each time it gets one, whether its sibling (pid on argv;
+# 0 for none) still existed at that moment. A sibling that was killed and reaped no longer exists.
 HUNG = r"""
 import os, signal, sys, time
 sibling, out = int(sys.argv[1]), sys.argv[2]
@@ -19,8 +19,8 @@ def on_term(*_):
         seen = "alive"
     except ProcessLookupError:
         seen = "gone"
-    with open(out, "w") as f:
-        f.write(seen)
+    with open(out, "a") as f:
+        f.write(seen + "\n")
 signal.signal(signal.SIGTERM, on_term)
 open(out + ".ready", "w").close()
 while True:
@@ -45,8 +45,10 @@ def test_hung_children_all_get_sigterm_before_any_is_killed(tmp_path: Path) -> N
     stop_all([a, b], timeout=1.0)
     assert a.poll() == b.poll() == -9  # neither stopped on SIGTERM: both killed
     # b was asked to stop while a still ran (one deadline for all), not after a's SIGKILL as a
-    # child-by-child stop does; its handler ran before it was killed
-    assert (tmp_path / "b").read_text() == "alive"
+    # child-by-child stop does; its handler ran before it was killed, once: one SIGTERM each (a
+    # second after a's SIGKILL once raced b's own SIGKILL and wrote "gone")
+    assert (tmp_path / "b").read_text() == "alive\n"
+    assert (tmp_path / "a").read_text() == "alive\n"
 
 
 def test_stopping_child_by_child_is_what_the_check_above_tells_apart(tmp_path: Path) -> None:
@@ -56,4 +58,4 @@ def test_stopping_child_by_child_is_what_the_check_above_tells_apart(tmp_path: P
     for c in (a, b):
         c.stop(timeout=1.0)
     wait_for(lambda: (tmp_path / "b").exists(), 60)
-    assert (tmp_path / "b").read_text() == "gone"
+    assert (tmp_path / "b").read_text() == "gone\n"
