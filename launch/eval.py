@@ -37,9 +37,9 @@ from common.errors import ConfigError, InstanceError, run_main
 from common.model.policy import AttentionModel, Rollout, best_augmented
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
-from common.vrp import generate, stream_seed
+from common.vrp import stream_seed
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
-from common.vrp.generate import km_per_unit
+from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import polish, solve_pyvrp
 from common.vrp.validate import check_solution, routes_to_actions
@@ -112,14 +112,16 @@ def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unm
         return [read_instance(f, split, allow_unmodelled=allow_unmodelled) for f in files]
     if spec in PRESETS:
         cfg = load_config(spec)
-        inst = generate(cfg.problem, num, stream_seed(seed, Stream.EVAL))
+        # a preset across sizes: its sizes evenly (generate_sets), as the learner validates
+        sets = generate_sets(cfg.problem, num, stream_seed(seed, Stream.EVAL))
         km = km_per_unit(cfg.problem)  # japan-proxy: costs in km; the model keeps the preset's frame
-        out = []
-        for i in range(num):
-            out.append(FileInstance(
-                name=f"{spec}-{i:05d}", coords=inst.locs[i].double().numpy() * km,
-                demand=inst.demand[i].numpy().astype(np.int64), capacity=int(inst.capacity[i]),
-                split=cfg.problem.split, round_distances=False, frame=(np.zeros(2), km)))
+        out: list[FileInstance] = []
+        for inst in sets:
+            for i in range(inst.batch_size):
+                out.append(FileInstance(
+                    name=f"{spec}-{len(out):05d}", coords=inst.locs[i].double().numpy() * km,
+                    demand=inst.demand[i].numpy().astype(np.int64), capacity=int(inst.capacity[i]),
+                    split=cfg.problem.split, round_distances=False, frame=(np.zeros(2), km)))
         return out
     raise InstanceError(f"--instances {spec!r} is neither a file, a folder nor a preset")
 

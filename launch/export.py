@@ -29,8 +29,8 @@ from common.errors import CheckpointError, ConfigError, run_main
 from common.machine import describe
 from common.model.policy import AttentionModel, best_augmented
 from common.threads import set_threads
-from common.vrp import generate, stream_seed
-from common.vrp.generate import km_per_unit
+from common.vrp import stream_seed
+from common.vrp.generate import generate_sets, km_per_unit, set_sizes
 from common.wire.protocol import Stream
 
 MAX_BYTES = 5 * 2**20  # a shipped model's size limit
@@ -56,17 +56,19 @@ def equivalent_command(cfg: Config) -> str:
 @torch.no_grad()
 def figures(policy: AttentionModel, cfg: Config, num: int, batch: int = 500) -> dict[str, Any]:
     """Greedy and greedy-aug:8 mean costs on `num` instances of the preset's evaluation stream."""
-    inst = generate(cfg.problem, num, stream_seed(0, Stream.EVAL))
+    sets = generate_sets(cfg.problem, num, stream_seed(0, Stream.EVAL))  # launch.eval --instances PRESET's
     km = km_per_unit(cfg.problem)
     greedy, aug = [], []
     t0 = time.perf_counter()
-    for lo in range(0, num, batch):
-        part = inst.index(slice(lo, min(num, lo + batch)))
-        greedy.append(policy.decode(part, "greedy").cost.double())
-        aug.append(best_augmented(policy, part, 8).cost.double())
-    n = inst.num_nodes - 1 if cfg.problem.num_customers_max > cfg.problem.num_customers else None
+    for inst in sets:
+        for lo in range(0, inst.batch_size, batch):
+            part = inst.index(slice(lo, lo + batch))
+            greedy.append(policy.decode(part, "greedy").cost.double())
+            aug.append(best_augmented(policy, part, 8).cost.double())
+    sizes = set_sizes(cfg.problem, num)
+    across = f", n = {', '.join(map(str, sizes))} alike" if len(sizes) > 1 else ""
     return {"instances": num, "distribution": f"preset {cfg.preset} (launch.eval --instances {cfg.preset} "
-                                              f"--num {num} --seed 0){'' if n is None else f', n = {n}'}",
+                                              f"--num {num} --seed 0){across}",
             "units": "km" if km != 1.0 else "unit square",
             "greedy": float(torch.cat(greedy).mean()) * km, "greedy_aug8": float(torch.cat(aug).mean()) * km,
             "seconds": time.perf_counter() - t0}

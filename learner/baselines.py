@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -18,7 +18,7 @@ from scipy import stats
 from torch import Tensor
 
 from common.model.policy import AttentionModel
-from common.vrp.env import Instances
+from common.vrp.env import Instances, as_sets
 
 
 def paper_rule(win_share: float, consecutive: int, threshold: float = 0.5, streak: int = 10,
@@ -105,10 +105,12 @@ class ExponentialBaseline(Baseline):
 class RolloutBaseline(Baseline):
     """Greedy rollout of a frozen copy of the policy, updated by the `paper` or `ttest` rule.
 
-    held_set(k) returns the k-th held evaluation set (drawn afresh after each update).
+    held_set(k) returns the k-th held evaluation set (drawn afresh after each update): one batch,
+    or one per size (`generate_sets`); its costs are paired instance by instance across them.
     """
 
-    def __init__(self, policy: AttentionModel, rule: str, held_set: Callable[[int], Instances],
+    def __init__(self, policy: AttentionModel, rule: str,
+                 held_set: Callable[[int], Instances | Sequence[Instances]],
                  alpha: float = 0.05, batch: int = 1024, decode: str = "greedy",
                  sampler: torch.Generator | None = None) -> None:
         if rule not in ("paper", "ttest"):
@@ -129,15 +131,16 @@ class RolloutBaseline(Baseline):
         self.wins = 0
         self.episodes = 0
         self.last_p = float("nan")
-        self._held: Instances | None = None
+        self._held: list[Instances] | None = None
         self._held_costs: Tensor | None = None
 
     @torch.no_grad()
-    def greedy_costs(self, policy: AttentionModel, inst: Instances) -> Tensor:
+    def greedy_costs(self, policy: AttentionModel, inst: Instances | Sequence[Instances]) -> Tensor:
+        """Greedy costs of one batch, or of several in turn (concatenated)."""
         was = policy.training
         policy.eval()
-        out = torch.cat([policy.decode(inst.index(slice(i, i + self.batch)), "greedy").cost
-                         for i in range(0, inst.batch_size, self.batch)])
+        out = torch.cat([policy.decode(b.index(slice(i, i + self.batch)), "greedy").cost
+                         for b in as_sets(inst) for i in range(0, b.batch_size, self.batch)])
         policy.train(was)
         return out
 
@@ -165,9 +168,9 @@ class RolloutBaseline(Baseline):
     def win_share(self) -> float:
         return self.wins / self.episodes if self.episodes else float("nan")
 
-    def _held_data(self) -> tuple[Instances, Tensor]:
+    def _held_data(self) -> tuple[list[Instances], Tensor]:
         if self._held is None or self._held_costs is None:
-            self._held = self.held_set(self.n_updates)
+            self._held = as_sets(self.held_set(self.n_updates))
             self._held_costs = self.greedy_costs(self.policy, self._held)
         return self._held, self._held_costs
 

@@ -12,6 +12,7 @@ Numeric guard: an update whose loss or gradient norm is not finite is skipped an
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,8 +22,9 @@ from torch import Tensor
 from common.config import Config
 from common.device import resolve_device
 from common.model.policy import AttentionModel
-from common.vrp import generate, stream_seed
-from common.vrp.env import Instances, Trajectory
+from common.vrp import stream_seed
+from common.vrp.env import Instances, Trajectory, as_sets
+from common.vrp.generate import generate_sets
 from common.wire.protocol import Stream
 from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, WarmupBaseline
 from learner.intake import Admitted, finite_module, finite_tree
@@ -36,9 +38,8 @@ def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | N
     if t.baseline == "exponential":
         return ExponentialBaseline(t.exp_beta)
 
-    def held(k: int) -> Instances:
-        inst = generate(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k))
-        return inst if device is None else inst.to(device)
+    def held(k: int) -> list[Instances]:  # across sizes for a run across sizes (generate_sets)
+        return generate_sets(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k), device or "cpu")
 
     sampler = None
     if t.baseline_decode == "sample":
@@ -123,8 +124,8 @@ class LearnerCore:
             self.policy.load_state_dict(init)
         self.policy.to(self.device)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
-        self.calib_set = generate(cfg.problem, max(cfg.train.batch_size, 512),
-                                  stream_seed(cfg.train.seed, Stream.CALIB)).to(self.device)
+        self.calib_set = generate_sets(cfg.problem, max(cfg.train.batch_size, 512),
+                                       stream_seed(cfg.train.seed, Stream.CALIB), self.device)
         self.policy.calibrate_norms(self.calib_set)
         self.baseline = build_baseline(cfg, self.policy, self.device)
         self.version = 0  # updates taken
@@ -187,12 +188,12 @@ class LearnerCore:
         self.epoch_steps = 0
 
     @torch.no_grad()
-    def validate(self, inst: Instances) -> float:
-        """Mean greedy cost of `inst` under the current weights."""
-        inst = inst.to(self.device)
+    def validate(self, inst: Instances | Sequence[Instances]) -> float:
+        """Mean greedy cost of `inst` (one batch, or all the instances of several) under the current weights."""
+        sets = [b.to(self.device) for b in as_sets(inst)]
         self.policy.eval()
-        costs = [self.policy.decode(inst.index(slice(i, i + 1024)), "greedy").cost
-                 for i in range(0, inst.batch_size, 1024)]
+        costs = [self.policy.decode(b.index(slice(i, i + 1024)), "greedy").cost
+                 for b in sets for i in range(0, b.batch_size, 1024)]
         self.policy.train()
         return float(torch.cat(costs).mean())
 

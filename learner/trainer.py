@@ -22,7 +22,7 @@ import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +34,9 @@ from common.errors import ConfigError, QrouteError
 from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
-from common.vrp import generate, stream_seed
-from common.vrp.env import Instances
+from common.vrp import stream_seed
+from common.vrp.env import Instances, as_sets
+from common.vrp.generate import generate_sets
 from common.wire.protocol import Stream
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.core import LearnerCore
@@ -52,18 +53,20 @@ class Trainer:
     the run folder (lock, config.toml, checkpoints) and the loop."""
 
     def __init__(self, cfg: Config, run_dir: str | Path, progress: bool = True, recorder: Recorder | None = None,
-                 val_set: Instances | None = None, fresh: bool = True) -> None:
+                 val_set: Instances | Sequence[Instances] | None = None, fresh: bool = True) -> None:
         """`fresh`: a new run (its weights from `train.init` when set); False: a resume, whose
         checkpoint is loaded next."""
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.progress = progress
         self.core = LearnerCore(cfg, init=init_weights(cfg) if fresh else None)
-        # the validation set (default: drawn from the run's seed); its first instances are drawn each epoch
-        val = val_set if val_set is not None else generate(cfg.problem, cfg.train.val_size,
-                                                           stream_seed(cfg.train.seed, Stream.VAL))
-        self.val_set = val.to(self.core.device)
-        show = self.val_set.index(slice(0, min(4, self.val_set.batch_size)))
+        # the validation set (default: drawn from the run's seed, across sizes for a run across sizes);
+        # the first instances of its middle size are drawn each epoch
+        val = as_sets(val_set) if val_set is not None else generate_sets(
+            cfg.problem, cfg.train.val_size, stream_seed(cfg.train.seed, Stream.VAL))
+        self.val_set = [b.to(self.core.device) for b in val]
+        mid = self.val_set[len(self.val_set) // 2]
+        show = mid.index(slice(0, min(4, mid.batch_size)))
         self.log = EpochLog(cfg, self.run_dir, recorder or Recorder(), show)
         self.resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
         self.ending = False  # within an epoch end (an interrupt there keeps the checkpoint taken before it)
@@ -138,8 +141,9 @@ class Trainer:
         core = self.core
         t = self.cfg.train
         rule = "no rollout" if t.baseline == "exponential" else f"{t.baseline} rule, {t.ttest_size:,} held instances"
+        n_val = sum(b.batch_size for b in self.val_set)
         log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint%s",
-                 core.epoch, core.epoch_steps, rule, self.val_set.batch_size, self.beat.epoch_end_estimate())
+                 core.epoch, core.epoch_steps, rule, n_val, self.beat.epoch_end_estimate())
         self.beat.epoch_end(core.epoch)
         self.save()  # the epoch's steps, before the epoch end changes the norms and the baseline
         self.ending = True
@@ -236,7 +240,7 @@ class Trainer:
     @classmethod
     def resume(cls, run_dir: str | Path, progress: bool = True, overrides: dict[str, Any] | None = None,
                recorder_for: Callable[[Config], Recorder] | None = None,
-               val_set: Instances | None = None) -> Trainer:
+               val_set: Instances | Sequence[Instances] | None = None) -> Trainer:
         """Continue a run from its newest intact checkpoint (same config, RNG, optimizer and
         baseline); metrics.csv is rewritten from the rows the checkpoint holds. `recorder_for`
         makes the Rerun recorder once the run's configuration is known; `val_set`: the one the

@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from common.config import Config
 from common.device import autocast_dtype
 from common.model.attention import EncoderLayer
-from common.vrp.env import Instances, Trajectory, VRPState, replay
+from common.vrp.env import Instances, Trajectory, VRPState, as_sets, replay
 
 
 @dataclass
@@ -112,12 +112,14 @@ class AttentionModel(nn.Module):
         return h
 
     @torch.no_grad()
-    def calibrate_norms(self, inst: Instances) -> None:
-        """Set batch-norm running statistics to the exact statistics of `inst` (train-mode pass).
+    def calibrate_norms(self, inst: Instances | Sequence[Instances]) -> None:
+        """Set batch-norm running statistics to the exact statistics of `inst` (train-mode pass);
+        for several batches (a set across sizes), the mean of each batch's statistics, the sizes
+        weighted alike: what a training batch of one size sees, averaged over the sizes.
 
         Eval-mode decoding (greedy baseline, validation, evaluation) uses running statistics; with
         momentum 0.1 they lag the weights early in training. The learner recalibrates them at each
-        epoch end on a fixed batch, so eval-mode routes reflect the current weights.
+        epoch end on a fixed set, so eval-mode routes reflect the current weights.
         """
         norms = [m for m in self.modules() if isinstance(m, nn.BatchNorm1d)]
         if not norms:
@@ -128,7 +130,8 @@ class AttentionModel(nn.Module):
             m.reset_running_stats()
             m.momentum = None  # cumulative average: one pass gives the batch's exact statistics
         self.train()
-        self.encode(inst)
+        for batch in as_sets(inst):  # momentum None: the running statistics average the passes
+            self.encode(batch)
         for m, mom in zip(norms, saved):
             m.momentum = mom
         self.train(was)

@@ -12,7 +12,7 @@ all demand is served; and for CVRP (no split) a customer whose demand exceeds th
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import torch
@@ -83,6 +83,11 @@ class Instances:
     def with_fixed(self, length: Tensor) -> Tensor:
         """Route lengths [B] plus the instances' fixed costs."""
         return length if self.fixed_cost is None else length + self.fixed_cost.to(length.dtype)
+
+
+def as_sets(x: Instances | Sequence[Instances]) -> list[Instances]:
+    """One batch, or several of different sizes (a set across sizes, `generate_sets`), as a list."""
+    return [x] if isinstance(x, Instances) else list(x)
 
 
 @dataclass(frozen=True)

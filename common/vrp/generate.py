@@ -49,15 +49,45 @@ def batch_size_n(problem: ProblemConfig, seed: int) -> int:
     return lo + stream_seed(seed, 0x512E) % (hi - lo + 1)
 
 
-def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | torch.device = "cpu") -> Instances:
+EVAL_SIZES = 9
+"""Sizes a fixed set across sizes holds (`generate_sets`): 20, 30, ..., 100 for 20..100."""
+
+
+def set_sizes(problem: ProblemConfig, total: int) -> list[int]:
+    """The customer counts of `generate_sets`' batches: `num_customers`, or up to EVAL_SIZES (and at
+    most `total`) evenly spaced over [num_customers, num_customers_max], both ends included."""
+    lo, hi = problem.num_customers, problem.num_customers_max
+    k = min(EVAL_SIZES, hi - lo + 1, total)
+    if hi <= lo or k < 2:
+        return [lo]
+    return sorted({round(lo + j * (hi - lo) / (k - 1)) for j in range(k)})
+
+
+def generate_sets(problem: ProblemConfig, total: int, seed: int, device: str | torch.device = "cpu"
+                  ) -> list[Instances]:
+    """A fixed set of `total` instances to measure on (validation, the baseline's held set, norm
+    calibration): one batch, `generate(problem, total, seed)`, for a one-size problem; across sizes
+    (`num_customers_max`), one batch per size of `set_sizes`, the counts as equal as they can be.
+
+    Training draws one size per batch, uniform over the range; a set of one drawn size would judge
+    the policy at that size only (docs/design.md, Learner)."""
+    sizes = set_sizes(problem, total)
+    if len(sizes) == 1:
+        return [generate(problem, total, seed, device)]
+    counts = [total // len(sizes) + (j < total % len(sizes)) for j in range(len(sizes))]
+    return [generate(problem, c, stream_seed(seed, 0x5E75, n), device, n=n) for n, c in zip(sizes, counts)]
+
+
+def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | torch.device = "cpu",
+             n: int | None = None) -> Instances:
     """`batch_size` instances of `problem`'s distribution, reproducibly from `seed`.
 
     uniform: depot and customers uniform in the unit square; demand integers uniform in
     [demand_low, demand_high]; capacity `capacity` units. uchoa: common/vrp/uchoa.py. With
-    `num_customers_max`, the size is drawn from the seed (`batch_size_n`).
+    `num_customers_max`, the size is drawn from the seed (`batch_size_n`) unless `n` sets it.
     """
     g = torch.Generator().manual_seed(seed)
-    n = batch_size_n(problem, seed)
+    n = batch_size_n(problem, seed) if n is None else n
     if problem.source == "uchoa":
         return generate_uchoa(n, batch_size, g, problem.split).to(device)
     if problem.source == "japan-proxy":  # n of the 288 suppliers per episode, the factory as depot

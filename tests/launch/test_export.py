@@ -98,5 +98,5 @@ def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from
     assert f"Started from the weights of `{tmp_path / 'start'}`" in text and f"{total:,} episodes in all" in text
     assert "20..24 customers (one size per batch)" in card["problem"] and "X recipe" in card["problem"]
     assert f"--set train.init={tmp_path / 'start'}" in card["equivalent_command"]
-    n = int(card["figures"]["distribution"].rsplit("n = ", 1)[1])
-    assert 20 <= n <= 24
+    # its figure instances: launch.eval's draw of the preset, every size of the range alike
+    assert card["figures"]["distribution"].endswith("--seed 0), n = 20, 21, 22, 23, 24 alike")

@@ -146,3 +146,29 @@ def test_paper_presets_follow_the_paper() -> None:
     assert (full_c.model.quantum_heads, full_c.model.classical_heads) == (0, 6)  # "only in H1...H6"
     assert full_q.model.ff_dropout == full_c.model.ff_dropout == 0.1
     assert load_config("kool-cvrp20").train.baseline_decode == "greedy"
+
+
+def test_a_held_set_across_sizes_pairs_each_instance_with_its_own_baseline_cost(monkeypatch) -> None:
+    """held_set may give one batch per size: the t-test sees every instance of every batch, each
+    candidate cost beside the baseline's cost of the same instance."""
+    cfg = small_config("general-cvrp")
+    torch.manual_seed(0)
+    policy, cand = AttentionModel(cfg), AttentionModel(cfg)
+    sets = [generate(cfg.problem, 9, 31, n=8), generate(cfg.problem, 7, 32, n=21)]
+    bl = RolloutBaseline(policy, "ttest", lambda k: sets)
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def rule(c, b, a=0.05):  # type: ignore[no-untyped-def]
+        seen.append((c, b))
+        return False, 1.0
+
+    monkeypatch.setattr("learner.baselines.ttest_rule", rule)
+    assert not bl.epoch_end(cand, 0)
+    (c, b), = seen
+    with torch.no_grad():
+        ref_c = torch.cat([cand.eval().decode(s, "greedy").cost for s in sets]).numpy()
+        ref_b = torch.cat([bl.policy.decode(s, "greedy").cost for s in sets]).numpy()
+    assert c.shape == b.shape == (16,)
+    np.testing.assert_allclose(c, ref_c, rtol=1e-6)
+    np.testing.assert_allclose(b, ref_b, rtol=1e-6)
+    assert not np.allclose(c, b)  # another policy's routes

@@ -127,3 +127,42 @@ def test_fixed_quantum_weights_are_equal_and_not_trained() -> None:
     policy.evaluate(inst, out.actions).sum().backward()
     assert all(h.obs_weights.grad is None for h in heads)
     assert any(p.grad is not None for p in policy.parameters())
+
+
+def test_norms_calibrated_on_several_sizes_are_the_mean_of_each_sizes_batch_statistics() -> None:
+    """calibrate_norms on a set across sizes: each norm's running mean and variance are the means
+    of the statistics it would hold calibrated on each batch alone (the train-mode batch statistics,
+    recomputed here from the normalised layers' inputs)."""
+    cfg = small_config("general-cvrp")
+    policy = AttentionModel(cfg)
+    sets = [generate(cfg.problem, 6, 1, n=8), generate(cfg.problem, 5, 2, n=15), generate(cfg.problem, 7, 3, n=30)]
+    norms = [m for m in policy.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    assert norms
+
+    inputs: dict[int, list[torch.Tensor]] = {i: [] for i in range(len(norms))}
+    def keep(i: int):  # type: ignore[no-untyped-def]
+        return lambda _m, x, _y: inputs[i].append(x[0].detach().reshape(-1, x[0].shape[-1]))
+
+    hooks = [m.register_forward_hook(keep(i)) for i, m in enumerate(norms)]
+    policy.calibrate_norms(sets)
+    for h in hooks:
+        h.remove()
+    for i, m in enumerate(norms):
+        assert len(inputs[i]) == len(sets)
+        mean = torch.stack([x.mean(0) for x in inputs[i]]).mean(0)
+        var = torch.stack([x.var(0, unbiased=True) for x in inputs[i]]).mean(0)
+        assert m.running_mean is not None and m.running_var is not None
+        torch.testing.assert_close(m.running_mean, mean, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(m.running_var, var, rtol=1e-4, atol=1e-5)
+    assert policy.training  # the mode it was in
+
+    one = AttentionModel(cfg)
+    one.load_state_dict(policy.state_dict())
+    one.calibrate_norms(sets[1])  # one batch: that batch's statistics
+    two = AttentionModel(cfg)
+    two.load_state_dict(policy.state_dict())
+    two.calibrate_norms([sets[1]])
+    for a, b in zip(one.state_dict().values(), two.state_dict().values()):
+        assert torch.equal(a, b)
+    key = next(k for k in one.state_dict() if k.endswith("running_mean"))
+    assert not torch.allclose(one.state_dict()[key], policy.state_dict()[key])  # the sizes' statistics differ

@@ -12,7 +12,7 @@ import torch
 from common.config import load_config
 from common.vrp import generate
 from common.vrp.files import FileInstance
-from common.vrp.generate import batch_size_n
+from common.vrp.generate import batch_size_n, generate_sets, set_sizes
 from common.vrp.uchoa import generate_uchoa
 from learner.trainer import Trainer
 from tests.helpers import small_config
@@ -62,6 +62,25 @@ def test_one_size_per_batch_drawn_from_its_seed() -> None:
     assert {batch_size_n(fixed, s) for s in range(20)} == {20}
 
 
+def test_sets_to_measure_on_hold_every_size_alike_and_one_size_problems_keep_their_set() -> None:
+    p = load_config("general-cvrp").problem
+    assert set_sizes(p, 1000) == [20, 30, 40, 50, 60, 70, 80, 90, 100]
+    sets = generate_sets(p, 1000, 7)
+    assert [b.num_nodes - 1 for b in sets] == set_sizes(p, 1000)
+    counts = [b.batch_size for b in sets]
+    assert sum(counts) == 1000 and max(counts) - min(counts) <= 1
+    again = generate_sets(p, 1000, 7)
+    assert all(torch.equal(a.locs, b.locs) and torch.equal(a.demand, b.demand) for a, b in zip(sets, again))
+    assert not torch.equal(generate_sets(p, 1000, 8)[0].locs, sets[0].locs)
+    assert set_sizes(p, 2) == [20, 100] and [b.batch_size for b in generate_sets(p, 2, 7)] == [1, 1]
+    p.num_customers, p.num_customers_max = 8, 10
+    assert set_sizes(p, 100) == [8, 9, 10]
+    fixed = load_config("kool-cvrp20").problem  # one size: the very set generate draws
+    (one,) = generate_sets(fixed, 10, 3)
+    ref = generate(fixed, 10, 3)
+    assert torch.equal(one.locs, ref.locs) and torch.equal(one.demand, ref.demand)
+
+
 def test_a_run_trains_across_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A small general-cvrp run: batches of several sizes pass the intake and train."""
     import learner.sources as sources
@@ -77,7 +96,24 @@ def test_a_run_trains_across_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPat
         return inst
 
     monkeypatch.setattr(sources, "generate", spy)
-    rows = Trainer(cfg.validate(), tmp_path / "r", progress=False).run()
+    trainer = Trainer(cfg.validate(), tmp_path / "r", progress=False)
+    rows = trainer.run()
     assert len(rows) == 1 and math.isfinite(rows[0]["val_cost"])
     assert rows[0]["accepted_batches"] == cfg.train.batches_per_epoch
     assert len(set(seen)) > 1 and all(8 <= n <= 16 for n in seen)  # training batches of several sizes
+
+    # validation, norm calibration and the baseline's held set: every size of the range alike
+    sizes = set_sizes(cfg.problem, 1000)
+    assert sizes == list(range(8, 17))
+    assert [b.num_nodes - 1 for b in trainer.val_set] == sizes
+    assert sum(b.batch_size for b in trainer.val_set) == cfg.train.val_size
+    assert [b.num_nodes - 1 for b in trainer.core.calib_set] == sizes
+    baseline = trainer.core.baseline
+    inner = getattr(baseline, "inner", baseline)
+    assert [b.num_nodes - 1 for b in inner.held_set(0)] == sizes
+    # the row's validation: the mean greedy cost of all the sets' instances, recomputed set by set
+    policy = trainer.core.policy.eval()
+    with torch.no_grad():
+        costs = [policy.decode(b, "greedy").cost for b in trainer.val_set]
+    ref = float(torch.cat(costs).sum()) / cfg.train.val_size
+    assert rows[0]["val_cost"] == pytest.approx(ref, rel=1e-5)

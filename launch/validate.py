@@ -1,0 +1,117 @@
+"""Validate checkpoints on a run's validation set: mean greedy cost, in all and per size.
+
+    python -m launch.validate runs/RUN [more runs or checkpoint files] [--recalibrate] [--csv F]
+
+Which checkpoint to export: every file given (a run folder: all its kept checkpoints) is decoded,
+batched, on the same set: by default the validation set of the first file's run (its seed and
+`train.val_size`; for a run across sizes every size alike, learner/trainer.py), which is where
+metrics.csv's `val_cost` comes from. `--recalibrate` first sets the batch-norm statistics from the
+run's norm-calibration set, as the learner does at each epoch end: a checkpoint taken mid-epoch, or
+one from before the sets spanned the sizes, is then judged as an epoch end would judge it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from common.config import Config, config_from_dict
+from common.errors import ConfigError, run_main
+from common.model.policy import AttentionModel
+from common.threads import set_threads
+from common.vrp import stream_seed
+from common.vrp.env import Instances
+from common.vrp.generate import generate_sets
+from common.wire.protocol import Stream
+from learner.checkpoint import checkpoint_files, load_checkpoint
+
+
+def checkpoint_paths(specs: Sequence[Path]) -> list[Path]:
+    """The files of `specs`: a checkpoint file itself, a folder's (or its checkpoints/') kept checkpoints."""
+    out: list[Path] = []
+    for p in specs:
+        if p.is_dir():
+            files = checkpoint_files(p / "checkpoints") or checkpoint_files(p)
+            if not files:
+                raise ConfigError(f"{p}: no checkpoint files")
+            out += files
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise ConfigError(f"{p}: no such checkpoint or run")
+    return out
+
+
+def policy_of(state: dict[str, Any]) -> tuple[Config, AttentionModel]:
+    cfg = config_from_dict(state["config"])
+    policy = AttentionModel(cfg)
+    policy.load_state_dict(state["model"])
+    return cfg, policy.eval()
+
+
+@torch.no_grad()
+def greedy_by_size(policy: AttentionModel, sets: Sequence[Instances], batch: int = 512) -> dict[int, Tensor]:
+    """{customers: greedy costs} of each batch of `sets`."""
+    policy.eval()
+    return {b.num_nodes - 1: torch.cat([policy.decode(b.index(slice(i, i + batch)), "greedy").cost
+                                        for i in range(0, b.batch_size, batch)]) for b in sets}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m launch.validate", description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoints", type=Path, nargs="+", help="run folders or checkpoint files")
+    ap.add_argument("--num", type=int, default=None, help="instances (default: the run's train.val_size)")
+    ap.add_argument("--seed", type=int, default=None, help="the set's seed (default: the run's train.seed)")
+    ap.add_argument("--recalibrate", action="store_true",
+                    help="batch-norm statistics from the run's calibration set first, as at an epoch end")
+    ap.add_argument("--csv", type=Path, default=None, help="also write the table here")
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args(argv)
+    if a.num is not None and a.num < 1:
+        raise ConfigError("--num must be >= 1")
+    set_threads(a.threads)
+    paths = checkpoint_paths(a.checkpoints)
+    first = config_from_dict(load_checkpoint(paths[0])["config"])
+    t = first.train
+    seed = t.seed if a.seed is None else a.seed
+    sets = generate_sets(first.problem, a.num or t.val_size, stream_seed(seed, Stream.VAL))
+    calib = generate_sets(first.problem, max(t.batch_size, 512), stream_seed(t.seed, Stream.CALIB))
+    sizes = [b.num_nodes - 1 for b in sets]
+    print(f"{sum(b.batch_size for b in sets):,} instances of {first.preset or 'the run'}'s validation set "
+          f"(seed {seed}), n = {', '.join(map(str, sizes))}; greedy; norms "
+          + ("recalibrated on the run's calibration set" if a.recalibrate else "as saved"))
+    header = ["checkpoint", "version", "mean", *(f"n{n}" for n in sizes)]
+    rows: list[list[Any]] = []
+    means: list[float] = []
+    for p in paths:
+        state = load_checkpoint(p)
+        cfg, policy = policy_of(state)
+        if cfg.problem != first.problem:
+            raise ConfigError(f"{p}: another problem than {paths[0]}'s ({cfg.problem} != {first.problem})")
+        if a.recalibrate:
+            policy.calibrate_norms(calib)
+        costs = greedy_by_size(policy, sets)
+        mean = float(torch.cat(list(costs.values())).double().mean())
+        means.append(mean)
+        rows.append([str(p), int(state.get("version", -1)), mean, *(float(costs[n].double().mean()) for n in sizes)])
+        print(f"{p}  version {rows[-1][1]:>6}  mean {mean:.4f}  "
+              + " ".join(f"{n}:{float(costs[n].double().mean()):.3f}" for n in sizes), flush=True)
+    best = min(range(len(rows)), key=means.__getitem__)
+    print(f"lowest mean: {rows[best][0]} ({means[best]:.4f})")
+    if a.csv:
+        with a.csv.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))
