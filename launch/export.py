@@ -101,7 +101,8 @@ def training_record(state: dict[str, Any], run_dir: Path) -> dict[str, Any]:
 
 def init_record(cfg: Config) -> dict[str, Any] | None:
     """Where a fine-tuned run's initial weights came from (`train.init`), with the budget of the
-    model card beside them when there is one (a shipped model's)."""
+    model card beside them when there is one (a shipped model's): its episodes and hours in all,
+    those of the model it started from in turn included (`chain`: the starts, nearest first)."""
     if not cfg.train.init:
         return None
     where = Path(cfg.train.init)
@@ -109,8 +110,13 @@ def init_record(cfg: Config) -> dict[str, Any] | None:
     card = (where if where.is_dir() else where.parent) / "card.json"
     try:
         other = json.loads(card.read_text())
-        rec.update(name=str(other["name"]), episodes=int(other["training"]["episodes"]),
-                   training_hours=float(other["training"]["training_hours"]))
+        episodes, hours = int(other["training"]["episodes"]), float(other["training"]["training_hours"])
+        before = other.get("init") or {}
+        if "episodes" in before:  # the start was itself fine-tuned: count its start's budget too
+            episodes += int(before["episodes"])
+            hours += float(before["training_hours"])
+        chain = [str(other["name"]), *map(str, before.get("chain", [before["name"]] if "name" in before else []))]
+        rec.update(name=str(other["name"]), episodes=episodes, training_hours=hours, chain=chain)
     except (OSError, ValueError, KeyError, TypeError):
         pass
     return rec
@@ -128,8 +134,9 @@ def card_text(name: str, card: dict[str, Any]) -> str:
         f"{t['baseline_updates']} baseline updates.",
     ]
     if init and "episodes" in init:
+        via = f"; {' <- '.join(init['chain'])}" if len(init.get("chain", [])) > 1 else ""
         lines.append(f"- Started from the weights of `{init['from']}` (its card: {init['episodes']:,} episodes, "
-                     f"{init['training_hours']:.2f} h of training); with them, "
+                     f"{init['training_hours']:.2f} h of training, its own starts included{via}); with them, "
                      f"{init['episodes'] + t['episodes']:,} episodes in all.")
     elif init:
         lines.append(f"- Started from the weights of `{init['from']}` (no model card beside it: their training "

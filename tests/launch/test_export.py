@@ -92,7 +92,7 @@ def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from
     card = json.loads((tmp_path / "tuned" / "card.json").read_text())
     assert card["init"] == {"from": str(tmp_path / "start"), "name": "start",
                             "episodes": start["training"]["episodes"],
-                            "training_hours": pytest.approx(start["training"]["training_hours"])}
+                            "training_hours": pytest.approx(start["training"]["training_hours"]), "chain": ["start"]}
     total = start["training"]["episodes"] + card["training"]["episodes"]
     text = (tmp_path / "tuned" / "README.md").read_text()
     assert f"Started from the weights of `{tmp_path / 'start'}`" in text and f"{total:,} episodes in all" in text
@@ -100,3 +100,15 @@ def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from
     assert f"--set train.init={tmp_path / 'start'}" in card["equivalent_command"]
     # its figure instances: launch.eval's draw of the preset, every size of the range alike
     assert card["figures"]["distribution"].endswith("--seed 0), n = 20, 21, 22, 23, 24 alike")
+
+    # a second stage from the tuned model (e.g. a lower learning rate): its start's budget in all
+    cfg2 = small_config("kool-cvrp20", epochs=1, init=str(tmp_path / "tuned"), lr=5e-5)
+    cfg2.preset, cfg2.problem.source, cfg2.problem.num_customers_max = "general-cvrp", "uchoa", 24
+    Trainer(cfg2, tmp_path / "run2", progress=False).run()
+    assert export([str(tmp_path / "run2"), "--name", "tuned2", "--out", str(tmp_path), "--eval-num", "0"]) == 0
+    card2 = json.loads((tmp_path / "tuned2" / "card.json").read_text())
+    assert card2["init"]["episodes"] == total and card2["init"]["chain"] == ["tuned", "start"]
+    assert card2["init"]["training_hours"] == pytest.approx(start["training"]["training_hours"]
+                                                           + card["training"]["training_hours"])
+    text2 = (tmp_path / "tuned2" / "README.md").read_text()
+    assert f"{total + card2['training']['episodes']:,} episodes in all" in text2 and "; tuned <- start)" in text2
