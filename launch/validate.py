@@ -20,17 +20,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor
 
-from common.config import Config, config_from_dict
+from common.config import config_from_dict
 from common.errors import ConfigError, run_main
-from common.model.policy import AttentionModel
+from common.model.policy import greedy_costs
 from common.threads import set_threads
-from common.vrp import stream_seed
-from common.vrp.env import Instances
-from common.vrp.generate import generate_sets
-from common.wire.protocol import Stream
 from learner.checkpoint import checkpoint_files, load_checkpoint
+from learner.core import calibration_set, validation_set
+from learner.trainer import policy_from_checkpoint
 
 
 def checkpoint_paths(specs: Sequence[Path]) -> list[Path]:
@@ -49,21 +46,6 @@ def checkpoint_paths(specs: Sequence[Path]) -> list[Path]:
     return out
 
 
-def policy_of(state: dict[str, Any]) -> tuple[Config, AttentionModel]:
-    cfg = config_from_dict(state["config"])
-    policy = AttentionModel(cfg)
-    policy.load_state_dict(state["model"])
-    return cfg, policy.eval()
-
-
-@torch.no_grad()
-def greedy_by_size(policy: AttentionModel, sets: Sequence[Instances], batch: int = 512) -> dict[int, Tensor]:
-    """{customers: greedy costs} of each batch of `sets`."""
-    policy.eval()
-    return {b.num_nodes - 1: torch.cat([policy.decode(b.index(slice(i, i + batch)), "greedy").cost
-                                        for i in range(0, b.batch_size, batch)]) for b in sets}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m launch.validate", description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoints", type=Path, nargs="+", help="run folders or checkpoint files")
@@ -79,10 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(a.threads)
     paths = checkpoint_paths(a.checkpoints)
     first = config_from_dict(load_checkpoint(paths[0])["config"])
-    t = first.train
-    seed = t.seed if a.seed is None else a.seed
-    sets = generate_sets(first.problem, a.num or t.val_size, stream_seed(seed, Stream.VAL))
-    calib = generate_sets(first.problem, max(t.batch_size, 512), stream_seed(t.seed, Stream.CALIB))
+    seed = first.train.seed if a.seed is None else a.seed
+    sets = validation_set(first, a.num, seed)  # the learner's own sets (learner/core.py)
+    calib = calibration_set(first)
     sizes = [b.num_nodes - 1 for b in sets]
     print(f"{sum(b.batch_size for b in sets):,} instances of {first.preset or 'the run'}'s validation set "
           f"(seed {seed}), n = {', '.join(map(str, sizes))}; greedy; norms "
@@ -91,18 +72,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows: list[list[Any]] = []
     means: list[float] = []
     for p in paths:
-        state = load_checkpoint(p)
-        cfg, policy = policy_of(state)
+        policy, cfg, state = policy_from_checkpoint(p)
         if cfg.problem != first.problem:
             raise ConfigError(f"{p}: another problem than {paths[0]}'s ({cfg.problem} != {first.problem})")
         if a.recalibrate:
             policy.calibrate_norms(calib)
-        costs = greedy_by_size(policy, sets)
-        mean = float(torch.cat(list(costs.values())).double().mean())
+        costs = [greedy_costs(policy, b, 512).double() for b in sets]
+        mean = float(torch.cat(costs).mean())
+        per_size = [float(c.mean()) for c in costs]
         means.append(mean)
-        rows.append([str(p), int(state.get("version", -1)), mean, *(float(costs[n].double().mean()) for n in sizes)])
+        rows.append([str(p), int(state.get("version", -1)), mean, *per_size])
         print(f"{p}  version {rows[-1][1]:>6}  mean {mean:.4f}  "
-              + " ".join(f"{n}:{float(costs[n].double().mean()):.3f}" for n in sizes), flush=True)
+              + " ".join(f"{n}:{m:.3f}" for n, m in zip(sizes, per_size)), flush=True)
     best = min(range(len(rows)), key=means.__getitem__)
     print(f"lowest mean: {rows[best][0]} ({means[best]:.4f})")
     if a.csv:

@@ -17,7 +17,7 @@ import torch
 from scipy import stats
 from torch import Tensor
 
-from common.model.policy import AttentionModel
+from common.model.policy import AttentionModel, greedy_costs
 from common.vrp.env import Instances, as_sets
 
 
@@ -134,15 +134,9 @@ class RolloutBaseline(Baseline):
         self._held: list[Instances] | None = None
         self._held_costs: Tensor | None = None
 
-    @torch.no_grad()
     def greedy_costs(self, policy: AttentionModel, inst: Instances | Sequence[Instances]) -> Tensor:
         """Greedy costs of one batch, or of several in turn (concatenated)."""
-        was = policy.training
-        policy.eval()
-        out = torch.cat([policy.decode(b.index(slice(i, i + self.batch)), "greedy").cost
-                         for b in as_sets(inst) for i in range(0, b.batch_size, self.batch)])
-        policy.train(was)
-        return out
+        return greedy_costs(policy, inst, self.batch)
 
     @property
     def needs_rollout(self) -> bool:

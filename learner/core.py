@@ -21,7 +21,7 @@ from torch import Tensor
 
 from common.config import Config
 from common.device import resolve_device
-from common.model.policy import AttentionModel
+from common.model.policy import AttentionModel, greedy_costs
 from common.vrp import stream_seed
 from common.vrp.env import Instances, Trajectory, as_sets
 from common.vrp.generate import generate_sets
@@ -31,6 +31,18 @@ from learner.intake import Admitted, finite_module, finite_tree
 from learner.reinforce import importance_weights, learning_rate, reinforce_loss
 
 log = logging.getLogger(__name__)
+
+
+def calibration_set(cfg: Config, device: str | torch.device = "cpu") -> list[Instances]:
+    """The fixed set the norms are calibrated on (`calibrate_norms`) at each epoch end."""
+    return generate_sets(cfg.problem, max(cfg.train.batch_size, 512), stream_seed(cfg.train.seed, Stream.CALIB),
+                         device)
+
+
+def validation_set(cfg: Config, num: int | None = None, seed: int | None = None) -> list[Instances]:
+    """A run's validation set (`train.val_size` instances from `train.seed`, unless given)."""
+    return generate_sets(cfg.problem, num or cfg.train.val_size,
+                         stream_seed(cfg.train.seed if seed is None else seed, Stream.VAL))
 
 
 def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | None = None) -> Baseline:
@@ -124,8 +136,7 @@ class LearnerCore:
             self.policy.load_state_dict(init)
         self.policy.to(self.device)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
-        self.calib_set = generate_sets(cfg.problem, max(cfg.train.batch_size, 512),
-                                       stream_seed(cfg.train.seed, Stream.CALIB), self.device)
+        self.calib_set = calibration_set(cfg, self.device)
         self.policy.calibrate_norms(self.calib_set)
         self.baseline = build_baseline(cfg, self.policy, self.device)
         self.version = 0  # updates taken
@@ -187,15 +198,9 @@ class LearnerCore:
         self.epoch += 1
         self.epoch_steps = 0
 
-    @torch.no_grad()
     def validate(self, inst: Instances | Sequence[Instances]) -> float:
         """Mean greedy cost of `inst` (one batch, or all the instances of several) under the current weights."""
-        sets = [b.to(self.device) for b in as_sets(inst)]
-        self.policy.eval()
-        costs = [self.policy.decode(b.index(slice(i, i + 1024)), "greedy").cost
-                 for b in sets for i in range(0, b.batch_size, 1024)]
-        self.policy.train()
-        return float(torch.cat(costs).mean())
+        return float(greedy_costs(self.policy, [b.to(self.device) for b in as_sets(inst)]).mean())
 
     # ------------------------------------------------------------------ numeric state
     def weights_finite(self) -> bool:

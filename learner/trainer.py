@@ -34,12 +34,9 @@ from common.errors import ConfigError, QrouteError
 from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
-from common.vrp import stream_seed
 from common.vrp.env import Instances, as_sets
-from common.vrp.generate import generate_sets
-from common.wire.protocol import Stream
 from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
-from learner.core import LearnerCore
+from learner.core import LearnerCore, validation_set
 from learner.epoch_log import EpochLog
 from learner.intake import finite_tree
 from learner.runfiles import RunLock, write_atomic, write_json
@@ -62,8 +59,7 @@ class Trainer:
         self.core = LearnerCore(cfg, init=init_weights(cfg) if fresh else None)
         # the validation set (default: drawn from the run's seed, across sizes for a run across sizes);
         # the first instances of its middle size are drawn each epoch
-        val = as_sets(val_set) if val_set is not None else generate_sets(
-            cfg.problem, cfg.train.val_size, stream_seed(cfg.train.seed, Stream.VAL))
+        val = as_sets(val_set) if val_set is not None else validation_set(cfg)
         self.val_set = [b.to(self.core.device) for b in val]
         mid = self.val_set[len(self.val_set) // 2]
         show = mid.index(slice(0, min(4, mid.batch_size)))

@@ -267,6 +267,18 @@ class AttentionModel(nn.Module):
 
 
 @torch.no_grad()
+def greedy_costs(policy: AttentionModel, inst: Instances | Sequence[Instances], batch: int = 1024) -> Tensor:
+    """Greedy costs (eval mode, the policy's mode restored) of one batch, or of several in turn
+    (a set across sizes), concatenated; decoded `batch` instances at a time."""
+    was = policy.training
+    policy.eval()
+    out = torch.cat([policy.decode(b.index(slice(i, i + batch)), "greedy").cost
+                     for b in as_sets(inst) for i in range(0, b.batch_size, batch)])
+    policy.train(was)
+    return out
+
+
+@torch.no_grad()
 def best_augmented(policy: AttentionModel, inst: Instances, augment: int, samples: int = 0,
                    generator: torch.Generator | None = None) -> Rollout:
     """The best route per instance over `augment` symmetries of its coordinates (Instances.augment):
