@@ -18,6 +18,9 @@ from common.device import PRECISIONS, valid_device
 from common.errors import ConfigError
 from common.wire.protocol import ORIENTATIONS
 
+ROUTE_SIZES = ("x", "uniform")
+"""How the uchoa source draws its route size (common/vrp/uchoa.py)."""
+
 
 @dataclass
 class ProblemConfig:
@@ -38,6 +41,9 @@ class ProblemConfig:
     the 288 suppliers of common/data/japan-proxy (factory at Anjo as depot, demands and capacity from the file);
     `uchoa`: CVRPLIB-like instances by Uchoa et al.'s X recipe (common/vrp/uchoa.py: depot, customer and
     demand types and the capacity drawn per instance; demand_low/high and capacity are not used)."""
+    route_size: str = "x"
+    """uchoa: the route size r that sets each instance's capacity, `x` (the recipe's triangular
+    distribution on [3, 25], mode 6) or `uniform` (uniform on [3, 25]: more long routes)."""
     num_customers_max: int = 0
     """> num_customers: each generated batch (or set) has one size, drawn uniformly in
     [num_customers, num_customers_max] from its seed (training across sizes); 0: always num_customers."""
@@ -163,6 +169,7 @@ class Config:
             (p.capacity >= 1, f"problem.capacity must be >= 1, got {p.capacity}"),
             (p.split or p.demand_high <= p.capacity, "cvrp: problem.demand_high must not exceed capacity"),
             (p.source in ("uniform", "japan-proxy", "uchoa"), f"problem.source unknown: {p.source!r}"),
+            (p.route_size in ROUTE_SIZES, f"problem.route_size must be one of {ROUTE_SIZES}, got {p.route_size!r}"),
             (p.num_customers_max == 0 or p.num_customers_max >= p.num_customers,
              "problem.num_customers_max must be 0 or >= num_customers"),
             (p.max_haul_km >= 0, f"problem.max_haul_km must be >= 0, got {p.max_haul_km}"),

@@ -12,8 +12,10 @@ Every instance draws, independently:
   centre, U[1, 50] in the others); many small, few large (a share of 70-95 % U[1, 10], the
   rest U[50, 100]);
 - the route size r from the triangular distribution on [3, 25] with mode 6 (our reading of the
-  recipe's "long to very short routes"), and the capacity Q = ceil(r * sum(d) / n); for the CVRP
-  at least the largest demand (for the SDVRP a demand may exceed Q: it is split).
+  recipe's "long to very short routes"; `route_size="x"`), or uniform on [3, 25]
+  (`route_size="uniform"`: long routes, r > 15, in 45 % of the instances instead of 24 %), and the
+  capacity Q = ceil(r * sum(d) / n); for the CVRP at least the largest demand (for the SDVRP a
+  demand may exceed Q: it is split).
 
 Coordinates are then normalised per instance exactly as a file's are at test time
 (`FileInstance.normalised`: shifted to the minimum, divided by the largest side), so a model sees
@@ -26,6 +28,7 @@ import math
 
 import torch
 
+from common.config import ROUTE_SIZES
 from common.vrp.env import Instances
 
 GRID = 1000.0
@@ -82,13 +85,17 @@ def _demands(xy: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     return torch.gather(options, 0, kind[None].expand(1, b, n))[0]
 
 
-def generate_uchoa(n: int, batch_size: int, g: torch.Generator, split: bool, raw: bool = False) -> Instances:
+def generate_uchoa(n: int, batch_size: int, g: torch.Generator, split: bool, raw: bool = False,
+                   route_size: str = "x") -> Instances:
     """`batch_size` instances of `n` customers by the X recipe (module doc), normalised per instance
-    (`raw`: on the 1000 x 1000 grid, as a file would hold them)."""
+    (`raw`: on the 1000 x 1000 grid, as a file would hold them); `route_size` one of ROUTE_SIZES."""
+    if route_size not in ROUTE_SIZES:
+        raise ValueError(f"route_size must be one of {ROUTE_SIZES}, got {route_size!r}")
     depot = _depots(batch_size, g)
     xy = torch.cat([depot[:, None], _customers(batch_size, n, g)], 1)  # [b, n + 1, 2] on the grid
     demand = torch.cat([torch.zeros(batch_size, 1), _demands(xy[:, 1:], g)], 1)
-    r = _triangular(3.0, 6.0, 25.0, torch.rand(batch_size, generator=g))
+    u = torch.rand(batch_size, generator=g)
+    r = _triangular(3.0, 6.0, 25.0, u) if route_size == "x" else 3.0 + 22.0 * u
     capacity = torch.ceil(r * demand.sum(1) / n)
     if not split:
         capacity = torch.maximum(capacity, demand.max(1).values)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from common.config import load_config
+from common.errors import ConfigError
 from common.vrp import generate
 from common.vrp.files import FileInstance
 from common.vrp.generate import batch_size_n, generate_sets, set_sizes
@@ -41,6 +42,28 @@ def test_the_recipe_and_the_test_time_frame(split: bool) -> None:
     assert bool((d == 1).all(1).any()) and bool((d.max(1).values > 50).any())
     assert bool((xy[:, 0] == 0).all(1).any())  # an eccentric depot
     assert bool((xy[:, 0] == 500).all(1).any())  # a central one
+
+
+def test_route_size_uniform_gives_more_long_routes_and_a_bad_value_is_refused() -> None:
+    """route_size="uniform": r uniform on [3, 25] (a long route, r > 15, with probability 10/22),
+    against the triangular X recipe's (25 - 15)^2 / (22 * 19); the rest of the recipe unchanged."""
+    def sizes(kind: str) -> tuple[torch.Tensor, object]:
+        raw = generate_uchoa(50, 4000, torch.Generator().manual_seed(9), True, raw=True, route_size=kind)
+        return raw.capacity * 50 / raw.demand[:, 1:].sum(1), raw  # ceil() adds < 50 / sum(d) to r
+
+    r_x, x = sizes("x")
+    r_u, u = sizes("uniform")
+    assert torch.equal(x.locs, u.locs) and torch.equal(x.demand, u.demand)  # same draws, other capacity
+    assert r_u.min() >= 3 and r_u.max() <= 25 + 50 / u.demand[:, 1:].sum(1).min()
+    assert float((r_u > 15).float().mean()) == pytest.approx(10 / 22, abs=0.03)
+    assert float((r_x > 15).float().mean()) == pytest.approx(100 / 418, abs=0.03)
+    assert float(r_u.mean()) == pytest.approx(14.0, abs=0.4)  # uniform: (3 + 25) / 2, plus the ceil
+    with pytest.raises(ValueError, match="route_size"):
+        generate_uchoa(5, 2, torch.Generator(), False, route_size="long")
+    cfg = load_config("general-cvrp")
+    cfg.problem.route_size = "long"
+    with pytest.raises(ConfigError, match="problem.route_size"):
+        cfg.validate()
 
 
 def test_clustered_customers_are_close_to_their_seeds() -> None:
