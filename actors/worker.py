@@ -34,7 +34,8 @@ from common.errors import ConfigError
 from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayCancelled, GatewayClient, attach_gateway
 from common.rerun_log import Recorder
-from common.vrp import generate, stream_seed
+from common.vrp import stream_seed
+from common.vrp.generate import training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
@@ -253,7 +254,7 @@ class Actor:
                 ) -> RolloutBatch:
         assert self.policy is not None and self.cfg is not None
         seed = stream_seed(self.cfg.train.seed, Stream.ACTOR_DATA, self._num, self.o.incarnation, seq)
-        inst = generate(self.cfg.problem, self.cfg.train.batch_size, seed)
+        inst = training_batch(self.cfg, seed)
         self.policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
         roll = self.policy.decode(inst, "sample", sampler)
         bl_cost, bl_version = None, None

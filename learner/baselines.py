@@ -102,6 +102,43 @@ class ExponentialBaseline(Baseline):
         self.value = state["value"]
 
 
+class SharedBaseline(Baseline):
+    """Leave-one-out baseline over groups of `k` episodes of one instance (its symmetric copies,
+    `training_batch`): episode j of a group is compared with the mean cost of the group's other
+    k - 1 episodes (Kool, van Hoof & Welling, "Buy 4 REINFORCE samples, get a baseline for free!",
+    2019; POMO's shared baseline, Kwon et al. 2020, is the mean over all k). Unbiased, as no
+    episode's baseline depends on its own route. The batch holds its groups in a row."""
+
+    def __init__(self, k: int) -> None:
+        if k < 2:
+            raise ValueError(f"a shared baseline needs groups of at least 2 episodes, got {k}")
+        self.k = k
+        self.wins = 0
+        self.episodes = 0
+
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+        if cost.numel() % self.k:
+            raise ValueError(f"{cost.numel()} episodes are not groups of {self.k}")
+        c = cost.reshape(-1, self.k)
+        bl = ((c.sum(1, keepdim=True) - c) / (self.k - 1)).reshape(cost.shape)
+        self.wins += int((cost < bl).sum())
+        self.episodes += cost.numel()
+        return bl
+
+    def win_share(self) -> float:
+        return self.wins / self.episodes if self.episodes else float("nan")
+
+    def epoch_end(self, policy: AttentionModel, epoch: int) -> bool:
+        self.wins = self.episodes = 0
+        return False
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"wins": self.wins, "episodes": self.episodes}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.wins, self.episodes = int(state.get("wins", 0)), int(state.get("episodes", 0))
+
+
 class RolloutBaseline(Baseline):
     """Greedy rollout of a frozen copy of the policy, updated by the `paper` or `ttest` rule.
 

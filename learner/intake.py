@@ -8,7 +8,8 @@ in-process actor's batch) run the same checks, in this order, and name the first
     wrong_actor      the actor id inside differs from the key it came on
     wrong_problem    node count, split flag or batch size not this run's
     wrong_data       the instances are not those of the batch's data seed under this run's
-                     distribution (the learner regenerates them: an actor cannot bias the data)
+                     distribution (the learner regenerates them, `training_batch`, in the
+                     shared baseline's groups too: an actor cannot bias the data or the groups)
     too_long         more steps than any feasible route of these instances can take
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
     cost_mismatch    the claimed cost differs from the replayed one
@@ -38,8 +39,8 @@ import torch
 
 from common.config import Config
 from common.model.policy import max_steps
-from common.vrp import generate
 from common.vrp.env import Instances, Trajectory, replay
+from common.vrp.generate import training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WireError
@@ -184,7 +185,7 @@ class Intake:
         if batch.data_seed < 0:
             raise Rejected("wrong_data", "no data seed")
         got = batch.inst
-        want = generate(self.cfg.problem, got.batch_size, batch.data_seed).to(got.locs.device)
+        want = training_batch(self.cfg, batch.data_seed, got.locs.device)
         same = (torch.equal(got.locs, want.locs.float()) and torch.equal(got.demand, want.demand.float())
                 and torch.equal(got.capacity, want.capacity.float()))
         if same and (want.fixed_cost is None) != (got.fixed_cost is None):

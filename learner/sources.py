@@ -26,8 +26,9 @@ from tqdm import tqdm
 
 from common.config import Config
 from common.device import resolve_device
-from common.vrp import generate, stream_seed
+from common.vrp import stream_seed
 from common.vrp.env import Instances
+from common.vrp.generate import training_batch
 from common.wire.messages import RolloutBatch
 from common.wire.protocol import Stream
 from learner.core import LearnerCore, Rollout, StepStats
@@ -102,7 +103,7 @@ class InProcessActor:
         self._drawn += 1
         started = time.perf_counter()  # the batch's time includes drawing its instances
         try:
-            r = self.sample(core, generate(self.cfg.problem, t.batch_size, seed).to(self.device), seed, started)
+            r = self.sample(core, training_batch(self.cfg, seed, self.device), seed, started)
         except Rejected as exc:
             # our own batch refused: a bug of the policy or the env, not of a peer; counted, and the
             # run stops rather than loop on it

@@ -8,7 +8,7 @@ from functools import cache
 import torch
 
 from common import data_path
-from common.config import ProblemConfig
+from common.config import Config, ProblemConfig
 from common.vrp.env import Instances
 from common.vrp.haul import take_out_long_hauls
 from common.vrp.uchoa import generate_uchoa
@@ -89,7 +89,7 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
     g = torch.Generator().manual_seed(seed)
     n = batch_size_n(problem, seed) if n is None else n
     if problem.source == "uchoa":
-        return generate_uchoa(n, batch_size, g, problem.split).to(device)
+        return generate_uchoa(n, batch_size, g, problem.split, route_size=problem.route_size).to(device)
     if problem.source == "japan-proxy":  # n of the 288 suppliers per episode, the factory as depot
         coords, demand_all, cap, km = _japan_proxy()
         pick = torch.rand(batch_size, coords.shape[0] - 1, generator=g).argsort(1)[:, :n] + 1
@@ -103,3 +103,13 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
     demand[:, 0] = 0
     capacity = torch.full((batch_size,), float(problem.capacity))
     return Instances(locs, demand.float(), capacity, problem.split).to(device)
+
+
+def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -> Instances:
+    """The training batch of data seed `seed`, as every actor samples it and the intake redraws it:
+    `train.batch_size` instances of the run's distribution, or, with the `shared` baseline,
+    batch_size / group_size instances each under the first group_size symmetries of the unit square
+    (`Instances.augment`, a group's copies in a row)."""
+    k = cfg.group
+    inst = generate(cfg.problem, cfg.train.batch_size // k, seed)
+    return (inst if k == 1 else inst.augment(k)).to(device)

@@ -111,14 +111,14 @@ def test_a_run_trains_across_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     cfg = small_config("general-cvrp", epochs=1)
     cfg.problem.num_customers, cfg.problem.num_customers_max = 8, 16
     seen: list[int] = []
-    real = sources.generate
+    real = sources.training_batch
 
-    def spy(problem, batch_size, seed, device="cpu"):  # type: ignore[no-untyped-def]
-        inst = real(problem, batch_size, seed, device)
+    def spy(cfg, seed, device="cpu"):  # type: ignore[no-untyped-def]
+        inst = real(cfg, seed, device)
         seen.append(inst.num_nodes - 1)
         return inst
 
-    monkeypatch.setattr(sources, "generate", spy)
+    monkeypatch.setattr(sources, "training_batch", spy)
     trainer = Trainer(cfg.validate(), tmp_path / "r", progress=False)
     rows = trainer.run()
     assert len(rows) == 1 and math.isfinite(rows[0]["val_cost"])
