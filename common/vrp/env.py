@@ -67,7 +67,13 @@ class Instances:
     def augment(self, k: int) -> Instances:
         """Each instance under the first k of the 8 symmetries of the unit square (identity first),
         k in a row: [B] -> [B * k]. The symmetries are isometries of [0, 1]^2, so a route has the
-        same length on every copy (POMO's augmentation; Kwon et al. 2020)."""
+        same length on every copy (POMO's augmentation; Kwon et al. 2020).
+
+        An instance in the anchored frame (its smallest x and smallest y exactly 0: a file or a
+        uchoa instance normalised per instance, `FileInstance.normalised`) stays in it: each copy is
+        shifted back to its minimum (a translation, lengths kept), so every copy is one the model
+        could have been trained on; a reflection alone would put the points at the far side of
+        the square. Other instances (uniform in the unit square, a preset's frame) are not moved."""
         if not 1 <= k <= 8:
             raise ValueError(f"augmentation takes 1 to 8 symmetries, got {k}")
         rep = self.repeat(k)
@@ -78,6 +84,9 @@ class Instances:
         for v, (vx, vy) in enumerate(views[:k]):
             pick = (which == v)[:, None]
             nx, ny = torch.where(pick, vx, nx), torch.where(pick, vy, ny)
+        anchored = ((x.amin(1) == 0) & (y.amin(1) == 0))[:, None]
+        nx = torch.where(anchored, nx - nx.amin(1, keepdim=True), nx)
+        ny = torch.where(anchored, ny - ny.amin(1, keepdim=True), ny)
         return replace(rep, locs=torch.stack([nx, ny], -1))
 
     def with_fixed(self, length: Tensor) -> Tensor:

@@ -31,3 +31,21 @@ def test_symmetries_keep_lengths_and_the_best_is_no_worse_than_greedy() -> None:
     assert torch.equal(one.actions, greedy.actions) and torch.allclose(one.cost, greedy.cost)
     assert bool((best.cost <= greedy.cost + 1e-6).all())
     assert torch.allclose(replay(inst, best.actions).cost, best.cost, atol=1e-5)  # the route on the original
+
+
+def test_an_anchored_instance_keeps_its_frame_on_every_copy() -> None:
+    """A normalised instance (smallest x and y 0, as files and uchoa instances are): every copy is
+    anchored at 0 too, with the same distances; a unit-square instance is reflected as it is."""
+    cfg = small_config("general-cvrp")
+    inst = generate(cfg.problem, 6, 3, n=30)
+    assert bool((inst.locs.amin(1) == 0).all())
+    aug = inst.augment(8)
+    assert bool((aug.locs.amin(1) == 0).all()) and float(aug.locs.max()) <= 1.0
+    d = torch.cdist(aug.locs.double(), aug.locs.double()).view(6, 8, 31, 31)
+    assert torch.allclose(d, d[:, :1].expand_as(d), atol=1e-6)
+    # the copies are the plain symmetries, translated: (1 - x, y) shifted back by min(1 - x) = 1 - max(x)
+    x, y = inst.locs[0, :, 0], inst.locs[0, :, 1]
+    assert torch.allclose(aug.locs[1, :, 0], x.max() - x) and torch.allclose(aug.locs[1, :, 1], y)
+    plain = generate(small_config("kool-cvrp20").problem, 4, 5)  # unit square, not anchored: unmoved
+    aug = plain.augment(8)
+    assert torch.allclose(aug.locs[1::8, :, 0], 1 - plain.locs[:, :, 0])
