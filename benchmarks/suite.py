@@ -87,20 +87,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--suite", required=True, choices=["cvrplib", "dimacs-sdvrp"])
     ap.add_argument("--sets", default=None)
     ap.add_argument("--limit", type=int, default=0)
-    ap.add_argument("--samples", type=int, default=128)
+    ap.add_argument("--samples", type=int, default=128, help="best of K samples (0: no sampling)")
     ap.add_argument("--aug", type=int, default=8)
     ap.add_argument("--polish", type=float, default=1.0, help="PyVRP seconds per instance (0: no polish)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="runs/suite", help="folder for the three evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
     a = ap.parse_args(argv)
+    if a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0:
+        print("suite.py: --samples must be >= 0, --aug in 1..8 and --polish >= 0", file=sys.stderr)
+        return 2
     out = Path(a.out)
     common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads)]
     common += (["--sets", a.sets] if a.sets else []) + (["--limit", str(a.limit)] if a.limit else [])
     aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
     polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
     rows: list[dict[str, str]] = []
-    for decode in ["greedy", aug, sample]:
+    decodes = ["greedy", aug] + ([sample] if a.samples else [])
+    for decode in decodes:
         folder = out / decode.replace(":", "")
         extra = ["--polish", f"pyvrp:{a.polish:g}"] if decode == aug and polished else []
         run_eval(common + ["--decode", decode, "--out", str(folder)] + extra)
@@ -111,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, FIELDS)
         w.writeheader()
         w.writerows(rows)
-    decodes = ["greedy", aug, sample] + ([polished] if polished else [])
+    decodes += [polished] if polished else []
     print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
           f"(one instance at a time, {a.threads} threads)")
     print(describe())
