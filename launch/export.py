@@ -190,8 +190,9 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
     m, p = cfg.model, cfg.problem
     sizes = (f"{p.num_customers}..{p.num_customers_max} customers (one size per batch)"
              if p.num_customers_max > p.num_customers else f"{p.num_customers} customers")
-    shape = ("demand and capacity by Uchoa et al.'s X recipe" if p.source == "uchoa" else
-             f"demand {p.demand_low}..{p.demand_high}, capacity {p.capacity}")
+    shape = ("demand and capacity by Uchoa et al.'s X recipe"
+             + (", route sizes uniform on [3, 25]" if p.route_size == "uniform" else "")
+             if p.source == "uchoa" else f"demand {p.demand_low}..{p.demand_high}, capacity {p.capacity}")
     card = {
         "name": name, "preset": cfg.preset,
         "problem": f"{p.kind.upper()}, {sizes}, {shape}, {p.source}",

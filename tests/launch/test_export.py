@@ -86,6 +86,7 @@ def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from
     start = json.loads((tmp_path / "start" / "card.json").read_text())
     cfg = small_config("kool-cvrp20", epochs=1, init=str(tmp_path / "start"))
     cfg.preset, cfg.problem.source, cfg.problem.num_customers_max = "general-cvrp", "uchoa", 24
+    cfg.problem.route_size = "uniform"
     Trainer(cfg, tmp_path / "run", progress=False).run()
     assert export([str(tmp_path / "run"), "--name", "tuned", "--out", str(tmp_path), "--eval-num", "8",
                    "--threads", "1"]) == 0
@@ -97,6 +98,7 @@ def test_a_fine_tuned_models_card_counts_the_budget_of_the_model_it_started_from
     text = (tmp_path / "tuned" / "README.md").read_text()
     assert f"Started from the weights of `{tmp_path / 'start'}`" in text and f"{total:,} episodes in all" in text
     assert "20..24 customers (one size per batch)" in card["problem"] and "X recipe" in card["problem"]
+    assert "route sizes uniform on [3, 25]" in card["problem"]
     assert f"--set train.init={tmp_path / 'start'}" in card["equivalent_command"]
     # its figure instances: launch.eval's draw of the preset, every size of the range alike
     assert card["figures"]["distribution"].endswith("--seed 0), n = 20, 21, 22, 23, 24 alike")
