@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.machine import describe  # noqa: E402
 
 TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
-FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s"]
+FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s",
+          "routes", "reference_routes"]
 
 
 def run_eval(args: list[str]) -> None:
@@ -45,13 +46,15 @@ def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[
     for f in sorted(out.glob("*/summary.csv")):
         for r in csv.DictReader(f.open()):
             base = {"suite": suite, "set": f.parent.name, "instance": r["instance"], "n": r["n"],
-                    "reference": r["reference"], "reference_source": r["reference_source"]}
-            rows.append({**base, "decode": decode, "cost": r["cost"], "gap_pct": r["gap_pct"], "time_s": r["time_s"]})
+                    "reference": r["reference"], "reference_source": r["reference_source"],
+                    "reference_routes": r["reference_routes"]}
+            rows.append({**base, "decode": decode, "cost": r["cost"], "gap_pct": r["gap_pct"], "time_s": r["time_s"],
+                         "routes": r["routes"]})
             if polished is not None and r["polished_cost"]:
                 # the polish's time per instance includes the policy's routes it starts from
                 t = float(r["time_s"]) + float(r["polish_s"])
                 rows.append({**base, "decode": polished, "cost": r["polished_cost"], "gap_pct": r["polished_gap_pct"],
-                             "time_s": f"{t:.4f}"})
+                             "time_s": f"{t:.4f}", "routes": r["polished_routes"]})
     return rows
 
 
@@ -78,6 +81,14 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
         count = len({r["instance"] for r in mine})
         lines.append(f"| {s} | {count} | {ns[0]}–{ns[-1]} | " + " | ".join(cells) + " |")
     lines.append("targets missed: " + ("; ".join(failed) if failed else "none"))
+    counts = []
+    for d in decodes:  # the env does not bound the fleet: say how often a solution uses more vehicles
+        got = [r for r in rows if r["decode"] == d and r["reference_routes"]]
+        if got:
+            more = sum(1 for r in got if int(r["routes"]) > int(r["reference_routes"]))
+            counts.append(f"{d} {more} of {len(got)}")
+    if counts:
+        lines.append("solutions with more vehicles than their reference: " + "; ".join(counts))
     return lines
 
 

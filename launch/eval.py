@@ -42,7 +42,7 @@ from common.vrp.files import FileInstance, read_instance, read_solution, write_s
 from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import polish, solve_pyvrp
-from common.vrp.validate import check_solution, routes_to_actions
+from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
 from common.wire.auth import RunAuth
 from common.wire.protocol import Stream
 from common.wire.session import add_zenoh_args, session_from_args
@@ -63,6 +63,9 @@ class EvalRow:
     polished: float | None = None  # the better of the policy's and PyVRP's polished routes (--polish)
     polished_gap_pct: float | None = None
     polish_s: float | None = None  # the polish's own time (on top of time_s)
+    routes: int = 0  # vehicles the policy's solution uses (the env's fleet is unbounded)
+    reference_routes: int | None = None  # vehicles of the reference solution, where a .sol gives it
+    polished_routes: int | None = None
 
 
 def parse_decode(text: str) -> tuple[str, int]:
@@ -136,8 +139,9 @@ def bks_table(path: Path | None) -> dict[str, float]:
     return {}
 
 
-def file_reference(fi: FileInstance) -> tuple[float | None, str]:
-    """The shipped `.sol` (re-costed by the validator) or the BKS table, where one exists."""
+def file_reference(fi: FileInstance) -> tuple[float | None, str, int | None]:
+    """The shipped `.sol` (re-costed by the validator) or the BKS table, where one exists: its
+    cost, where it came from, and its number of routes (None for a table value)."""
     if fi.path is not None:
         sol = fi.path.with_suffix(".sol")
         if sol.is_file():
@@ -146,13 +150,13 @@ def file_reference(fi: FileInstance) -> tuple[float | None, str]:
                 cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(routes), fi.split,
                                       fi.round_distances)
                 note = "" if stated is None or abs(stated - cost) < 1e-6 else f", file states {stated:g}"
-                return cost, f"{sol.name} (re-costed{note})"
+                return cost, f"{sol.name} (re-costed{note})", len(routes)
             except Exception as exc:  # a defective reference file: say so, fall back to its stated cost
-                return stated, f"{sol.name} (stated; invalid: {exc})"
+                return stated, f"{sol.name} (stated; invalid: {exc})", None
         table = bks_table(fi.path)
         if fi.name in table:
-            return table[fi.name], "bks.csv best_dimacs2022 (upper bound)"
-    return None, ""
+            return table[fi.name], "bks.csv best_dimacs2022 (upper bound)", None
+    return None, "", None
 
 
 DATA = data_path("instances")  # shipped with the package (common/data/README.md)
@@ -270,21 +274,23 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         actions = solve(policy, fi, mode, k, seed, max_haul)
         dt = time.perf_counter() - t0
         cost = fi.cost(actions)  # the validator: raises on an infeasible route
-        ref, src = (None, "")
+        ref, src, ref_routes = None, "", None
         if reference == "pyvrp":
             r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed)
-            ref, src = r.cost, r.source
+            ref, src, ref_routes = r.cost, r.source, len(actions_to_routes(r.actions))
         elif reference == "auto":
-            ref, src = file_reference(fi)
+            ref, src, ref_routes = file_reference(fi)
         decode = mode if mode == "greedy" else f"{mode}:{k}"
         path = sol_path(out, fi.name, used)
         write_solution(path, actions, cost, {"Source": f"the policy ({decode})"})
-        row = EvalRow(fi.name, fi.num_customers, cost, ref, src, gap_pct(cost, ref), dt, fi.unmodelled)
+        row = EvalRow(fi.name, fi.num_customers, cost, ref, src, gap_pct(cost, ref), dt, fi.unmodelled,
+                      routes=len(actions_to_routes(actions)), reference_routes=ref_routes)
         if polish_s > 0:
             t0 = time.perf_counter()
             pol = polish(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, actions, polish_s, seed)
             row.polish_s = time.perf_counter() - t0
             row.polished, row.polished_gap_pct = pol.cost, gap_pct(pol.cost, ref)
+            row.polished_routes = len(actions_to_routes(pol.actions))
             write_solution(path.with_suffix(".polished.sol"), pol.actions, pol.cost,
                            {"Source": f"{pol.source} ({decode})"})
         rows.append(row)
@@ -306,11 +312,13 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
     with (out / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s", "unmodelled",
-                    "polished_cost", "polished_gap_pct", "polish_s"])
+                    "polished_cost", "polished_gap_pct", "polish_s", "routes", "reference_routes", "polished_routes"])
         for r in rows:
             w.writerow([r.name, r.n, f"{r.cost:.6g}", _fmt(r.reference, ".6g"), r.reference_source,
                         _fmt(r.gap_pct, ".3f"), f"{r.time_s:.4f}", "; ".join(r.unmodelled), _fmt(r.polished, ".6g"),
-                        _fmt(r.polished_gap_pct, ".3f"), _fmt(r.polish_s, ".4f")])
+                        _fmt(r.polished_gap_pct, ".3f"), _fmt(r.polish_s, ".4f"), r.routes,
+                        "" if r.reference_routes is None else r.reference_routes,
+                        "" if r.polished_routes is None else r.polished_routes])
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     polished = [r for r in rows if r.polished is not None]
     pgaps = [r.polished_gap_pct for r in polished if r.polished_gap_pct is not None]
@@ -325,8 +333,17 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
         "polished_mean_gap_pct": float(np.mean(pgaps)) if pgaps else None,
         "polished_mean_time_s": float(np.mean([r.polish_s for r in polished])) if polished else None,
         "polish_improved": sum(1 for r in polished if r.polished is not None and r.polished < r.cost - 1e-9),
+        # the env's fleet is unbounded: solutions with more vehicles than the reference's compare
+        # against a tighter problem than the one solved
+        "more_routes_than_reference": more_routes(rows, "routes"),
+        "polished_more_routes_than_reference": more_routes(polished, "polished_routes"),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def more_routes(rows: list[EvalRow], field: str) -> int:
+    """How many solutions (`routes` or `polished_routes`) use more vehicles than their reference."""
+    return sum(1 for r in rows if r.reference_routes is not None and (getattr(r, field) or 0) > r.reference_routes)
 
 
 def print_table(rows: list[EvalRow]) -> None:
@@ -346,6 +363,11 @@ def print_table(rows: list[EvalRow]) -> None:
         print(f"polished (the better of the policy's and PyVRP's routes): mean cost "
               f"{np.mean([r.polished for r in rows if r.polished is not None]):.6g}"
               + (f", mean gap {np.mean(pgaps):.2f} %" if pgaps else ""))
+    counted = [r for r in rows if r.reference_routes is not None]
+    if counted:
+        pol_more = f" (polished: {more_routes(rows, 'polished_routes')})" if pol else ""
+        print(f"{more_routes(rows, 'routes')} of {len(counted)} solutions{pol_more} use more vehicles than their "
+              "reference (qroute does not bound the fleet; a reference with its stated vehicle count may cost more)")
 
 
 def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInstance]]) -> dict:

@@ -28,10 +28,11 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     rows = (out / "summary.csv").read_text().splitlines()[1:]
     assert len(rows) == 3
     for row in rows:
-        name, n, cost, ref, src, gap, _, unmodelled, polished, _, _ = row.split(",")
-        assert unmodelled == "" and polished == ""  # no --polish
+        name, n, cost, ref, src, gap, _, unmodelled, polished, _, _, used, ref_used, pol_used = row.split(",")
+        assert unmodelled == "" and polished == "" == pol_used  # no --polish
         fi = read_instance(inst_dir / f"{name}.vrp")
         routes, stated = read_solution(out / f"{name}.sol")
+        assert int(used) == len(routes) and int(ref_used) >= 1  # PyVRP's reference: its routes counted
         recost = fi.cost(routes_to_actions(routes))  # the validator: raises if infeasible
         assert recost == pytest.approx(float(cost)) == pytest.approx(stated)
         assert float(ref) <= float(cost) + 1e-6  # PyVRP beats an untrained policy
@@ -63,6 +64,7 @@ def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Pa
         assert fi.cost(routes_to_actions(own)) == pytest.approx(float(row["cost"]))
         assert fi.cost(routes_to_actions(pol)) == pytest.approx(float(row["polished_cost"])) == pytest.approx(stated)
         assert float(row["polished_cost"]) <= float(row["cost"]) and float(row["polish_s"]) > 0
+        assert int(row["routes"]) == len(own) and int(row["polished_routes"]) == len(pol)
         if row["reference"]:
             ref = float(row["reference"])
             assert float(row["polished_gap_pct"]) == pytest.approx(100 * (float(row["polished_cost"]) - ref) / ref,
@@ -90,6 +92,7 @@ def test_corrupt_checkpoint_is_not_overwritten(tmp_path: Path) -> None:
 def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None:
     """Two small instances of each set (a mini copy of the shared layout): every .sol re-reads with
     vrplib and re-costs with the validator, and gaps are measured against the shipped references."""
+    import json
     import shutil
 
     import vrplib
@@ -125,6 +128,14 @@ def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None
                                   fi.round_distances)
             assert abs(cost - float(r["cost"])) < 1e-6 * max(1, cost) + 0.5
             assert r["reference"] and float(r["gap_pct"]) >= 0.0  # never better than the best known
+            # the vehicles of the solution and of the reference (the env does not bound the fleet)
+            assert int(r["routes"]) == len(sol["routes"])
+            ref_sol = root / kind / name / f"{r['instance']}.sol"
+            want = str(len(vrplib.read_solution(str(ref_sol))["routes"])) if ref_sol.exists() else ""
+            assert r["reference_routes"] == want
+        summary = json.loads((out / name / "summary.json").read_text())
+        more = sum(1 for r in rows if r["reference_routes"] and int(r["routes"]) > int(r["reference_routes"]))
+        assert summary["more_routes_than_reference"] == more
 
 
 def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
