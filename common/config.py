@@ -110,12 +110,12 @@ class TrainConfig:
     """Gradient-norm clip."""
     baseline: str = "ttest"
     """`ttest` (rollout, paired one-sided t-test), `paper` (rollout, win-rate rule), `exponential`, or
-    `shared`: each instance sampled `group_size` times, each time under another of the 8 symmetries
+    `group`: each instance sampled `group_size` times, each time under another of the 8 symmetries
     of the unit square, and each episode's baseline the mean cost of the others of its group
     (Kool et al.'s leave-one-out baseline, "Buy 4 REINFORCE samples, get a baseline for free!",
     2019, with POMO's augmentation, Kwon et al. 2020): no rollout, no baseline policy, no warm-up."""
     group_size: int = 8
-    """`shared` baseline: episodes per instance (2..8, the symmetries used); batch_size must be a
+    """`group` baseline: episodes per instance (2..8, the symmetries used); batch_size must be a
     multiple (batch_size / group_size distinct instances per step)."""
     baseline_decode: str = "greedy"
     """How the rollout baseline's episodes are made: `greedy` (Kool et al.) or `sample` (the paper:
@@ -199,10 +199,10 @@ class Config:
             (t.lr_schedule in ("constant", "paper"), f"train.lr_schedule: {t.lr_schedule!r}"),
             (0 < t.lr_decay <= 1, "train.lr_decay must be in (0, 1]"),
             (t.grad_clip > 0, "train.grad_clip must be > 0"),
-            (t.baseline in ("ttest", "paper", "exponential", "shared"), f"train.baseline: {t.baseline!r}"),
-            (t.baseline != "shared" or 2 <= t.group_size <= 8,
-             f"train.group_size must be in 2..8 for the shared baseline, got {t.group_size}"),
-            (t.baseline != "shared" or t.batch_size % max(t.group_size, 1) == 0,
+            (t.baseline in ("ttest", "paper", "exponential", "group"), f"train.baseline: {t.baseline!r}"),
+            (t.baseline != "group" or 2 <= t.group_size <= 8,
+             f"train.group_size must be in 2..8 for the group baseline, got {t.group_size}"),
+            (t.baseline != "group" or t.batch_size % max(t.group_size, 1) == 0,
              f"train.batch_size ({t.batch_size}) must be a multiple of train.group_size ({t.group_size})"),
             (t.baseline_decode in ("greedy", "sample"),
              f"train.baseline_decode must be greedy or sample, got {t.baseline_decode!r}"),
@@ -232,8 +232,8 @@ class Config:
 
     @property
     def group(self) -> int:
-        """Episodes per distinct instance in a training batch (`shared` baseline; else 1)."""
-        return self.train.group_size if self.train.baseline == "shared" else 1
+        """Episodes per distinct instance in a training batch (`group` baseline; else 1)."""
+        return self.train.group_size if self.train.baseline == "group" else 1
 
     @property
     def dynamic_demand(self) -> bool:

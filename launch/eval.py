@@ -317,8 +317,7 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
             w.writerow([r.name, r.n, f"{r.cost:.6g}", _fmt(r.reference, ".6g"), r.reference_source,
                         _fmt(r.gap_pct, ".3f"), f"{r.time_s:.4f}", "; ".join(r.unmodelled), _fmt(r.polished, ".6g"),
                         _fmt(r.polished_gap_pct, ".3f"), _fmt(r.polish_s, ".4f"), r.routes,
-                        "" if r.reference_routes is None else r.reference_routes,
-                        "" if r.polished_routes is None else r.polished_routes])
+                        _fmt(r.reference_routes, "d"), _fmt(r.polished_routes, "d")])
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     polished = [r for r in rows if r.polished is not None]
     pgaps = [r.polished_gap_pct for r in polished if r.polished_gap_pct is not None]

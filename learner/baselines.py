@@ -102,7 +102,7 @@ class ExponentialBaseline(Baseline):
         self.value = state["value"]
 
 
-class SharedBaseline(Baseline):
+class GroupBaseline(Baseline):
     """Leave-one-out baseline over groups of `k` episodes of one instance (its symmetric copies,
     `training_batch`): episode j of a group is compared with the mean cost of the group's other
     k - 1 episodes (Kool, van Hoof & Welling, "Buy 4 REINFORCE samples, get a baseline for free!",
@@ -111,7 +111,7 @@ class SharedBaseline(Baseline):
 
     def __init__(self, k: int) -> None:
         if k < 2:
-            raise ValueError(f"a shared baseline needs groups of at least 2 episodes, got {k}")
+            raise ValueError(f"a group baseline needs groups of at least 2 episodes, got {k}")
         self.k = k
         self.wins = 0
         self.episodes = 0

@@ -26,7 +26,7 @@ from common.vrp import stream_seed
 from common.vrp.env import Instances, Trajectory, as_sets
 from common.vrp.generate import generate_sets
 from common.wire.protocol import Stream
-from learner.baselines import Baseline, ExponentialBaseline, RolloutBaseline, SharedBaseline, WarmupBaseline
+from learner.baselines import Baseline, ExponentialBaseline, GroupBaseline, RolloutBaseline, WarmupBaseline
 from learner.intake import Admitted, finite_module, finite_tree
 from learner.reinforce import importance_weights, learning_rate, reinforce_loss
 
@@ -49,8 +49,8 @@ def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | N
     t = cfg.train
     if t.baseline == "exponential":
         return ExponentialBaseline(t.exp_beta)
-    if t.baseline == "shared":  # no rollout, so no warm-up either
-        return SharedBaseline(cfg.group)
+    if t.baseline == "group":  # no rollout, so no warm-up either
+        return GroupBaseline(cfg.group)
 
     def held(k: int) -> list[Instances]:  # across sizes for a run across sizes (generate_sets)
         return generate_sets(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k), device or "cpu")

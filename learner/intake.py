@@ -9,7 +9,7 @@ in-process actor's batch) run the same checks, in this order, and name the first
     wrong_problem    node count, split flag or batch size not this run's
     wrong_data       the instances are not those of the batch's data seed under this run's
                      distribution (the learner regenerates them, `training_batch`, in the
-                     shared baseline's groups too: an actor cannot bias the data or the groups)
+                     group baseline's groups too: an actor cannot bias the data or the groups)
     too_long         more steps than any feasible route of these instances can take
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
     cost_mismatch    the claimed cost differs from the replayed one

@@ -107,7 +107,7 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
 
 def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -> Instances:
     """The training batch of data seed `seed`, as every actor samples it and the intake redraws it:
-    `train.batch_size` instances of the run's distribution, or, with the `shared` baseline,
+    `train.batch_size` instances of the run's distribution, or, with the `group` baseline,
     batch_size / group_size instances each under the first group_size symmetries of the unit square
     (`Instances.augment`, a group's copies in a row)."""
     k = cfg.group
