@@ -2,7 +2,7 @@
 
     python -m launch.eval --checkpoint runs/RUN --instances common/data/instances/CVRP/A \\
         --decode greedy|sample:K|greedy-aug:A|sample-aug:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
-        [--polish pyvrp:SECONDS]
+        [--polish pyvrp:SECONDS] [--fleet file|none|K]
     python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
         [--sets A,P] [--limit K] --out DIR
 
@@ -12,6 +12,13 @@ the time per instance. With `--polish pyvrp:S`, PyVRP's search runs S seconds fr
 solution (SDVRP: two searches of S seconds, on the policy's own pieces and on capacity-sized ones;
 common/vrp/reference.py) and `NAME.polished.sol` holds the best; the summary reports the polished
 cost, gap and time apart from the policy's own (each `.sol` names the routes it holds).
+
+`--fleet file` (the default) bounds the vehicles by what each file states (VEHICLES, or the classic
+sets' "No of trucks: K" comment; A, B, E and P do, X and the DIMACS sets do not): the env's mask
+keeps the policy's routes within it where it can (common/vrp/env.py), and PyVRP's polish and
+reference get that many vehicles. `--fleet none` leaves the fleet unbounded (as in training and in
+the learned-routing literature's CVRPLIB figures); `--fleet K` gives every instance K vehicles.
+The summary counts the solutions beyond their fleet and those with more vehicles than the reference.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import logging
 import re
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,9 +70,10 @@ class EvalRow:
     polished: float | None = None  # the better of the policy's and PyVRP's polished routes (--polish)
     polished_gap_pct: float | None = None
     polish_s: float | None = None  # the polish's own time (on top of time_s)
-    routes: int = 0  # vehicles the policy's solution uses (the env's fleet is unbounded)
+    routes: int = 0  # vehicles the policy's solution uses
     reference_routes: int | None = None  # vehicles of the reference solution, where a .sol gives it
     polished_routes: int | None = None
+    fleet: int | None = None  # the vehicles the routes were bounded by (--fleet); None: unbounded
 
 
 def parse_decode(text: str) -> tuple[str, int]:
@@ -100,6 +108,26 @@ def parse_polish(text: str | None) -> float:
     if name != "pyvrp" or not 0 < seconds < 1e6:
         raise ConfigError(f"--polish must be pyvrp:SECONDS with SECONDS > 0, got {text!r}")
     return seconds
+
+
+def parse_fleet(text: str) -> str | int | None:
+    """`file` (each file's stated fleet), `none` (unbounded) or a positive integer K."""
+    if text in ("file", "none"):
+        return None if text == "none" else "file"
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise ConfigError(f"--fleet must be file, none or a positive integer, got {text!r}")
+    return k
+
+
+def fleet_for(fi: FileInstance, fleet: str | int | None) -> int | None:
+    """An instance's vehicle bound under `--fleet` (parse_fleet's value); None: unbounded."""
+    if fleet == "file":
+        return fi.fleet
+    return fleet if isinstance(fleet, int) else None
 
 
 def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unmodelled: bool = False
@@ -214,16 +242,20 @@ def print_suite(results: dict[str, list[EvalRow]], trained_n: str) -> None:
 
 
 @torch.no_grad()
-def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int, max_haul: float = 0.0
-          ) -> list[int]:
-    """The policy's actions for one instance; with `max_haul` > 0 (the file's units) customers
-    farther than that from the depot get dedicated trips (first) and the policy routes the rest."""
-    inst = fi.to_instances()
+def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int, max_haul: float = 0.0,
+          fleet: int | None = None) -> list[int]:
+    """The policy's actions for one instance, `fleet` vehicles at most where the env's mask can
+    keep them (None: unbounded); with `max_haul` > 0 (the file's units) customers farther than
+    that from the depot get dedicated trips (first; they count against the fleet) and the policy
+    routes the rest."""
+    inst = fi.to_instances(fleet)
     trips: list[int] = []
     if max_haul > 0:
         limit = max_haul / fi.normalised()[1]
         trips = dedicated_trip_actions(far_customers(inst, limit)[0], inst.demand[0], float(fi.capacity))
         inst = take_out_long_hauls(inst, limit)
+        if inst.fleet is not None:
+            inst = replace(inst, fleet=(inst.fleet - len(actions_to_routes(trips))).clamp(min=0))
         if not bool((inst.demand > 0).any()):
             return trips
     device = policy.embed_depot.weight.device
@@ -261,7 +293,8 @@ def sol_path(out: Path, name: str, used: set[str]) -> Path:
 
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
              reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0,
-             meta: dict | None = None, polish_s: float = 0.0) -> list[EvalRow]:
+             meta: dict | None = None, polish_s: float = 0.0, fleet: str | int | None = "file") -> list[EvalRow]:
+    """Solve, validate, write and compare each instance; `fleet` as `parse_fleet` gives it."""
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
@@ -270,13 +303,15 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         if fi.unmodelled:
             log.warning("%s states %s, which qroute does not model: its routes may break them, and the gap to a "
                         "reference that respects them means little", fi.name, " and ".join(fi.unmodelled))
+        vehicles = fleet_for(fi, fleet)
         t0 = time.perf_counter()
-        actions = solve(policy, fi, mode, k, seed, max_haul)
+        actions = solve(policy, fi, mode, k, seed, max_haul, vehicles)
         dt = time.perf_counter() - t0
         cost = fi.cost(actions)  # the validator: raises on an infeasible route
         ref, src, ref_routes = None, "", None
         if reference == "pyvrp":
-            r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed)
+            r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed,
+                            vehicles)
             ref, src, ref_routes = r.cost, r.source, len(actions_to_routes(r.actions))
         elif reference == "auto":
             ref, src, ref_routes = file_reference(fi)
@@ -284,10 +319,11 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         path = sol_path(out, fi.name, used)
         write_solution(path, actions, cost, {"Source": f"the policy ({decode})"})
         row = EvalRow(fi.name, fi.num_customers, cost, ref, src, gap_pct(cost, ref), dt, fi.unmodelled,
-                      routes=len(actions_to_routes(actions)), reference_routes=ref_routes)
+                      routes=len(actions_to_routes(actions)), reference_routes=ref_routes, fleet=vehicles)
         if polish_s > 0:
             t0 = time.perf_counter()
-            pol = polish(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, actions, polish_s, seed)
+            pol = polish(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, actions, polish_s, seed,
+                         vehicles)
             row.polish_s = time.perf_counter() - t0
             row.polished, row.polished_gap_pct = pol.cost, gap_pct(pol.cost, ref)
             row.polished_routes = len(actions_to_routes(pol.actions))
@@ -296,6 +332,7 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         rows.append(row)
     write_summary(out, rows, {"decode": mode if mode == "greedy" else f"{mode}:{k}", "reference": reference,
                               "max_haul": max_haul, "polish": f"pyvrp:{polish_s:g}" if polish_s else None,
+                              "fleet": "none" if fleet is None else fleet,
                               **(meta or {})})
     return rows
 
@@ -312,12 +349,13 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
     with (out / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s", "unmodelled",
-                    "polished_cost", "polished_gap_pct", "polish_s", "routes", "reference_routes", "polished_routes"])
+                    "polished_cost", "polished_gap_pct", "polish_s", "routes", "reference_routes", "polished_routes",
+                    "fleet"])
         for r in rows:
             w.writerow([r.name, r.n, f"{r.cost:.6g}", _fmt(r.reference, ".6g"), r.reference_source,
                         _fmt(r.gap_pct, ".3f"), f"{r.time_s:.4f}", "; ".join(r.unmodelled), _fmt(r.polished, ".6g"),
                         _fmt(r.polished_gap_pct, ".3f"), _fmt(r.polish_s, ".4f"), r.routes,
-                        _fmt(r.reference_routes, "d"), _fmt(r.polished_routes, "d")])
+                        _fmt(r.reference_routes, "d"), _fmt(r.polished_routes, "d"), _fmt(r.fleet, "d")])
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     polished = [r for r in rows if r.polished is not None]
     pgaps = [r.polished_gap_pct for r in polished if r.polished_gap_pct is not None]
@@ -332,10 +370,13 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
         "polished_mean_gap_pct": float(np.mean(pgaps)) if pgaps else None,
         "polished_mean_time_s": float(np.mean([r.polish_s for r in polished])) if polished else None,
         "polish_improved": sum(1 for r in polished if r.polished is not None and r.polished < r.cost - 1e-9),
-        # the env's fleet is unbounded: solutions with more vehicles than the reference's compare
-        # against a tighter problem than the one solved
+        # solutions with more vehicles than the reference's compare against a tighter problem than
+        # the one solved; those beyond their fleet break a constraint the instance states
         "more_routes_than_reference": more_routes(rows, "routes"),
         "polished_more_routes_than_reference": more_routes(polished, "polished_routes"),
+        "bounded_fleet": sum(1 for r in rows if r.fleet is not None),
+        "beyond_fleet": beyond_fleet(rows, "routes"),
+        "polished_beyond_fleet": beyond_fleet(polished, "polished_routes"),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
@@ -343,6 +384,11 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
 def more_routes(rows: list[EvalRow], field: str) -> int:
     """How many solutions (`routes` or `polished_routes`) use more vehicles than their reference."""
     return sum(1 for r in rows if r.reference_routes is not None and (getattr(r, field) or 0) > r.reference_routes)
+
+
+def beyond_fleet(rows: list[EvalRow], field: str) -> int:
+    """How many solutions (`routes` or `polished_routes`) use more vehicles than their fleet bound."""
+    return sum(1 for r in rows if r.fleet is not None and (getattr(r, field) or 0) > r.fleet)
 
 
 def print_table(rows: list[EvalRow]) -> None:
@@ -366,7 +412,12 @@ def print_table(rows: list[EvalRow]) -> None:
     if counted:
         pol_more = f" (polished: {more_routes(rows, 'polished_routes')})" if pol else ""
         print(f"{more_routes(rows, 'routes')} of {len(counted)} solutions{pol_more} use more vehicles than their "
-              "reference (qroute does not bound the fleet; a reference with its stated vehicle count may cost more)")
+              "reference (a reference with fewer vehicles may cost more)")
+    bounded = [r for r in rows if r.fleet is not None]
+    if bounded:
+        pol_beyond = f" (polished: {beyond_fleet(rows, 'polished_routes')})" if pol else ""
+        print(f"{beyond_fleet(rows, 'routes')} of {len(bounded)} solutions{pol_beyond} use more vehicles than their "
+              "fleet (the env's mask could not keep them within it)")
 
 
 def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInstance]]) -> dict:
@@ -403,6 +454,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--polish", default=None, metavar="pyvrp:SECONDS",
                     help="PyVRP's search from the policy's solution for SECONDS per instance; the better routes go "
                          "to NAME.polished.sol and are reported apart from the policy's")
+    ap.add_argument("--fleet", default="file", metavar="file|none|K",
+                    help="vehicles per instance: file (what each file states: VEHICLES or the classic sets' "
+                         "'No of trucks'; unbounded where it states none), none (unbounded) or K (default file)")
     ap.add_argument("--num", type=int, default=100, help="instances to draw when --instances is a preset")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ignore-unmodelled", action="store_true",
@@ -424,6 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(a.threads)
     mode, k = parse_decode(a.decode)
     polish_s = parse_polish(a.polish)
+    fleet = parse_fleet(a.fleet)
     if (a.instances is None) == (a.suite is None):
         raise ConfigError("give exactly one of --instances and --suite")
     if a.limit is not None and a.limit < 1:
@@ -457,7 +512,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name:
                 print(f"\n== {name}: {len(instances)} instances")
             rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
-                            max_haul, meta, polish_s)
+                            max_haul, meta, polish_s, fleet)
             print_table(rows)
             results[name] = rows
     for line in skipped:

@@ -29,11 +29,24 @@ from common.vrp.env import Instances, Trajectory, VRPState, as_sets, replay
 
 @dataclass
 class Rollout:
-    """actions [B, T] (0-padded after the return), log_likelihood [B] (sum of log p), cost [B]."""
+    """actions [B, T] (0-padded after the return), log_likelihood [B] (sum of log p), cost [B];
+    beyond_fleet [B] bool: more vehicles than the instance's fleet (None without a fleet bound)."""
 
     actions: Tensor
     log_likelihood: Tensor
     cost: Tensor
+    beyond_fleet: Tensor | None = None
+
+    def rank(self) -> Tensor:
+        """[B] the order best-of selections use: cost, with every solution beyond its fleet after
+        every one within it."""
+        if self.beyond_fleet is None:
+            return self.cost
+        return torch.where(self.beyond_fleet, self.cost + self.cost.abs().max() + 1.0, self.cost)
+
+    def rows(self, rows: Tensor) -> Rollout:
+        return Rollout(self.actions[rows], self.log_likelihood[rows], self.cost[rows],
+                       None if self.beyond_fleet is None else self.beyond_fleet[rows])
 
 
 @dataclass
@@ -223,7 +236,8 @@ class AttentionModel(nn.Module):
             actions.append(state.current.clone())
             logps.append(torch.zeros_like(state.length))
         acts = torch.stack(actions, 1)
-        return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost())
+        beyond = None if inst.fleet is None else state.trips > inst.fleet
+        return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost(), beyond)
 
     def evaluate(self, inst: Instances, actions: Tensor, h: Tensor | None = None,
                  traj: Trajectory | None = None) -> Tensor:
@@ -248,7 +262,8 @@ class AttentionModel(nn.Module):
     @torch.no_grad()
     def best_of(self, inst: Instances, k: int, generator: torch.Generator | None = None,
                 chunk: int = 4096) -> Rollout:
-        """Best of k sampled routes per instance (lowest cost); log_likelihood of the chosen one."""
+        """Best of k sampled routes per instance (lowest cost; within the fleet first, `Rollout.rank`);
+        log_likelihood of the chosen one."""
         best: Rollout | None = None
         per = max(1, chunk // max(1, inst.batch_size))
         done = 0
@@ -256,10 +271,9 @@ class AttentionModel(nn.Module):
             r = min(per, k - done)
             rep = inst.repeat(r)
             out = self.decode(rep, "sample", generator)
-            cost = out.cost.view(inst.batch_size, r)
-            idx = cost.argmin(1)
+            idx = out.rank().view(inst.batch_size, r).argmin(1)
             rows = torch.arange(inst.batch_size, device=idx.device) * r + idx
-            cand = Rollout(out.actions[rows], out.log_likelihood[rows], cost.min(1).values)
+            cand = out.rows(rows)
             best = cand if best is None else _better(best, cand)
             done += r
         assert best is not None
@@ -285,9 +299,9 @@ def best_augmented(policy: AttentionModel, inst: Instances, augment: int, sample
     greedy on each (samples 0), or the best of `samples` sampled routes on each."""
     aug = inst.augment(augment)
     out = policy.decode(aug, "greedy") if samples == 0 else policy.best_of(aug, samples, generator)
-    cost = out.cost.view(inst.batch_size, augment)
-    rows = torch.arange(inst.batch_size, device=cost.device) * augment + cost.argmin(1)
-    return Rollout(out.actions[rows], out.log_likelihood[rows], cost.min(1).values)
+    rank = out.rank().view(inst.batch_size, augment)
+    rows = torch.arange(inst.batch_size, device=rank.device) * augment + rank.argmin(1)
+    return out.rows(rows)
 
 
 @functools.cache
@@ -305,8 +319,13 @@ def _better(a: Rollout, b: Rollout) -> Rollout:
     aa = F.pad(a.actions, (0, t - a.actions.shape[1]))
     ba = F.pad(b.actions, (0, t - b.actions.shape[1]))
     take_b = b.cost < a.cost
+    beyond = None
+    if a.beyond_fleet is not None and b.beyond_fleet is not None:  # within the fleet first, then cost
+        take_b = (a.beyond_fleet & ~b.beyond_fleet) | ((a.beyond_fleet == b.beyond_fleet) & take_b)
+        beyond = torch.where(take_b, b.beyond_fleet, a.beyond_fleet)
     return Rollout(
         torch.where(take_b[:, None], ba, aa),
         torch.where(take_b, b.log_likelihood, a.log_likelihood),
         torch.where(take_b, b.cost, a.cost),
+        beyond,
     )

@@ -8,6 +8,14 @@ Split-delivery step: visiting node i delivers ``min(remaining_i, load_left)``; t
 the full capacity at the depot. Feasible moves (the mask) exclude: the current node; nodes with
 no remaining demand; every customer when the load is 0; the depot right after the depot unless
 all demand is served; and for CVRP (no split) a customer whose demand exceeds the load left.
+
+A fleet bound (`Instances.fleet`, vehicles per instance; None: unbounded, as in training) adds one
+rule: a vehicle may go back to the depot before all demand is served only while the vehicles not
+yet used can carry what is left (remaining total <= unused vehicles x capacity). For SDVRP that
+keeps every episode within the fleet (the vehicle out can always deliver until it is empty); for
+CVRP the rule is necessary, not sufficient (a bin-packing question): where it leaves no move at
+all, the depot is allowed anyway and the episode uses more vehicles than the fleet, which the
+caller counts (`VRPState.trips`). Every plan within the fleet stays reachable.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ class Instances:
     split:    whether split deliveries are allowed (SDVRP) or not (CVRP)
     fixed_cost: [B] cost added to every route's length, or None: the dedicated trips of customers
               taken out of the policy's routing (see common/vrp/haul.py)
+    fleet:    [B] vehicles available per instance, or None: unbounded (see the module's docstring)
     """
 
     locs: Tensor
@@ -36,6 +45,7 @@ class Instances:
     capacity: Tensor
     split: bool
     fixed_cost: Tensor | None = None
+    fleet: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -52,7 +62,8 @@ class Instances:
 
     def _map(self, f: Callable[[Tensor], Tensor]) -> Instances:
         return replace(self, locs=f(self.locs), demand=f(self.demand), capacity=f(self.capacity),
-                       fixed_cost=None if self.fixed_cost is None else f(self.fixed_cost))
+                       fixed_cost=None if self.fixed_cost is None else f(self.fixed_cost),
+                       fleet=None if self.fleet is None else f(self.fleet))
 
     def to(self, device: torch.device | str) -> Instances:
         return self._map(lambda t: t.to(device))
@@ -108,6 +119,7 @@ class VRPState:
     current:   [B]    node the vehicle is at (long)
     length:    [B]    distance travelled so far (in `locs` units)
     steps:     number of actions taken
+    trips:     [B]    vehicles used so far (routes started: moves from the depot to a customer)
     """
 
     inst: Instances
@@ -116,6 +128,7 @@ class VRPState:
     current: Tensor
     length: Tensor
     steps: int
+    trips: Tensor
 
     @staticmethod
     def initialize(inst: Instances) -> VRPState:
@@ -128,6 +141,7 @@ class VRPState:
             current=torch.zeros(b, dtype=torch.long, device=dev),
             length=torch.zeros(b, dtype=inst.locs.dtype, device=dev),
             steps=0,
+            trips=torch.zeros(b, dtype=torch.long, device=dev),
         )
 
     def update(self, action: Tensor) -> VRPState:
@@ -142,7 +156,8 @@ class VRPState:
         cur = inst.locs.gather(1, self.current[:, None, None].expand(-1, 1, 2)).squeeze(1)
         nxt = inst.locs.gather(1, idx[:, :, None].expand(-1, 1, 2)).squeeze(1)
         length = self.length + (nxt - cur).norm(dim=-1)
-        return VRPState(inst, remaining, load_left, action, length, self.steps + 1)
+        trips = self.trips + ((self.current == 0) & ~at_depot).long()
+        return VRPState(inst, remaining, load_left, action, length, self.steps + 1, trips)
 
     def all_served(self) -> Tensor:
         """[B] bool: no demand left anywhere."""
@@ -157,15 +172,23 @@ class VRPState:
 
     def feasible(self) -> Tensor:
         """[B, N] bool mask of allowed next nodes (True = allowed)."""
-        return feasible_mask(self.remaining, self.load_left, self.current, self.inst.split)
+        return feasible_mask(self.remaining, self.load_left, self.current, self.inst.split, self.fleet_room())
+
+    def fleet_room(self) -> Tensor | None:
+        """[B] what the vehicles not yet used can carry (units), or None without a fleet bound."""
+        if self.inst.fleet is None:
+            return None
+        return (self.inst.fleet - self.trips).clamp(min=0) * self.inst.capacity
 
     def cost(self) -> Tensor:
         """[B] tour length plus the fixed cost; valid once finished (the return to the depot is an action)."""
         return self.inst.with_fixed(self.length)
 
 
-def feasible_mask(remaining: Tensor, load_left: Tensor, current: Tensor, split: bool) -> Tensor:
-    """Allowed next nodes for any leading shape: remaining [..., N], load_left [...], current [...]."""
+def feasible_mask(remaining: Tensor, load_left: Tensor, current: Tensor, split: bool,
+                  fleet_room: Tensor | None = None) -> Tensor:
+    """Allowed next nodes for any leading shape: remaining [..., N], load_left [...], current [...];
+    `fleet_room` [...]: what the unused vehicles can carry, under a fleet bound (module docstring)."""
     load = load_left[..., None]
     ok = (remaining > 0) & (load > 0)
     if not split:
@@ -173,6 +196,10 @@ def feasible_mask(remaining: Tensor, load_left: Tensor, current: Tensor, split: 
     ok = ok.scatter(-1, current[..., None], False)
     all_served = (remaining > 0).sum(-1) == 0
     depot_ok = (current != 0) | all_served
+    if fleet_room is not None:
+        within = all_served | (remaining.sum(-1) <= fleet_room)
+        stuck = ~ok[..., 1:].any(-1)  # no customer allowed: the depot anyway (beyond the fleet)
+        depot_ok = depot_ok & (within | stuck)
     ok[..., 0] = depot_ok
     return ok
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ class FileInstance:
     path: Path | None = None
     frame: tuple[np.ndarray, float] | None = None  # fixed (offset, span) of the model's frame, e.g. a preset's
     unmodelled: tuple[str, ...] = ()  # constraints the file states that the env does not model (DISTANCE, ...)
-
+    fleet: int | None = None  # the vehicles the file states (VEHICLES, or the classic sets' COMMENT); None: unbounded
 
     @property
     def num_customers(self) -> int:
@@ -52,13 +53,15 @@ class FileInstance:
         span = float((self.coords.max(0) - lo).max()) or 1.0
         return (self.coords - lo) / span, span
 
-    def to_instances(self) -> Instances:
+    def to_instances(self, fleet: int | None = None) -> Instances:
+        """The instance for the model; `fleet` vehicles at most (None: unbounded; the env's rule)."""
         locs, _ = self.normalised()
         return Instances(
             locs=torch.tensor(locs, dtype=torch.float32)[None],
             demand=torch.tensor(self.demand, dtype=torch.float32)[None],
             capacity=torch.tensor([float(self.capacity)]),
             split=self.split,
+            fleet=None if fleet is None else torch.tensor([float(fleet)]),
         )
 
     def cost(self, actions: list[int]) -> float:
@@ -71,7 +74,8 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
                   allow_unmodelled: bool = False) -> FileInstance:
     """Read a VRPLIB file; `split` defaults to TYPE == SDVRP. Raises InstanceError on bad files and
     on files stating constraints the env does not model (a route-length limit, service times, time
-    windows, a fleet size), unless `allow_unmodelled` (the instance then records them)."""
+    windows), unless `allow_unmodelled` (the instance then records them). A fleet size (VEHICLES,
+    or the classic sets' COMMENT) is recorded as `fleet` (`fleet_size`)."""
     path = Path(path)
     data = _parse(path)
     kind = str(data.get("type", "CVRP")).upper()
@@ -85,12 +89,32 @@ def read_instance(path: str | Path, split: bool | None = None, round_distances: 
         raise InstanceError(f"{path}: states {' and '.join(unmodelled)}, which qroute does not model (its routes "
                             "could break them); --ignore-unmodelled routes it anyway")
     return FileInstance(str(data.get("name", path.stem)), coords, demand.astype(np.int64), int(capacity), is_split,
-                        rounding, path, unmodelled=unmodelled)
+                        rounding, path, unmodelled=unmodelled, fleet=fleet_size(path, data))
 
 
 # VRPLIB fields that constrain routes beyond capacity, which the env does not model
 UNMODELLED = {"distance": "DISTANCE (a route-length limit)", "service_time": "SERVICE_TIME (time at each customer)",
-              "time_window": "TIME_WINDOW_SECTION", "vehicles": "VEHICLES (a fleet size)"}
+              "time_window": "TIME_WINDOW_SECTION"}
+
+# Augerat et al.'s A/B/P and Christofides and Eilon's E state the fleet in the comment only
+# ("No of trucks: 5", "Min no of trucks: 3"); their optimal solutions use exactly that many.
+_TRUCKS = re.compile(r"\bno\.? of trucks\s*:\s*(\d+)", re.IGNORECASE)
+
+
+def fleet_size(path: Path, data: dict) -> int | None:
+    """The vehicles a parsed VRPLIB file states: its VEHICLES field, else a COMMENT's "No of
+    trucks: K" (the classic sets' convention); None when it states none (an unbounded fleet)."""
+    value = data.get("vehicles")
+    if value is not None:
+        try:
+            k = float(value)
+        except (TypeError, ValueError):
+            raise InstanceError(f"{path}: VEHICLES is not a number") from None
+        if not math.isfinite(k) or k < 1 or k != round(k):
+            raise InstanceError(f"{path}: VEHICLES must be a positive integer, got {value}")
+        return int(k)
+    found = _TRUCKS.search(str(data.get("comment", "")))
+    return int(found.group(1)) if found and int(found.group(1)) >= 1 else None
 
 
 def unmodelled_constraints(data: dict) -> tuple[str, ...]:

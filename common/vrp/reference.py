@@ -23,6 +23,7 @@ so its cost is an upper bound on the SDVRP optimum, not the optimum itself.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,15 +68,15 @@ def _pieces(demand: np.ndarray, capacity: int, split: bool) -> list[tuple[int, i
     return [(i, int(demand[i])) for i in range(1, len(demand)) if demand[i] > 0]
 
 
-def _model(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool
-           ) -> pyvrp.Model:
+def _model(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
+           fleet: int | None = None) -> pyvrp.Model:
     # PyVRP works on integer distances: use the file's rounded distances, or a fine scale.
     scale = 1.0 if round_distances else 1e4 / max(1e-12, float(np.ptp(coords, axis=0).max()))
     m = pyvrp.Model()
     nodes = [0] + [p[0] for p in pieces]
     locs = [m.add_location(float(coords[i, 0] * scale), float(coords[i, 1] * scale)) for i in nodes]
     m.add_depot(locs[0])
-    m.add_vehicle_type(num_available=len(pieces), capacity=int(capacity))
+    m.add_vehicle_type(num_available=len(pieces) if fleet is None else int(fleet), capacity=int(capacity))
     for loc, (_, amount) in zip(locs[1:], pieces):
         m.add_client(loc, delivery=int(amount))
     pts = coords[nodes] * scale
@@ -89,23 +90,45 @@ Visit = tuple[int, int]  # (customer node, amount delivered there)
 
 
 def _search(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
-            time_limit: float, seed: int, initial: list[list[int]] | None) -> list[list[Visit]]:
+            time_limit: float, seed: int, initial: list[list[int]] | None, fleet: int | None = None
+            ) -> list[list[Visit]]:
     """PyVRP's best routes over `pieces`, as visits, warm-started from `initial` (routes of piece
-    indices) if given."""
-    m = _model(coords, pieces, capacity, round_distances)
+    indices) if given; with at most `fleet` vehicles (None: one per piece, unbounded)."""
+    m = _model(coords, pieces, capacity, round_distances, fleet)
+    if initial is not None and fleet is not None:
+        initial = merge_routes(initial, pieces, fleet)
     start = None if initial is None else pyvrp.Solution(m.data(), initial)
-    res = m.solve(MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False, initial_solution=start)
+    with warnings.catch_warnings():  # PyVRP warns while its penalties rise on a tight fleet; the answer says
+        warnings.simplefilter("ignore")
+        res = m.solve(MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False, initial_solution=start)
+    if not res.best.is_feasible():
+        what = f" with {fleet} vehicles" if fleet is not None else ""
+        raise RuntimeError(f"no feasible solution{what} found in {time_limit:g}s")
     return [r for r in (_route_visits(route, pieces) for route in res.best.routes()) if r]
 
 
+def merge_routes(routes: list[list[int]], pieces: list[tuple[int, int]], fleet: int) -> list[list[int]]:
+    """At most `fleet` routes (of piece indices): the lightest route appended to the next lightest
+    until there are few enough. The result may exceed the capacity: a warm start PyVRP's penalties
+    repair (PyVRP takes no start with more routes than vehicles)."""
+    out = [list(r) for r in routes]
+    while len(out) > max(1, fleet):
+        out.sort(key=lambda r: sum(pieces[k][1] for k in r))
+        lightest = out.pop(0)
+        out[0] = out[0] + lightest
+    return out
+
+
 def _solve(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, round_distances: bool,
-           time_limit: float, seed: int, start: list[int] | None) -> tuple[list[int], float]:
+           time_limit: float, seed: int, start: list[int] | None, fleet: int | None = None
+           ) -> tuple[list[int], float]:
     """PyVRP's best solution on one client per customer (CVRP) or capacity-sized pieces (SDVRP),
-    warm-started from `start` actions if given: (actions, validated cost)."""
+    warm-started from `start` actions if given, `fleet` vehicles at most: (actions, validated cost)."""
     coords = np.asarray(coords, dtype=float)
     pieces = _pieces(demand, capacity, split)
     initial = None if start is None else warm_start(start, demand, capacity, pieces)
-    routes = [[c for c, _ in r] for r in _search(coords, pieces, capacity, round_distances, time_limit, seed, initial)]
+    routes = [[c for c, _ in r]
+              for r in _search(coords, pieces, capacity, round_distances, time_limit, seed, initial, fleet)]
     # Full-load trips first, so the validator's greedy delivery rule delivers exactly the pieces.
     routes.sort(key=lambda r: 0 if len(r) == 1 else 1)
     actions = routes_to_actions(routes)
@@ -113,11 +136,12 @@ def _solve(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, r
 
 
 def _solve_own_pieces(coords: np.ndarray, demand: np.ndarray, capacity: int, round_distances: bool,
-                      time_limit: float, seed: int, start: list[int]) -> tuple[list[int], float]:
+                      time_limit: float, seed: int, start: list[int], fleet: int | None = None
+                      ) -> tuple[list[int], float]:
     """The split-aware SDVRP search: PyVRP on the policy's own deliveries (`own_pieces`)."""
     coords = np.asarray(coords, dtype=float)
     pieces, initial = own_pieces(start, demand, capacity)
-    routes = _search(coords, pieces, capacity, round_distances, time_limit, seed, initial)
+    routes = _search(coords, pieces, capacity, round_distances, time_limit, seed, initial, fleet)
     actions = to_actions(routes, coords, demand, capacity, round_distances)
     return actions, check_solution(coords, demand, capacity, actions, True, round_distances)
 
@@ -270,40 +294,63 @@ def _topological(before: dict[int, set[int]]) -> list[int]:
 
 
 def solve_pyvrp(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool,
-                round_distances: bool, time_limit: float = 2.0, seed: int = 0) -> Reference:
-    """Solve with PyVRP; the returned cost is recomputed by the independent validator."""
-    actions, cost = _solve(coords, demand, capacity, split, round_distances, time_limit, seed, None)
+                round_distances: bool, time_limit: float = 2.0, seed: int = 0, fleet: int | None = None
+                ) -> Reference:
+    """Solve with PyVRP (at most `fleet` vehicles; None: unbounded); the returned cost is
+    recomputed by the independent validator."""
+    actions, cost = _solve(coords, demand, capacity, split, round_distances, time_limit, seed, None, fleet)
     source = f"pyvrp {time_limit:g}s"
+    if fleet is not None:
+        source += f" with {fleet} vehicles"
     if split:
         source += " (pre-split demands: SDVRP upper bound)"
     return Reference(actions, cost, source)
 
 
+def num_routes(actions: list[int]) -> int:
+    return len(actions_to_routes(actions))
+
+
 def polish(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, round_distances: bool,
-           actions: list[int], time_limit: float, seed: int = 0) -> Polished:
+           actions: list[int], time_limit: float, seed: int = 0, fleet: int | None = None) -> Polished:
     """PyVRP's search for `time_limit` seconds from the policy's `actions` (SDVRP: two searches,
-    on the policy's own pieces and on capacity-sized ones); the best of the policy's and theirs."""
+    on the policy's own pieces and on capacity-sized ones); the best of the policy's and theirs.
+
+    With a `fleet`, PyVRP has that many vehicles (a start with more routes is merged down to them,
+    `merge_routes`) and a solution within the fleet beats any beyond it, whatever their costs; the
+    policy's routes are kept (and say so) when it is beyond the fleet and no search found one within."""
+    def key(found: list[int], cost: float) -> tuple[bool, float]:
+        return (fleet is not None and num_routes(found) > fleet, cost)
+
     own = check_solution(coords, demand, capacity, actions, split, round_distances)
     best = Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s found none shorter)")
+    if key(actions, own)[0]:
+        best.source = (f"the policy's routes with {num_routes(actions)} vehicles of {fleet} "
+                       f"(pyvrp {time_limit:g}s found none within the fleet)")
+    best_key = key(actions, own)
+
     def pieces_search() -> tuple[list[int], float]:
-        return _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions)
+        return _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions, fleet)
 
     def own_search() -> tuple[list[int], float]:
-        return _solve_own_pieces(coords, demand, capacity, round_distances, time_limit, seed, actions)
+        return _solve_own_pieces(coords, demand, capacity, round_distances, time_limit, seed, actions, fleet)
 
     searches = ([(" on the policy's own pieces", own_search), (" on capacity-sized pieces", pieces_search)]
                 if split else [("", pieces_search)])
     failed = []
+    within = "" if fleet is None else f" with {fleet} vehicles"
     for what, search in searches:
         try:
             found, cost = search()
-        except Exception as exc:  # an infeasible PyVRP answer (never seen): keep what we have, say why
+        except Exception as exc:  # an infeasible PyVRP answer (a tight fleet): keep what we have, say why
             failed.append(f"pyvrp {time_limit:g}s{what} failed: {exc}")
             continue
-        if cost < best.cost - 1e-9:
-            best = Polished(found, cost, True, f"pyvrp {time_limit:g}s polish{what} of the policy's routes")
+        k = key(found, cost)
+        if (k[0], k[1] + 1e-9) < best_key:
+            best = Polished(found, cost, True, f"pyvrp {time_limit:g}s polish{what} of the policy's routes{within}")
+            best_key = k
     if failed and not best.improved:
-        best.source = f"the policy's routes ({'; '.join(failed)})"
+        best.source = f"{best.source.partition(' (')[0]} ({'; '.join(failed)})"
     return best
 
 

@@ -28,11 +28,16 @@ def test_eval_writes_valid_sol_files(tmp_path: Path, checkpoint: Path, data_dir:
     rows = (out / "summary.csv").read_text().splitlines()[1:]
     assert len(rows) == 3
     for row in rows:
-        name, n, cost, ref, src, gap, _, unmodelled, polished, _, _, used, ref_used, pol_used = row.split(",")
+        name, n, cost, ref, src, gap, _, unmodelled, polished, _, _, used, ref_used, pol_used, fleet = row.split(",")
         assert unmodelled == "" and polished == "" == pol_used  # no --polish
         fi = read_instance(inst_dir / f"{name}.vrp")
         routes, stated = read_solution(out / f"{name}.sol")
         assert int(used) == len(routes) and int(ref_used) >= 1  # PyVRP's reference: its routes counted
+        # --fleet file (the default): A-n32-k5 and P-n16-k8 state 5 and 8 trucks, SD1 nothing;
+        # PyVRP's reference gets that many vehicles
+        assert fleet == {"A-n32-k5": "5", "P-n16-k8": "8", "SD1": ""}[name]
+        if fleet:
+            assert int(ref_used) <= int(fleet) and f"{fleet} vehicles" in src
         recost = fi.cost(routes_to_actions(routes))  # the validator: raises if infeasible
         assert recost == pytest.approx(float(cost)) == pytest.approx(stated)
         assert float(ref) <= float(cost) + 1e-6  # PyVRP beats an untrained policy
@@ -63,8 +68,11 @@ def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Pa
         pol, stated = read_solution(out / f"{row['instance']}.polished.sol")
         assert fi.cost(routes_to_actions(own)) == pytest.approx(float(row["cost"]))
         assert fi.cost(routes_to_actions(pol)) == pytest.approx(float(row["polished_cost"])) == pytest.approx(stated)
-        assert float(row["polished_cost"]) <= float(row["cost"]) and float(row["polish_s"]) > 0
         assert int(row["routes"]) == len(own) and int(row["polished_routes"]) == len(pol)
+        # never worse, unless the policy's routes break the file's fleet and the polish's keep it
+        beyond = bool(row["fleet"]) and len(own) > int(row["fleet"])
+        assert float(row["polished_cost"]) <= float(row["cost"]) or (beyond and len(pol) <= int(row["fleet"]))
+        assert float(row["polish_s"]) > 0
         if row["reference"]:
             ref = float(row["reference"])
             assert float(row["polished_gap_pct"]) == pytest.approx(100 * (float(row["polished_cost"]) - ref) / ref,
@@ -79,6 +87,11 @@ def test_polish_is_reported_apart_and_never_worse(tmp_path: Path, checkpoint: Pa
     r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out",
                     str(tmp_path / "o2"), "--polish", "ortools:1")
     assert r.returncode == 2 and "--polish must be pyvrp:SECONDS" in r.stderr and not (tmp_path / "o2").exists()
+    for bad in ("0", "some", "-3"):
+        r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst_dir), "--out",
+                        str(tmp_path / "o2"), "--fleet", bad)
+        assert r.returncode == 2 and "--fleet must be file, none or a positive integer" in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o2").exists()
 
 
 def test_corrupt_checkpoint_is_not_overwritten(tmp_path: Path) -> None:
@@ -128,14 +141,18 @@ def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None
                                   fi.round_distances)
             assert abs(cost - float(r["cost"])) < 1e-6 * max(1, cost) + 0.5
             assert r["reference"] and float(r["gap_pct"]) >= 0.0  # never better than the best known
-            # the vehicles of the solution and of the reference (the env does not bound the fleet)
+            # the vehicles of the solution, of its fleet (the file's) and of the reference
             assert int(r["routes"]) == len(sol["routes"])
+            assert r["fleet"] == ("" if fi.fleet is None else str(fi.fleet))
             ref_sol = root / kind / name / f"{r['instance']}.sol"
             want = str(len(vrplib.read_solution(str(ref_sol))["routes"])) if ref_sol.exists() else ""
             assert r["reference_routes"] == want
         summary = json.loads((out / name / "summary.json").read_text())
         more = sum(1 for r in rows if r["reference_routes"] and int(r["routes"]) > int(r["reference_routes"]))
         assert summary["more_routes_than_reference"] == more
+        beyond = sum(1 for r in rows if r["fleet"] and int(r["routes"]) > int(r["fleet"]))
+        assert summary["beyond_fleet"] == beyond and summary["fleet"] == "file"
+        assert summary["bounded_fleet"] == (2 if kind == "CVRP" else 0)  # A and P state trucks, SET-1 not
 
 
 def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
