@@ -3,6 +3,7 @@
     python benchmarks/suite.py --checkpoint pretrained/general-cvrp --suite cvrplib
     python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
+                               [--fleet file|none]
 
 Runs `launch.eval` on the suite three times, one instance at a time: `greedy`, `sample:K`
 (best of K) and `greedy-aug:A` with `--polish pyvrp:S` (the polish starts from the augmented greedy
@@ -11,7 +12,13 @@ shipped `.sol` files re-costed by the validator; DIMACS SDVRP: `bks.csv`'s best 
 upper bounds). Prints, per set, the mean gap and the mean time per instance of each decode, checks
 issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
 augmented greedy <= 8 %) and writes every instance's rows to `--csv`
-(suite, set, decode, instance, n, cost, reference, reference_source, gap_pct, time_s).
+(suite, set, decode, instance, n, cost, reference, reference_source, gap_pct, time_s, routes,
+reference_routes, fleet).
+
+`--fleet` goes to `launch.eval`: `file` (the default) bounds the vehicles by what each file states
+(A, B, E, P: the k of the name, as their reference solutions use; X, XML100 and DIMACS state none),
+`none` leaves the fleet unbounded, the convention of the learned-routing literature's CVRPLIB
+figures (Kool et al., POMO), which issue 18's targets were set against.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from common.machine import describe  # noqa: E402
 
 TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
 FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s",
-          "routes", "reference_routes"]
+          "routes", "reference_routes", "fleet"]
 
 
 def run_eval(args: list[str]) -> None:
@@ -47,7 +54,7 @@ def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[
         for r in csv.DictReader(f.open()):
             base = {"suite": suite, "set": f.parent.name, "instance": r["instance"], "n": r["n"],
                     "reference": r["reference"], "reference_source": r["reference_source"],
-                    "reference_routes": r["reference_routes"]}
+                    "reference_routes": r["reference_routes"], "fleet": r["fleet"]}
             rows.append({**base, "decode": decode, "cost": r["cost"], "gap_pct": r["gap_pct"], "time_s": r["time_s"],
                          "routes": r["routes"]})
             if polished is not None and r["polished_cost"]:
@@ -56,6 +63,14 @@ def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[
                 rows.append({**base, "decode": polished, "cost": r["polished_cost"], "gap_pct": r["polished_gap_pct"],
                              "time_s": f"{t:.4f}", "routes": r["polished_routes"]})
     return rows
+
+
+def target_kind(decode: str) -> str | None:
+    """Which of issue 18's targets a decode's figure is held to: `polished` (the polish of the
+    augmented greedy routes), `greedy-aug`, or none."""
+    if "polish" in decode:
+        return "polished"
+    return "greedy-aug" if decode.startswith("greedy-aug") else None
 
 
 def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
@@ -73,7 +88,7 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
                 cells.append("")
                 continue
             gap, t = statistics.mean(gaps), statistics.mean(float(r["time_s"]) for r in got)
-            target = next((v for k, v in TARGETS.get(s, {}).items() if d.startswith(k)), None)
+            target = TARGETS.get(s, {}).get(target_kind(d))
             mark = "" if target is None else (" ✓" if gap <= target else f" (target ≤ {target:g} %)")
             if target is not None and gap > target:
                 failed.append(f"{s} {d}: {gap:.2f} % > {target:g} %")
@@ -82,13 +97,20 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
         lines.append(f"| {s} | {count} | {ns[0]}–{ns[-1]} | " + " | ".join(cells) + " |")
     lines.append("targets missed: " + ("; ".join(failed) if failed else "none"))
     counts = []
-    for d in decodes:  # the env does not bound the fleet: say how often a solution uses more vehicles
+    beyond = []
+    for d in decodes:  # how often a solution uses more vehicles than its reference, or than its fleet
         got = [r for r in rows if r["decode"] == d and r["reference_routes"]]
         if got:
             more = sum(1 for r in got if int(r["routes"]) > int(r["reference_routes"]))
             counts.append(f"{d} {more} of {len(got)}")
+        bounded = [r for r in rows if r["decode"] == d and r["fleet"]]
+        if bounded:
+            over = sum(1 for r in bounded if int(r["routes"]) > int(r["fleet"]))
+            beyond.append(f"{d} {over} of {len(bounded)}")
     if counts:
         lines.append("solutions with more vehicles than their reference: " + "; ".join(counts))
+    none = "none bounded (--fleet none, or no file states one)"
+    lines.append("solutions beyond the fleet their file states: " + ("; ".join(beyond) if beyond else none))
     return lines
 
 
@@ -101,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=128, help="best of K samples (0: no sampling)")
     ap.add_argument("--aug", type=int, default=8)
     ap.add_argument("--polish", type=float, default=1.0, help="PyVRP seconds per instance (0: no polish)")
+    ap.add_argument("--fleet", default="file", choices=["file", "none"],
+                    help="file: the vehicles each file states (A, B, E, P); none: unbounded (default file)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="runs/suite", help="folder for the three evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
@@ -109,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         print("suite.py: --samples must be >= 0, --aug in 1..8 and --polish >= 0", file=sys.stderr)
         return 2
     out = Path(a.out)
-    common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads)]
+    common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads), "--fleet", a.fleet]
     common += (["--sets", a.sets] if a.sets else []) + (["--limit", str(a.limit)] if a.limit else [])
     aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
     polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
@@ -128,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         w.writerows(rows)
     decodes += [polished] if polished else []
     print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
-          f"(one instance at a time, {a.threads} threads)")
+          f"(one instance at a time, {a.threads} threads, fleet: {a.fleet})")
     print(describe())
     for line in table(rows, decodes):
         print(line)
