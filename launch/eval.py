@@ -1,8 +1,8 @@
 """Evaluate a trained policy on instance files or a preset's random instances.
 
     python -m launch.eval --checkpoint runs/RUN --instances common/data/instances/CVRP/A \\
-        --decode greedy|sample:K|greedy-aug:A|sample-aug:K --out DIR [--reference auto|none|pyvrp] [--pyvrp-time S]
-        [--polish pyvrp:SECONDS] [--fleet file|none|K]
+        --decode greedy|sample:K|greedy-aug:A|sample-aug:K|multistart-aug:A --out DIR
+        [--reference auto|none|pyvrp] [--pyvrp-time S] [--polish pyvrp:SECONDS] [--fleet file|none|K]
     python -m launch.eval --checkpoint runs/RUN --suite cvrplib|dimacs-sdvrp|random-kool20 \\
         [--sets A,P] [--limit K] --out DIR
 
@@ -41,7 +41,7 @@ from tqdm import tqdm
 from common import data_path
 from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, InstanceError, run_main
-from common.model.policy import AttentionModel, Rollout, best_augmented
+from common.model.policy import AttentionModel, Rollout, best_augmented, best_multistart
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
@@ -78,7 +78,9 @@ class EvalRow:
 
 def parse_decode(text: str) -> tuple[str, int]:
     """`greedy`, `sample:K` (best of K samples), `greedy-aug:A` (best greedy route over A of the 8
-    symmetries of the unit square) or `sample-aug:K` (best of K samples, K/8 on each symmetry)."""
+    symmetries of the unit square), `sample-aug:K` (best of K samples, K/8 on each symmetry) or
+    `multistart-aug:A` (POMO's inference: on each of A symmetries a greedy route from every
+    customer as the first stop, the best of A x n)."""
     if text == "greedy":
         return "greedy", 1
     name, _, num = text.partition(":")
@@ -92,8 +94,10 @@ def parse_decode(text: str) -> tuple[str, int]:
         return "greedy-aug", k
     if name == "sample-aug" and k >= 8 and k % 8 == 0:
         return "sample-aug", k
-    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8) or sample-aug:K "
-                      f"(K a multiple of 8), got {text!r}")
+    if name == "multistart-aug" and 1 <= k <= 8:
+        return "multistart-aug", k
+    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8), sample-aug:K "
+                      f"(K a multiple of 8) or multistart-aug:A (A in 1..8), got {text!r}")
 
 
 def parse_polish(text: str | None) -> float:
@@ -264,6 +268,8 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
         roll: Rollout = policy.decode(inst, "greedy")
     elif mode == "greedy-aug":
         roll = best_augmented(policy, inst, k)
+    elif mode == "multistart-aug":
+        roll = best_multistart(policy, inst, k)
     elif mode == "sample-aug":
         roll = best_augmented(policy, inst, 8, k // 8, torch.Generator(device).manual_seed(seed))
     else:
@@ -445,7 +451,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="at most this many instances per set, smallest first")
     ap.add_argument("--data-dir", default=str(DATA), help="folder with CVRP/ and SDVRP/ instance sets")
     ap.add_argument("--decode", default="greedy",
-                    help="greedy, sample:K, greedy-aug:A (A of the 8 symmetries) or sample-aug:K")
+                    help="greedy, sample:K, greedy-aug:A (A of the 8 symmetries), sample-aug:K or multistart-aug:A "
+                         "(A symmetries x every customer as the first stop, greedy)")
     ap.add_argument("--out", default=None,
                     help="output folder for .sol files and the summary (default: runs/eval-<time>)")
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],

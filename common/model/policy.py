@@ -203,8 +203,9 @@ class AttentionModel(nn.Module):
         return logits.masked_fill(~feasible, float("-inf"))
 
     def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
-               h: Tensor | None = None) -> Rollout:
-        """Construct routes step by step. mode: `greedy` or `sample`."""
+               h: Tensor | None = None, first: Tensor | None = None) -> Rollout:
+        """Construct routes step by step. mode: `greedy` or `sample`. `first` [B]: the first node
+        to visit, forced (its log-probability counted) where the mask allows it, else the mode's."""
         if mode not in ("greedy", "sample"):
             raise ValueError(f"decode mode must be greedy or sample, got {mode!r}")
         if h is None:
@@ -229,6 +230,8 @@ class AttentionModel(nn.Module):
                 a = logp.argmax(-1)
             else:
                 a = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(1)
+            if first is not None and state.steps == 0:
+                a = torch.where(feas.gather(1, first[:, None]).squeeze(1), first, a)
             actions.append(a)
             logps.append(logp.gather(1, a[:, None]).squeeze(1))
             state = state.update(a)
@@ -302,6 +305,29 @@ def best_augmented(policy: AttentionModel, inst: Instances, augment: int, sample
     rank = out.rank().view(inst.batch_size, augment)
     rows = torch.arange(inst.batch_size, device=rank.device) * augment + rank.argmin(1)
     return out.rows(rows)
+
+
+@torch.no_grad()
+def best_multistart(policy: AttentionModel, inst: Instances, augment: int, chunk: int = 2048) -> Rollout:
+    """POMO's inference (Kwon et al. 2020) for a policy trained without it: on each of `augment`
+    symmetries (Instances.augment), one greedy route from every customer as the first stop, and
+    the best of the augment x n routes per instance (within the fleet first, `Rollout.rank`). The
+    encoder runs once per symmetry; `chunk` bounds the routes decoded at once."""
+    aug = inst.augment(augment)
+    h = policy.encode(aug)
+    n = aug.num_nodes - 1
+    best: Rollout | None = None
+    per = max(1, chunk // max(1, aug.batch_size))
+    for lo in range(0, n, per):
+        starts = torch.arange(lo + 1, min(n, lo + per) + 1, device=h.device)
+        s = len(starts)
+        out = policy.decode(aug.repeat(s), "greedy", h=h.repeat_interleave(s, 0), first=starts.repeat(aug.batch_size))
+        idx = out.rank().view(aug.batch_size, s).argmin(1)
+        cand = out.rows(torch.arange(aug.batch_size, device=idx.device) * s + idx)
+        best = cand if best is None else _better(best, cand)
+    assert best is not None
+    rank = best.rank().view(inst.batch_size, augment)
+    return best.rows(torch.arange(inst.batch_size, device=rank.device) * augment + rank.argmin(1))
 
 
 @functools.cache

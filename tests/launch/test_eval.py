@@ -189,16 +189,22 @@ def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data
 
 def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, checkpoint: Path,
                                                              data_dir: Path) -> None:
+    """Unbounded (--fleet none: within a fleet the best-of decodes prefer a solution within it to
+    a cheaper one beyond), each decode's best is no worse than the one it contains."""
     costs = {}
-    for decode in ("greedy", "greedy-aug:8", "sample-aug:16"):
+    for decode in ("greedy", "greedy-aug:8", "sample-aug:16", "multistart-aug:8"):
         out = tmp_path / decode.replace(":", "-")
         r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
-                        "--decode", decode, "--reference", "none", "--out", str(out))
+                        "--decode", decode, "--reference", "none", "--fleet", "none", "--out", str(out))
         assert r.returncode == 0, r.stderr
         routes, stated = read_solution(out / "A-n32-k5.sol")
         costs[decode] = read_instance(data_dir / "A-n32-k5.vrp").cost(routes_to_actions(routes))
         assert costs[decode] == pytest.approx(stated)
     assert costs["greedy-aug:8"] <= costs["greedy"] + 1e-9
+    assert costs["multistart-aug:8"] <= costs["greedy-aug:8"] + 1e-9
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
+                    "multistart-aug:9", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "multistart-aug:A (A in 1..8)" in r.stderr
     r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
                     "sample-aug:12", "--out", str(tmp_path / "bad"))
     assert r.returncode == 2 and "multiple of 8" in r.stderr

@@ -1,11 +1,12 @@
 """Augmented decoding: the 8 symmetries of the unit square keep every route's length; the best over
-them is never worse than plain greedy, and one symmetry is plain greedy."""
+them is never worse than plain greedy, and one symmetry is plain greedy; multi-start decoding
+contains the augmented greedy routes and forces each first stop."""
 
 from __future__ import annotations
 
 import torch
 
-from common.model.policy import AttentionModel, best_augmented
+from common.model.policy import AttentionModel, best_augmented, best_multistart
 from common.vrp import generate
 from common.vrp.env import replay, tour_length
 from tests.helpers import small_config
@@ -49,3 +50,25 @@ def test_an_anchored_instance_keeps_its_frame_on_every_copy() -> None:
     plain = generate(small_config("kool-cvrp20").problem, 4, 5)  # unit square, not anchored: unmoved
     aug = plain.augment(8)
     assert torch.allclose(aug.locs[1::8, :, 0], 1 - plain.locs[:, :, 0])
+
+
+def test_multistart_forces_each_first_stop_and_is_no_worse_than_augmented_greedy() -> None:
+    """`first` forces the first node (a mask-forbidden one is left to the mode); every greedy
+    route starts at some customer, so the best over every start on each symmetry contains
+    greedy-aug's routes: never worse, chunked or not, and its cost is its route's replayed length."""
+    cfg = small_config("general-cvrp")
+    torch.manual_seed(1)
+    policy = AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 5, 7, n=15)
+    with torch.no_grad():
+        first = torch.tensor([3, 1, 15, 7, 9])
+        forced = policy.decode(inst, "greedy", first=first)
+        assert torch.equal(forced.actions[:, 0], first)
+        aug = best_augmented(policy, inst, 8)
+        multi = best_multistart(policy, inst, 8)
+        chunked = best_multistart(policy, inst, 8, chunk=40 * 3)  # 3 starts per chunk
+        plain = best_multistart(policy, inst, 1)
+    assert bool((multi.cost <= aug.cost + 1e-6).all()) and bool((multi.cost < aug.cost - 1e-6).any())
+    assert torch.allclose(chunked.cost, multi.cost) and bool((multi.cost <= plain.cost + 1e-6).all())
+    assert torch.allclose(replay(inst, multi.actions).cost, multi.cost, atol=1e-5)
+    assert bool(replay(inst, multi.actions).valid.all())
