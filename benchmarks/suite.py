@@ -3,11 +3,13 @@
     python benchmarks/suite.py --checkpoint pretrained/general-cvrp --suite cvrplib
     python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
-                               [--fleet file|none]
+                               [--multistart 8] [--fleet file|none]
 
-Runs `launch.eval` on the suite three times, one instance at a time: `greedy`, `sample:K`
-(best of K) and `greedy-aug:A` with `--polish pyvrp:S` (the polish starts from the augmented greedy
-routes and is reported apart from them). Gaps are to the suite's reference values (CVRPLIB: the
+Runs `launch.eval` on the suite four times, one instance at a time: `greedy`, `greedy-aug:A`
+with `--polish pyvrp:S` (the polish starts from the augmented greedy routes and is reported apart
+from them), `sample:K` (best of K) and `multistart-aug:M` (POMO's inference: on each of M
+symmetries a greedy route from every customer as the first stop; not the best-of-8 augmented
+greedy that issue 18's targets name, so held to none of them). Gaps are to the suite's reference values (CVRPLIB: the
 shipped `.sol` files re-costed by the validator; DIMACS SDVRP: `bks.csv`'s best DIMACS-2022 values,
 upper bounds). Prints, per set, the mean gap and the mean time per instance of each decode, checks
 issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
@@ -123,14 +125,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=128, help="best of K samples (0: no sampling)")
     ap.add_argument("--aug", type=int, default=8)
     ap.add_argument("--polish", type=float, default=1.0, help="PyVRP seconds per instance (0: no polish)")
+    ap.add_argument("--multistart", type=int, default=8,
+                    help="symmetries of the multi-start greedy decode, each with every first stop (0: skip)")
     ap.add_argument("--fleet", default="file", choices=["file", "none"],
                     help="file: the vehicles each file states (A, B, E, P); none: unbounded (default file)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default="runs/suite", help="folder for the three evaluations")
+    ap.add_argument("--out", default="runs/suite", help="folder for the evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
     a = ap.parse_args(argv)
-    if a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0:
-        print("suite.py: --samples must be >= 0, --aug in 1..8 and --polish >= 0", file=sys.stderr)
+    if a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8:
+        print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0 and --multistart in 0..8",
+              file=sys.stderr)
         return 2
     out = Path(a.out)
     common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads), "--fleet", a.fleet]
@@ -138,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
     polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
     rows: list[dict[str, str]] = []
-    decodes = ["greedy", aug] + ([sample] if a.samples else [])
+    decodes = ["greedy", aug] + ([sample] if a.samples else []) + ([f"multistart-aug:{a.multistart}"]
+                                                                   if a.multistart else [])
     for decode in decodes:
         folder = out / decode.replace(":", "")
         extra = ["--polish", f"pyvrp:{a.polish:g}"] if decode == aug and polished else []
