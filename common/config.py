@@ -18,7 +18,7 @@ from common.device import PRECISIONS, valid_device
 from common.errors import ConfigError
 from common.wire.protocol import ORIENTATIONS
 
-ROUTE_SIZES = ("x", "uniform")
+ROUTE_SIZES = ("x", "uniform", "mixed")
 """How the uchoa source draws its route size (common/vrp/uchoa.py)."""
 
 

@@ -13,7 +13,8 @@ Every instance draws, independently:
   rest U[50, 100]);
 - the route size r from the triangular distribution on [3, 25] with mode 6 (our reading of the
   recipe's "long to very short routes"; `route_size="x"`), or uniform on [3, 25]
-  (`route_size="uniform"`: long routes, r > 15, in 45 % of the instances instead of 24 %), and the
+  (`route_size="uniform"`: long routes, r > 15, in 45 % of the instances instead of 24 %), or
+  each of the two for half the instances (`route_size="mixed"`: long routes in 35 %), and the
   capacity Q = ceil(r * sum(d) / n); for the CVRP at least the largest demand (for the SDVRP a
   demand may exceed Q: it is split).
 
@@ -96,6 +97,8 @@ def generate_uchoa(n: int, batch_size: int, g: torch.Generator, split: bool, raw
     demand = torch.cat([torch.zeros(batch_size, 1), _demands(xy[:, 1:], g)], 1)
     u = torch.rand(batch_size, generator=g)
     r = _triangular(3.0, 6.0, 25.0, u) if route_size == "x" else 3.0 + 22.0 * u
+    if route_size == "mixed":  # the coin is drawn last, so the other draws are those of x and uniform
+        r = torch.where(torch.rand(batch_size, generator=g) < 0.5, _triangular(3.0, 6.0, 25.0, u), r)
     capacity = torch.ceil(r * demand.sum(1) / n)
     if not split:
         capacity = torch.maximum(capacity, demand.max(1).values)

@@ -58,6 +58,12 @@ def test_route_size_uniform_gives_more_long_routes_and_a_bad_value_is_refused() 
     assert float((r_u > 15).float().mean()) == pytest.approx(10 / 22, abs=0.03)
     assert float((r_x > 15).float().mean()) == pytest.approx(100 / 418, abs=0.03)
     assert float(r_u.mean()) == pytest.approx(14.0, abs=0.4)  # uniform: (3 + 25) / 2, plus the ceil
+    # mixed: each instance x's or uniform's size from the same uniform, half each
+    r_m, m = sizes("mixed")
+    assert torch.equal(m.locs, u.locs) and torch.equal(m.demand, u.demand)
+    same_x, same_u = torch.isclose(r_m, r_x), torch.isclose(r_m, r_u)
+    assert bool((same_x | same_u).all()) and float(same_x.float().mean()) == pytest.approx(0.5, abs=0.03)
+    assert float((r_m > 15).float().mean()) == pytest.approx((10 / 22 + 100 / 418) / 2, abs=0.03)
     with pytest.raises(ValueError, match="route_size"):
         generate_uchoa(5, 2, torch.Generator(), False, route_size="long")
     cfg = load_config("general-cvrp")
