@@ -202,3 +202,20 @@ def test_fleet_option_values(data_dir: Path) -> None:
     for bad in ("0", "-1", "2.5", "all"):
         with pytest.raises(ConfigError, match="--fleet must be"):
             parse_fleet(bad)
+
+
+def test_sdvrp_polish_within_the_fewest_vehicles(data_dir: Path) -> None:
+    """SD1 (8 customers, total 600, capacity 100): the policy's routes under a fleet of 6 (the
+    mask keeps every SDVRP episode within it), then both split-aware searches with 6 vehicles:
+    the polished solution is within the fleet, validated, and no worse than the policy's."""
+    fi = read_instance(data_dir / "SD1.vrp")
+    fleet = math.ceil(fi.demand.sum() / fi.capacity)
+    policy = AttentionModel(small_config("kool-sdvrp20")).eval()
+    with torch.no_grad():
+        out = policy.decode(fi.to_instances(fleet), "greedy")
+    actions = out.actions[0].tolist()
+    assert not bool(out.beyond_fleet[0]) and len(actions_to_routes(actions)) <= fleet
+    own = fi.cost(actions)
+    pol = polish(fi.coords, fi.demand, fi.capacity, True, True, actions, 0.3, fleet=fleet)
+    assert len(actions_to_routes(pol.actions)) <= fleet and fi.cost(pol.actions) == pytest.approx(pol.cost)
+    assert pol.cost <= own + 1e-9
