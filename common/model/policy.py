@@ -48,6 +48,11 @@ class Rollout:
         return Rollout(self.actions[rows], self.log_likelihood[rows], self.cost[rows],
                        None if self.beyond_fleet is None else self.beyond_fleet[rows])
 
+    def best_in_groups(self, k: int) -> Rollout:
+        """The best row (`rank`) of each run of k consecutive rows: [B * k] -> [B]."""
+        idx = self.rank().view(-1, k).argmin(1)
+        return self.rows(torch.arange(idx.shape[0], device=idx.device) * k + idx)
+
 
 @dataclass
 class DecoderCache:
@@ -273,10 +278,7 @@ class AttentionModel(nn.Module):
         while done < k:
             r = min(per, k - done)
             rep = inst.repeat(r)
-            out = self.decode(rep, "sample", generator)
-            idx = out.rank().view(inst.batch_size, r).argmin(1)
-            rows = torch.arange(inst.batch_size, device=idx.device) * r + idx
-            cand = out.rows(rows)
+            cand = self.decode(rep, "sample", generator).best_in_groups(r)
             best = cand if best is None else _better(best, cand)
             done += r
         assert best is not None
@@ -302,9 +304,7 @@ def best_augmented(policy: AttentionModel, inst: Instances, augment: int, sample
     greedy on each (samples 0), or the best of `samples` sampled routes on each."""
     aug = inst.augment(augment)
     out = policy.decode(aug, "greedy") if samples == 0 else policy.best_of(aug, samples, generator)
-    rank = out.rank().view(inst.batch_size, augment)
-    rows = torch.arange(inst.batch_size, device=rank.device) * augment + rank.argmin(1)
-    return out.rows(rows)
+    return out.best_in_groups(augment)
 
 
 @torch.no_grad()
@@ -322,12 +322,10 @@ def best_multistart(policy: AttentionModel, inst: Instances, augment: int, chunk
         starts = torch.arange(lo + 1, min(n, lo + per) + 1, device=h.device)
         s = len(starts)
         out = policy.decode(aug.repeat(s), "greedy", h=h.repeat_interleave(s, 0), first=starts.repeat(aug.batch_size))
-        idx = out.rank().view(aug.batch_size, s).argmin(1)
-        cand = out.rows(torch.arange(aug.batch_size, device=idx.device) * s + idx)
+        cand = out.best_in_groups(s)
         best = cand if best is None else _better(best, cand)
     assert best is not None
-    rank = best.rank().view(inst.batch_size, augment)
-    return best.rows(torch.arange(inst.batch_size, device=rank.device) * augment + rank.argmin(1))
+    return best.best_in_groups(augment)
 
 
 @functools.cache

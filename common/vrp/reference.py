@@ -324,10 +324,10 @@ def polish(coords: np.ndarray, demand: np.ndarray, capacity: int, split: bool, r
 
     own = check_solution(coords, demand, capacity, actions, split, round_distances)
     best = Polished(list(actions), own, False, f"the policy's routes (pyvrp {time_limit:g}s found none shorter)")
-    if key(actions, own)[0]:
+    best_key = key(actions, own)
+    if best_key[0]:
         best.source = (f"the policy's routes with {num_routes(actions)} vehicles of {fleet} "
                        f"(pyvrp {time_limit:g}s found none within the fleet)")
-    best_key = key(actions, own)
 
     def pieces_search() -> tuple[list[int], float]:
         return _solve(coords, demand, capacity, split, round_distances, time_limit, seed, actions, fleet)
