@@ -170,6 +170,11 @@ def example_instances(cfg: Config) -> str:
             else "common/data/instances/CVRP/A/A-n32-k5.vrp")
 
 
+# what a card says of `problem.route_size` beyond the X recipe's own (triangular, mode 6)
+ROUTE_SIZE_CARD = {"uniform": ", route sizes uniform on [3, 25]",
+                   "mixed": ", route sizes by the X recipe's or uniform on [3, 25], half each"}
+
+
 def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
            notes: Sequence[str] = ()) -> Path:
     from learner.checkpoint import load_checkpoint_with_path, save_checkpoint
@@ -190,8 +195,7 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
     m, p = cfg.model, cfg.problem
     sizes = (f"{p.num_customers}..{p.num_customers_max} customers (one size per batch)"
              if p.num_customers_max > p.num_customers else f"{p.num_customers} customers")
-    shape = ("demand and capacity by Uchoa et al.'s X recipe"
-             + (", route sizes uniform on [3, 25]" if p.route_size == "uniform" else "")
+    shape = ("demand and capacity by Uchoa et al.'s X recipe" + ROUTE_SIZE_CARD.get(p.route_size, "")
              if p.source == "uchoa" else f"demand {p.demand_low}..{p.demand_high}, capacity {p.capacity}")
     card = {
         "name": name, "preset": cfg.preset,
