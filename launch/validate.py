@@ -8,6 +8,9 @@ batched, on the same set: by default the validation set of the first file's run 
 metrics.csv's `val_cost` comes from. `--recalibrate` first sets the batch-norm statistics from the
 run's norm-calibration set, as the learner does at each epoch end: a checkpoint taken mid-epoch, or
 one from before the sets spanned the sizes, is then judged as an epoch end would judge it.
+`--set-of RUN` judges every file on that run's (or checkpoint's) validation set instead, so that
+checkpoints trained on other sizes or shapes of the same problem kind compare on one set (a
+fine-tune on larger instances against its start, on the start's set and on its own).
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="the set's seed (default: the run's train.seed)")
     ap.add_argument("--recalibrate", action="store_true",
                     help="batch-norm statistics from the run's calibration set first, as at an epoch end")
+    ap.add_argument("--set-of", type=Path, default=None, metavar="RUN",
+                    help="the validation set of this run folder or checkpoint (default: the first file's); "
+                         "files of other sizes and shapes of the same problem kind are then accepted")
     ap.add_argument("--csv", type=Path, default=None, help="also write the table here")
     ap.add_argument("--threads", type=int, default=0)
     a = ap.parse_args(argv)
@@ -60,7 +66,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("--num must be >= 1")
     set_threads(a.threads)
     paths = checkpoint_paths(a.checkpoints)
-    first = config_from_dict(load_checkpoint(paths[0])["config"])
+    first = config_from_dict(load_checkpoint(checkpoint_paths([a.set_of])[-1] if a.set_of else paths[0])["config"])
+    source = a.set_of or paths[0]
     seed = first.train.seed if a.seed is None else a.seed
     sets = validation_set(first, a.num, seed)  # the learner's own sets (learner/core.py)
     calib = calibration_set(first)
@@ -73,8 +80,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     means: list[float] = []
     for p in paths:
         policy, cfg, state = policy_from_checkpoint(p)
-        if cfg.problem != first.problem:
-            raise ConfigError(f"{p}: another problem than {paths[0]}'s ({cfg.problem} != {first.problem})")
+        if a.set_of is None and cfg.problem != first.problem:
+            raise ConfigError(f"{p}: another problem than {source}'s ({cfg.problem} != {first.problem}; "
+                              "--set-of compares across sizes and shapes)")
+        if cfg.problem.kind != first.problem.kind:
+            raise ConfigError(f"{p}: a {cfg.problem.kind} model, {source}'s set is {first.problem.kind}")
         if a.recalibrate:
             policy.calibrate_norms(calib)
         costs = [greedy_costs(policy, b, 512).double() for b in sets]
