@@ -66,8 +66,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("--num must be >= 1")
     set_threads(a.threads)
     paths = checkpoint_paths(a.checkpoints)
-    first = config_from_dict(load_checkpoint(checkpoint_paths([a.set_of])[-1] if a.set_of else paths[0])["config"])
-    source = a.set_of or paths[0]
+    source = a.set_of or paths[0]  # whose validation set (a run's kept checkpoints share its configuration)
+    first = config_from_dict(load_checkpoint(checkpoint_paths([source])[-1])["config"])
     seed = first.train.seed if a.seed is None else a.seed
     sets = validation_set(first, a.num, seed)  # the learner's own sets (learner/core.py)
     calib = calibration_set(first)
