@@ -45,6 +45,7 @@ from common.model.policy import AttentionModel, Rollout, best_augmented, best_mu
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
+from common.vrp.env import MAX_ROTATIONS
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
@@ -78,7 +79,8 @@ class EvalRow:
 
 def parse_decode(text: str) -> tuple[str, int]:
     """`greedy`, `sample:K` (best of K samples), `greedy-aug:A` (best greedy route over A of the 8
-    symmetries of the unit square), `sample-aug:K` (best of K samples, K/8 on each symmetry) or
+    symmetries of the unit square, or, A = 16, 24, ..., 256, over A / 8 rotations of the 8:
+    `Instances.augment`), `sample-aug:K` (best of K samples, K/8 on each symmetry) or
     `multistart-aug:A` (POMO's inference: on each of A symmetries a greedy route from every
     customer as the first stop, the best of A x n)."""
     if text == "greedy":
@@ -90,13 +92,14 @@ def parse_decode(text: str) -> tuple[str, int]:
         k = 0
     if name == "sample" and k >= 1:
         return "sample", k
-    if name == "greedy-aug" and 1 <= k <= 8:
+    if name == "greedy-aug" and (1 <= k <= 8 or (k % 8 == 0 and 2 <= k // 8 <= MAX_ROTATIONS)):
         return "greedy-aug", k
     if name == "sample-aug" and k >= 8 and k % 8 == 0:
         return "sample-aug", k
     if name == "multistart-aug" and 1 <= k <= 8:
         return "multistart-aug", k
-    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8), sample-aug:K "
+    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8, or a multiple of 8 "
+                      f"up to {8 * MAX_ROTATIONS}: rotations), sample-aug:K "
                       f"(K a multiple of 8) or multistart-aug:A (A in 1..8), got {text!r}")
 
 
@@ -451,8 +454,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="at most this many instances per set, smallest first")
     ap.add_argument("--data-dir", default=str(DATA), help="folder with CVRP/ and SDVRP/ instance sets")
     ap.add_argument("--decode", default="greedy",
-                    help="greedy, sample:K, greedy-aug:A (A of the 8 symmetries), sample-aug:K or multistart-aug:A "
-                         "(A symmetries x every customer as the first stop, greedy)")
+                    help="greedy, sample:K, greedy-aug:A (A of the 8 symmetries; 16, 24, ..., 256: also rotated), "
+                         "sample-aug:K or multistart-aug:A (A symmetries x every customer as the first stop, greedy)")
     ap.add_argument("--out", default=None,
                     help="output folder for .sol files and the summary (default: runs/eval-<time>)")
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],

@@ -300,10 +300,17 @@ def greedy_costs(policy: AttentionModel, inst: Instances | Sequence[Instances], 
 @torch.no_grad()
 def best_augmented(policy: AttentionModel, inst: Instances, augment: int, samples: int = 0,
                    generator: torch.Generator | None = None) -> Rollout:
-    """The best route per instance over `augment` symmetries of its coordinates (Instances.augment):
-    greedy on each (samples 0), or the best of `samples` sampled routes on each."""
+    """The best route per instance over `augment` views of its coordinates (Instances.augment: the
+    symmetries, beyond 8 also rotated): greedy on each (samples 0), or the best of `samples`
+    sampled routes on each (symmetries only: a rotated copy's scale would rank a fixed cost
+    differently). Rotated copies' routes are ranked by their cost replayed on the original
+    instance (a symmetry's copy has the original's lengths: its own cost ranks it)."""
+    if samples and augment > 8:
+        raise ValueError(f"sampling augments with at most the 8 symmetries, got {augment} views")
     aug = inst.augment(augment)
     out = policy.decode(aug, "greedy") if samples == 0 else policy.best_of(aug, samples, generator)
+    if augment > 8:
+        out.cost = replay(inst.repeat(augment), out.actions).cost
     return out.best_in_groups(augment)
 
 

@@ -20,11 +20,15 @@ caller counts (`VRPState.trips`). Every plan within the fleet stays reachable.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
+
+MAX_ROTATIONS = 32
+"""The most rotations `Instances.augment` takes (8 x 32 = 256 views of an instance)."""
 
 
 @dataclass(frozen=True)
@@ -76,29 +80,51 @@ class Instances:
         return self._map(lambda t: t.repeat_interleave(k, 0))
 
     def augment(self, k: int) -> Instances:
-        """Each instance under the first k of the 8 symmetries of the unit square (identity first),
-        k in a row: [B] -> [B * k]. The symmetries are isometries of [0, 1]^2, so a route has the
-        same length on every copy (POMO's augmentation; Kwon et al. 2020).
+        """Each instance under k views of its coordinates, k in a row: [B] -> [B * k]. k in 1..8:
+        the first k of the 8 symmetries of the unit square (identity first), isometries of
+        [0, 1]^2, so a route has the same length on every copy (POMO's augmentation; Kwon et al.
+        2020). k = 8 m (m = 2..MAX_ROTATIONS): the 8 symmetries under each of m rotations by
+        j pi / (2 m), j = 0..m-1 (the first 8 copies the plain symmetries; the rotations as Kim et
+        al.'s Sym-NCO, 2022, augment), each rotated copy shifted to its minimum and divided by its
+        largest side, the frame of a normalised file: a similarity, so a route's length on a copy
+        is the original's times the copy's scale and the best route over the copies is the same
+        in either frame (`best_augmented` ranks them on the original).
 
         An instance in the anchored frame (its smallest x and smallest y exactly 0: a file or a
         uchoa instance normalised per instance, `FileInstance.normalised`) stays in it: each copy is
         shifted back to its minimum (a translation, lengths kept), so every copy is one the model
         could have been trained on; a reflection alone would put the points at the far side of
-        the square. Other instances (uniform in the unit square, a preset's frame) are not moved."""
-        if not 1 <= k <= 8:
-            raise ValueError(f"augmentation takes 1 to 8 symmetries, got {k}")
-        rep = self.repeat(k)
+        the square. Other instances (uniform in the unit square, a preset's frame) are not moved
+        by the 8 symmetries (a rotated copy is always normalised)."""
+        if not (1 <= k <= 8 or (k % 8 == 0 and 2 <= k // 8 <= MAX_ROTATIONS)):
+            raise ValueError(f"augmentation takes 1 to 8 symmetries or 8 m views (m = 2..{MAX_ROTATIONS} "
+                             f"rotations), got {k}")
+        sym = min(k, 8)
+        rep = self.repeat(sym)
         x, y = rep.locs[..., 0], rep.locs[..., 1]
         views = [(x, y), (1 - x, y), (x, 1 - y), (1 - x, 1 - y), (y, x), (1 - y, x), (y, 1 - x), (1 - y, 1 - x)]
-        which = torch.arange(rep.batch_size, device=x.device) % k
+        which = torch.arange(rep.batch_size, device=x.device) % sym
         nx, ny = torch.zeros_like(x), torch.zeros_like(y)
-        for v, (vx, vy) in enumerate(views[:k]):
+        for v, (vx, vy) in enumerate(views[:sym]):
             pick = (which == v)[:, None]
             nx, ny = torch.where(pick, vx, nx), torch.where(pick, vy, ny)
         anchored = ((x.amin(1) == 0) & (y.amin(1) == 0))[:, None]
         nx = torch.where(anchored, nx - nx.amin(1, keepdim=True), nx)
         ny = torch.where(anchored, ny - ny.amin(1, keepdim=True), ny)
-        return replace(rep, locs=torch.stack([nx, ny], -1))
+        sym_locs = torch.stack([nx, ny], -1)
+        if k <= 8:
+            return replace(rep, locs=sym_locs)
+        m, b, n = k // 8, self.batch_size, self.num_nodes
+        locs = sym_locs.view(b, 1, 8, n, 2).expand(b, m, 8, n, 2)
+        theta = torch.arange(m, device=x.device, dtype=torch.float64) * (math.pi / 2 / m)
+        cos, sin = theta.cos().to(x.dtype).view(1, m, 1, 1), theta.sin().to(x.dtype).view(1, m, 1, 1)
+        rx = cos * locs[..., 0] - sin * locs[..., 1]
+        ry = sin * locs[..., 0] + cos * locs[..., 1]
+        rot = torch.stack([rx, ry], -1)
+        lo = rot.amin(3, keepdim=True)
+        span = (rot.amax(3, keepdim=True) - lo).amax(-1, keepdim=True).clamp(min=torch.finfo(x.dtype).tiny)
+        rot = torch.cat([locs[:, :1], ((rot - lo) / span)[:, 1:]], 1)  # rotation 0: the symmetries as they are
+        return replace(self.repeat(k), locs=rot.reshape(b * k, n, 2))
 
     def with_fixed(self, length: Tensor) -> Tensor:
         """Route lengths [B] plus the instances' fixed costs."""

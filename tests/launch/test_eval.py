@@ -192,7 +192,7 @@ def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, che
     """Unbounded (--fleet none: within a fleet the best-of decodes prefer a solution within it to
     a cheaper one beyond), each decode's best is no worse than the one it contains."""
     costs = {}
-    for decode in ("greedy", "greedy-aug:8", "sample-aug:16", "multistart-aug:8"):
+    for decode in ("greedy", "greedy-aug:8", "sample-aug:16", "multistart-aug:8", "greedy-aug:24"):
         out = tmp_path / decode.replace(":", "-")
         r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", str(data_dir / "A-n32-k5.vrp"),
                         "--decode", decode, "--reference", "none", "--fleet", "none", "--out", str(out))
@@ -208,6 +208,9 @@ def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, che
     r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
                     "sample-aug:12", "--out", str(tmp_path / "bad"))
     assert r.returncode == 2 and "multiple of 8" in r.stderr
+    r = call_module("launch.eval", "--checkpoint", str(checkpoint), "--instances", "kool-cvrp20", "--decode",
+                    "greedy-aug:12", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "greedy-aug:A (A in 1..8, or a multiple of 8 up to 256" in r.stderr
 
 
 def test_a_preset_across_sizes_is_drawn_at_every_size_alike() -> None:

@@ -1,9 +1,14 @@
 """Augmented decoding: the 8 symmetries of the unit square keep every route's length; the best over
-them is never worse than plain greedy, and one symmetry is plain greedy; multi-start decoding
-contains the augmented greedy routes and forces each first stop."""
+them is never worse than plain greedy, and one symmetry is plain greedy; rotated views are
+similarities of the instance in its frame, and the best over them contains the 8 symmetries';
+multi-start decoding contains the augmented greedy routes and forces each first stop."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
+import pytest
 import torch
 
 from common.model.policy import AttentionModel, best_augmented, best_multistart
@@ -72,3 +77,52 @@ def test_multistart_forces_each_first_stop_and_is_no_worse_than_augmented_greedy
     assert torch.allclose(chunked.cost, multi.cost) and bool((multi.cost <= plain.cost + 1e-6).all())
     assert torch.allclose(replay(inst, multi.actions).cost, multi.cost, atol=1e-5)
     assert bool(replay(inst, multi.actions).valid.all())
+
+
+def test_rotated_views_are_similarities_in_the_files_frame() -> None:
+    """augment(8 m): per instance the 8 symmetries first (exactly augment(8)'s), then each of them
+    rotated by j pi / (2 m); every copy anchored at 0 with its largest side 1 (a normalised
+    file's frame) and its distances the original's times one scale; all 8 m views differ. A
+    rotated copy against an independent rotation in numpy; 12 and 8 x 33 views are refused."""
+    cfg = small_config("general-cvrp")
+    inst = generate(cfg.problem, 3, 11, n=25)
+    m = 3
+    aug = inst.augment(8 * m)
+    assert aug.batch_size == 3 * 24 and torch.equal(aug.demand, inst.demand.repeat_interleave(24, 0))
+    view = aug.locs.view(3, m, 8, 26, 2)
+    assert torch.equal(view[:, 0].reshape(24, 26, 2), inst.augment(8).locs)
+    assert bool((aug.locs.amin(1) == 0).all())
+    side = (aug.locs.amax(1) - aug.locs.amin(1)).amax(-1)
+    assert torch.allclose(side, torch.ones_like(side), atol=1e-6)
+    d0 = torch.cdist(inst.locs.double(), inst.locs.double())  # [3, 26, 26]
+    d = torch.cdist(aug.locs.double(), aug.locs.double()).view(3, 24, 26, 26)
+    scale = d[..., 0, 1:].sum(-1) / d0[:, None, 0, 1:].sum(-1)  # [3, 24]
+    assert torch.allclose(d, scale[..., None, None] * d0[:, None], atol=1e-5)
+    for b in range(3):
+        assert len({tuple(np.round(aug.locs[b * 24 + c].numpy(), 4).ravel()) for c in range(24)}) == 24
+    # copy 8 of instance 0: the identity symmetry rotated by pi / 6
+    xy = inst.locs[0].double().numpy()
+    t = math.pi / 2 / m
+    rot = xy @ np.array([[math.cos(t), math.sin(t)], [-math.sin(t), math.cos(t)]])
+    rot = rot - rot.min(0)
+    rot = rot / (rot.max(0)).max()
+    assert np.allclose(aug.locs[8].double().numpy(), rot, atol=1e-5)
+    for bad in (12, 8 * 33, 0):
+        with pytest.raises(ValueError, match="augmentation takes"):
+            inst.augment(bad)
+
+
+def test_the_best_over_rotated_views_contains_the_symmetries_and_is_costed_on_the_original() -> None:
+    cfg = small_config("general-cvrp")
+    torch.manual_seed(2)
+    policy = AttentionModel(cfg).eval()
+    inst = generate(cfg.problem, 6, 13, n=20)
+    with torch.no_grad():
+        eight = best_augmented(policy, inst, 8)
+        more = best_augmented(policy, inst, 32)
+    # the same route on a symmetry's copy and on the original: lengths equal up to float rounding
+    assert bool((more.cost <= eight.cost + 1e-5).all()) and bool((more.cost < eight.cost - 1e-3).any())
+    trajectory = replay(inst, more.actions)
+    assert bool(trajectory.valid.all()) and torch.allclose(trajectory.cost, more.cost, atol=1e-5)
+    with pytest.raises(ValueError, match="at most the 8 symmetries"):
+        best_augmented(policy, inst, 16, samples=2)
