@@ -3,13 +3,15 @@
     python benchmarks/suite.py --checkpoint pretrained/general-cvrp --suite cvrplib
     python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
-                               [--multistart 8] [--fleet file|none]
+                               [--multistart 8] [--rotations 8] [--fleet file|none]
 
-Runs `launch.eval` on the suite four times, one instance at a time: `greedy`, `greedy-aug:A`
+Runs `launch.eval` on the suite five times, one instance at a time: `greedy`, `greedy-aug:A`
 with `--polish pyvrp:S` (the polish starts from the augmented greedy routes and is reported apart
-from them), `sample:K` (best of K) and `multistart-aug:M` (POMO's inference: on each of M
-symmetries a greedy route from every customer as the first stop; not the best-of-8 augmented
-greedy that issue 18's targets name, so held to none of them). Gaps are to the suite's reference values (CVRPLIB: the
+from them), `sample:K` (best of K), `multistart-aug:M` (POMO's inference: on each of M
+symmetries a greedy route from every customer as the first stop) and `greedy-aug:8R` (the 8
+symmetries under each of R rotations, `Instances.augment`; `--rotations R`, 8 by default:
+greedy-aug:64). The last two are not the best-of-8 augmented greedy that issue 18's targets
+name, so they are held to none of them. Gaps are to the suite's reference values (CVRPLIB: the
 shipped `.sol` files re-costed by the validator; DIMACS SDVRP: `bks.csv`'s best DIMACS-2022 values,
 upper bounds). Prints, per set, the mean gap and the mean time per instance of each decode, checks
 issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
@@ -69,10 +71,12 @@ def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[
 
 def target_kind(decode: str) -> str | None:
     """Which of issue 18's targets a decode's figure is held to: `polished` (the polish of the
-    augmented greedy routes), `greedy-aug`, or none."""
+    augmented greedy routes), `greedy-aug` (greedy-aug:A with A <= 8: the issue's augmented greedy
+    is the best of the 8 symmetries' routes), or none (rotated views, multi-start, sampling)."""
     if "polish" in decode:
         return "polished"
-    return "greedy-aug" if decode.startswith("greedy-aug") else None
+    name, _, num = decode.partition(":")
+    return "greedy-aug" if name == "greedy-aug" and num.isdigit() and int(num) <= 8 else None
 
 
 def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
@@ -127,15 +131,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--polish", type=float, default=1.0, help="PyVRP seconds per instance (0: no polish)")
     ap.add_argument("--multistart", type=int, default=8,
                     help="symmetries of the multi-start greedy decode, each with every first stop (0: skip)")
+    ap.add_argument("--rotations", type=int, default=8,
+                    help="also greedy-aug:8R, the 8 symmetries under R rotations (R in 2..32; 0: skip; default 8)")
     ap.add_argument("--fleet", default="file", choices=["file", "none"],
                     help="file: the vehicles each file states (A, B, E, P); none: unbounded (default file)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="runs/suite", help="folder for the evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
     a = ap.parse_args(argv)
-    if a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8:
-        print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0 and --multistart in 0..8",
-              file=sys.stderr)
+    if (a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8
+            or not (a.rotations == 0 or 2 <= a.rotations <= 32)):
+        print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0, --multistart in 0..8 and "
+              "--rotations 0 or in 2..32", file=sys.stderr)
         return 2
     out = Path(a.out)
     common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads), "--fleet", a.fleet]
@@ -143,8 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
     polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
     rows: list[dict[str, str]] = []
-    decodes = ["greedy", aug] + ([sample] if a.samples else []) + ([f"multistart-aug:{a.multistart}"]
-                                                                   if a.multistart else [])
+    decodes = (["greedy", aug] + ([sample] if a.samples else [])
+               + ([f"multistart-aug:{a.multistart}"] if a.multistart else [])
+               + ([f"greedy-aug:{8 * a.rotations}"] if a.rotations else []))
     for decode in decodes:
         folder = out / decode.replace(":", "")
         extra = ["--polish", f"pyvrp:{a.polish:g}"] if decode == aug and polished else []
