@@ -149,7 +149,9 @@ class TrainConfig:
     init: str = ""
     """A checkpoint (file, run folder or shipped model folder) whose policy weights start a new run
     (fine-tuning, e.g. `pretrained/kool-cvrp20` on `general-cvrp`); its problem kind and model must
-    be this run's. Optimizer, baseline (a copy of the loaded policy), counters and epochs start
+    be this run's, or it is a CVRP model of the same settings starting an SDVRP run (the
+    remaining-demand projection the SDVRP model adds starts at zero: learner/trainer.py
+    `init_weights`). Optimizer, baseline (a copy of the loaded policy), counters and epochs start
     afresh; a resumed run reads its own checkpoint, not this one. Empty: random initial weights."""
     precision: str = "fp32"
     """`fp32`, `bf16` (autocast of the encoder and decoder matmuls; costs, masks, softmax of the

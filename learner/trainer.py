@@ -288,7 +288,13 @@ def attention_paths(cfg: Config) -> list[str]:
 
 def init_weights(cfg: Config) -> dict[str, Any] | None:
     """The policy weights of `cfg.train.init` (None when unset), checked against `cfg`: the same
-    problem kind and model (parameter shapes) and finite values; ConfigError in one line if not."""
+    problem kind and model (parameter shapes) and finite values; ConfigError in one line if not.
+
+    One transfer across kinds: a CVRP model starts an SDVRP run of the same model settings. The
+    SDVRP model is the CVRP one plus the projection of each customer's remaining demand into the
+    decoder's keys, values and logits (Kool et al.'s SDVRP model, `model.dynamic_demand`); that
+    projection starts at zero, so the SDVRP policy starts as the CVRP policy (the same logits in
+    every state) and learns to use the remaining demand from there."""
     if not cfg.train.init:
         return None
     try:
@@ -296,14 +302,26 @@ def init_weights(cfg: Config) -> dict[str, Any] | None:
         other = config_from_dict(state["config"])
     except QrouteError as exc:
         raise ConfigError(f"train.init: {exc}") from None
+    if not finite_tree(state["model"]):
+        raise ConfigError(f"train.init: {path} holds non-finite weights")
+    if (other.problem.kind, cfg.problem.kind) == ("cvrp", "sdvrp") and cfg.dynamic_demand \
+            and not other.dynamic_demand and dataclasses.asdict(other.model) == dataclasses.asdict(cfg.model):
+        target = AttentionModel(cfg).state_dict()
+        weights = dict(state["model"])
+        missing, extra = set(target) - set(weights), set(weights) - set(target)
+        if missing != {"project_dynamic.weight"} or extra:
+            raise ConfigError(f"train.init: {path} is a CVRP model that does not extend to this SDVRP one "
+                              f"(missing {sorted(missing)}, extra {sorted(extra)})")
+        weights["project_dynamic.weight"] = torch.zeros_like(target["project_dynamic.weight"])
+        log.info("initial weights from %s (version %d, preset %s), a CVRP model: the remaining-demand projection "
+                 "starts at zero", path, int(state.get("version", 0)), other.preset)
+        return weights
     if other.model_hash() != cfg.model_hash():
         mine, theirs = dataclasses.asdict(cfg.model), dataclasses.asdict(other.model)
         diff = [f"model.{k} {theirs[k]!r} (this run: {v!r})" for k, v in mine.items() if theirs.get(k) != v]
         if other.problem.kind != cfg.problem.kind:
             diff.insert(0, f"problem.kind {other.problem.kind!r} (this run: {cfg.problem.kind!r})")
         raise ConfigError(f"train.init: {path} holds another model: {'; '.join(diff)}")
-    if not finite_tree(state["model"]):
-        raise ConfigError(f"train.init: {path} holds non-finite weights")
     log.info("initial weights from %s (version %d, preset %s)", path, int(state.get("version", 0)), other.preset)
     return dict(state["model"])
 

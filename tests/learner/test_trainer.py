@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from common.config import Config, load_config
+from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.wire.messages import RolloutBatch
 from learner.checkpoint import latest_checkpoint, load_checkpoint
@@ -294,8 +295,15 @@ def test_train_init_refuses_another_model_another_kind_a_missing_file_and_nonfin
     other.model.embed_dim = 48
     with pytest.raises(ConfigError, match=r"train.init: .* holds another model: model.embed_dim 32 \(this run: 48\)"):
         Trainer(other, tmp_path / "a", progress=False)
-    with pytest.raises(ConfigError, match=r"problem.kind 'cvrp' \(this run: 'sdvrp'\)"):
-        Trainer(small_config("kool-sdvrp20", init=src), tmp_path / "b", progress=False)
+    sd = Trainer(small_config("kool-sdvrp20", epochs=1), tmp_path / "sd", progress=False)
+    sd.run()
+    with pytest.raises(ConfigError, match=r"problem.kind 'sdvrp' \(this run: 'cvrp'\)"):
+        Trainer(small_config("kool-cvrp20", init=str(tmp_path / "sd")), tmp_path / "b", progress=False)
+    wider = small_config("kool-sdvrp20", init=src)
+    wider.model.embed_dim = 48  # another model of the other kind: refused as before
+    with pytest.raises(ConfigError, match=r"holds another model: problem.kind 'cvrp' \(this run: 'sdvrp'\); "
+                                          r"model.embed_dim 32 \(this run: 48\)"):
+        Trainer(wider, tmp_path / "b2", progress=False)
     with pytest.raises(ConfigError, match=r"train.init: checkpoint not found"):
         Trainer(small_config("kool-cvrp20", init=str(tmp_path / "nothing.pt")), tmp_path / "c", progress=False)
     state = load_checkpoint(src)
@@ -304,3 +312,37 @@ def test_train_init_refuses_another_model_another_kind_a_missing_file_and_nonfin
     bad = save_checkpoint(tmp_path / "bad", 1, state)
     with pytest.raises(ConfigError, match=r"non-finite weights"):
         Trainer(small_config("kool-cvrp20", init=str(bad)), tmp_path / "d", progress=False)
+
+
+def test_a_cvrp_model_starts_an_sdvrp_run_as_the_same_policy(tmp_path: Path) -> None:
+    """CVRP -> SDVRP (train.init): every parameter the CVRP model's, the remaining-demand projection
+    zero, so on SDVRP routes (splits included) both give the same log-likelihoods; the run trains
+    it away from zero."""
+    from learner.trainer import init_weights
+
+    source = Trainer(small_config("kool-cvrp20", epochs=1), tmp_path / "source", progress=False)
+    source.run()
+    cfg = small_config("kool-sdvrp20", epochs=1, init=str(tmp_path / "source"))
+    weights = init_weights(cfg)
+    assert weights is not None
+    state = load_checkpoint(tmp_path / "source")["model"]
+    assert set(weights) - set(state) == {"project_dynamic.weight"}
+    assert all(torch.equal(weights[k], v) for k, v in state.items())
+    assert not bool(weights["project_dynamic.weight"].any())
+    cvrp = AttentionModel(source.cfg)
+    cvrp.load_state_dict(state)
+    sdvrp = AttentionModel(cfg)
+    sdvrp.load_state_dict(weights)
+    cvrp.eval(), sdvrp.eval()
+    inst = generate(cfg.problem, 16, 5)  # demands up to 23 of capacity 10: splits
+    with torch.no_grad():
+        routes = sdvrp.decode(inst, "sample", torch.Generator().manual_seed(0))
+        served = [int((routes.actions[b] == c).sum()) for b in range(16) for c in range(1, inst.num_nodes)]
+        assert max(served) > 1  # some customer visited twice: a split delivery
+        want = cvrp.evaluate(inst, routes.actions)
+        got = sdvrp.evaluate(inst, routes.actions)
+    assert bool(torch.isfinite(got).all()) and torch.allclose(got, want, atol=1e-4)
+    assert torch.allclose(got, routes.log_likelihood, atol=1e-4)
+    tuned = Trainer(cfg, tmp_path / "tuned", progress=False)
+    tuned.run()
+    assert bool(tuned.core.policy.project_dynamic.weight.detach().abs().sum() > 0)
