@@ -480,8 +480,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the decoder step (~10 s per instance size; pays off for long suites)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N, mps or auto (default cpu)")
-    ap.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"],
-                    help="the matmuls' precision (default: the training run's train.precision)")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"],
+                    help="the matmuls' precision (default fp32, whatever the model was trained with: as --device, "
+                         "an inference choice; bf16 decoding of one instance at a time measured 2x slower on an "
+                         "AMX CPU)")
     add_qpu_args(ap)
     add_zenoh_args(ap)
     a = ap.parse_args(argv)

@@ -181,7 +181,9 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
 
     state, source = load_checkpoint_with_path(run)
     cfg = config_from_dict(state["config"])
-    policy = AttentionModel(cfg)
+    inference = config_from_dict(state["config"])
+    inference.train.precision = "fp32"  # the card's figures as launch.eval gives them by default
+    policy = AttentionModel(inference)
     policy.load_state_dict(state["model"])
     policy.eval()
     folder = out / name
