@@ -36,6 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.machine import describe  # noqa: E402
+from common.vrp.env import MAX_ROTATIONS  # noqa: E402
 
 TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
 FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s",
@@ -132,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--multistart", type=int, default=8,
                     help="symmetries of the multi-start greedy decode, each with every first stop (0: skip)")
     ap.add_argument("--rotations", type=int, default=8,
-                    help="also greedy-aug:8R, the 8 symmetries under R rotations (R in 2..32; 0: skip; default 8)")
+                    help=f"also greedy-aug:8R, the 8 symmetries under R rotations (R in 2..{MAX_ROTATIONS}; 0: skip; "
+                         "default 8)")
     ap.add_argument("--fleet", default="file", choices=["file", "none"],
                     help="file: the vehicles each file states (A, B, E, P); none: unbounded (default file)")
     ap.add_argument("--threads", type=int, default=2)
@@ -140,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
     a = ap.parse_args(argv)
     if (a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8
-            or not (a.rotations == 0 or 2 <= a.rotations <= 32)):
+            or not (a.rotations == 0 or 2 <= a.rotations <= MAX_ROTATIONS)):
         print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0, --multistart in 0..8 and "
-              "--rotations 0 or in 2..32", file=sys.stderr)
+              f"--rotations 0 or in 2..{MAX_ROTATIONS}", file=sys.stderr)
         return 2
     out = Path(a.out)
     common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads), "--fleet", a.fleet]

@@ -45,7 +45,7 @@ from common.model.policy import AttentionModel, Rollout, best_augmented, best_mu
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
-from common.vrp.env import MAX_ROTATIONS
+from common.vrp.env import MAX_ROTATIONS, augment_views_ok
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
@@ -92,7 +92,7 @@ def parse_decode(text: str) -> tuple[str, int]:
         k = 0
     if name == "sample" and k >= 1:
         return "sample", k
-    if name == "greedy-aug" and (1 <= k <= 8 or (k % 8 == 0 and 2 <= k // 8 <= MAX_ROTATIONS)):
+    if name == "greedy-aug" and augment_views_ok(k):
         return "greedy-aug", k
     if name == "sample-aug" and k >= 8 and k % 8 == 0:
         return "sample-aug", k

@@ -31,6 +31,11 @@ MAX_ROTATIONS = 32
 """The most rotations `Instances.augment` takes (8 x 32 = 256 views of an instance)."""
 
 
+def augment_views_ok(k: int) -> bool:
+    """Whether `Instances.augment` takes k views: 1..8 symmetries, or 8 m with m = 2..MAX_ROTATIONS."""
+    return 1 <= k <= 8 or (k % 8 == 0 and 2 <= k // 8 <= MAX_ROTATIONS)
+
+
 @dataclass(frozen=True)
 class Instances:
     """A batch of instances.
@@ -96,7 +101,7 @@ class Instances:
         could have been trained on; a reflection alone would put the points at the far side of
         the square. Other instances (uniform in the unit square, a preset's frame) are not moved
         by the 8 symmetries (a rotated copy is always normalised)."""
-        if not (1 <= k <= 8 or (k % 8 == 0 and 2 <= k // 8 <= MAX_ROTATIONS)):
+        if not augment_views_ok(k):
             raise ValueError(f"augmentation takes 1 to 8 symmetries or 8 m views (m = 2..{MAX_ROTATIONS} "
                              f"rotations), got {k}")
         sym = min(k, 8)
