@@ -4,6 +4,7 @@
     python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
                                [--multistart 8] [--rotations 8] [--fleet file|none]
+    python benchmarks/suite.py --from-csv docs/suite_cvrplib_general.csv   (the tables again, nothing run)
 
 Runs `launch.eval` on the suite five times, one instance at a time: `greedy`, `greedy-aug:A`
 with `--polish pyvrp:S` (the polish starts from the augmented greedy routes and is reported apart
@@ -17,7 +18,9 @@ upper bounds). Prints, per set, the mean gap and the mean time per instance of e
 issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
 augmented greedy <= 8 %) and writes every instance's rows to `--csv`
 (suite, set, decode, instance, n, cost, reference, reference_source, gap_pct, time_s, routes,
-reference_routes, fleet).
+reference_routes, fleet). A second table splits the gaps by the reference solution's customers
+per route (n / its routes; CVRPLIB only, DIMACS's references state no routes): where a model's
+gap comes from.
 
 `--fleet` goes to `launch.eval`: `file` (the default) bounds the vehicles by what each file states
 (A, B, E, P: the k of the name, as their reference solutions use; X, XML100 and DIMACS state none),
@@ -121,10 +124,36 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
     return lines
 
 
+# bins of customers per route in the reference solution: [low, high)
+ROUTE_LENGTHS = [(0.0, 6.0), (6.0, 10.0), (10.0, 15.0), (15.0, float("inf"))]
+
+
+def by_route_length(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
+    """Mean gap per decode over the instances whose reference routes hold, on average, a number of
+    customers in each bin of ROUTE_LENGTHS (all sets together); [] when no row states its routes."""
+    known = [r for r in rows if r["reference_routes"] and r["gap_pct"]]
+    if not known:
+        return []
+    lines = ["| customers per route (reference) | instances | " + " | ".join(decodes) + " |",
+             "| --- " * (2 + len(decodes)) + "|"]
+    for lo, hi in ROUTE_LENGTHS:
+        mine = [r for r in known if lo <= int(r["n"]) / int(r["reference_routes"]) < hi]
+        if not mine:
+            continue
+        cells = []
+        for d in decodes:
+            gaps = [float(r["gap_pct"]) for r in mine if r["decode"] == d]
+            cells.append(f"{statistics.mean(gaps):.2f} %" if gaps else "")
+        label = f"{lo:g}–{hi:g}" if hi != float("inf") else f"≥ {lo:g}"
+        lines.append(f"| {label} | {len({(r['set'], r['instance']) for r in mine})} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--suite", required=True, choices=["cvrplib", "dimacs-sdvrp"])
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--suite", choices=["cvrplib", "dimacs-sdvrp"])
+    ap.add_argument("--from-csv", default=None, help="print the tables of a CSV this script wrote; run nothing")
     ap.add_argument("--sets", default=None)
     ap.add_argument("--limit", type=int, default=0)
     ap.add_argument("--samples", type=int, default=128, help="best of K samples (0: no sampling)")
@@ -141,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/suite", help="folder for the evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
     a = ap.parse_args(argv)
+    if a.from_csv:
+        return print_csv(Path(a.from_csv))
+    if not a.checkpoint or not a.suite:
+        print("suite.py: --checkpoint and --suite are required (or --from-csv)", file=sys.stderr)
+        return 2
     if (a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8
             or not (a.rotations == 0 or 2 <= a.rotations <= MAX_ROTATIONS)):
         print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0, --multistart in 0..8 and "
@@ -170,9 +204,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
           f"(one instance at a time, {a.threads} threads, fleet: {a.fleet})")
     print(describe())
-    for line in table(rows, decodes):
+    for line in table(rows, decodes) + [""] + by_route_length(rows, decodes):
         print(line)
     print(f"every instance: {path}")
+    return 0
+
+
+def print_csv(path: Path) -> int:
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        decodes = list(dict.fromkeys(r["decode"] for r in rows))
+        lines = table(rows, decodes) + [""] + by_route_length(rows, decodes)
+    except (OSError, KeyError, ValueError, ZeroDivisionError, TypeError) as exc:
+        print(f"suite.py: cannot read {path} as this script's CSV ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return 2
+    print(f"{path}: mean gap to the reference per set, and by the reference's customers per route")
+    for line in lines:
+        print(line)
     return 0
 
 
