@@ -6,11 +6,13 @@ from __future__ import annotations
 import contextlib
 import csv
 import importlib
+import importlib.util
 import io
 import os
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import torch
@@ -24,6 +26,15 @@ from common.wire.messages import RolloutBatch
 from launch.supervisor import pids_matching
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
+
+
+def load_benchmark(name: str) -> types.ModuleType:
+    """benchmarks/NAME.py as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "benchmarks" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def small_config(preset: str = "kool-cvrp20", **train: object) -> Config:

@@ -38,6 +38,7 @@ class Stream(IntEnum):
     ACTOR_SAMPLE = 11  # an actor's sampling generator
     ACTOR_BASELINE_SAMPLE = 12  # an actor's sampling of baseline episodes: (actor, incarnation)
     TEST = 77  # benchmarks/quality.py's test instances
+    IMITATION = 78  # benchmarks/imitation_study.py's teacher instances
     EVAL = 99  # launch.eval's random instances of a preset
     COMPARE_VAL = 101  # launch.compare_heads' and launch.haul_study's common validation set
 
