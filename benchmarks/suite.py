@@ -131,7 +131,7 @@ ROUTE_LENGTHS = [(0.0, 6.0), (6.0, 10.0), (10.0, 15.0), (15.0, float("inf"))]
 def by_route_length(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
     """Mean gap per decode over the instances whose reference routes hold, on average, a number of
     customers in each bin of ROUTE_LENGTHS (all sets together); [] when no row states its routes."""
-    known = [r for r in rows if r["reference_routes"] and r["gap_pct"]]
+    known = [r for r in rows if r["reference_routes"].isdigit() and int(r["reference_routes"]) > 0 and r["gap_pct"]]
     if not known:
         return []
     lines = ["| customers per route (reference) | instances | " + " | ".join(decodes) + " |",

@@ -54,11 +54,11 @@ def test_gaps_by_route_length_bin_by_the_reference_customers_per_route(tmp_path,
             r("b", 60, 10, "greedy", 6.0), r("b", 60, 10, "greedy-aug:8", 5.0),  # 6: the second bin
             r("c", 90, 10, "greedy", 8.0), r("c", 90, 10, "greedy-aug:8", 7.0),  # 9
             r("d", 120, 6, "greedy", 20.0),  # 20 per route; no greedy-aug:8 row
-            r("e", 100, "", "greedy", 99.0)]  # no reference routes
+            r("e", 100, "", "greedy", 99.0), r("f", 100, 0, "greedy", 98.0)]  # no reference routes
     lines = suite.by_route_length(rows, ["greedy", "greedy-aug:8"])
     assert lines[2:] == ["| 0–6 | 1 | 4.00 % | 3.00 % |", "| 6–10 | 2 | 7.00 % | 6.00 % |",
                          "| ≥ 15 | 1 | 20.00 % |  |"]
-    assert suite.by_route_length([rows[-1]], ["greedy"]) == []
+    assert suite.by_route_length(rows[-2:], ["greedy"]) == []
     path = tmp_path / "s.csv"
     with path.open("w", newline="") as f:
         w = suite.csv.DictWriter(f, suite.FIELDS, extrasaction="ignore")
@@ -66,7 +66,7 @@ def test_gaps_by_route_length_bin_by_the_reference_customers_per_route(tmp_path,
         w.writerows({**x, "suite": "cvrplib", "cost": "1", "reference": "1", "reference_source": "t"} for x in rows)
     assert suite.main(["--from-csv", str(path)]) == 0
     out = capsys.readouterr().out
-    assert "| 6–10 | 2 | 7.00 % | 6.00 % |" in out and "| X | 5 |" in out
+    assert "| 6–10 | 2 | 7.00 % | 6.00 % |" in out and "| X | 6 |" in out
     path.write_text("suite,set\ncvrplib,X\n")
     assert suite.main(["--from-csv", str(path)]) == 2
     err = capsys.readouterr().err
