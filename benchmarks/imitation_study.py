@@ -54,14 +54,12 @@ def guided_actions(policy: AttentionModel, inst: Instances, routes: list[list[li
     policy.eval()
     cache = policy.precompute(policy.encode(inst))
     state = VRPState.initialize(inst)
-    cap = inst.capacity[:, None]
     left = [[list(r) for r in rs] for rs in routes]
     plan: list[list[int]] = [[] for _ in routes]
     actions = []
     while not state.all_finished():
         feas = state.feasible()
-        logits = policy._step_logits(cache, state.current[:, None], state.load_left[:, None] / cap,
-                                     (state.remaining / cap)[:, None], feas[:, None])[:, 0]
+        logits = policy.next_logits(cache, state, feas)
         a = torch.zeros(inst.batch_size, dtype=torch.long)
         for b, cur in enumerate(state.current.tolist()):
             if plan[b]:
@@ -111,13 +109,14 @@ def fine_tune_epoch(policy: AttentionModel, opt: torch.optim.Optimizer, data: li
     for j in order:
         inst, acts = data[j]
         loss = -(policy.evaluate(inst, acts) / acts.shape[1]).mean()
-        if not math.isfinite(float(loss.detach())):
+        value = float(loss.detach())
+        if not math.isfinite(value):
             raise ValueError("a teacher sequence has zero probability under the policy (infeasible)")
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(value)
     return statistics.mean(losses)
 
 

@@ -149,6 +149,11 @@ def by_route_length(rows: list[dict[str, str]], decodes: list[str]) -> list[str]
     return lines
 
 
+def tables(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
+    """What the script prints of its rows: the per-set table, then the one by route length."""
+    return table(rows, decodes) + [""] + by_route_length(rows, decodes)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint")
@@ -204,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
           f"(one instance at a time, {a.threads} threads, fleet: {a.fleet})")
     print(describe())
-    for line in table(rows, decodes) + [""] + by_route_length(rows, decodes):
+    for line in tables(rows, decodes):
         print(line)
     print(f"every instance: {path}")
     return 0
@@ -215,7 +220,7 @@ def print_csv(path: Path) -> int:
         with path.open(newline="") as f:
             rows = list(csv.DictReader(f))
         decodes = list(dict.fromkeys(r["decode"] for r in rows))
-        lines = table(rows, decodes) + [""] + by_route_length(rows, decodes)
+        lines = tables(rows, decodes)
     except (OSError, KeyError, ValueError, ZeroDivisionError, TypeError) as exc:
         print(f"suite.py: cannot read {path} as this script's CSV ({type(exc).__name__}: {exc})", file=sys.stderr)
         return 2

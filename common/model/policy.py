@@ -176,6 +176,17 @@ class AttentionModel(nn.Module):
         )
 
     # ----------------------------------------------------------------------------- decoder
+    def next_logits(self, cache: DecoderCache, state: VRPState, feasible: Tensor,
+                    step: Callable[..., Tensor] | None = None) -> Tensor:
+        """Masked logits [B, N] of the next node at `state` (`feasible`: its mask), in the model's
+        precision; `step`: `_step_logits` or its compiled form (`decode`'s choice)."""
+        cap = state.inst.capacity[:, None]
+        with self._amp():
+            return (step or AttentionModel._step_logits)(
+                self, cache, state.current[:, None], state.load_left[:, None] / cap,
+                (state.remaining / cap)[:, None], feasible[:, None],
+            )[:, 0]
+
     def _step_logits(self, c: DecoderCache, current: Tensor, load: Tensor, remaining: Tensor,
                      feasible: Tensor) -> Tensor:
         """Masked logits [B, T, N] for T decoder steps at once.
@@ -217,7 +228,6 @@ class AttentionModel(nn.Module):
             h = self.encode(inst)
         cache = self.precompute(h)
         state = VRPState.initialize(inst)
-        cap = inst.capacity[:, None]
         actions, logps = [], []
         limit = max_steps(inst)
         step = _decoder_step() if self.compiled_decoder else AttentionModel._step_logits
@@ -225,11 +235,7 @@ class AttentionModel(nn.Module):
             if state.steps >= limit:
                 raise RuntimeError("decoder exceeded the episode-length bound (env bug)")
             feas = state.feasible()
-            with self._amp():
-                logits = step(
-                    self, cache, state.current[:, None], (state.load_left[:, None] / cap),
-                    (state.remaining / cap)[:, None], feas[:, None],
-                )[:, 0]
+            logits = self.next_logits(cache, state, feas, step)
             logp = torch.log_softmax(logits, -1)
             if mode == "greedy":
                 a = logp.argmax(-1)

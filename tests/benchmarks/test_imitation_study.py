@@ -68,11 +68,8 @@ def test_guided_order_serves_exactly_the_given_routes_entered_where_the_policy_p
         return sorted(min(tuple(r), tuple(r[::-1])) for r in rs)
 
     state = VRPState.initialize(inst)
-    cap = inst.capacity[:, None]
     with torch.no_grad():
-        cache = policy.precompute(policy.encode(inst))
-        logits = policy._step_logits(cache, state.current[:, None], state.load_left[:, None] / cap,
-                                     (state.remaining / cap)[:, None], state.feasible()[:, None])[:, 0]
+        logits = policy.next_logits(policy.precompute(policy.encode(inst)), state, state.feasible())
     for b, rs in enumerate(routes):
         got = actions_to_routes(acts[b].tolist())
         assert canon(got) == canon(rs)  # the same routes, each whole, in some order and direction
