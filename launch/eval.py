@@ -137,17 +137,34 @@ def fleet_for(fi: FileInstance, fleet: str | int | None) -> int | None:
     return fleet if isinstance(fleet, int) else None
 
 
+def read_files(files: Sequence[Path], split: bool | None = None, allow_unmodelled: bool = False
+               ) -> tuple[list[FileInstance], list[str]]:
+    """The instances of `files` that read, and "NAME: why" for each that does not (skipped, so that
+    one bad file in a folder or suite does not stop the rest)."""
+    loaded, skipped = [], []
+    for f in files:
+        try:
+            loaded.append(read_instance(f, split, allow_unmodelled=allow_unmodelled))
+        except InstanceError as exc:
+            skipped.append(f"{f.name}: {exc}")
+    return loaded, skipped
+
+
 def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unmodelled: bool = False
-                   ) -> list[FileInstance]:
-    """A .vrp file, a folder of them (recursively), or a preset name (random instances)."""
+                   ) -> tuple[list[FileInstance], list[str]]:
+    """A .vrp file, a folder of them (recursively), or a preset name (random instances); and the
+    folder's files that were skipped, with why."""
     path = Path(spec)
     if path.is_file():
-        return [read_instance(path, split, allow_unmodelled=allow_unmodelled)]
+        return [read_instance(path, split, allow_unmodelled=allow_unmodelled)], []
     if path.is_dir():
         files = sorted(path.rglob("*.vrp"))
         if not files:
             raise InstanceError(f"{path}: no .vrp files")
-        return [read_instance(f, split, allow_unmodelled=allow_unmodelled) for f in files]
+        loaded, skipped = read_files(files, split, allow_unmodelled)
+        if not loaded:
+            raise InstanceError(f"{path}: none of its {len(files)} .vrp files reads; the first: {skipped[0]}")
+        return loaded, skipped
     if spec in PRESETS:
         cfg = load_config(spec)
         # a preset across sizes: its sizes evenly (generate_sets), as the learner validates
@@ -160,7 +177,7 @@ def load_instances(spec: str, split: bool | None, num: int, seed: int, allow_unm
                     name=f"{spec}-{len(out):05d}", coords=inst.locs[i].double().numpy() * km,
                     demand=inst.demand[i].numpy().astype(np.int64), capacity=int(inst.capacity[i]),
                     split=cfg.problem.split, round_distances=False, frame=(np.zeros(2), km)))
-        return out
+        return out, []
     raise InstanceError(f"--instances {spec!r} is neither a file, a folder nor a preset")
 
 
@@ -206,7 +223,7 @@ def load_suite(suite: str, data_dir: Path, sets: list[str] | None, limit: int | 
     """{set: instances} of a suite (smallest first, at most `limit` per set) and the files skipped
     (instances the policy cannot take, e.g. explicit distance matrices without coordinates)."""
     if suite == "random-kool20":
-        return {"kool-cvrp20": load_instances("kool-cvrp20", None, num, seed)}, []
+        return {"kool-cvrp20": load_instances("kool-cvrp20", None, num, seed)[0]}, []
     if suite not in SUITES:
         raise ConfigError(f"unknown suite {suite!r} (cvrplib, dimacs-sdvrp, random-kool20)")
     out: dict[str, list[FileInstance]] = {}
@@ -217,12 +234,8 @@ def load_suite(suite: str, data_dir: Path, sets: list[str] | None, limit: int | 
         folder = data_dir / kind / name
         if not folder.is_dir():
             raise ConfigError(f"suite {suite}: {folder} not found (set --data-dir)")
-        loaded = []
-        for f in sorted(folder.glob("*.vrp")):
-            try:
-                loaded.append(read_instance(f, None))
-            except InstanceError as exc:
-                skipped.append(f"{f.name}: {exc}")
+        loaded, bad = read_files(sorted(folder.glob("*.vrp")))
+        skipped += bad
         loaded.sort(key=lambda fi: (fi.num_customers, fi.name))
         out[name] = loaded[:limit] if limit else loaded
     if sets and not out:
@@ -368,6 +381,8 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
     gaps = [r.gap_pct for r in rows if r.gap_pct is not None]
     polished = [r for r in rows if r.polished is not None]
     pgaps = [r.polished_gap_pct for r in polished if r.polished_gap_pct is not None]
+    pcosts = [r.polished for r in polished if r.polished is not None]
+    ptimes = [r.polish_s for r in polished if r.polish_s is not None]  # set wherever a polish ran
     summary = {
         **meta,
         "instances": len(rows),
@@ -375,9 +390,9 @@ def write_summary(out: Path, rows: list[EvalRow], meta: dict) -> None:
         "mean_gap_pct": float(np.mean(gaps)) if gaps else None,
         "mean_time_s": float(np.mean([r.time_s for r in rows])) if rows else None,
         "instances_with_unmodelled_constraints": sum(1 for r in rows if r.unmodelled),
-        "polished_mean_cost": float(np.mean([r.polished for r in polished])) if polished else None,
+        "polished_mean_cost": float(np.mean(pcosts)) if pcosts else None,
         "polished_mean_gap_pct": float(np.mean(pgaps)) if pgaps else None,
-        "polished_mean_time_s": float(np.mean([r.polish_s for r in polished])) if polished else None,
+        "polished_mean_time_s": float(np.mean(ptimes)) if ptimes else None,
         "polish_improved": sum(1 for r in polished if r.polished is not None and r.polished < r.cost - 1e-9),
         # solutions with more vehicles than the reference's compare against a tighter problem than
         # the one solved; those beyond their fleet break a constraint the instance states
@@ -507,7 +522,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         suite, skipped = load_suite(a.suite, Path(a.data_dir), a.sets.split(",") if a.sets else None, a.limit, a.num,
                                     a.seed)
     else:
-        suite, skipped = {"": load_instances(a.instances, None, a.num, a.seed, a.ignore_unmodelled)}, []
+        instances, skipped = load_instances(a.instances, None, a.num, a.seed, a.ignore_unmodelled)
+        suite = {"": instances}
     with contextlib.ExitStack() as stack:
         if a.qpu_gateway:
             if not cfg.model.quantum_heads:

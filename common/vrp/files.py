@@ -23,6 +23,18 @@ from common.process import file_mode
 from common.vrp.env import Instances
 from common.vrp.validate import actions_to_routes, check_solution
 
+# What an instance file may hold, checked before any cast (a hostile file gets a one-line
+# InstanceError, never a hang, an overflow or a `.sol` that leaves a customer out):
+MAX_NODES = 5001
+"""Nodes (depot included): the encoder's attention is quadratic in the node count."""
+MAX_QUANTITY = 2**24
+"""Demands and capacity: the env holds them in float32, exact for integers up to 2^24."""
+MAX_COORD = 1e9
+"""|coordinate|: squared distances stay exact enough in float64, normalising stays finite."""
+MAX_LOADS_PER_CUSTOMER = 16
+"""SDVRP: the vehicle loads the demands need (sum of ceil(demand / capacity)) per customer, on
+average: every load is at least one decode step, so this bounds the decode's length."""
+
 
 @dataclass
 class FileInstance:
@@ -159,45 +171,66 @@ def _first_failure(path: Path, checks: list[tuple[bool, str]]) -> None:
             raise InstanceError(f"{path}: {what}")
 
 
+def _integer(path: Path, name: str, value: object, lo: float, hi: float) -> int:
+    """A scalar field of the file as an integer in [lo, hi], or a one-line InstanceError."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        raise InstanceError(f"{path}: {name} {value!r} is not a number") from None
+    if not math.isfinite(x) or x != round(x):
+        raise InstanceError(f"{path}: {name} {value} is not an integer")
+    if not lo <= x <= hi:
+        raise InstanceError(f"{path}: {name} {value} is outside the supported {lo:g}..{hi:g}")
+    return int(x)
+
+
+def _array(path: Path, name: str, value: object) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise InstanceError(f"{path}: {name} is not a table of numbers") from None
+
+
 def _arrays(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray]:
-    coords = np.asarray(data["node_coord"], dtype=float)
-    demand = np.asarray(data["demand"], dtype=float).reshape(-1)
-    depots = np.atleast_1d(np.asarray(data["depot"])).astype(int)
-    dim = int(data.get("dimension", len(coords)))
+    coords = _array(path, "NODE_COORD_SECTION", data["node_coord"])
+    demand = _array(path, "DEMAND_SECTION", data["demand"]).reshape(-1)
+    depots = _array(path, "DEPOT_SECTION", data["depot"]).reshape(-1)
+    dim = _integer(path, "DIMENSION", data.get("dimension", len(coords)), 2, MAX_NODES)
     _first_failure(path, [
         (coords.ndim == 2 and coords.shape[1] == 2, "NODE_COORD_SECTION must have two coordinates per node"),
         (len(coords) == dim and len(demand) == dim,
          f"DIMENSION is {dim} but there are {len(coords)} coordinates and {len(demand)} demands"),
-        (len(depots) == 1 and depots[0] == 0, f"exactly one depot, node 1, is supported (got {(depots + 1).tolist()})"),
+        (len(depots) == 1 and depots[0] == 0, "exactly one depot, node 1, is supported "
+         f"(got {', '.join(f'{d + 1:g}' for d in depots) or 'none'})"),
     ])
     _first_failure(path, [
         (bool(np.all(np.isfinite(coords))), "non-finite coordinates"),
+        (bool(np.all(np.abs(coords) <= MAX_COORD)), f"a coordinate beyond the supported +-{MAX_COORD:g}"),
         (bool(np.all(np.isfinite(demand))), "NaN or infinite demand"),
     ])
-    if demand.size == 0:
-        raise InstanceError(f"{path}: no nodes")
     _first_failure(path, [
         (not np.any(demand < 0), f"negative demand at node {int(np.argmax(demand < 0)) + 1}"),
         (bool(np.all(demand == np.round(demand))), "demands must be integers"),
+        (not np.any(demand > MAX_QUANTITY), f"demand {demand.max():g} at node {int(demand.argmax()) + 1} exceeds "
+                                            f"the supported 2^24 = {MAX_QUANTITY}"),
         (demand[0] == 0, f"the depot has demand {demand[0]:g}, expected 0"),
     ])
     return coords, demand
 
 
 def _capacity(path: Path, data: dict, demand: np.ndarray, is_split: bool) -> float:
-    try:
-        capacity = float(data["capacity"])
-    except (TypeError, ValueError):
-        raise InstanceError(f"{path}: CAPACITY is not a number") from None
-    if not math.isfinite(capacity) or capacity <= 0 or capacity != round(capacity):
-        raise InstanceError(f"{path}: CAPACITY must be a positive integer, got {data['capacity']}")
+    capacity = _integer(path, "CAPACITY", data["capacity"], 1, MAX_QUANTITY)
     if not is_split and demand.max() > capacity:
         raise InstanceError(
             f"{path}: CVRP demand {demand.max():g} at node {int(demand.argmax()) + 1} exceeds capacity {capacity:g}"
         )
     if len(demand) < 2 or demand[1:].sum() == 0:
         raise InstanceError(f"{path}: no customer demand")
-    return capacity
+    loads = float(np.ceil(demand[1:] / capacity).sum())
+    if loads > MAX_LOADS_PER_CUSTOMER * (len(demand) - 1):
+        raise InstanceError(f"{path}: the demands need {loads:.0f} vehicle loads of capacity {capacity}, more than "
+                            f"the supported {MAX_LOADS_PER_CUSTOMER} per customer")
+    return float(capacity)
 
 
 def write_solution(path: str | Path, actions: list[int], cost: float, extra: dict | None = None) -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -169,10 +170,16 @@ def test_eval_says_what_it_does_not_model(tmp_path: Path, checkpoint: Path, data
     inst.mkdir()
     (inst / "P-n16-k8.vrp").write_text(limited)
     (inst / "SD1.vrp").write_bytes((data_dir / "SD1.vrp").read_bytes())
-    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
-            cwd=tmp_path)
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst / "P-n16-k8.vrp"),
+            "--reference", "none", cwd=tmp_path)
     assert r.returncode == 2 and "states DISTANCE (a route-length limit) and SERVICE_TIME" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+    # in a folder (as in a suite) the file is skipped by name and the others are solved
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
+            "--out", str(tmp_path / "folder"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"^skipped P-n16-k8.vrp: .*states DISTANCE \(a route-length limit\)", r.stdout, re.M), r.stdout
+    assert [p.name for p in (tmp_path / "folder").glob("*.sol")] == ["SD1.sol"]
     r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
             "--ignore-unmodelled", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -221,13 +228,13 @@ def test_a_preset_across_sizes_is_drawn_at_every_size_alike() -> None:
     from common.vrp.generate import generate_sets
     from launch.eval import load_instances
 
-    got = load_instances("general-cvrp", None, 18, 0)
+    got = load_instances("general-cvrp", None, 18, 0)[0]
     assert [len(f.demand) - 1 for f in got] == [n for n in range(20, 101, 10) for _ in range(2)]
     assert len({f.name for f in got}) == 18
     sets = generate_sets(load_config("general-cvrp").problem, 18, _eval_seed(0))
     assert all((f.coords == s.locs[i].double().numpy()).all()
                for f, (s, i) in zip(got, [(s, i) for s in sets for i in range(s.batch_size)]))
-    fixed = load_instances("kool-cvrp20", None, 3, 0)
+    fixed = load_instances("kool-cvrp20", None, 3, 0)[0]
     ref = generate(load_config("kool-cvrp20").problem, 3, _eval_seed(0))
     assert all((f.coords == ref.locs[i].double().numpy()).all() for i, f in enumerate(fixed))
 

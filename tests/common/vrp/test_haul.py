@@ -115,7 +115,7 @@ def test_eval_with_dedicated_trips_writes_valid_solutions(tmp_path: Path) -> Non
     t.save()
     assert main(["--checkpoint", str(tmp_path / "run"), "--instances", "japan-proxy", "--num", "6",
                  "--out", str(tmp_path / "ev"), "--reference", "none"]) == 0
-    for fi in load_instances("japan-proxy", None, 6, 0):
+    for fi in load_instances("japan-proxy", None, 6, 0)[0]:
         routes, stated = read_solution(tmp_path / "ev" / f"{fi.name}.sol")
         cost = check_solution(fi.coords, fi.demand, fi.capacity, routes_to_actions(routes), True, False)
         assert stated is not None and abs(cost - stated) < 1e-3 * cost

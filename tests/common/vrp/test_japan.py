@@ -74,7 +74,7 @@ def test_eval_keeps_the_preset_frame_and_reports_km() -> None:
     from launch.eval import load_instances
 
     cfg = load_config("japan-proxy")
-    fis = load_instances("japan-proxy", None, 4, 0)
+    fis = load_instances("japan-proxy", None, 4, 0)[0]
     inst = generate(cfg.problem, 4, stream_seed(0, 99))
     km = km_per_unit(cfg.problem)
     for i, fi in enumerate(fis):
