@@ -35,7 +35,7 @@ from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayCancelled, GatewayClient, attach_gateway
 from common.rerun_log import Recorder
 from common.vrp import stream_seed
-from common.vrp.generate import training_batch
+from common.vrp.generate import actor_data_seed, training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
@@ -253,7 +253,7 @@ class Actor:
     def rollout(self, seq: int, sampler: torch.Generator, bl_sampler: torch.Generator | None = None
                 ) -> RolloutBatch:
         assert self.policy is not None and self.cfg is not None
-        seed = stream_seed(self.cfg.train.seed, Stream.ACTOR_DATA, self._num, self.o.incarnation, seq)
+        seed = actor_data_seed(self.cfg.train.seed, self.o.actor_id, self.o.incarnation, seq)
         inst = training_batch(self.cfg, seed)
         self.policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
         roll = self.policy.decode(inst, "sample", sampler)

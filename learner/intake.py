@@ -7,9 +7,11 @@ in-process actor's batch) run the same checks, in this order, and name the first
     garbled          not a well-formed rollout message (types, shapes, finiteness; messages.py)
     wrong_actor      the actor id inside differs from the key it came on
     wrong_problem    node count, split flag or batch size not this run's
-    wrong_data       the instances are not those of the batch's data seed under this run's
-                     distribution (the learner regenerates them, `training_batch`, in the
-                     group baseline's groups too: an actor cannot bias the data or the groups)
+    wrong_data       the data seed is not the one of (run, actor, incarnation, seq) that the
+                     learner derives (`actor_data_seed`; distributed batches), or the instances
+                     are not those of the seed under this run's distribution (the learner
+                     regenerates them, `training_batch`, in the group baseline's groups too): an
+                     actor can neither choose nor repeat its data, nor bias the groups
     too_long         more steps than any feasible route of these instances can take
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
     cost_mismatch    the claimed cost differs from the replayed one
@@ -40,7 +42,7 @@ import torch
 from common.config import Config
 from common.model.policy import max_steps
 from common.vrp.env import Instances, Trajectory, replay
-from common.vrp.generate import training_batch
+from common.vrp.generate import actor_data_seed, training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WireError
@@ -154,7 +156,7 @@ class Intake:
             raise Rejected("wrong_problem", f"{inst.batch_size} instances of {inst.num_nodes} nodes, "
                                             f"split={inst.split}; this run trains {t.batch_size} of "
                                             f"{nodes}, split={p.split}")
-        self._check_data(batch)
+        self._check_data(batch, key_actor is not None)
         bound = max_steps(inst)
         if batch.actions.shape[1] > bound:
             raise Rejected("too_long", f"routes of {batch.actions.shape[1]} steps; at most {bound} are possible")
@@ -181,9 +183,14 @@ class Intake:
                                                  f"[{float(low[i]):.6g}, {float(high[i]):.6g}] (instance {i})")
         return Admitted(replace(batch, cost=cost), traj)
 
-    def _check_data(self, batch: RolloutBatch) -> None:
+    def _check_data(self, batch: RolloutBatch, distributed: bool) -> None:
         if batch.data_seed < 0:
             raise Rejected("wrong_data", "no data seed")
+        if distributed:
+            own = actor_data_seed(self.cfg.train.seed, batch.actor, batch.incarnation, batch.seq)
+            if batch.data_seed != own:
+                raise Rejected("wrong_data", f"data seed {batch.data_seed} is not the one of {ack_key(*batch.source)} "
+                                             f"batch {batch.seq} ({own})")
         got = batch.inst
         want = training_batch(self.cfg, batch.data_seed, got.locs.device)
         same = (torch.equal(got.locs, want.locs.float()) and torch.equal(got.demand, want.demand.float())

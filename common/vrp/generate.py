@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import zlib
 from functools import cache
 
 import torch
@@ -12,6 +13,7 @@ from common.config import Config, ProblemConfig
 from common.vrp.env import Instances
 from common.vrp.haul import take_out_long_hauls
 from common.vrp.uchoa import generate_uchoa
+from common.wire.protocol import Stream
 
 
 def stream_seed(base: int, *parts: int) -> int:
@@ -103,6 +105,13 @@ def generate(problem: ProblemConfig, batch_size: int, seed: int, device: str | t
     demand[:, 0] = 0
     capacity = torch.full((batch_size,), float(problem.capacity))
     return Instances(locs, demand.float(), capacity, problem.split).to(device)
+
+
+def actor_data_seed(run_seed: int, actor: str, incarnation: int, seq: int) -> int:
+    """The data seed of batch `seq` of an actor incarnation: the actor draws its batch from it and
+    the learner's intake requires it (an actor can neither choose nor repeat its data). The actor
+    id enters as its CRC-32."""
+    return stream_seed(run_seed, Stream.ACTOR_DATA, zlib.crc32(actor.encode()), incarnation, seq)
 
 
 def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -> Instances:

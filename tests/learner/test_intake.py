@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 from actors.worker import Actor, ActorOptions
 from common.model.policy import AttentionModel, max_steps
 from common.quantum.remote import GatewayClient, GatewayError, _Replies
-from common.vrp import generate, stream_seed
+from common.vrp import generate
+from common.vrp.generate import actor_data_seed
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
@@ -46,8 +47,11 @@ CFG = _cfg()
 POLICY = AttentionModel(CFG)
 
 
-def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int = 0) -> RolloutBatch:
-    seed = stream_seed(7, seq)
+def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int = 0,
+            seed: int | None = None) -> RolloutBatch:
+    """Actor a0's (incarnation 11) batch `seq`, sampled honestly from data seed `seed` (default: the
+    one the learner derives for it)."""
+    seed = actor_data_seed(cfg.train.seed, "a0", 11, seq) if seed is None else seed
     inst = generate(cfg.problem, cfg.train.batch_size, seed)
     with torch.no_grad():
         roll = policy.train().decode(inst, "sample", torch.Generator().manual_seed(seq))
@@ -114,6 +118,12 @@ HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
                                                                    torch.int32), KEY, True),
     "other_data": ("wrong_data", lambda b: replace(b, data_seed=b.data_seed + 1), KEY, True),
     "no_seed": ("wrong_data", lambda b: replace(b, data_seed=-1), KEY, True),
+    # an insider's data, each batch otherwise genuine: a seed of its choice, another batch's seed
+    "chosen_seed": ("wrong_data", lambda b: genuine(b.seq, seed=12345), KEY, True),
+    "replayed_seed": ("wrong_data", lambda b: genuine(b.seq, seed=actor_data_seed(CFG.train.seed, "a0", 11, 0)),
+                      KEY, True),
+    "other_actors_seed": ("wrong_data", lambda b: genuine(b.seq, seed=actor_data_seed(CFG.train.seed, "a1", 11,
+                                                                                      b.seq)), KEY, True),
     "cost_3e38": ("cost_mismatch", lambda b: replace(b, cost=_full(b, 3e38)), KEY, True),
     "cost_minus_1000": ("cost_mismatch", lambda b: replace(b, cost=_full(b, -1000.0)), KEY, True),
     "baseline_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 3e38)), KEY, True),
