@@ -3,16 +3,21 @@
     checkpoints/ckpt_000000120.pt          torch.save of the trainer state
     checkpoints/ckpt_000000120.pt.sha256   "<hex>  ckpt_000000120.pt" (sha256sum's format)
 
-A save serialises in memory, writes the digest file (temp + fsync + rename), then the checkpoint
-(temp + fsync + rename), then syncs the folder: a kill at any point leaves every earlier checkpoint
-as it was, and at worst a digest without its checkpoint (ignored) or a temp file (removed at the
-next start). A failed write (disk full, file-size limit) raises OSError and deletes nothing.
+A save serialises in memory, then: (1) the digest file lists the new digest and, when the file
+name holds an earlier save of the same version (the epoch end saves its version twice), that
+save's digest too; (2) the checkpoint is written; (3) the digest file lists the new digest alone;
+then the folder is synced. Each step is a temp file, fsync and rename, so at every point the data
+under the name matches a digest listed beside it: a kill or a full disk at any step leaves that
+version intact (the old save or the new), and every earlier checkpoint as it was. A digest
+without its checkpoint is ignored, a temp file removed at the next start. A failed write (disk
+full, file-size limit) raises OSError and deletes nothing.
 
 Loading a run folder takes the newest checkpoint that matches its digest and loads; a corrupt or
 truncated newer one is skipped with a warning naming it (files from before digests existed are
-taken if they load). Retention keeps the newest `keep` and the versions the caller protects (the
-best by validation cost); the one just written, hashed from the bytes in memory, is the newest
-intact one, so a run always keeps an intact checkpoint however its older files were damaged.
+taken if they load). Retention keeps the newest `keep` intact checkpoints and the versions the
+caller protects (the best by validation cost): a damaged file does not count and is moved aside
+(`NAME.damaged`), so damaged newer files cannot push intact older ones out. The one just written,
+hashed from the bytes in memory, is intact by construction.
 """
 
 from __future__ import annotations
@@ -79,27 +84,52 @@ def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], 
     torch.save(state, buf)
     data = buf.getvalue()
     digest = hashlib.sha256(data).hexdigest()
-    write_atomic(_digest_path(path), f"{digest}  {path.name}\n".encode())
-    write_atomic(path, data)
+    line = f"{digest}  {path.name}\n"
+    earlier = _digests(path) if _digest_path(path).exists() and verify(path) is None else []
+    if earlier and earlier != [digest]:  # (1) both the save under the name and this one match
+        write_atomic(_digest_path(path), (line + "".join(f"{d}  {path.name}\n" for d in earlier)).encode())
+        _sync_dir(directory)
+    else:
+        write_atomic(_digest_path(path), line.encode())
+    write_atomic(path, data)  # (2)
     _sync_dir(directory)
-    rotate(directory, keep, {version, *protect})
+    if earlier and earlier != [digest]:
+        write_atomic(_digest_path(path), line.encode())  # (3)
+        _sync_dir(directory)
+    rotate(directory, keep, {version, *protect}, fresh=path)
     return path
 
 
-def rotate(directory: Path, keep: int, protect: set[int]) -> None:
-    files = checkpoint_files(directory)
-    keep_set = {p for p in files[-keep:]} | {p for p in files if version_of(p) in protect}
-    for p in files:
-        if p not in keep_set:
+def rotate(directory: Path, keep: int, protect: set[int], fresh: Path | None = None) -> None:
+    """Keep the newest `keep` intact checkpoints (`fresh`, just written, is intact by construction)
+    and the protected versions; move damaged files aside; delete the rest and stray digests."""
+    intact: list[Path] = []
+    for p in reversed(checkpoint_files(directory)):
+        if len(intact) >= keep and version_of(p) not in protect:
             p.unlink(missing_ok=True)
             _digest_path(p).unlink(missing_ok=True)
+            continue
+        problem = None if p == fresh else verify(p)
+        if problem is None:
+            intact.append(p)
+            continue
+        log.warning("moving a damaged checkpoint aside: %s (%s)", p.name, problem)
+        os.replace(p, p.with_name(p.name + ".damaged"))
+        _digest_path(p).unlink(missing_ok=True)
+    _sync_dir(directory)
     for d in directory.glob(f"ckpt_*.pt{DIGEST}"):  # digests whose checkpoint never landed
         if not d.with_name(d.name[: -len(DIGEST)]).exists():
             d.unlink(missing_ok=True)
 
 
+def _digests(path: Path) -> list[str]:
+    """The digests listed beside `path` (one, or two during a save over the same name)."""
+    return [line.split()[0] for line in _digest_path(path).read_text().splitlines() if line.split()]
+
+
 def verify(path: Path) -> str | None:
-    """None when `path` matches its digest (or has none, from before digests); else what is wrong."""
+    """None when `path` matches a digest listed beside it (or has none, from before digests);
+    else what is wrong."""
     dp = _digest_path(path)
     try:
         data = path.read_bytes()
@@ -108,10 +138,12 @@ def verify(path: Path) -> str | None:
     if not dp.exists():
         return None
     try:
-        want = dp.read_text().split()[0]
-    except (OSError, IndexError):
+        want = _digests(path)
+    except (OSError, UnicodeDecodeError):
         return "its digest file is unreadable"
-    if hashlib.sha256(data).hexdigest() != want:
+    if not want:
+        return "its digest file is unreadable"
+    if hashlib.sha256(data).hexdigest() not in want:
         return "its content does not match its sha256"
     return None
 

@@ -144,13 +144,51 @@ def test_retention_keeps_the_newest_the_best_and_the_newest_intact(tmp_path: Pat
     for v in range(1, 9):
         save_checkpoint(d, v, state, keep=3, protect=[2])
     assert [int(p.stem.split("_")[1]) for p in checkpoint_files(d)] == [2, 6, 7, 8]
-    for p in checkpoint_files(d)[1:]:  # the three newest get damaged ...
+    for p in checkpoint_files(d)[2:]:  # the two newest get damaged ...
         p.write_bytes(b"x")
     save_checkpoint(d, 9, state, keep=3, protect=[2])
     kept = [int(p.stem.split("_")[1]) for p in checkpoint_files(d)]
-    assert kept == [2, 7, 8, 9]  # ... the rotation keeps the protected one and the newest intact
-    assert all(Path(str(p) + ".sha256").exists() for p in checkpoint_files(d))
-    assert len(list(d.glob("*.sha256"))) == 4  # no digest outlives its checkpoint
+    assert kept == [2, 6, 9]  # ... they do not count: the intact 6 stays, beside the protected 2 and the new 9
+    assert sorted(p.name for p in d.glob("*.damaged")) == ["ckpt_000000007.pt.damaged", "ckpt_000000008.pt.damaged"]
+    assert all(verify(p) is None for p in checkpoint_files(d))
+    assert len(list(d.glob("*.sha256"))) == 3  # no digest outlives its checkpoint
+
+
+class _Fault(Exception):
+    pass
+
+
+@pytest.mark.parametrize("at", [0, 1, 2])
+def test_a_fault_at_any_write_of_a_second_save_of_a_version_keeps_that_version(tmp_path: Path, at: int,
+                                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """The epoch end saves its version twice under one name. A full disk or a kill at any of the
+    second save's writes (the digest with both saves' digests, the data, the digest alone) leaves
+    that version on disk intact, the first save's content or the second's, never a mismatch."""
+    import learner.checkpoint as ck
+
+    d = tmp_path / "twice"
+    first = {"model": {"w": torch.zeros(3)}, "config": {}}
+    second = {"model": {"w": torch.ones(3)}, "config": {}}
+    save_checkpoint(d, 4, first)
+    save_checkpoint(d, 7, first)
+    real, calls = ck.write_atomic, []
+
+    def faulty(path: Path, data: bytes) -> None:
+        calls.append(path.name)
+        if len(calls) - 1 == at:
+            raise _Fault(f"write {at} of the save fails")
+        real(path, data)
+
+    monkeypatch.setattr(ck, "write_atomic", faulty)
+    with pytest.raises(_Fault):
+        save_checkpoint(d, 7, second)
+    monkeypatch.setattr(ck, "write_atomic", real)
+    state, path = load_checkpoint_with_path(d)
+    assert path.name == "ckpt_000000007.pt" and verify(path) is None
+    assert torch.equal(state["model"]["w"], (first if at < 2 else second)["model"]["w"])
+    save_checkpoint(d, 7, second)  # and the next save over it lands whole
+    assert torch.equal(load_checkpoint_with_path(d)[0]["model"]["w"], second["model"]["w"])
+    assert (d / "ckpt_000000007.pt.sha256").read_text().count("\n") == 1
 
 
 def test_a_second_learner_on_the_same_run_is_refused(tmp_path: Path) -> None:
