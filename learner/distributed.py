@@ -53,6 +53,19 @@ class Counters:
     overflow: int = 0
 
 
+ACK_WINDOW = 1024
+"""Acknowledgements name the most recently acknowledged (actor, incarnation) pairs, at most this
+many (below the actors' MAX_ACKS): their size is bounded by the actors alive, not by the run's history."""
+
+
+def note_ack(acks: dict[str, int], source: str, seq: int, window: int = ACK_WINDOW) -> None:
+    """Record that `source`'s batch `seq` was handled: the entry moves to the newest end (dicts keep
+    insertion order), the oldest beyond `window` are dropped (incarnations that stopped sending)."""
+    acks[source] = max(acks.pop(source, -1), seq)
+    while len(acks) > window:
+        del acks[next(iter(acks))]
+
+
 class ZenohSource:
     """Rollout batches from the actors of run `run_id` on `session`; weights and acks published.
 
@@ -136,7 +149,7 @@ class ZenohSource:
             return None
         batch = verdict.admitted.batch
         self.counters.received[verdict.source] += 1
-        self.acks[verdict.source] = max(self.acks.get(verdict.source, -1), batch.seq)
+        note_ack(self.acks, verdict.source, batch.seq)
         if verdict.outcome == "stale":
             self.publish_acks()
             return None
@@ -181,7 +194,9 @@ class ZenohSource:
                 "epoch_base": dict(self._epoch_base)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.acks = {str(k): int(v) for k, v in state.get("acks", {}).items()}
+        self.acks = {}
+        for k, v in state.get("acks", {}).items():  # in their order: oldest first
+            note_ack(self.acks, str(k), int(v))
         for k, v in state.get("received", {}).items():
             self.counters.received[str(k)] = int(v)
         for name in ("accepted", "skipped", "overflow"):

@@ -462,3 +462,22 @@ def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> Non
         return
     assert (outcome == "ok") == (how == "ok")
     assert len(client.history) == (1 if how == "ok" else 0)
+
+
+def test_acks_stay_bounded_over_5000_actor_incarnations() -> None:
+    """5,000 incarnations of restarted actors, and one live actor sending all along: the learner's
+    acknowledgements keep the newest ACK_WINDOW entries, the live actor's among them with its
+    newest sequence number, and the message still decodes at an actor (MAX_ACKS)."""
+    from common.wire.messages import MAX_ACKS
+    from learner.distributed import ACK_WINDOW, note_ack
+
+    acks: dict[str, int] = {}
+    for inc in range(5000):
+        note_ack(acks, f"a1:{inc}", 3)
+        note_ack(acks, "a0:11", inc)
+    assert len(acks) == ACK_WINDOW <= MAX_ACKS
+    assert acks["a0:11"] == 4999 and "a1:4999" in acks and "a1:0" not in acks
+    note_ack(acks, "a0:11", 7)  # an older number never lowers the acknowledgement
+    assert acks["a0:11"] == 4999
+    got = AckMessage.decode(AckMessage(9, acks).encode())
+    assert got.acks == acks
