@@ -75,8 +75,12 @@ class RunAuth:
             path = Path(secret_file)
             try:
                 text = path.read_text()
+                mode = path.stat().st_mode & 0o777
             except OSError as exc:
                 raise ConfigError(f"cannot read the secret file {secret_file}: {exc.strerror}") from None
+            if mode & 0o077:
+                raise ConfigError(f"the secret file {secret_file} is readable by others (mode {mode:04o}): "
+                                  f"chmod 600 {secret_file}")
             auth = cls.from_text(text, str(path))
             if not auth.enabled:
                 raise ConfigError(f"the secret file {secret_file} is empty")
@@ -119,11 +123,28 @@ class RunAuth:
 
 def add_auth_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--secret-file", default=None, metavar="FILE",
-                    help=f"the run secret (hex); default ${ENV}; none: messages are not authenticated")
+                    help=f"the run secret (hex, a file only its owner reads); default ${ENV}; none: messages "
+                         "are not authenticated, which is refused beyond loopback without --insecure")
+    ap.add_argument("--insecure", action="store_true",
+                    help="listen beyond loopback without a run secret (any peer that reaches the port can forge)")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint ("tcp/127.0.0.1:7447", "tls/[::1]:7447", "tcp/localhost:1") names
+    a loopback address; anything else (0.0.0.0, a host name, an interface) counts as beyond."""
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    host = locator.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
 def auth_from_args(a: argparse.Namespace, role: str) -> RunAuth:
+    """The role's run secret; without one, a role that listens beyond loopback refuses to start
+    unless `--insecure` says it means it (docs/security.md, fail closed)."""
     auth = RunAuth.from_env(a.secret_file)
+    beyond = [e for e in getattr(a, "listen", None) or [] if not is_loopback(e)]
+    if beyond and not auth.enabled and not a.insecure:
+        raise ConfigError(f"{role}: listening on {', '.join(beyond)} without a run secret would let any peer that "
+                          f"reaches it forge messages: set ${ENV} or --secret-file (or --insecure if you mean it)")
     if not auth.enabled:
         log.warning("%s: no run secret: messages are neither signed nor checked (launch.local hands one out; "
                     "set $%s or --secret-file when starting roles by hand)", role, ENV)

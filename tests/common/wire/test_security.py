@@ -131,3 +131,37 @@ def test_tls_options_are_checked(tmp_path: Path) -> None:
     bad.write_text("{ enabled: maybe }")
     with pytest.raises(ConfigError, match="--acl"):
         open_session(acl=str(bad))
+
+
+def test_roles_fail_closed_on_an_open_secret_file_and_on_listening_beyond_loopback(tmp_path: Path) -> None:
+    """A secret file its group or others can read is refused with the chmod that fixes it; a role
+    listening beyond loopback without a secret refuses to start (one line, exit 2) unless --insecure;
+    key files are rewritten private even where a readable file was there before."""
+    from common.wire.auth import RunAuth, is_loopback
+    from tests.helpers import call_module
+
+    secret = tmp_path / "run.secret"
+    secret.write_text(new_secret())
+    secret.chmod(0o644)
+    with pytest.raises(ConfigError, match=f"readable by others \\(mode 0644\\): chmod 600 {secret}"):
+        RunAuth.from_env(str(secret))
+    secret.chmod(0o600)
+    assert RunAuth.from_env(str(secret)).enabled
+    assert all(is_loopback(e) for e in ("tcp/127.0.0.1:7447", "tls/[::1]:1", "tcp/localhost:9", "tcp/127.3.2.1:5"))
+    assert not any(is_loopback(e) for e in ("tcp/0.0.0.0:7447", "tcp/[::]:1", "tls/host-a:7447", "tcp/10.0.0.1:7"))
+    env = os.environ.pop(SECRET_ENV, None)
+    try:
+        for role, extra in (("learner", ["--runs-dir", str(tmp_path)]), ("actors", ["--actor-id", "a0"])):
+            r = call_module(role, "--run-id", "open", "--listen", "tcp/0.0.0.0:1", *extra)
+            assert r.returncode == 2, (role, r.stdout, r.stderr)
+            assert "without a run secret" in r.stderr and "--insecure" in r.stderr
+            assert len(r.stderr.strip().splitlines()) == 1
+    finally:
+        if env is not None:
+            os.environ[SECRET_ENV] = env
+    key = tmp_path / "pki" / "a0.key"
+    key.parent.mkdir()
+    key.write_text("old")
+    key.chmod(0o644)
+    make_pki(tmp_path / "pki", ["a0"])
+    assert key.stat().st_mode & 0o077 == 0
