@@ -16,6 +16,10 @@ in-process actor's batch) run the same checks, in this order, and name the first
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
     cost_mismatch    the claimed cost differs from the replayed one
     baseline_range   a baseline cost outside what any feasible route of the instance can cost
+    likelihood_range a claimed log-likelihood no route can have under any weights of this model:
+                     above 0, or below steps x (2 x tanh_clip + log N), the least a step's
+                     clipped logits allow (the claim sets the truncated importance weight, which
+                     a forged -1e9 would force to 1)
     internal         anything unexpected (logged with its traceback; never raised)
 
 with `duplicate` (this (actor, incarnation, seq) was handled before: looked up right after
@@ -51,7 +55,7 @@ from common.wire.protocol import ack_key
 log = logging.getLogger(__name__)
 
 REASONS = ("unauthenticated", "garbled", "wrong_actor", "wrong_problem", "wrong_data", "too_long", "infeasible",
-           "cost_mismatch", "baseline_range", "internal")
+           "cost_mismatch", "baseline_range", "likelihood_range", "internal")
 COST_RTOL = 1e-4  # the wire carries costs as float32
 
 
@@ -181,7 +185,17 @@ class Intake:
                 i = int(torch.nonzero(out)[0, 0])
                 raise Rejected("baseline_range", f"baseline cost {float(bl[i]):.6g} outside "
                                                  f"[{float(low[i]):.6g}, {float(high[i]):.6g}] (instance {i})")
+        self._check_likelihood(batch)
         return Admitted(replace(batch, cost=cost), traj)
+
+    def _check_likelihood(self, batch: RolloutBatch) -> None:
+        ll = batch.log_likelihood
+        low = -batch.actions.shape[1] * (2 * self.cfg.model.tanh_clip + math.log(batch.inst.num_nodes))
+        out = (ll > COST_RTOL) | (ll < low * (1 + COST_RTOL))
+        if bool(out.any()):
+            i = int(torch.nonzero(out)[0, 0])
+            raise Rejected("likelihood_range", f"log-likelihood {float(ll[i]):.6g} outside [{low:.6g}, 0] "
+                                               f"(instance {i})")
 
     def _check_data(self, batch: RolloutBatch, distributed: bool) -> None:
         if batch.data_seed < 0:

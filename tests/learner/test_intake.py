@@ -129,6 +129,7 @@ HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
     "baseline_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 3e38)), KEY, True),
     "baseline_minus_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, -3e38)), KEY, True),
     "baseline_zero": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 0.0)), KEY, True),
+    "likelihood_minus_1e9": ("likelihood_range", lambda b: replace(b, log_likelihood=_full(b, -1e9)), KEY, True),
     "random_routes": ("infeasible", lambda b: replace(b, actions=torch.randint(
         0, b.inst.num_nodes, b.actions.shape, generator=torch.Generator().manual_seed(0)), cost=_full(b, -1000.0)),
         KEY, True),
@@ -161,12 +162,15 @@ def test_staleness_and_future_versions(intake: Intake) -> None:
 
 
 def test_cost_bounds_hold_for_every_genuine_route() -> None:
-    """The baseline range is never tighter than real routes: sampled and greedy costs lie inside."""
+    """The baseline and likelihood ranges are never tighter than real routes: sampled and greedy
+    costs, and the sampled routes' log-likelihoods, lie inside."""
     for seq in range(4):
         b = genuine(seq)
         low, high = cost_bounds(b.inst, max_steps(b.inst))
         for c in (b.cost, b.baseline_cost):
             assert bool((c >= low - 1e-5).all()) and bool((c <= high).all())
+        ll_low = -b.actions.shape[1] * (2 * CFG.model.tanh_clip + math.log(b.inst.num_nodes))
+        assert bool((b.log_likelihood <= 0).all()) and bool((b.log_likelihood >= ll_low).all())
 
 
 # --------------------------------------------------------------------------- fuzzing: rollouts
