@@ -24,6 +24,7 @@ from common.role import start_role, stop_on_signals
 from common.wire.auth import add_auth_args
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
+from common.wire.signing import add_signing_args, verifier_from
 
 log = logging.getLogger("actors")
 
@@ -49,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_rerun_args(ap)
     add_zenoh_args(ap)
     add_auth_args(ap)
+    add_signing_args(ap, "actor")
     return ap
 
 
@@ -59,6 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_chunk(a.actor_id, "actor id")
     require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
     auth = start_role(a, "actor", a.threads).auth
+    learner_key = verifier_from(a.learner_pubkey)
+    if learner_key is None and auth.enabled:
+        log.warning("actor %s: no learner public key: weights and acks are believed on the run tag alone",
+                    a.actor_id)
     cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
     if not a.connect:
         a.connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
@@ -77,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
         recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
                                   actors=actor_ids(a.rerun_actors))
-        actor = Actor(session, opts, cfg, gateway_for, auth, recorder)
+        actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)
         stop_on_signals(actor.stop, f"actor {a.actor_id}")
         try:
             rc = actor.run()

@@ -40,6 +40,7 @@ from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
 from common.wire.protocol import Stream, ack_key
+from common.wire.signing import LearnerVerifier, strip_signature
 
 log = logging.getLogger(__name__)
 
@@ -61,9 +62,15 @@ class ActorOptions:
 class Actor:
     def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
                  gateway_for: Callable[[str], GatewayClient] | None = None, auth: RunAuth | None = None,
-                 recorder: Recorder | None = None) -> None:
+                 recorder: Recorder | None = None, learner_key: LearnerVerifier | None = None) -> None:
+        """`learner_key`: the learner's public key; with it, weights and acks must carry the
+        learner's signature (common/wire/signing.py), and an earlier learner life's are refused."""
         self.session = session
         self.auth = auth or RunAuth(None)
+        self.learner_key = learner_key
+        self.learner_life = -1  # the newest learner life seen (0 for all without a learner key)
+        self._loaded_life = {"policy": -1, "baseline": -1}
+        self._pending_life: dict[str, int] = {}
         self.rejected: dict[str, int] = {}  # weights/acks payloads refused, by reason
         self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
         self.gateway_for = gateway_for  # orientation -> client, once the model's configuration is known
@@ -91,7 +98,10 @@ class Actor:
     # ------------------------------------------------------------------ callbacks (zenoh threads)
     def _reject(self, reason: str, detail: object) -> None:
         with self._lock:
-            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            self._rejected_locked(reason, detail)
+
+    def _rejected_locked(self, reason: str, detail: object) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
         log.warning("ignored a %s message: %s", reason, detail)
 
     def _offer(self, payload: bytes, key: str) -> bool:
@@ -99,7 +109,8 @@ class Actor:
         try:
             if key not in (keys.weights(self.o.run_id), keys.baseline(self.o.run_id)):
                 raise WireError(f"weights on an unexpected key {key}")
-            msg = WeightsMessage.decode(self.auth.open(key, payload))
+            body, life = self._open_learners(key, payload)
+            msg = WeightsMessage.decode(body)
             if (msg.kind == "policy") != (key == keys.weights(self.o.run_id)):
                 raise WireError(f"{msg.kind} weights on {key}")
         except WireError as exc:
@@ -109,10 +120,16 @@ class Actor:
             self._reject("weights", f"{type(exc).__name__}: {exc}")
             return False
         with self._lock:
+            if life < self.learner_life:
+                self._rejected_locked("weights", f"{msg.kind} version {msg.version} of an earlier learner life")
+                return False
+            self.learner_life = life
             cur = self._pending.get(msg.kind)
-            held = self.version if msg.kind == "policy" else self.baseline_version
-            if msg.version > held and (cur is None or msg.version > cur.version):
+            held = (self._loaded_life[msg.kind], self.version if msg.kind == "policy" else self.baseline_version)
+            new = (life, msg.version)
+            if new > held and (cur is None or new > (self._pending_life[msg.kind], cur.version)):
                 self._pending[msg.kind] = msg
+                self._pending_life[msg.kind] = life
             elif msg.kind == "policy":
                 self.baseline_needed = msg.baseline_needed if msg.version >= self.version else self.baseline_needed
         return True
@@ -120,9 +137,18 @@ class Actor:
     def _on_weights(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes(), str(sample.key_expr))
 
+    def _open_learners(self, key: str, payload: bytes) -> tuple[bytes, int]:
+        """The body and learner life of a weights or acks payload: the run tag checked, then, with a
+        learner key, the learner's signature (without one: life 0, any signature unchecked)."""
+        body = self.auth.open(key, payload)
+        if self.learner_key is None:  # believed on the run tag alone (said at start); a signature is cut off
+            return strip_signature(body), 0
+        return self.learner_key.open(key, body)
+
     def _on_acks(self, sample: zenoh.Sample) -> None:
         try:
-            msg = AckMessage.decode(self.auth.open(keys.acks(self.o.run_id), sample.payload.to_bytes()))
+            body, life = self._open_learners(keys.acks(self.o.run_id), sample.payload.to_bytes())
+            msg = AckMessage.decode(body)
         except WireError as exc:
             self._reject("acks", exc)
             return
@@ -130,8 +156,12 @@ class Actor:
             self._reject("acks", f"{type(exc).__name__}: {exc}")
             return
         seq = msg.acks.get(self._source)
-        if seq is not None:
-            with self._lock:
+        with self._lock:
+            if life < self.learner_life:
+                self._rejected_locked("acks", "acks of an earlier learner life")
+                return
+            self.learner_life = life
+            if seq is not None:
                 self.acked = max(self.acked, seq)
                 self.acked_version = max(self.acked_version, msg.version)
 
@@ -218,6 +248,7 @@ class Actor:
         """Load any newer weights received (each checked against the model); True when the policy changed."""
         with self._lock:
             pending, self._pending = self._pending, {}
+            lives, self._pending_life = self._pending_life, {}
         changed = False
         for kind in ("policy", "baseline"):
             msg = pending.get(kind)
@@ -233,6 +264,7 @@ class Actor:
                     continue
                 self.policy.load_state_dict(msg.state)
                 self.version = msg.version
+                self._loaded_life[kind] = lives.get(kind, 0)
                 self.baseline_needed = msg.baseline_needed
                 changed = True
                 self.loads += 1
@@ -246,6 +278,7 @@ class Actor:
                     continue
                 self.baseline.load_state_dict(msg.state)
                 self.baseline_version = msg.version
+                self._loaded_life[kind] = lives.get(kind, 0)
         return changed
 
     # ------------------------------------------------------------------ one batch

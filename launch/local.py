@@ -41,6 +41,7 @@ from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
+from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner
 from launch.supervisor import Child, python_module, stop_all, wait_port
 from learner.checkpoint import checkpoint_files
 
@@ -200,12 +201,14 @@ def _already_complete(run_dir: Path, epochs: int | None) -> str | None:
 def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str], run_id: str, run_dir: Path
              ) -> Plan:
     """The learner, the actors and (with --gateway) the QPU gateway of a run, with their arguments
-    and a fresh run secret in their environment (never on a command line or on disk)."""
+    and a fresh run secret in their environment (never on a command line or on disk), and a fresh
+    learner key pair: the private key to the learner alone, the public key to every role."""
     runs_dir, logs = run_dir.parent, run_dir / "logs"
     port = a.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     threads = a.threads or max(1, (os.cpu_count() or 1) // (a.actors + 1))
-    secret = {SECRET_ENV: new_secret()}
+    signer = LearnerSigner.new()
+    secret = {SECRET_ENV: new_secret(), PUB_ENV: signer.public_hex}
     if a.resume:
         config = ["--resume"] + (["--epochs", str(a.epochs)] if a.epochs is not None else [])
     else:
@@ -213,7 +216,8 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
         config += [x for o in overrides for x in ("--set", o)]
     learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir), "--listen",
                                              endpoint, "--threads", str(threads), *config, *rerun_args,
-                                             *a.learner_arg), logs / "learner.log", env=secret)
+                                             *a.learner_arg), logs / "learner.log",
+                    env={**secret, KEY_ENV: signer.private_hex})
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
                     logs / "gateway.log", env=secret) if a.gateway else None

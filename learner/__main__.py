@@ -21,6 +21,7 @@ from common.role import start_role, stop_on_signals
 from common.vrp.generate import km_per_unit
 from common.wire.auth import add_auth_args
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
+from common.wire.signing import add_signing_args, signer_from
 
 log = logging.getLogger("learner")
 
@@ -38,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_rerun_args(ap)
     add_zenoh_args(ap)
     add_auth_args(ap)
+    add_signing_args(ap, "learner")
     return ap
 
 
@@ -69,7 +71,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
     core = trainer.core
     with session_from_args(a) as session:
-        source = ZenohSource(trainer.cfg, session, run_id, role.auth, trainer.refuse_nonfinite, a.publish_every)
+        signer = signer_from(a.learner_key)
+        if signer is None and role.auth.enabled:
+            log.warning("learner: no signing key: weights and acks carry the run tag only, which every holder of "
+                        "the run secret can forge (launch.local hands a key out; set --learner-key)")
+        source = ZenohSource(trainer.cfg, session, run_id, role.auth, trainer.refuse_nonfinite, a.publish_every,
+                             signer=signer)
         stop_on_signals(source.stop, "learner")
         log.info("learner of run %s: version %d, listening on %s", run_id, core.version, a.listen)
         try:

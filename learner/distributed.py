@@ -37,6 +37,7 @@ from common.config import Config
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, WeightsMessage
+from common.wire.signing import LearnerSigner
 from learner.core import LearnerCore, Rollout, StepStats
 from learner.intake import Intake
 from learner.runfiles import write_json
@@ -73,8 +74,12 @@ class ZenohSource:
     it restores the newest intact checkpoint's, which are published instead)."""
 
     def __init__(self, cfg: Config, session: zenoh.Session, run_id: str, auth: RunAuth,
-                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, queue_size: int = 256) -> None:
+                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, queue_size: int = 256,
+                 signer: LearnerSigner | None = None) -> None:
+        """`signer`: the learner's private key; with it weights and acks carry its signature
+        (common/wire/signing.py), which actors holding the public key require."""
         self.cfg = cfg
+        self.signer = signer
         self.session = session
         self.run_id = run_id
         self.auth = auth
@@ -261,14 +266,18 @@ class ZenohSource:
         if not self.core.weights_finite():
             self.refuse_nonfinite("publication")
         key = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
-        payload = self.auth.seal(key, self._weights_message(kind).encode())
+        payload = self._seal(key, self._weights_message(kind).encode())
         with self._lock:
             self._latest[kind] = payload
         self.session.put(key, payload)
 
     def publish_acks(self) -> None:
         key = keys.acks(self.run_id)
-        self.session.put(key, self.auth.seal(key, AckMessage(self.core.version, dict(self.acks)).encode()))
+        self.session.put(key, self._seal(key, AckMessage(self.core.version, dict(self.acks)).encode()))
+
+    def _seal(self, key: str, body: bytes) -> bytes:
+        """What only the learner says: signed by its key when it has one, then sealed with the run tag."""
+        return self.auth.seal(key, self.signer.sign(key, body) if self.signer is not None else body)
 
 
 def write_stats(path: Path, trainer: Trainer, source: ZenohSource) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from common.errors import ConfigError
 from common.wire.messages import WireError
+from common.wire.signing import strip_signature
 
 log = logging.getLogger(__name__)
 
@@ -96,11 +97,12 @@ class RunAuth:
 
     @staticmethod
     def unverified_body(payload: bytes) -> bytes:
-        """The body of a payload with its tag cut off, NOT checked: for monitors and tests that
-        hold no secret and only read (a version number, say); never for anything that acts."""
+        """The body of a payload with its tag (and a learner's signature) cut off, NOT checked: for
+        monitors and tests that hold no secret and only read (a version number, say); never for
+        anything that acts."""
         if len(payload) >= TRAILER and payload[-TRAILER:-TAG_BYTES] == MAGIC:
-            return payload[:-TRAILER]
-        return payload
+            payload = payload[:-TRAILER]
+        return strip_signature(payload)
 
     def seal(self, key: str, body: bytes) -> bytes:
         if self._secret is None:

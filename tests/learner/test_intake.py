@@ -319,6 +319,50 @@ def test_genuine_weights_load_and_a_sealed_acknowledgement_counts() -> None:
     assert a.rejected == {}
 
 
+def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_old_lives_are_refused() -> None:
+    """An insider holding the run secret (an actor, the gateway) seals weights at version 2^63-1 and
+    acks: refused, the actor keeps its weights. The learner's signed weights load; a learner
+    restarted from an earlier checkpoint (a newer life, a lower version) is believed; the first
+    life's messages replayed after it are refused, weights and acks alike."""
+    from common.wire.signing import LearnerSigner, LearnerVerifier, strip_signature
+
+    first = LearnerSigner.new()
+    pub = LearnerVerifier(first.public_hex, "test")
+    a = Actor(None, ActorOptions(RUN, "a0", 11), CFG, auth=AUTH, learner_key=pub)  # type: ignore[arg-type]
+    wkey, akey = keys.weights(RUN), keys.acks(RUN)
+
+    def weights(version: int, model: AttentionModel) -> bytes:
+        return WeightsMessage("policy", version, CFG.model_hash(), 0, model.state_dict(), True, CFG.to_dict()).encode()
+
+    def signed(signer: LearnerSigner, key: str, body: bytes) -> bytes:
+        return AUTH.seal(key, signer.sign(key, body))
+
+    a._on_weights(_Sample(wkey, signed(first, wkey, weights(5, POLICY))))
+    assert a.apply_pending() and a.version == 5
+    forged = AttentionModel(CFG)
+    a._on_weights(_Sample(wkey, AUTH.seal(wkey, weights((1 << 63) - 1, forged))))  # the run tag alone
+    impostor = LearnerSigner.new()  # another key pair: a valid signature, not the learner's
+    a._on_weights(_Sample(wkey, signed(impostor, wkey, weights((1 << 63) - 1, forged))))
+    moved = signed(first, akey, weights(9, forged))  # the learner's signature for another key
+    a._on_weights(_Sample(wkey, moved))
+    a._on_acks(_Sample(akey, AUTH.seal(akey, AckMessage(7, {"a0:11": 99}).encode())))
+    assert not a.apply_pending() and a.version == 5 and a.acked == -1
+    assert a.rejected == {"weights": 3, "acks": 1}
+    assert strip_signature(AUTH.unverified_body(signed(first, wkey, b"body"))) == b"body"
+    # the learner is restarted from version 3's checkpoint: a new life, same key pair (a new launch
+    # would hand out a new pair); its version 3 is taken, the old life's version 6 is not
+    old_life_6 = signed(first, wkey, weights(6, forged))
+    old_ack = signed(first, akey, AckMessage(6, {"a0:11": 50}).encode())
+    second = LearnerSigner(first.private_hex, "test", life=first.life + 1)
+    a._on_weights(_Sample(wkey, signed(second, wkey, weights(3, POLICY))))
+    assert a.apply_pending() and a.version == 3
+    a._on_acks(_Sample(akey, signed(second, akey, AckMessage(3, {"a0:11": 2}).encode())))
+    a._on_weights(_Sample(wkey, old_life_6))
+    a._on_acks(_Sample(akey, old_ack))
+    assert not a.apply_pending() and a.version == 3 and a.acked == 2
+    assert a.rejected == {"weights": 4, "acks": 2}
+
+
 # --------------------------------------------------------------------------- fuzzing: gateway jobs and replies
 class _Query:
     def __init__(self, key: str, data: bytes) -> None:
