@@ -30,7 +30,7 @@ ACL = ROOT / "docs" / "zenoh" / "acl.json5"
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("pki")
-    make_pki(d, ["learner", "a0", "evil"])
+    make_pki(d, ["learner", "a0", "a1", "evil"])
     assert (d / "a0.key").stat().st_mode & 0o077 == 0  # keys are private
     return d
 
@@ -53,6 +53,7 @@ def test_acl_lets_each_role_put_only_its_own_keys(pki: Path) -> None:
     run = "sec"
     with open_session([ep], tls=tls(pki, "learner"), acl=str(ACL)) as learner, \
             open_session(connect=[ep], tls=tls(pki, "a0"), acl=str(ACL)) as actor, \
+            open_session(connect=[ep], tls=tls(pki, "a1"), acl=str(ACL)) as other, \
             open_session(connect=[ep], tls=tls(pki, "evil"), acl=str(ACL)) as evil, _plain(ep) as plain:
         at_learner: list[tuple[str, bytes]] = []
         at_actor: list[tuple[str, bytes]] = []
@@ -61,7 +62,7 @@ def test_acl_lets_each_role_put_only_its_own_keys(pki: Path) -> None:
         for k in (keys.weights(run), keys.acks(run)):
             actor.declare_subscriber(k, lambda s: at_actor.append((str(s.key_expr), s.payload.to_bytes())))
         # the plain peer has no certificate: the TLS handshake fails, it never joins
-        assert _settle(lambda: len(list(learner.info.peers_zid())) >= 2)
+        assert _settle(lambda: len(list(learner.info.peers_zid())) >= 3)
         time.sleep(1.0)
         zids = {str(z) for z in learner.info.peers_zid()}
         assert str(plain.info.zid()) not in zids and str(actor.info.zid()) in zids and str(evil.info.zid()) in zids
@@ -69,6 +70,8 @@ def test_acl_lets_each_role_put_only_its_own_keys(pki: Path) -> None:
         def round_of_puts() -> None:
             actor.put(keys.rollouts(run, "a0"), b"a0 rollout")
             actor.put(keys.weights(run), b"a0 weights")
+            other.put(keys.rollouts(run, "a0"), b"a1 as a0 rollout")  # certified, but another actor's key
+            other.put(keys.rollouts(run, "a1"), b"a1 rollout")
             evil.put(keys.rollouts(run, "a0"), b"evil rollout")
             evil.put(keys.acks(run), b"evil acks")
             evil.put(keys.weights(run), b"evil weights")
@@ -79,7 +82,7 @@ def test_acl_lets_each_role_put_only_its_own_keys(pki: Path) -> None:
         assert _settle(lambda: (round_of_puts(), at_learner and at_actor)[1])  # declarations have propagated
         time.sleep(1.0)
         remote = {p for _, p in at_learner if not p.startswith(b"learner")}  # its own puts arrive locally
-        assert remote == {b"a0 rollout"}
+        assert remote == {b"a0 rollout", b"a1 rollout"}
         assert {p for _, p in at_actor if not p.startswith(b"a0")} == {b"learner weights", b"learner acks"}
 
 
