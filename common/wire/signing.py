@@ -4,7 +4,7 @@ The run secret (common/wire/auth.py) is shared by every role, so it tells a mess
 apart from a stranger's, not the learner's from an actor's. Weights and acks therefore also carry
 an Ed25519 signature by a key only the learner holds; actors hold the public key alone:
 
-    signed = body + b"QRS1" + life (8 bytes, big-endian) + Ed25519(key + b"\\0" + life + body)
+    signed = body + b"QRS1" + life (8 bytes, big-endian) + Ed25519(SHA-256(key + b"\\0" + life + body))
 
 and the run tag seals `signed` as any payload. `life` is the learner process's start time in
 nanoseconds: an actor believes the newest life it has seen, and within a life only newer
@@ -20,6 +20,7 @@ FILE` (actors); `python -m common.wire.signing DIR` writes a pair.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import sys
 import time
@@ -47,7 +48,12 @@ def _ed25519():  # type: ignore[no-untyped-def]
 
 
 def _message(key: str, life: bytes, body: bytes) -> bytes:
-    return key.encode() + b"\0" + life + body
+    """What is signed: the SHA-256 of (key, life, body), hashed in one pass without copying a
+    multi-MB body (Ed25519 over the body itself would hash it twice)."""
+    h = hashlib.sha256(key.encode())
+    h.update(b"\0" + life)
+    h.update(body)
+    return h.digest()
 
 
 class LearnerSigner:
