@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,9 @@ DATA = Path(__file__).parent / "data"
 SHIPPED = {"CVRP/A": ["A-n32-k5", "A-n33-k5"], "CVRP/B": ["B-n50-k8"], "CVRP/P": ["P-n16-k8", "P-n19-k2"],
            "SDVRP/SET-1": ["SD1", "SD2"]}
 
-torch.set_num_threads(2)
+# The test process's threads: 2 (the machine's cores), or QROUTE_TEST_THREADS to run the suite as a
+# machine with other thread counts would round (docs/testing.md: the settings the learning tests pass).
+torch.set_num_threads(int(os.environ.get("QROUTE_TEST_THREADS", "2")))
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 import torch
 
-from common.config import Config, load_config
+from common.config import Config
 from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.wire.messages import RolloutBatch
@@ -21,27 +21,23 @@ from learner.intake import Admitted, Intake
 from learner.sources import InProcessActor
 from learner.trainer import Trainer
 from tests.helpers import small_config
-
-SMALL = ["model.embed_dim=64", "model.ff_hidden=128", "model.encoder_layers=2", "train.batches_per_epoch=40",
-         "train.batch_size=128", "train.lr=1e-3", "train.val_size=256", "train.ttest_size=512", "train.epochs=2"]
+from tests.learning import CONTROL, check, learn
 
 
-def test_classical_policy_learns_kool_cvrp20(tmp_path: Path) -> None:
-    """kool-cvrp20 shrunk (d 64, 2 layers), 2 epochs x 40 batches x 128, t-test baseline.
-
-    Measured 2026-12-13: greedy validation cost 12.69 untrained -> 7.65 after 15,360 episodes
-    (Kool's fully trained model: 6.40); 2026-12-16: 12.69 -> 7.69 -> 7.62 in the 2 epochs tested here
-    (sampled cost 9.21 -> 8.19, one baseline update per epoch).
-    """
-    torch.set_num_threads(2)
-    t = Trainer(load_config("kool-cvrp20", overrides=SMALL), tmp_path / "run", progress=False)
-    before = t.core.validate(t.val_set)
-    rows = t.run()
-    after = rows[-1]["val_cost"]
-    assert after < 0.75 * before, (before, after)
-    assert rows[-1]["cost"] < rows[0]["cost"]
-    assert rows[-1]["baseline_updates"] >= 1
-    assert (tmp_path / "run" / "metrics.csv").read_text().count("\n") == 3
+@pytest.mark.parametrize("update", ["reinforce", CONTROL])
+def test_classical_policy_learns_kool_cvrp20(tmp_path: Path, update: str) -> None:
+    """kool-cvrp20 shrunk (d 64, 2 layers), 2 epochs x 40 batches x 128, t-test baseline: the greedy
+    validation cost ends below the case's bound (Kool's fully trained model: 6.40 on this
+    distribution), the sampled cost falls and the t-test replaces the baseline; with the advantages
+    negated (tests/learning.py, CONTROL) the cost stays above the bound. The bound lies between the
+    spreads over seeds of the trained runs and of runs with the advantages shuffled (docs/testing.md)."""
+    run = tmp_path / "run"
+    got = learn("classical", run, update)
+    assert (run / "metrics.csv").read_text().count("\n") == 3
+    check(got, "classical", update)
+    if update == "reinforce":
+        assert got.rows[-1]["cost"] < got.rows[0]["cost"]
+        assert got.rows[-1]["baseline_updates"] >= 1
 
 
 # --------------------------------------------------------------------------- one loop, two sources

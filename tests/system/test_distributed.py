@@ -8,7 +8,6 @@ import re
 import signal
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -16,20 +15,19 @@ import torch
 import zenoh
 
 from actors.worker import Actor, ActorOptions
-from common.config import config_from_dict
 from common.rerun_log import read_recording
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import latest_checkpoint, load_checkpoint
-from learner.trainer import Trainer
 from tests.helpers import ENV, SMALL, check_curves
 from tests.helpers import launch_run as _launch
 from tests.helpers import metrics as _metrics
 from tests.helpers import pids as _pids
 from tests.helpers import rollout_batch as _batch
 from tests.helpers import wait_for as _wait
+from tests.learning import check, learn
 
 
 def _check_counting(run_dir: Path) -> dict:
@@ -42,16 +40,15 @@ def _check_counting(run_dir: Path) -> dict:
 
 
 def test_two_actor_run_trains_and_counts_every_batch_once(tmp_path: Path) -> None:
-    """4 epochs x 15 batches x 64 instances, 2 actors. Measured 2026-12-13: val cost 13.9 -> 9.9."""
-    p = _launch(tmp_path, "two", "--actors", "2", "--epochs", "4", "--batches", "15", *SMALL)
-    out, _ = p.communicate(timeout=600)
-    assert p.returncode == 0, out
+    """4 epochs x 15 batches x 64 instances, 2 actors: the greedy validation cost ends below the case's
+    bound and below the untrained cost (the learner's initial weights on its validation set); the
+    bound lies between the spreads over seeds of this run and of the same run with the advantages
+    shuffled (tests/learning.py, docs/testing.md). Every batch is counted once."""
     run = tmp_path / "two"
-    rows = _metrics(run)
+    got = learn("distributed", run)
+    out, rows = got.out, _metrics(run)
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
-    fresh = Trainer(config_from_dict(tomllib.loads((run / "config.toml").read_text())), tmp_path / "x", False)
-    untrained = fresh.core.validate(fresh.val_set)  # the same seed: the learner's initial weights and validation set
-    assert float(rows[-1]["val_cost"]) < 0.8 * untrained, (untrained, rows)
+    check(got, "distributed", "reinforce")
     stats = _check_counting(run)
     assert stats["accepted"] == 60 and stats["version"] == 60
     sent = {f"{s['actor']}:{s['incarnation']}": s["sent"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,7 @@ from common.model.attention import QuantumCompat
 from common.quantum.analytic import compatibility_matrix, pair_expectations
 from common.quantum.circuits import factorized_settings, run_pair
 from common.quantum.statevector import reference_line6_expectations, reference_pair_expectations
+from tests.learning import CONTROL, check, learn
 
 ORIENTATIONS = ["QK", "KK", "KQ", "QQ"]
 
@@ -126,26 +129,11 @@ def test_factorized_layout_is_linear_in_nodes() -> None:
     assert built["factorized"] < built["line6"] < 3 * n * n
 
 
-def test_quantum_policy_learns() -> None:
-    """The paper preset's quantum heads (shrunk: d 64, 2 layers x 4 quantum heads) train like classical ones.
-
-    Measured 2026-12-13 (3 epochs x 40 x 128): greedy validation cost 23.62 -> 20.91 (-11.5 %); the same
-    budget with 4 classical heads: 23.33 -> 20.78 (-10.9 %). The test runs the first 2 of those epochs
-    (measured 2026-12-16: 23.66 -> 22.83 -> 21.09, 0.891 of the untrained cost).
-    """
-    from pathlib import Path
-    from tempfile import TemporaryDirectory
-
-    from common.config import load_config
-    from learner.trainer import Trainer
-
-    over = ["model.embed_dim=64", "model.ff_hidden=128", "model.encoder_layers=2", "model.quantum_heads=4",
-            "model.decoder_heads=4", "train.batches_per_epoch=40", "train.batch_size=128", "train.lr=1e-3",
-            "train.val_size=256", "train.epochs=2", "train.lr_schedule=constant", "train.baseline=ttest",
-            "train.ttest_size=512"]
-    torch.manual_seed(0)
-    with TemporaryDirectory() as d:
-        t = Trainer(load_config("paper", overrides=over), Path(d) / "run", progress=False)
-        before = t.core.validate(t.val_set)
-        rows = t.run()
-    assert rows[-1]["val_cost"] < 0.92 * before, (before, rows[-1]["val_cost"])
+@pytest.mark.parametrize("update", ["reinforce", CONTROL])
+def test_quantum_policy_learns(tmp_path: Path, update: str) -> None:
+    """The paper's model with quantum heads (shrunk: d 64, 2 layers x 4 quantum heads, 2 epochs x 40
+    x 128, SDVRP with Kool's demands) learns: its greedy validation cost ends below the case's bound,
+    and the same run with the advantages negated (tests/learning.py, CONTROL) stays above it. The
+    bound lies between the spreads over seeds of the trained runs and of runs with the advantages
+    shuffled (docs/testing.md), not just above one CPU's trajectory."""
+    check(learn("quantum", tmp_path / "run", update), "quantum", update)
