@@ -25,11 +25,10 @@ import hmac
 import logging
 import os
 import secrets
-from pathlib import Path
 
 from common.errors import ConfigError
 from common.wire.messages import WireError
-from common.wire.signing import strip_signature
+from common.wire.signing import read_key_file, strip_signature
 
 log = logging.getLogger(__name__)
 
@@ -73,16 +72,7 @@ class RunAuth:
     def from_env(cls, secret_file: str | None = None) -> RunAuth:
         """The secret of `--secret-file`, else of $QROUTE_RUN_SECRET, else none (unauthenticated)."""
         if secret_file:
-            path = Path(secret_file)
-            try:
-                text = path.read_text()
-                mode = path.stat().st_mode & 0o777
-            except OSError as exc:
-                raise ConfigError(f"cannot read the secret file {secret_file}: {exc.strerror}") from None
-            if mode & 0o077:
-                raise ConfigError(f"the secret file {secret_file} is readable by others (mode {mode:04o}): "
-                                  f"chmod 600 {secret_file}")
-            auth = cls.from_text(text, str(path))
+            auth = cls.from_text(read_key_file(secret_file, "the secret file"), secret_file)
             if not auth.enabled:
                 raise ConfigError(f"the secret file {secret_file} is empty")
             return auth

@@ -122,22 +122,24 @@ def strip_signature(payload: bytes) -> bytes:
     return payload
 
 
-def _read(path: str, private: bool) -> str:
+def read_key_file(path: str, what: str, private: bool = True) -> str:
+    """The text of a key or secret file; a private one that its group or others can read is
+    refused with the chmod that fixes it. `what` names it in the errors ("the secret file")."""
     p = Path(path)
     try:
         text = p.read_text()
         mode = p.stat().st_mode & 0o777
     except OSError as exc:
-        raise ConfigError(f"cannot read {path}: {exc.strerror}") from None
+        raise ConfigError(f"cannot read {what} {path}: {exc.strerror}") from None
     if private and mode & 0o077:
-        raise ConfigError(f"the learner key {path} is readable by others (mode {mode:04o}): chmod 600 {path}")
+        raise ConfigError(f"{what} {path} is readable by others (mode {mode:04o}): chmod 600 {path}")
     return text
 
 
 def signer_from(path: str | None) -> LearnerSigner | None:
     """`--learner-key FILE`, else $QROUTE_LEARNER_KEY, else None (weights carry the run tag only)."""
     if path:
-        return LearnerSigner(_read(path, True), path)
+        return LearnerSigner(read_key_file(path, "the learner key"), path)
     text = os.environ.get(KEY_ENV)
     return LearnerSigner(text, f"${KEY_ENV}") if text else None
 
@@ -145,7 +147,7 @@ def signer_from(path: str | None) -> LearnerSigner | None:
 def verifier_from(path: str | None) -> LearnerVerifier | None:
     """`--learner-pubkey FILE`, else $QROUTE_LEARNER_PUBKEY, else None."""
     if path:
-        return LearnerVerifier(_read(path, False), path)
+        return LearnerVerifier(read_key_file(path, "the learner's public key", private=False), path)
     text = os.environ.get(PUB_ENV)
     return LearnerVerifier(text, f"${PUB_ENV}") if text else None
 
