@@ -120,10 +120,9 @@ class Actor:
             self._reject("weights", f"{type(exc).__name__}: {exc}")
             return False
         with self._lock:
-            if life < self.learner_life:
+            if not self._see_life_locked(life):
                 self._rejected_locked("weights", f"{msg.kind} version {msg.version} of an earlier learner life")
                 return False
-            self.learner_life = life
             cur = self._pending.get(msg.kind)
             held = (self._loaded_life[msg.kind], self.version if msg.kind == "policy" else self.baseline_version)
             new = (life, msg.version)
@@ -136,6 +135,15 @@ class Actor:
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes(), str(sample.key_expr))
+
+    def _see_life_locked(self, life: int) -> bool:
+        """False for a message of an earlier learner life; a newer life (a restarted learner, whose
+        versions may be lower) is believed from now on and its acknowledgements counted afresh."""
+        if life < self.learner_life:
+            return False
+        if life > self.learner_life:
+            self.learner_life, self.acked_version = life, -1
+        return True
 
     def _open_learners(self, key: str, payload: bytes) -> tuple[bytes, int]:
         """The body and learner life of a weights or acks payload: the run tag checked, then, with a
@@ -157,10 +165,9 @@ class Actor:
             return
         seq = msg.acks.get(self._source)
         with self._lock:
-            if life < self.learner_life:
+            if not self._see_life_locked(life):
                 self._rejected_locked("acks", "acks of an earlier learner life")
                 return
-            self.learner_life = life
             if seq is not None:
                 self.acked = max(self.acked, seq)
                 self.acked_version = max(self.acked_version, msg.version)

@@ -339,6 +339,8 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
 
     a._on_weights(_Sample(wkey, signed(first, wkey, weights(5, POLICY))))
     assert a.apply_pending() and a.version == 5
+    a._on_acks(_Sample(akey, signed(first, akey, AckMessage(5, {"a0:11": 1}).encode())))
+    assert (a.acked, a.acked_version) == (1, 5)
     forged = AttentionModel(CFG)
     a._on_weights(_Sample(wkey, AUTH.seal(wkey, weights((1 << 63) - 1, forged))))  # the run tag alone
     impostor = LearnerSigner.new()  # another key pair: a valid signature, not the learner's
@@ -346,7 +348,7 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     moved = signed(first, akey, weights(9, forged))  # the learner's signature for another key
     a._on_weights(_Sample(wkey, moved))
     a._on_acks(_Sample(akey, AUTH.seal(akey, AckMessage(7, {"a0:11": 99}).encode())))
-    assert not a.apply_pending() and a.version == 5 and a.acked == -1
+    assert not a.apply_pending() and a.version == 5 and a.acked == 1
     assert a.rejected == {"weights": 3, "acks": 1}
     assert strip_signature(AUTH.unverified_body(signed(first, wkey, b"body"))) == b"body"
     # the learner is restarted from version 3's checkpoint: a new life, same key pair (a new launch
@@ -360,6 +362,7 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     a._on_weights(_Sample(wkey, old_life_6))
     a._on_acks(_Sample(akey, old_ack))
     assert not a.apply_pending() and a.version == 3 and a.acked == 2
+    assert a.acked_version == 3  # the new life's, not the highest of all lives (which would hold batches back)
     assert a.rejected == {"weights": 4, "acks": 2}
 
 
