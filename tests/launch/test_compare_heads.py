@@ -30,6 +30,8 @@ def costs(rows: list[dict[str, str]]) -> list[tuple[str, str, str, float]]:
 
 
 def test_a_study_in_parts_and_in_parallel_gives_the_straight_studys_rows(tmp_path: Path) -> None:
+    """In parts and with --jobs, the straight study's rows to the last digit: all runs on this
+    machine (the equality is promised per machine, docs/testing.md)."""
     straight = study(tmp_path, "straight", "--epochs", "2", "--threads", "1")
     kinds = [(r["kind"], r["seed"], r["epoch"]) for r in straight]
     assert kinds == [(k, s, e) for s in "01" for k in ("quantum", "classical") for e in ("-1", "0", "1")]

@@ -15,7 +15,8 @@ from tests.helpers import small_config
 
 @pytest.mark.parametrize("baseline", ["ttest", "paper"])
 def test_resume_equals_straight_run(tmp_path: Path, baseline: str) -> None:
-    """4 epochs straight == 2 epochs, a fresh process-like resume, then 2 more (bitwise)."""
+    """4 epochs straight == 2 epochs, a fresh process-like resume, then 2 more (bitwise, on this
+    machine: another CPU kind trains other weights, docs/testing.md)."""
     cfg = small_config("kool-cvrp20", baseline=baseline, epochs=4)
     straight = Trainer(cfg, tmp_path / "a", progress=False)
     rows_a = straight.run()

@@ -76,7 +76,8 @@ class _Interrupted(InProcessActor):
 
 def test_ctrl_c_mid_epoch_checkpoints_and_resume_gives_the_straight_runs_weights(tmp_path: Path) -> None:
     """Serial mode, Ctrl-C in the middle of an epoch: the loop's final checkpoint holds the updates
-    so far (and the sampler), and the resumed run ends with the weights of a run never stopped."""
+    so far (and the sampler), and the resumed run ends with the weights of a run never stopped
+    (both on this machine: the equality is promised per machine, docs/testing.md)."""
     cfg = small_config("kool-cvrp20", epochs=2, batches_per_epoch=4)
     straight = Trainer(cfg, tmp_path / "straight", progress=False)
     straight.run()
