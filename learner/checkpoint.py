@@ -86,14 +86,13 @@ def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], 
     digest = hashlib.sha256(data).hexdigest()
     line = f"{digest}  {path.name}\n"
     earlier = _digests(path) if _digest_path(path).exists() and verify(path) is None else []
-    if earlier and earlier != [digest]:  # (1) both the save under the name and this one match
-        write_atomic(_digest_path(path), (line + "".join(f"{d}  {path.name}\n" for d in earlier)).encode())
-        _sync_dir(directory)
-    else:
-        write_atomic(_digest_path(path), line.encode())
+    over = bool(earlier) and earlier != [digest]  # an intact earlier save with other content under the name
+    # (1) the digest file: with `over`, both the save under the name and this one match
+    write_atomic(_digest_path(path), (line + "".join(f"{d}  {path.name}\n" for d in earlier if over)).encode())
+    _sync_dir(directory)
     write_atomic(path, data)  # (2)
     _sync_dir(directory)
-    if earlier and earlier != [digest]:
+    if over:
         write_atomic(_digest_path(path), line.encode())  # (3)
         _sync_dir(directory)
     rotate(directory, keep, {version, *protect}, fresh=path)

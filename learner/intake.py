@@ -190,7 +190,7 @@ class Intake:
 
     def _check_likelihood(self, batch: RolloutBatch) -> None:
         ll = batch.log_likelihood
-        low = -batch.actions.shape[1] * (2 * self.cfg.model.tanh_clip + math.log(batch.inst.num_nodes))
+        low = likelihood_floor(self.cfg, batch.inst, batch.actions.shape[1])
         out = (ll > COST_RTOL) | (ll < low * (1 + COST_RTOL))
         if bool(out.any()):
             i = int(torch.nonzero(out)[0, 0])
@@ -239,6 +239,12 @@ def cost_bounds(inst: Instances, steps: int) -> tuple[torch.Tensor, torch.Tensor
     low = 2 * torch.where(inst.demand > 0, r, torch.zeros_like(r)).max(1).values
     high = 2 * r.max(1).values * steps
     return inst.with_fixed(low), inst.with_fixed(high)
+
+
+def likelihood_floor(cfg: Config, inst: Instances, steps: int) -> float:
+    """The least log-likelihood any route of `steps` steps has under any weights: each step's logits
+    are clipped to [-tanh_clip, tanh_clip] over at most N nodes, so log p >= -(2 tanh_clip + log N)."""
+    return -steps * (2 * cfg.model.tanh_clip + math.log(inst.num_nodes))
 
 
 def finite_module(module: torch.nn.Module) -> bool:

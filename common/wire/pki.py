@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import ipaddress
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 from common.errors import ConfigError, run_main
 from common.wire.keys import check_chunk
+from common.wire.signing import write_private
 
 
 def _crypto():  # noqa: ANN202
@@ -40,10 +40,7 @@ def _write_key(path: Path, key: object) -> None:
     _, _, serialization, _, _, _ = _crypto()
     data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,  # type: ignore[attr-defined]
                              serialization.NoEncryption())
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT: private always
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
+    write_private(path, data)
 
 
 def make_pki(out: str | Path, names: Sequence[str], hosts: Sequence[str] = (), days: int = 365) -> dict[str, Path]:

@@ -104,7 +104,7 @@ class LearnerVerifier:
     def open(self, key: str, payload: bytes) -> tuple[bytes, int]:
         from cryptography.exceptions import InvalidSignature
 
-        if len(payload) < SIG_TRAILER or payload[-SIG_TRAILER:-SIG_TRAILER + len(SIG_MAGIC)] != SIG_MAGIC:
+        if not _signed(payload):
             raise WireError("not signed by the learner")
         body = payload[:-SIG_TRAILER]
         life = payload[-SIG_TRAILER + len(SIG_MAGIC):-SIG_BYTES]
@@ -115,11 +115,14 @@ class LearnerVerifier:
         return body, int.from_bytes(life, "big")
 
 
+def _signed(payload: bytes) -> bool:
+    """Whether `payload` ends in a signature trailer (not whether the signature is good)."""
+    return len(payload) >= SIG_TRAILER and payload[-SIG_TRAILER:-SIG_TRAILER + len(SIG_MAGIC)] == SIG_MAGIC
+
+
 def strip_signature(payload: bytes) -> bytes:
     """A body with a signature trailer cut off, NOT checked (for read-only monitors)."""
-    if len(payload) >= SIG_TRAILER and payload[-SIG_TRAILER:-SIG_TRAILER + len(SIG_MAGIC)] == SIG_MAGIC:
-        return payload[:-SIG_TRAILER]
-    return payload
+    return payload[:-SIG_TRAILER] if _signed(payload) else payload
 
 
 def read_key_file(path: str, what: str, private: bool = True) -> str:
@@ -134,6 +137,15 @@ def read_key_file(path: str, what: str, private: bool = True) -> str:
     if private and mode & 0o077:
         raise ConfigError(f"{what} {path} is readable by others (mode {mode:04o}): chmod 600 {path}")
     return text
+
+
+def write_private(path: Path, data: bytes) -> None:
+    """Write a key file that only its owner can read (0600 even where a readable file was before:
+    O_CREAT keeps an existing file's mode)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
 
 
 def signer_from(path: str | None) -> LearnerSigner | None:
@@ -170,10 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     signer = LearnerSigner.new()
-    fd = os.open(out / "learner.key", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    os.fchmod(fd, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(signer.private_hex + "\n")
+    write_private(out / "learner.key", (signer.private_hex + "\n").encode())
     (out / "learner.pub").write_text(signer.public_hex + "\n")
     print(f"wrote {out / 'learner.key'} (the learner's alone) and {out / 'learner.pub'} (for every actor)")
     return 0

@@ -28,7 +28,7 @@ from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
 from learner.core import LearnerCore, Rollout
-from learner.intake import Intake, cost_bounds
+from learner.intake import Intake, cost_bounds, likelihood_floor
 from qpu_gateway.backends import make_backend
 from qpu_gateway.service import Gateway
 from qpu_gateway.topology import load_chip
@@ -169,7 +169,7 @@ def test_cost_bounds_hold_for_every_genuine_route() -> None:
         low, high = cost_bounds(b.inst, max_steps(b.inst))
         for c in (b.cost, b.baseline_cost):
             assert bool((c >= low - 1e-5).all()) and bool((c <= high).all())
-        ll_low = -b.actions.shape[1] * (2 * CFG.model.tanh_clip + math.log(b.inst.num_nodes))
+        ll_low = likelihood_floor(CFG, b.inst, b.actions.shape[1])
         assert bool((b.log_likelihood <= 0).all()) and bool((b.log_likelihood >= ll_low).all())
 
 
