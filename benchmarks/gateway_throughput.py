@@ -20,6 +20,7 @@ import argparse
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -52,9 +53,9 @@ def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tupl
                 gw = Gateway(chip, backend)
                 gw.packing(lay)
                 times = []
-                for _ in range(1 if name == "pyquil" else 5):
+                for rep in range(1 if name == "pyquil" else 5):
                     t0 = time.perf_counter()
-                    p = gw.submit(job)
+                    p = gw.submit(replace(job, job_id=f"b{rep}"))  # a new id each time: the same one is a replay
                     gw.process([gw._queue.get()])
                     times.append(time.perf_counter() - t0)
                     assert p.reply is not None and p.reply.ok, p.reply
@@ -98,8 +99,8 @@ def main() -> None:
     job = layer["line6"]
     gw = Gateway(chip, make_backend("exact"))
     t0 = time.perf_counter()
-    for _ in range(20):
-        gw.submit(job)
+    for rep in range(20):
+        gw.submit(replace(job, job_id=f"x{rep}"))
         gw.process([gw._queue.get()])
     dt = (time.perf_counter() - t0) / 20
     print(f"  exact    (closed form): one layer (6 heads x 25 pairs) in {1e3 * dt:.2f} ms")

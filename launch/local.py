@@ -23,7 +23,7 @@ import signal
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -298,10 +298,10 @@ def gateway_cost(cfg: Config, layout: str, shots: int) -> str:
     rate, ok = {}, True
     for lay in dict.fromkeys((layout, "line6")):
         probe = job(lay)
-        for _ in range(2):  # 8 jobs in one batch, as an actor sends them; the second round is timed
+        for r in range(2):  # 8 jobs in one batch, as an actor sends them; the second round is timed
             t0 = time.perf_counter()
-            pending = [gw.submit(probe) for _ in range(8)]
-            gw.process([gw._queue.get() for _ in pending])
+            pending = [gw.submit(replace(probe, job_id=f"probe-{lay}-{r}-{i}")) for i in range(8)]  # ids: no replays
+            gw.process([gw._queue.get_nowait() for p in pending if p.reply is None])
         rate[lay] = 8 * circuit_count(probe) / max(time.perf_counter() - t0, 1e-6)
         ok = ok and all(p.reply is not None and p.reply.ok for p in pending)
     text = (f"QPU gateway: {layout}, {shots} shots: {per_batch[layout]:,} circuits per batch of {cfg.train.batch_size} "

@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-batch", type=int, default=64, help="jobs per batch at most")
     ap.add_argument("--max-queue", type=int, default=256, help="queued jobs before 'busy' replies")
     ap.add_argument("--max-job-work", type=float, default=None,
-                    help="a job's budget in circuits x shots (default 2e7); larger jobs get an error reply")
+                    help="a job's budget in shot-equivalents, circuits x (1000 + shots) (default 6e7); larger jobs "
+                         "get an error reply")
     ap.add_argument("--client-share", type=float, default=0.5,
                     help="the share of the queued work one client may hold (0, 1]")
     ap.add_argument("--rounds", type=int, default=1, help="rounds per call (active RESET between rounds)")

@@ -9,13 +9,19 @@ calls on the backend, and replies to each job once with its values, standard err
 statistics of the calls that served it. Counters answer queries on `qroute/<run>/qpu/stats`.
 
 Budgets (the gateway is shared; one client must not hold it for long):
-- a job's work is its circuits x max(shots, 1); a job above `max_job_work` gets an error reply
-  ("over budget") at once, before any circuit is built;
+- a job's work is priced per circuit and per shot, circuits x (CIRCUIT_SHOTS + shots) in
+  shot-equivalents, so that shots = 1 is not nearly free (the sampled backend's time is all per
+  circuit, benchmarks/gateway_pricing.py; a QPU's grows with the shots too); a job above
+  `max_job_work` gets an error reply ("over budget") at once, before any circuit is built;
 - queued and running work is capped at `max_pending_work` in all ("busy") and at `client_share`
   of that per client id ("busy" for that client only), so one client cannot starve the others;
 - deadlines are checked before every call, not only when a batch starts: a job whose deadline
   passes while its batch runs gets its "timeout" reply at once and its remaining circuits are
-  dropped from the later calls.
+  dropped from the later calls; a simulating backend runs a batch in chunks of at most
+  CHUNK_CIRCUITS circuits with the deadlines checked between them (and its memory bounded by a
+  chunk, the results by `max_pending_work`: at most 4 of the largest legal jobs at once);
+- a job asked again (its client and job id, remembered for REMEMBERED jobs) gets a "replay" error:
+  a peer that captured a sealed job cannot spend its owner's share with it.
 With a run secret (common/wire/auth.py) a job must carry the run's tag; replies carry it too.
 """
 
@@ -47,10 +53,16 @@ from qpu_gateway.topology import Chip, chip_coords
 
 log = logging.getLogger(__name__)
 
-# A paper-sized job (4 heads, 21 nodes, line6, 2 settings, 500 shots) is 1.8e6 circuit-shots;
-# the sampled backend runs ~6e4 circuit-shots/s (benchmarks/gateway_throughput.py): 2e7 is
-# about 11 paper jobs, a few minutes of the worker at most.
-MAX_JOB_WORK = 20_000_000
+CIRCUIT_SHOTS = 1000
+"""What one circuit is priced at, in shots. Measured (benchmarks/gateway_pricing.py, an EPYC): the
+sampled backend spends ~200 us per circuit of a paper-sized job whatever its shots (1 to 10^6: it
+draws the counts of a circuit's outcomes at once); on a QPU every shot is one more run of the
+program. 1,000 makes the circuits the larger part of a job's price without making shots free."""
+# A paper-sized job (4 heads, 21 nodes, line6, 2 settings, 500 shots: 3,528 circuits) is 5.3e6
+# shot-equivalents; 6e7 is about 11 paper jobs, a few minutes of the worker at most.
+MAX_JOB_WORK = 60_000_000
+CHUNK_CIRCUITS = 8192  # circuits a simulating backend runs at once (~25 MB), deadlines checked between chunks
+REMEMBERED = 65536  # (client, job id) pairs remembered against replays, oldest forgotten first
 
 
 @dataclass
@@ -59,7 +71,7 @@ class Pending:
     query: zenoh.Query | None
     received: float
     reply: QpuReply | None = None  # set when answered (the in-process path reads it)
-    work: int = 0  # circuits x max(shots, 1), counted against the budgets until answered
+    work: int = 0  # `job_work`, counted against the budgets until answered
 
 
 @dataclass
@@ -69,6 +81,7 @@ class Counters:
     errors: int = 0
     busy: int = 0
     over_budget: int = 0
+    replays: int = 0
     unauthenticated: int = 0
     timeouts: int = 0
     calls: int = 0
@@ -128,6 +141,7 @@ class Gateway:
         self.auth = auth or RunAuth(None)
         self.pending_work = 0
         self.client_work: dict[str, int] = {}
+        self._asked: dict[tuple[str, str], None] = {}  # (client, job id) of jobs asked, oldest first
         self.backend = backend
         self.window = window_ms / 1000.0
         self.max_batch = max_batch
@@ -235,13 +249,17 @@ class Gateway:
         """Queue a decoded job, or answer it at once: over budget (error), busy (retry later)."""
         p = Pending(job, query, time.monotonic())
         circuits = circuit_count(job)
-        work = circuits * max(job.shots, 1)
+        work = job_work(circuits, job.shots)
         refusal = None
         with self._lock:
-            if work > self.max_job_work:
+            seen = (job.client, job.job_id)
+            if seen in self._asked:
+                self.counters.replays += 1
+                refusal = f"replay: job {job.job_id} of client {job.client} was asked before"
+            elif work > self.max_job_work:
                 self.counters.over_budget += 1
-                refusal = (f"over budget: {work:.3g} circuit-shots ({circuits} circuits x {job.shots} "
-                           f"shots); this gateway takes at most {self.max_job_work:.3g} per job")
+                refusal = (f"over budget: {work:.3g} shot-equivalents ({circuits} circuits x ({CIRCUIT_SHOTS} + "
+                           f"{job.shots} shots)); this gateway takes at most {self.max_job_work:.3g} per job")
             elif self.pending_work + work > self.max_pending_work:
                 self.counters.busy += 1
                 refusal = "busy: the gateway's queue is full, retry later"
@@ -252,6 +270,10 @@ class Gateway:
                 p.work = work
                 self.pending_work += work
                 self.client_work[job.client] = self.client_work.get(job.client, 0) + work
+            if not refusal or not refusal.startswith("replay"):
+                self._asked[seen] = None
+                while len(self._asked) > REMEMBERED:
+                    del self._asked[next(iter(self._asked))]
         if refusal is not None:
             self._reply(query, key, QpuReply(job.job_id, False, refusal, backend=self.backend.name), p)
             return p
@@ -347,18 +369,15 @@ class Gateway:
         pos = 0
         simulated: list[tuple[Task, tuple[int, ...], int]] = []  # (task, placement, round): every call at once
         while pos < len(tasks):
-            now = time.monotonic()  # deadlines between calls: expired jobs leave the later calls
-            dead = {i for i, p in enumerate(group) if self._expired(p, now)}
-            chunk: list[Task] = []
-            while pos < len(tasks) and len(chunk) < per_call:
-                if tasks[pos].job not in dead:
-                    chunk.append(tasks[pos])
-                pos += 1
+            chunk, pos = self._next_call(group, tasks, pos, per_call)
             if not chunk:
                 continue
             plcs = self.placements_for(layout, len(chunk))
             if self.backend.simulates:
                 simulated += [(t, plcs[n % len(plcs)], n // len(plcs)) for n, t in enumerate(chunk)]
+                if len(simulated) >= CHUNK_CIRCUITS:  # run what is gathered; deadlines checked before the next
+                    done.extend(self._simulate(simulated, shots))
+                    simulated = []
             else:
                 call: Call = build_call(layout, [t.program for t in chunk], plcs, self.chip)
                 out = self.backend.run(call, shots)
@@ -373,10 +392,7 @@ class Gateway:
                 self.counters.slots_used += len(chunk)
                 self.counters.slots_offered += per_call
         if simulated:
-            placed = [plc for _, plc, _ in simulated]
-            out = self.backend.run_tasks([t for t, _, _ in simulated], placed, self.chip, shots,
-                                         [r for _, _, r in simulated])
-            done.extend(zip([t for t, _, _ in simulated], self._mitigate(out, placed)))
+            done.extend(self._simulate(simulated, shots))
         by_job: dict[int, tuple[list[Task], list[Distribution]]] = {i: ([], []) for i in range(len(group))}
         for t, d in done:
             by_job[t.job][0].append(t)
@@ -394,6 +410,27 @@ class Gateway:
                      "utilisation": len(tasks) / (n_calls * per_call) if n_calls else 0.0,
                      "chip": self.chip.name, "mitigated": self.correction is not None}
             self._answer(p, v, se, stats)
+
+    def _next_call(self, group: list[Pending], tasks: list[Task], pos: int, per_call: int
+                   ) -> tuple[list[Task], int]:
+        """The next call's tasks from `pos` on (and the position after them): deadlines are checked
+        first, and the tasks of expired jobs are left out of this and every later call."""
+        now = time.monotonic()
+        dead = {i for i, p in enumerate(group) if self._expired(p, now)}
+        chunk: list[Task] = []
+        while pos < len(tasks) and len(chunk) < per_call:
+            if tasks[pos].job not in dead:
+                chunk.append(tasks[pos])
+            pos += 1
+        return chunk, pos
+
+    def _simulate(self, simulated: list[tuple[Task, tuple[int, ...], int]], shots: int
+                  ) -> list[tuple[Task, Distribution]]:
+        """One chunk of a simulating backend's circuits: (task, placement, round) each."""
+        placed = [plc for _, plc, _ in simulated]
+        out = self.backend.run_tasks([t for t, _, _ in simulated], placed, self.chip, shots,
+                                     [r for _, _, r in simulated])
+        return list(zip([t for t, _, _ in simulated], self._mitigate(out, placed)))
 
     def _mitigate(self, dists: list[Distribution], placements: list[tuple[int, ...]]) -> list[Distribution]:
         if self.correction is None:
@@ -433,14 +470,29 @@ class Gateway:
             token.undeclare()
 
     def _on_stats(self, query: zenoh.Query) -> None:
+        """The gateway's counters and its clients' work, to authenticated queries only
+        (`RunAuth.query_token`), sealed."""
         try:
+            key = str(query.key_expr)
+            try:
+                self.auth.check_query(key, None if query.payload is None else query.payload.to_bytes())
+            except WireError as exc:
+                with self._lock:
+                    self.counters.unauthenticated += 1
+                log.warning("ignored a stats query: %s", exc)
+                return
             with self._lock:
                 data = {**self.counters.to_dict(), "backend": self.backend.describe(), "chip": self.chip.describe(),
                         "packings": {k: v.describe() for k, v in self.packings.items()},
                         "pending_work": self.pending_work, "clients": dict(self.client_work)}
-            query.reply(str(query.key_expr), json.dumps(data))
+            query.reply(key, self.auth.seal(key, json.dumps(data).encode()))
         except Exception:
             log.exception("stats query failed")
+
+
+def job_work(circuits: int, shots: int) -> int:
+    """A job's price in shot-equivalents: each circuit CIRCUIT_SHOTS, each shot 1."""
+    return circuits * (CIRCUIT_SHOTS + max(shots, 0))
 
 
 def _key(p: Pending) -> str:
