@@ -40,8 +40,8 @@ from tqdm import tqdm
 
 from common import data_path
 from common.config import PRESETS, Config, load_config
-from common.errors import ConfigError, InstanceError, run_main
-from common.model.policy import AttentionModel, Rollout, best_augmented, best_multistart
+from common.errors import ConfigError, InfeasibleSolution, InstanceError, run_main
+from common.model.policy import AttentionModel, DecodeTimeout, Rollout, best_augmented, best_multistart
 from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
@@ -315,8 +315,11 @@ def sol_path(out: Path, name: str, used: set[str]) -> Path:
 
 def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
              reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0,
-             meta: dict | None = None, polish_s: float = 0.0, fleet: str | int | None = "file") -> list[EvalRow]:
-    """Solve, validate, write and compare each instance; `fleet` as `parse_fleet` gives it."""
+             meta: dict | None = None, polish_s: float = 0.0, fleet: str | int | None = "file",
+             time_limit: float | None = None, refused: list[str] | None = None) -> list[EvalRow]:
+    """Solve, validate, write and compare each instance; `fleet` as `parse_fleet` gives it. An
+    instance whose decoding runs past `time_limit` seconds, or whose routes the validator refuses,
+    gets no `.sol` and no row: one line in `refused` (and the log), and the next instance goes on."""
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
@@ -327,9 +330,19 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
                         "reference that respects them means little", fi.name, " and ".join(fi.unmodelled))
         vehicles = fleet_for(fi, fleet)
         t0 = time.perf_counter()
-        actions = solve(policy, fi, mode, k, seed, max_haul, vehicles)
+        policy.deadline = None if time_limit is None else time.monotonic() + time_limit
+        try:
+            actions = solve(policy, fi, mode, k, seed, max_haul, vehicles)
+            cost = fi.cost(actions)  # the validator: every customer served, every load within capacity
+        except (DecodeTimeout, InfeasibleSolution, InstanceError) as exc:
+            why = f"over the time limit of {time_limit:g} s" if isinstance(exc, DecodeTimeout) else str(exc)
+            log.warning("%s: refused, no .sol written: %s", fi.name, why)
+            if refused is not None:
+                refused.append(f"{fi.path.name if fi.path else fi.name}: {why}")
+            continue
+        finally:
+            policy.deadline = None
         dt = time.perf_counter() - t0
-        cost = fi.cost(actions)  # the validator: raises on an infeasible route
         ref, src, ref_routes = None, "", None
         if reference == "pyvrp":
             r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed,
@@ -458,6 +471,16 @@ def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInsta
             "qpu_shots": a.qpu_shots if gw else None}
 
 
+def check_options(a: argparse.Namespace) -> None:
+    """ConfigError naming the first bad combination or value of the options."""
+    if (a.instances is None) == (a.suite is None):
+        raise ConfigError("give exactly one of --instances and --suite")
+    if a.limit is not None and a.limit < 1:
+        raise ConfigError("--limit must be >= 1")
+    if a.time_limit is not None and not a.time_limit > 0:
+        raise ConfigError(f"--time-limit must be > 0, got {a.time_limit!r}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from learner.trainer import policy_from_checkpoint
 
@@ -476,6 +499,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reference", default="auto", choices=["auto", "none", "pyvrp"],
                     help="auto: shipped .sol / bks.csv; pyvrp: solve with PyVRP")
     ap.add_argument("--pyvrp-time", type=float, default=2.0, help="PyVRP time limit per instance (s)")
+    ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                    help="the policy's decoding time per instance: an instance past it is refused by name (no "
+                         ".sol) and the next one goes on (default: none)")
     ap.add_argument("--polish", default=None, metavar="pyvrp:SECONDS",
                     help="PyVRP's search from the policy's solution for SECONDS per instance; the better routes go "
                          "to NAME.polished.sol and are reported apart from the policy's")
@@ -506,10 +532,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     mode, k = parse_decode(a.decode)
     polish_s = parse_polish(a.polish)
     fleet = parse_fleet(a.fleet)
-    if (a.instances is None) == (a.suite is None):
-        raise ConfigError("give exactly one of --instances and --suite")
-    if a.limit is not None and a.limit < 1:
-        raise ConfigError("--limit must be >= 1")
+    check_options(a)
     policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile, device=a.device,
                                             precision=a.precision)  # the decoder's compilation: not the run's choice
     a.out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -540,7 +563,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name:
                 print(f"\n== {name}: {len(instances)} instances")
             rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
-                            max_haul, meta, polish_s, fleet)
+                            max_haul, meta, polish_s, fleet, a.time_limit, skipped)
             print_table(rows)
             results[name] = rows
     for line in skipped:

@@ -244,3 +244,41 @@ def _eval_seed(seed: int) -> int:
     from common.wire.protocol import Stream
 
     return stream_seed(seed, Stream.EVAL)
+
+
+def _vrp(name: str, coords: list[tuple[float, float]], demand: list[int], capacity: int) -> str:
+    nodes = "\n".join(f"{i + 1} {x} {y}" for i, (x, y) in enumerate(coords))
+    dem = "\n".join(f"{i + 1} {d}" for i, d in enumerate(demand))
+    return (f"NAME : {name}\nTYPE : CVRP\nDIMENSION : {len(coords)}\nEDGE_WEIGHT_TYPE : EUC_2D\n"
+            f"CAPACITY : {capacity}\nNODE_COORD_SECTION\n{nodes}\nDEMAND_SECTION\n{dem}\nDEPOT_SECTION\n1\n-1\nEOF\n")
+
+
+def test_a_folder_of_hostile_files_beside_good_ones(tmp_path: Path, checkpoint: Path, data_dir: Path) -> None:
+    """Good files solved (a valid .sol each); files that do not read refused by name at the start;
+    a file that reads but would decode for long (5,000 customers, one trip each) refused by name
+    when its decoding passes --time-limit; the good files after it still solved."""
+    import random
+
+    inst = tmp_path / "inst"
+    inst.mkdir()
+    for name in ("P-n16-k8.vrp", "SD1.vrp"):
+        (inst / name).write_bytes((data_dir / name).read_bytes())
+    rng = random.Random(0)
+    big = [(rng.randrange(1000), rng.randrange(1000)) for _ in range(5001)]
+    (inst / "A-big.vrp").write_text(_vrp("big", big, [0] + [1] * 5000, 1))
+    (inst / "B-nan.vrp").write_text(_vrp("nan", [(0, 0), (1, 1)], [0, 1], 10).replace("DIMENSION : 2",
+                                                                                      "DIMENSION : nan"))
+    (inst / "C-far.vrp").write_text(_vrp("far", [(0, 0), (1e308, 1)], [0, 1], 10))
+    (inst / "D-heavy.vrp").write_text(_vrp("heavy", [(0, 0), (1, 1)], [0, 10 ** 9], 1))
+    out = tmp_path / "out"
+    r = run("-m", "launch.eval", "--checkpoint", str(checkpoint), "--instances", str(inst), "--reference", "none",
+            "--time-limit", "1", "--out", str(out), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    skipped = dict(re.findall(r"^skipped (\S+?): (.*)$", r.stdout, re.M))
+    assert set(skipped) == {"A-big.vrp", "B-nan.vrp", "C-far.vrp", "D-heavy.vrp"}, r.stdout
+    assert skipped["A-big.vrp"] == "over the time limit of 1 s"
+    assert sorted(p.name for p in out.glob("*.sol")) == ["P-n16-k8.sol", "SD1.sol"]
+    for name in ("P-n16-k8", "SD1"):
+        fi = read_instance(inst / f"{name}.vrp")
+        routes, cost = read_solution(out / f"{name}.sol")
+        assert fi.cost(routes_to_actions(routes)) == pytest.approx(cost)
