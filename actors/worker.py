@@ -31,11 +31,11 @@ import zenoh
 
 from common.config import Config, config_from_dict
 from common.errors import ConfigError
-from common.model.policy import AttentionModel
+from common.model.policy import AttentionModel, max_steps
 from common.quantum.remote import GatewayCancelled, GatewayClient, attach_gateway
 from common.rerun_log import Recorder
 from common.vrp import stream_seed
-from common.vrp.generate import actor_data_seed, training_batch
+from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage, WireError
@@ -83,6 +83,7 @@ class Actor:
         self.version = -1
         self.baseline_version = -1
         self.baseline_needed = False
+        self.baseline_on_gateway = False  # its quantum heads estimated by a gateway (shots)
         self.acked = -1
         self.acked_version = -1  # the learner's version when it last acknowledged one of our batches
         self.sent = 0
@@ -105,14 +106,25 @@ class Actor:
         log.warning("ignored a %s message: %s", reason, detail)
 
     def _offer(self, payload: bytes, key: str) -> bool:
-        """Take a weights payload received on `key` as pending if it is authentic and newer."""
+        """Take a weights payload received on `key` as pending if it is authentic and newer: the
+        header is peeked (kind, version, life) before any tensor is decoded, so an old or replayed
+        message costs no tensor decoding."""
         try:
             if key not in (keys.weights(self.o.run_id), keys.baseline(self.o.run_id)):
                 raise WireError(f"weights on an unexpected key {key}")
             body, life = self._open_learners(key, payload)
+            head = WeightsMessage.decode(body, load=False)
+            if (head.kind == "policy") != (key == keys.weights(self.o.run_id)):
+                raise WireError(f"{head.kind} weights on {key}")
+            with self._lock:
+                if not self._see_life_locked(life):
+                    self._rejected_locked("weights", f"{head.kind} version {head.version} of an earlier learner life")
+                    return False
+                if not self._newer_locked(head, life):
+                    if head.kind == "policy" and head.version >= self.version:
+                        self.baseline_needed = head.baseline_needed
+                    return True
             msg = WeightsMessage.decode(body)
-            if (msg.kind == "policy") != (key == keys.weights(self.o.run_id)):
-                raise WireError(f"{msg.kind} weights on {key}")
         except WireError as exc:
             self._reject("weights", exc)
             return False
@@ -120,18 +132,17 @@ class Actor:
             self._reject("weights", f"{type(exc).__name__}: {exc}")
             return False
         with self._lock:
-            if not self._see_life_locked(life):
-                self._rejected_locked("weights", f"{msg.kind} version {msg.version} of an earlier learner life")
-                return False
-            cur = self._pending.get(msg.kind)
-            held = (self._loaded_life[msg.kind], self.version if msg.kind == "policy" else self.baseline_version)
-            new = (life, msg.version)
-            if new > held and (cur is None or new > (self._pending_life[msg.kind], cur.version)):
+            if self._newer_locked(msg, life):  # still: another callback may have offered a newer one meanwhile
                 self._pending[msg.kind] = msg
                 self._pending_life[msg.kind] = life
-            elif msg.kind == "policy":
-                self.baseline_needed = msg.baseline_needed if msg.version >= self.version else self.baseline_needed
         return True
+
+    def _newer_locked(self, msg: WeightsMessage, life: int) -> bool:
+        """Whether (life, version) of `msg` is newer than both what is loaded and what is pending."""
+        cur = self._pending.get(msg.kind)
+        held = (self._loaded_life[msg.kind], self.version if msg.kind == "policy" else self.baseline_version)
+        new = (life, msg.version)
+        return new > held and (cur is None or new > (self._pending_life[msg.kind], cur.version))
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes(), str(sample.key_expr))
@@ -205,7 +216,7 @@ class Actor:
     def _fetch(self, key: str, timeout: float = 2.0) -> bool:
         """Query `key`; True when an authentic weights payload came back."""
         got = False
-        for reply in self.session.get(key, timeout=timeout):
+        for reply in self.session.get(key, payload=self.auth.query_token(key), timeout=timeout):
             if reply.ok is not None:
                 got |= self._offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return got
@@ -278,7 +289,7 @@ class Actor:
             else:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
-                    attach_gateway(self.baseline, self._gateway())
+                    self.baseline_on_gateway = attach_gateway(self.baseline, self._gateway()) > 0
                 problem = self._fits(msg, self.baseline)
                 if problem is not None:
                     self._reject("weights", f"baseline version {msg.version} not loaded: {problem}")
@@ -290,21 +301,24 @@ class Actor:
 
     # ------------------------------------------------------------------ one batch
     @torch.no_grad()
-    def rollout(self, seq: int, sampler: torch.Generator, bl_sampler: torch.Generator | None = None
-                ) -> RolloutBatch:
+    def rollout(self, seq: int, sampler: torch.Generator) -> RolloutBatch:
         assert self.policy is not None and self.cfg is not None
         seed = actor_data_seed(self.cfg.train.seed, self.o.actor_id, self.o.incarnation, seq)
         inst = training_batch(self.cfg, seed)
         self.policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
         roll = self.policy.decode(inst, "sample", sampler)
-        bl_cost, bl_version = None, None
-        if self.baseline_needed and self.baseline is not None:
-            # the baseline policy's episodes as the learner makes them: greedy, or sampled (the paper)
+        bl, bl_version = None, None
+        if self.baseline_needed and self.baseline is not None and not self.baseline_on_gateway:
+            # the baseline policy's episodes as the learner makes them: greedy, or sampled (the
+            # paper) from the batch's own numbers, so the learner can check them in one pass. A
+            # gateway's heads are estimates the learner cannot check: then it rolls out itself.
             mode = self.cfg.train.baseline_decode
-            bl_cost = self.baseline.decode(inst, mode, bl_sampler if mode == "sample" else None).cost
+            bl = self.baseline.decode(inst, mode, uniforms=None if mode == "greedy" else
+                                      baseline_uniforms(seed, inst.batch_size, max_steps(inst)))
             bl_version = self.baseline_version
         return RolloutBatch(self.o.actor_id, self.o.incarnation, seq, self.version, bl_version, inst, roll.actions,
-                            roll.cost, roll.log_likelihood, bl_cost, seed)
+                            roll.cost, roll.log_likelihood, None if bl is None else bl.cost, seed,
+                            None if bl is None else bl.actions)
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> int:
@@ -325,9 +339,6 @@ class Actor:
             sample_seed = stream_seed(self.cfg.train.seed if self.cfg else 0, Stream.ACTOR_SAMPLE, self._num,
                                       o.incarnation)
             sampler = torch.Generator().manual_seed(sample_seed)
-            bl_sampler = torch.Generator().manual_seed(  # the baseline's episodes: their own stream
-                stream_seed(self.cfg.train.seed if self.cfg else 0, Stream.ACTOR_BASELINE_SAMPLE, self._num,
-                            o.incarnation))
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
                 self._confirm_learner_gone()
@@ -341,7 +352,7 @@ class Actor:
                     self.apply_pending()
                 t2 = time.perf_counter()
                 try:
-                    batch = self.rollout(seq, sampler, bl_sampler)
+                    batch = self.rollout(seq, sampler)
                 except GatewayCancelled:
                     log.info("stopping: batch %d abandoned at the gateway", seq)
                     break

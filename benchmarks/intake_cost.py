@@ -2,10 +2,14 @@
 
 Per batch (kool-cvrp20 model, d_h 128, 3 layers; CVRP20, batch 512 by default), timed separately
 on one genuine sealed batch: the intake (`Intake.admit`: tag check, decoding, the instances
-regenerated from the data seed, the routes replayed through the env, costs compared) and the
+regenerated from the data seed, the routes replayed through the env, costs compared, the
+baseline episodes' routes replayed and checked to be the frozen baseline policy's greedy choices in
+one teacher-forced pass) and the
 update that follows (`LearnerCore.update`: teacher-forced log-likelihood with the intake's replay,
 backward, clip, Adam). The update no longer replays the routes itself, so the intake's *net* cost
-is its time minus that replay. Also the serial step with and without the intake.
+is its time minus that replay. Also the serial step with and without the intake, and the
+baseline check against its alternative, the learner rolling the baseline out itself (greedy
+decode of the batch, step by step).
 
     python benchmarks/intake_cost.py [--n 20] [--batch 512] [--reps 10] [--threads 2]
 
@@ -28,7 +32,8 @@ import torch  # noqa: E402
 from common.config import load_config  # noqa: E402
 from common.machine import describe, machine_info  # noqa: E402
 from common.threads import set_threads  # noqa: E402
-from common.vrp import generate, replay, stream_seed  # noqa: E402
+from common.vrp import replay  # noqa: E402
+from common.vrp.generate import actor_data_seed, training_batch  # noqa: E402
 from common.wire import keys  # noqa: E402
 from common.wire.auth import RunAuth  # noqa: E402
 from common.wire.messages import RolloutBatch  # noqa: E402
@@ -59,27 +64,34 @@ def main() -> None:
                                                      "train.ttest_size=64", "train.warmup_epochs=0"])
     core = LearnerCore(cfg)
     auth = RunAuth(bytes(range(32)))
-    intake = Intake(cfg, auth)
+    intake = Intake(cfg, auth, baseline=core.baseline_ref)
     core.begin_epoch()
     policy = core.policy
     key = keys.rollouts("bench", "a0")
-    seed = stream_seed(1, 2)
-    inst = generate(cfg.problem, a.batch, seed)
+    seed = actor_data_seed(cfg.train.seed, "a0", 1, 0)  # the seed the intake requires of a0's batch 0
+    inst = training_batch(cfg, seed)
     with torch.no_grad():
         roll = policy.train().decode(inst, "sample", torch.Generator().manual_seed(0))
-        bl_cost = policy.eval().decode(inst, "greedy").cost  # as an actor sends it: no rollout at the learner
+        frozen = core.baseline.frozen_policy()
+        assert frozen is not None
+        bl = frozen.decode(inst, "greedy")  # as an actor sends it: no rollout at the learner
     policy.train()
     payload = auth.seal(key, RolloutBatch("a0", 1, 0, 0, core.baseline.updates, inst, roll.actions, roll.cost,
-                                          roll.log_likelihood, bl_cost, seed).encode())
+                                          roll.log_likelihood, bl.cost, seed, bl.actions).encode())
 
     def admit():
         intake.seen.clear()
+        intake._recent.clear()  # the same payload again: not a replay here
         v = intake.admit(payload, key, core.version)
         assert v.outcome == "accepted", v.outcome
+        assert v.admitted is not None and v.admitted.batch.baseline_cost is not None  # verified, kept
         return v
 
     admit()
+    intake.verify_s, intake.verified_baselines = 0.0, 0
     intake_s = _median(admit, a.reps)
+    verify_s = intake.verify_s / intake.verified_baselines
+    rollout_s = _median(lambda: core.baseline.episode_costs(inst, seed), a.reps)
     replay_s = _median(lambda: replay(inst, roll.actions), a.reps)
     v = admit()
 
@@ -113,6 +125,8 @@ def main() -> None:
     serial_with, serial_without = statistics.median(with_t), statistics.median(without_t)
     res = {"n": a.n, "batch": a.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
            "replay_ms": 1e3 * replay_s, "update_ms": 1e3 * update_s,
+           "baseline_verify_ms": 1e3 * verify_s, "baseline_rollout_ms": 1e3 * rollout_s,
+           "verify_vs_rollout": verify_s / rollout_s,
            "intake_share_of_learner": intake_s / (intake_s + update_s),
            "net_intake_share": (intake_s - replay_s) / (intake_s + update_s),
            "serial_step_ms_with_intake": 1e3 * serial_with, "serial_step_ms_without": 1e3 * serial_without,

@@ -17,8 +17,9 @@ import torch
 from scipy import stats
 from torch import Tensor
 
-from common.model.policy import AttentionModel, greedy_costs
+from common.model.policy import AttentionModel, greedy_costs, max_steps
 from common.vrp.env import Instances, as_sets
+from common.vrp.generate import baseline_uniforms
 
 
 def paper_rule(win_share: float, consecutive: int, threshold: float = 0.5, streak: int = 10,
@@ -48,13 +49,14 @@ def ttest_rule(candidate: np.ndarray, baseline: np.ndarray, alpha: float = 0.05)
 
 
 class Baseline:
-    def eval(self, inst: Instances, cost: Tensor) -> Tensor:
-        """Baseline costs for sampled episodes of `inst` with costs `cost` (computing any rollout)."""
-        return self.from_rollout(inst, cost, None)
+    def eval(self, inst: Instances, cost: Tensor, data_seed: int = -1) -> Tensor:
+        """Baseline costs for sampled episodes of `inst` with costs `cost` (computing any rollout;
+        `data_seed`: the batch's, which a sampled baseline draws its episodes from)."""
+        return self.from_rollout(inst, cost, None, data_seed)
 
-    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
-        """As `eval`, with the greedy rollout costs of the current baseline policy already computed
-        elsewhere (an actor), or None to compute them here."""
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None, data_seed: int = -1) -> Tensor:
+        """As `eval`, with the rollout costs of the current baseline policy already computed (an
+        actor's, verified by the learner's intake), or None to compute them here."""
         raise NotImplementedError
 
     @property
@@ -90,7 +92,7 @@ class ExponentialBaseline(Baseline):
         self.beta = beta
         self.value: float | None = None
 
-    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None, data_seed: int = -1) -> Tensor:
         m = float(cost.mean())
         self.value = m if self.value is None else self.beta * self.value + (1 - self.beta) * m
         return torch.full_like(cost, self.value)
@@ -116,7 +118,7 @@ class GroupBaseline(Baseline):
         self.wins = 0
         self.episodes = 0
 
-    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None, data_seed: int = -1) -> Tensor:
         if cost.numel() % self.k:
             raise ValueError(f"{cost.numel()} episodes are not groups of {self.k}")
         c = cost.reshape(-1, self.k)
@@ -148,15 +150,13 @@ class RolloutBaseline(Baseline):
 
     def __init__(self, policy: AttentionModel, rule: str,
                  held_set: Callable[[int], Instances | Sequence[Instances]],
-                 alpha: float = 0.05, batch: int = 1024, decode: str = "greedy",
-                 sampler: torch.Generator | None = None) -> None:
+                 alpha: float = 0.05, batch: int = 1024, decode: str = "greedy") -> None:
         if rule not in ("paper", "ttest"):
             raise ValueError(f"unknown baseline rule {rule!r}")
-        if decode not in ("greedy", "sample") or (decode == "sample" and sampler is None):
-            raise ValueError(f"baseline decode {decode!r} (sample needs a sampler)")
+        if decode not in ("greedy", "sample"):
+            raise ValueError(f"baseline decode {decode!r}")
         self.rule = rule
         self.decode = decode
-        self.sampler = sampler
         self.alpha = alpha
         self.held_set = held_set
         self.batch = batch
@@ -183,15 +183,20 @@ class RolloutBaseline(Baseline):
         return self.policy
 
     @torch.no_grad()
-    def episode_costs(self, inst: Instances) -> Tensor:
-        """The baseline policy's episodes of the training instances: greedy, or sampled (the paper)."""
+    def episode_costs(self, inst: Instances, data_seed: int = -1) -> Tensor:
+        """The baseline policy's episodes of the training instances: greedy, or sampled (the paper)
+        from the numbers of the batch's data seed (`baseline_uniforms`), as an actor samples them."""
         if self.decode == "greedy":
             return self.greedy_costs(self.policy, inst)
-        return torch.cat([self.policy.decode(inst.index(slice(i, i + self.batch)), "sample", self.sampler).cost
+        if data_seed < 0:
+            raise ValueError("sampled baseline episodes need the batch's data seed")
+        u = baseline_uniforms(data_seed, inst.batch_size, max_steps(inst), inst.locs.device)
+        return torch.cat([self.policy.decode(inst.index(slice(i, i + self.batch)), "sample",
+                                             uniforms=u[i:i + self.batch]).cost
                           for i in range(0, inst.batch_size, self.batch)])
 
-    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
-        bl = self.episode_costs(inst) if rollout_cost is None else rollout_cost
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None, data_seed: int = -1) -> Tensor:
+        bl = self.episode_costs(inst, data_seed) if rollout_cost is None else rollout_cost
         self.wins += int((cost < bl).sum())
         self.episodes += cost.numel()
         return bl
@@ -234,7 +239,6 @@ class RolloutBaseline(Baseline):
             "consecutive": self.consecutive,
             "wins": self.wins,
             "episodes": self.episodes,
-            **({"sampler": self.sampler.get_state()} if self.sampler is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -242,9 +246,7 @@ class RolloutBaseline(Baseline):
         self.n_updates = int(state["n_updates"])
         self.consecutive = int(state["consecutive"])
         self.wins = int(state["wins"])
-        self.episodes = int(state["episodes"])
-        if self.sampler is not None and "sampler" in state:
-            self.sampler.set_state(state["sampler"])
+        self.episodes = int(state["episodes"])  # a "sampler" of checkpoints before baseline_uniforms is unused
         self._held = self._held_costs = None
 
 
@@ -260,13 +262,13 @@ class WarmupBaseline(Baseline):
         self.epochs = max(1, epochs)
         self.alpha = 0.0
 
-    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None) -> Tensor:
+    def from_rollout(self, inst: Instances, cost: Tensor, rollout_cost: Tensor | None, data_seed: int = -1) -> Tensor:
         if self.alpha >= 1.0:
-            return self.inner.from_rollout(inst, cost, rollout_cost)
+            return self.inner.from_rollout(inst, cost, rollout_cost, data_seed)
         e = self.exp.eval(inst, cost)
         if self.alpha == 0.0:
             return e
-        return self.alpha * self.inner.from_rollout(inst, cost, rollout_cost) + (1 - self.alpha) * e
+        return self.alpha * self.inner.from_rollout(inst, cost, rollout_cost, data_seed) + (1 - self.alpha) * e
 
     @property
     def needs_rollout(self) -> bool:

@@ -27,7 +27,7 @@ from common.vrp.env import Instances, Trajectory, as_sets
 from common.vrp.generate import generate_sets
 from common.wire.protocol import Stream
 from learner.baselines import Baseline, ExponentialBaseline, GroupBaseline, RolloutBaseline, WarmupBaseline
-from learner.intake import Admitted, finite_module, finite_tree
+from learner.intake import Admitted, BaselineRef, finite_module, finite_tree
 from learner.reinforce import importance_weights, learning_rate, reinforce_loss
 
 log = logging.getLogger(__name__)
@@ -55,11 +55,7 @@ def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | N
     def held(k: int) -> list[Instances]:  # across sizes for a run across sizes (generate_sets)
         return generate_sets(cfg.problem, t.ttest_size, stream_seed(t.seed, Stream.HELD, k), device or "cpu")
 
-    sampler = None
-    if t.baseline_decode == "sample":
-        sampler = torch.Generator(device or "cpu").manual_seed(stream_seed(t.seed, Stream.BASELINE_SAMPLE))
-    inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha, decode=t.baseline_decode,
-                            sampler=sampler)
+    inner = RolloutBaseline(policy, t.baseline, held, alpha=t.ttest_alpha, decode=t.baseline_decode)
     if t.warmup_epochs > 0:
         return WarmupBaseline(inner, t.warmup_epochs, t.exp_beta)
     return inner
@@ -160,7 +156,7 @@ class LearnerCore:
         use = batch.baseline_cost if batch.baseline_version == self.baseline.updates else None
         if self.baseline.needs_rollout and use is None:
             self.recomputed_baselines += 1
-        bl = self.baseline.from_rollout(batch.inst, batch.cost, use)
+        bl = self.baseline.from_rollout(batch.inst, batch.cost, use, batch.data_seed)
         s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
                    h=r.h, behaviour_ll=None if r.on_policy else batch.log_likelihood, traj=admitted.traj)
         s.lag = self.version - batch.policy_version
@@ -172,6 +168,13 @@ class LearnerCore:
         self.version += 1
         self.epoch_steps += 1
         return s
+
+    def baseline_ref(self) -> BaselineRef | None:
+        """What the intake checks an actor's baseline episodes against; None when the baseline uses
+        no rollout now (claims are then dropped)."""
+        if not self.baseline.needs_rollout:
+            return None
+        return BaselineRef(self.baseline.frozen_policy(), self.baseline.updates, self.cfg.train.baseline_decode)
 
     def count(self, reason: str) -> None:
         self.numeric[reason] = self.numeric.get(reason, 0) + 1

@@ -4,6 +4,9 @@
 the update, the epoch bookkeeping and the checkpoints are the trainer's, the same as in serial
 mode (learner/trainer.py `Trainer.run`):
 
+- a payload is screened in the Zenoh callback (size before any copy, then the run tag) and
+  queued on its actor id's own queue, at most `credit` deep (more are refused, `over_credit`);
+  the loop serves the actor ids in turn, so one actor cannot crowd out the rest;
 - every payload goes through the source's :class:`~learner.intake.Intake` (authentication,
   decoding, the routes replayed through the env, costs recomputed, the actor id bound to the key,
   (actor, incarnation, sequence number) handled at most once, staleness); a rejected payload is
@@ -22,10 +25,9 @@ mode (learner/trainer.py `Trainer.run`):
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +38,7 @@ import zenoh
 from common.config import Config
 from common.wire import keys
 from common.wire.auth import RunAuth
-from common.wire.messages import AckMessage, WeightsMessage
+from common.wire.messages import AckMessage, WeightsMessage, WireError
 from common.wire.signing import LearnerSigner
 from learner.core import LearnerCore, Rollout, StepStats
 from learner.intake import Intake
@@ -52,7 +54,13 @@ class Counters:
     accepted: int = 0
     skipped: int = 0  # admitted, but the update was skipped (non-finite loss or gradient)
     overflow: int = 0
+    unauthenticated_queries: int = 0
 
+
+CREDIT = 4
+"""Batches each actor id may have waiting at the learner (an actor keeps `max_inflight`, default 1,
+unacknowledged): more are refused as `over_credit`."""
+MAX_SOURCES = 1024  # actor ids with batches waiting at once (more: counted as overflow)
 
 ACK_WINDOW = 1024
 """Acknowledgements name the most recently acknowledged (actor, incarnation) pairs, at most this
@@ -74,10 +82,11 @@ class ZenohSource:
     it restores the newest intact checkpoint's, which are published instead)."""
 
     def __init__(self, cfg: Config, session: zenoh.Session, run_id: str, auth: RunAuth,
-                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, queue_size: int = 256,
+                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, credit: int = CREDIT,
                  signer: LearnerSigner | None = None) -> None:
         """`signer`: the learner's private key; with it weights and acks carry its signature
-        (common/wire/signing.py), which actors holding the public key require."""
+        (common/wire/signing.py), which actors holding the public key require. `credit`: the
+        batches each actor id may have waiting (more are refused, `over_credit`)."""
         self.cfg = cfg
         self.signer = signer
         self.session = session
@@ -91,8 +100,11 @@ class ZenohSource:
         self.actors_alive: set[str] = set()
         self.stop = threading.Event()
         self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
-        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=queue_size)
+        self.credit = max(1, credit)
         self._lock = threading.Lock()
+        self._waiting = threading.Condition(threading.Lock())  # guards _queues and _turns
+        self._queues: dict[str, deque[tuple[str, bytes]]] = {}  # per actor id: (key, body), oldest first
+        self._turns: deque[str] = deque()  # actor ids with a batch waiting, in serving order
         self._latest: dict[str, bytes] = {}
         self._epoch_base: dict[str, int] = {}  # the drop counters at the start of the epoch
         self._core: LearnerCore | None = None
@@ -110,6 +122,7 @@ class ZenohSource:
     def open(self, core: LearnerCore) -> None:
         """Listen (rollouts, weights queries, actors' liveliness), announce the learner, publish."""
         self._core = core
+        self.intake.baseline = core.baseline_ref
         s = self.session
         self._token = s.liveliness().declare_token(keys.alive(self.run_id, "learner", "0"))
         self._subs = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
@@ -135,21 +148,37 @@ class ZenohSource:
     # ------------------------------------------------------------------ one batch
     def next(self) -> Rollout | None:
         """The next payload judged by the intake; an admitted, fresh batch is returned."""
-        try:
-            key, payload = self._inbox.get(timeout=0.2)
-        except queue.Empty:
+        item = self._take(0.2)
+        if item is None:
             return None
+        key, body = item
         t0 = time.perf_counter()
         self._start = self._start or t0
-        r = self.admit(payload, key, t0)
+        r = self.admit(body, key, t0)
         if r is None:
             self.timing["update_s"] += time.perf_counter() - t0
         return r
 
-    def admit(self, payload: bytes, key: str, t0: float) -> Rollout | None:
-        """Judge one payload received on `key`: None unless it is admitted and fresh (a stale batch
-        is acknowledged, so its actor moves on)."""
-        verdict = self.intake.admit(payload, key, self.core.version)
+    def _take(self, timeout: float) -> tuple[str, bytes] | None:
+        """The next waiting batch, actor ids served in turn (one batch each per round)."""
+        with self._waiting:
+            if not self._turns:
+                self._waiting.wait(timeout)
+            if not self._turns:
+                return None
+            actor = self._turns.popleft()
+            q = self._queues[actor]
+            item = q.popleft()
+            if q:
+                self._turns.append(actor)
+            else:
+                del self._queues[actor]
+            return item
+
+    def admit(self, body: bytes, key: str, t0: float) -> Rollout | None:
+        """Judge one screened payload received on `key`: None unless it is admitted and fresh (a
+        stale batch is acknowledged, so its actor moves on)."""
+        verdict = self.intake.admit_body(body, key, self.core.version)
         if verdict.admitted is None or verdict.outcome == "duplicate":
             return None
         batch = verdict.admitted.batch
@@ -195,7 +224,8 @@ class ZenohSource:
     def state_dict(self) -> dict[str, Any]:
         c, i = self.counters, self.intake
         return {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted, "skipped": c.skipped,
-                "overflow": c.overflow, "stale": i.stale, "duplicates": i.duplicates, "rejected": dict(i.rejected),
+                "overflow": c.overflow, "stale": i.stale, "duplicates": i.duplicates,
+                "rejected": i.to_dict()["rejected"],
                 "epoch_base": dict(self._epoch_base)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -214,22 +244,48 @@ class ZenohSource:
     def counts(self) -> dict[str, Any]:
         c = self.counters
         return {"received": dict(c.received), "accepted": c.accepted, "skipped_steps": c.skipped,
-                "overflow": c.overflow, **self.intake.to_dict()}
+                "overflow": c.overflow, "unauthenticated_queries": c.unauthenticated_queries, **self.intake.to_dict()}
 
     # ------------------------------------------------------------------ zenoh callbacks (other threads)
     def _on_rollout(self, sample: zenoh.Sample) -> None:
+        """Cheap rejection first: the size (before a copy) and the run tag (`Intake.screen`), then
+        the actor's own queue, at most `credit` deep; only then the main loop's full intake."""
         try:
-            self._inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
-        except queue.Full:
-            with self._lock:
-                self.counters.overflow += 1
+            key = str(sample.key_expr)
+            body = self.intake.screen(key, sample.payload)
+            if body is None:
+                return
+            actor = keys.last_chunk(key)
+            with self._waiting:
+                q = self._queues.get(actor)
+                if q is None and len(self._queues) >= MAX_SOURCES:
+                    self.counters.overflow += 1
+                    return
+                if q is not None and len(q) >= self.credit:
+                    self.intake.count("over_credit")
+                    return
+                if q is None:
+                    q = self._queues[actor] = deque()
+                    self._turns.append(actor)
+                q.append((key, body))
+                self._waiting.notify()
         except Exception:  # no exception may leave a Zenoh callback
             log.exception("rollout callback failed")
 
     def _on_query(self, query: zenoh.Query) -> None:
+        """The latest weights (and with them the run's configuration), to authenticated queries
+        only (`RunAuth.query_token`); others get no reply and are counted."""
         try:
             key = str(query.key_expr)
             kind = "baseline" if key.endswith("/baseline") else "policy"
+            try:
+                asked = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
+                self.auth.check_query(asked, None if query.payload is None else query.payload.to_bytes())
+            except WireError as exc:
+                with self._lock:
+                    self.counters.unauthenticated_queries += 1
+                log.warning("ignored a weights query on %s: %s", key, exc)
+                return
             with self._lock:
                 payload = self._latest.get(kind)
             if payload is not None:

@@ -1,9 +1,16 @@
 """The learner's one intake: every rollout batch, serial or distributed, enters here.
 
 `Intake.admit(payload, key, version)` (distributed) and `Intake.check(batch)` (serial, the
-in-process actor's batch) run the same checks, in this order, and name the first that fails:
+in-process actor's batch) run the same checks, in this order, and name the first that fails
+(the first three, `screen`, run in the Zenoh callback of a distributed learner, before a payload
+is queued):
 
+    oversized        more bytes than any batch of this run's problem can take
+                     (`RolloutBatch.max_bytes`): dropped before it is even copied
     unauthenticated  the run tag is missing or wrong (common/wire/auth.py)
+    over_credit      the actor already has its credit of batches waiting (learner/distributed.py:
+                     each actor id its own queue, served in turn, so no actor gets more than its
+                     share of updates, however many incarnations or batches it sends)
     garbled          not a well-formed rollout message (types, shapes, finiteness; messages.py)
     wrong_actor      the actor id inside differs from the key it came on
     wrong_problem    node count, split flag or batch size not this run's
@@ -15,48 +22,61 @@ in-process actor's batch) run the same checks, in this order, and name the first
     too_long         more steps than any feasible route of these instances can take
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
     cost_mismatch    the claimed cost differs from the replayed one
-    baseline_range   a baseline cost outside what any feasible route of the instance can cost
+    baseline_mismatch the batch's baseline episodes (routes and costs, at the learner's current
+                     baseline version) are not the baseline policy's own: a route breaks the rules,
+                     its claimed cost differs from the replayed one, or a step is not the frozen
+                     baseline policy's choice, checked in one teacher-forced pass (greedy: a most
+                     probable node; sampled, the paper: the inverse-CDF draw of the number that
+                     the learner derives from the data seed, `baseline_uniforms`). Claims of an
+                     older baseline version are dropped unchecked and the learner rolls out itself
     likelihood_range a claimed log-likelihood no route can have under any weights of this model:
                      above 0, or below steps x (2 x tanh_clip + log N), the least a step's
                      clipped logits allow (the claim sets the truncated importance weight, which
                      a forged -1e9 would force to 1)
     internal         anything unexpected (logged with its traceback; never raised)
 
-with `duplicate` (this (actor, incarnation, seq) was handled before: looked up right after
-decoding, so a replay costs no replay of its routes) and, for an admitted batch, `stale` (policy
-version too old or from the future). A sequence number is marked handled only once the batch
-passed every check, so a rejected forgery cannot burn a genuine actor's number.
-The learner trains on the replayed costs, never on the claimed ones; the replay's trajectory is
-handed on to the update, which would otherwise replay the routes again (so the check is nearly
-free: benchmarks/intake_cost.py). No exception leaves `admit`; each rejection is one log line and
+with `duplicate` (a payload seen lately, by its tag, at the screen; or this (actor, incarnation,
+seq) handled before: looked up right after decoding, so a replay costs no replay of its routes)
+and, for an admitted batch, `stale` (policy version too old or from the future). A sequence
+number is marked handled only once the batch passed every check, so a rejected forgery cannot
+burn a genuine actor's number.
+The learner trains on the replayed costs, never on the claimed ones, and on baseline costs it
+verified or rolled out itself (`baseline`: the frozen baseline policy, its version and decode
+mode, which the intake asks for at each batch); the replay's trajectory is handed on to the
+update, which would otherwise replay the routes again (benchmarks/intake_cost.py measures the
+intake and the baseline check). No exception leaves `admit`; each rejection is one log line and
 a counter by reason (metrics.csv `rejected_batches`, learner_stats.json `rejected`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
 
 from common.config import Config
-from common.model.policy import max_steps
+from common.model.policy import AttentionModel, max_steps
 from common.vrp.env import Instances, Trajectory, replay
-from common.vrp.generate import actor_data_seed, training_batch
+from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch
 from common.wire import keys
-from common.wire.auth import RunAuth
+from common.wire.auth import TAG_BYTES, RunAuth
 from common.wire.messages import RolloutBatch, WireError
 from common.wire.protocol import ack_key
 
 log = logging.getLogger(__name__)
 
-REASONS = ("unauthenticated", "garbled", "wrong_actor", "wrong_problem", "wrong_data", "too_long", "infeasible",
-           "cost_mismatch", "baseline_range", "likelihood_range", "internal")
+REASONS = ("oversized", "unauthenticated", "over_credit", "garbled", "wrong_actor", "wrong_problem", "wrong_data",
+           "too_long", "infeasible", "cost_mismatch", "baseline_mismatch", "likelihood_range", "internal")
 COST_RTOL = 1e-4  # the wire carries costs as float32
+RECENT = 4096  # payloads remembered by tag at the screen, so that a burst of replays takes no queue place
 
 
 class Rejected(Exception):
@@ -85,6 +105,16 @@ class Verdict:
     source: str = ""
 
 
+@dataclass(frozen=True)
+class BaselineRef:
+    """What the intake checks baseline claims against: the frozen baseline policy, its version
+    (the learner's baseline updates) and how its episodes are decoded (greedy or sample)."""
+
+    policy: AttentionModel | None
+    version: int
+    decode: str
+
+
 @dataclass
 class Intake:
     cfg: Config
@@ -96,30 +126,81 @@ class Intake:
     seen: dict[str, set[int]] = field(default_factory=lambda: defaultdict(set))
     time_s: float = 0.0
     calls: int = 0
+    baseline: Callable[[], BaselineRef | None] = lambda: None
+    verified_baselines: int = 0
+    verify_s: float = 0.0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _recent: dict[bytes, None] = field(default_factory=dict, repr=False)  # the newest payloads' tags, in order
+
+    @property
+    def max_bytes(self) -> int:
+        p = self.cfg.problem
+        return RolloutBatch.max_bytes(self.cfg.train.batch_size, max(p.num_customers, p.num_customers_max) + 1)
 
     # ------------------------------------------------------------------ distributed: bytes from the network
+    def count(self, reason: str) -> None:
+        """One rejection counted (from the Zenoh callback's thread too)."""
+        with self._lock:
+            self.rejected[reason] += 1
+
+    def screen(self, key: str, payload: Any) -> bytes | None:
+        """The cheap checks (size before any copy, then the run tag) of a payload (bytes, or a
+        Zenoh ZBytes) received on `key`: its body, or None (counted, one log line). Never raises."""
+        return self._judged(key, lambda: self._screen(key, payload), screening=True)
+
     def admit(self, payload: bytes, key: str, version: int) -> Verdict:
-        """Judge one payload received on `key` while the learner is at `version`. Never raises."""
+        """Judge one sealed payload received on `key` while the learner is at `version`. Never raises."""
+        def judge() -> Verdict:
+            body = self._screen(key, payload)
+            return Verdict("duplicate") if body is None else self._admit(body, key, version)
+
+        return self._judged(key, judge)
+
+    def admit_body(self, body: bytes, key: str, version: int) -> Verdict:
+        """Judge the body of a payload that passed `screen`. Never raises."""
+        return self._judged(key, lambda: self._admit(body, key, version))
+
+    def _judged(self, key: str, judge: Callable[[], Any], screening: bool = False) -> Any:
+        """judge() with each rejection counted and logged as one line: its Verdict (its body when
+        `screening`), or Verdict(reason) (None when `screening`) when it is refused."""
         t0 = time.perf_counter()
         try:
-            return self._admit(payload, key, version)
+            return judge()
         except Rejected as exc:
-            self.rejected[exc.reason] += 1
-            log.warning("rejected a rollout batch on %s (%d bytes): %s", key, len(payload), exc)
-            return Verdict(exc.reason)
+            self.count(exc.reason)
+            log.warning("rejected a rollout batch on %s: %s", key, exc)
+            return None if screening else Verdict(exc.reason)
         except Exception as exc:  # a bug of ours must not stop the learner either
-            self.rejected["internal"] += 1
+            self.count("internal")
             log.exception("rejected a rollout batch on %s: internal error %s", key, type(exc).__name__)
-            return Verdict("internal")
+            return None if screening else Verdict("internal")
         finally:
-            self.time_s += time.perf_counter() - t0
-            self.calls += 1
+            if not screening:
+                self.time_s += time.perf_counter() - t0
+                self.calls += 1
 
-    def _admit(self, payload: bytes, key: str, version: int) -> Verdict:
+    def _screen(self, key: str, payload: Any) -> bytes | None:
+        """The body, or None for a replay of a payload seen lately (counted as a duplicate)."""
+        size = len(payload)
+        if size > self.max_bytes:
+            raise Rejected("oversized", f"{size} bytes; a batch of this run has at most {self.max_bytes}")
+        data = payload if isinstance(payload, bytes) else payload.to_bytes()
         try:
-            body = self.auth.open(key, payload)
+            body = self.auth.open(key, data)
         except WireError as exc:
             raise Rejected("unauthenticated", str(exc)) from None
+        # a replay of a payload seen lately (its tag; without a secret, its digest) goes no further
+        mark = data[-TAG_BYTES:] if self.auth.enabled else hashlib.blake2b(data, digest_size=16).digest()
+        with self._lock:
+            if mark in self._recent:
+                self.duplicates += 1
+                return None
+            self._recent[mark] = None
+            if len(self._recent) > RECENT:
+                del self._recent[next(iter(self._recent))]
+        return body
+
+    def _admit(self, body: bytes, key: str, version: int) -> Verdict:
         try:
             batch = RolloutBatch.decode(body)
         except WireError as exc:
@@ -143,7 +224,7 @@ class Intake:
         try:
             return self._check(batch, None)
         except Rejected as exc:
-            self.rejected[exc.reason] += 1
+            self.count(exc.reason)
             raise
         finally:
             self.time_s += time.perf_counter() - t0
@@ -170,23 +251,40 @@ class Intake:
             first = int(torch.nonzero(~traj.valid)[0, 0])
             raise Rejected("infeasible", f"{bad} of {inst.batch_size} routes break the rules or do not finish "
                                          f"(first: instance {first})")
-        cost = traj.cost.to(batch.cost.dtype)
-        err = (batch.cost - cost).abs()
-        tol = COST_RTOL * cost.abs().clamp(min=1.0)
-        if bool((err > tol).any()):
-            i = int(torch.argmax(err - tol))
-            raise Rejected("cost_mismatch", f"claimed cost {float(batch.cost[i]):.6g} for a route of length "
-                                            f"{float(cost[i]):.6g} (instance {i})")
-        if batch.baseline_cost is not None:
-            low, high = cost_bounds(inst, bound)
-            bl = batch.baseline_cost
-            out = (bl < low * (1 - COST_RTOL) - COST_RTOL) | (bl > high * (1 + COST_RTOL) + COST_RTOL)
-            if bool(out.any()):
-                i = int(torch.nonzero(out)[0, 0])
-                raise Rejected("baseline_range", f"baseline cost {float(bl[i]):.6g} outside "
-                                                 f"[{float(low[i]):.6g}, {float(high[i]):.6g}] (instance {i})")
+        cost = replayed_cost(batch.cost, traj.cost, "cost_mismatch", "cost")
         self._check_likelihood(batch)
-        return Admitted(replace(batch, cost=cost), traj)
+        return Admitted(replace(batch, cost=cost, **self._check_baseline(batch, bound)), traj)
+
+    def _check_baseline(self, batch: RolloutBatch, bound: int) -> dict[str, Any]:
+        """The batch's baseline claim verified (the fields to keep), or dropped when it is not of
+        the current baseline policy (the learner rolls out instead), or Rejected."""
+        if batch.baseline_cost is None or batch.baseline_actions is None:
+            return {}
+        ref = self.baseline()
+        if ref is None or ref.policy is None or batch.baseline_version != ref.version:
+            return {"baseline_cost": None, "baseline_actions": None, "baseline_version": None}
+        t0 = time.perf_counter()
+        dev = next(ref.policy.parameters()).device  # the batch is on the CPU, the policy where it trains
+        inst, acts = batch.inst.to(dev), batch.baseline_actions.to(dev)
+        if acts.shape[1] > bound:
+            raise Rejected("baseline_mismatch", f"baseline routes of {acts.shape[1]} steps; at most {bound} are "
+                                                "possible")
+        traj = replay(inst, acts)
+        if not bool(traj.valid.all()):
+            raise Rejected("baseline_mismatch", f"{int((~traj.valid).sum())} baseline routes break the rules or do "
+                                                "not finish")
+        cost = replayed_cost(batch.baseline_cost, traj.cost, "baseline_mismatch", "baseline cost")
+        uniforms = None if ref.decode == "greedy" else baseline_uniforms(batch.data_seed, inst.batch_size, bound,
+                                                                         acts.device)  # drawn as the actor did
+        with torch.no_grad():
+            own = ref.policy.own_choices(inst, acts, ref.decode, uniforms, traj)
+        if not bool(own.all()):
+            first = int(torch.nonzero(~own)[0, 0])
+            raise Rejected("baseline_mismatch", f"{int((~own).sum())} baseline routes are not the baseline policy's "
+                                                f"{ref.decode} episodes (first: instance {first})")
+        self.verified_baselines += 1
+        self.verify_s += time.perf_counter() - t0
+        return {"baseline_cost": cost}
 
     def _check_likelihood(self, batch: RolloutBatch) -> None:
         ll = batch.log_likelihood
@@ -218,12 +316,16 @@ class Intake:
 
     # ------------------------------------------------------------------ counters
     def to_dict(self) -> dict[str, Any]:
-        return {"rejected": dict(self.rejected), "duplicates": self.duplicates, "dropped_stale": self.stale,
-                "intake_s": self.time_s, "intake_calls": self.calls}
+        with self._lock:
+            rejected = dict(self.rejected)
+        return {"rejected": rejected, "duplicates": self.duplicates, "dropped_stale": self.stale,
+                "intake_s": self.time_s, "intake_calls": self.calls, "verified_baselines": self.verified_baselines,
+                "baseline_verify_s": self.verify_s}
 
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values())
+        with self._lock:
+            return sum(self.rejected.values())
 
     def restore(self, state: dict[str, Any]) -> None:
         self.rejected.update({str(k): int(v) for k, v in state.get("rejected", {}).items() if k in REASONS})
@@ -231,14 +333,17 @@ class Intake:
         self.stale = int(state.get("stale", 0))
 
 
-def cost_bounds(inst: Instances, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """[B] bounds on the cost of any feasible route: at least the farthest customer with demand
-    there and back; at most `steps` edges, none longer than twice the farthest node's distance from
-    the depot; both plus the fixed cost."""
-    r = (inst.locs - inst.locs[:, :1]).norm(dim=-1)
-    low = 2 * torch.where(inst.demand > 0, r, torch.zeros_like(r)).max(1).values
-    high = 2 * r.max(1).values * steps
-    return inst.with_fixed(low), inst.with_fixed(high)
+def replayed_cost(claimed: torch.Tensor, replayed: torch.Tensor, reason: str, what: str) -> torch.Tensor:
+    """The replayed costs (as the claim's dtype and device), or Rejected(reason) naming the first
+    instance whose claim differs beyond the wire's float32 rounding."""
+    cost = replayed.to(claimed.dtype).to(claimed.device)
+    err = (claimed - cost).abs()
+    tol = COST_RTOL * cost.abs().clamp(min=1.0)
+    if bool((err > tol).any()):
+        i = int(torch.argmax(err - tol))
+        raise Rejected(reason, f"claimed {what} {float(claimed[i]):.6g} for a route of length {float(cost[i]):.6g} "
+                               f"(instance {i})")
+    return cost
 
 
 def likelihood_floor(cfg: Config, inst: Instances, steps: int) -> float:

@@ -60,8 +60,9 @@ def rollout_batch(split: bool = True) -> RolloutBatch:
     inst = generate(cfg.problem, 8, 5)
     with torch.no_grad():
         roll = policy.decode(inst, "sample", torch.Generator().manual_seed(1))
-        bl = policy.eval().decode(inst, "greedy").cost
-    return RolloutBatch("a0", 77, 3, 12, 2, inst, roll.actions, roll.cost, roll.log_likelihood, bl, 99)
+        bl = policy.eval().decode(inst, "greedy")
+    return RolloutBatch("a0", 77, 3, 12, 2, inst, roll.actions, roll.cost, roll.log_likelihood, bl.cost, 99,
+                        bl.actions)
 
 
 SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -25,6 +26,16 @@ from common.config import Config
 from common.device import autocast_dtype
 from common.model.attention import EncoderLayer
 from common.vrp.env import Instances, Trajectory, VRPState, as_sets, replay
+
+
+class DecodeTimeout(Exception):
+    """decode() ran past the policy's `deadline` (launch.eval's --time-limit)."""
+
+
+CHOICE_TOL = 1e-3
+"""How far a route's step may be from the policy's own choice and still count as it
+(`AttentionModel.own_choices`): float rounding of another process, another batch shape or another
+CPU kind is ~1e-6; a route that deviates only within this margin gains nothing measurable."""
 
 
 @dataclass
@@ -97,6 +108,7 @@ class AttentionModel(nn.Module):
         self.project_dynamic = nn.Linear(1, 2 * hk + d, bias=False) if self.dynamic else None
         self.project_out = nn.Linear(hk, d, bias=False)
         self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
+        self.deadline: float | None = None  # time.monotonic() after which decode() raises DecodeTimeout
         self.precision = cfg.train.precision  # fp32, bf16 or auto (resolved for the device the model is on)
 
     @property
@@ -219,9 +231,12 @@ class AttentionModel(nn.Module):
         return logits.masked_fill(~feasible, float("-inf"))
 
     def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
-               h: Tensor | None = None, first: Tensor | None = None) -> Rollout:
+               h: Tensor | None = None, first: Tensor | None = None, uniforms: Tensor | None = None) -> Rollout:
         """Construct routes step by step. mode: `greedy` or `sample`. `first` [B]: the first node
-        to visit, forced (its log-probability counted) where the mask allows it, else the mode's."""
+        to visit, forced (its log-probability counted) where the mask allows it, else the mode's.
+        `uniforms` [B, T >= max_steps] (sample): step t draws by inverse CDF from uniforms[:, t]
+        instead of `generator`, so that a route can be checked to be the policy's own draw from
+        those numbers (`own_choices`)."""
         if mode not in ("greedy", "sample"):
             raise ValueError(f"decode mode must be greedy or sample, got {mode!r}")
         if h is None:
@@ -234,11 +249,15 @@ class AttentionModel(nn.Module):
         while not state.all_finished():
             if state.steps >= limit:
                 raise RuntimeError("decoder exceeded the episode-length bound (env bug)")
+            if self.deadline is not None and time.monotonic() > self.deadline:
+                raise DecodeTimeout(f"decoding stopped at step {state.steps} of at most {limit}: past the deadline")
             feas = state.feasible()
             logits = self.next_logits(cache, state, feas, step)
             logp = torch.log_softmax(logits, -1)
             if mode == "greedy":
                 a = logp.argmax(-1)
+            elif uniforms is not None:
+                a = inverse_cdf(logp.exp(), uniforms[:, state.steps])
             else:
                 a = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(1)
             if first is not None and state.steps == 0:
@@ -262,6 +281,12 @@ class AttentionModel(nn.Module):
         """
         if traj is None:
             traj = replay(inst, actions)
+        logp = self._teacher_logp(inst, traj, h).gather(2, actions[:, :, None]).squeeze(2)
+        ll = logp.sum(1)
+        return torch.where(traj.valid, ll, torch.full_like(ll, float("-inf")))
+
+    def _teacher_logp(self, inst: Instances, traj: Trajectory, h: Tensor | None) -> Tensor:
+        """Log-probabilities [B, T, N] of every node at every step of replayed routes (one pass)."""
         if h is None:
             h = self.encode(inst)
         cache = self.precompute(h)
@@ -269,9 +294,40 @@ class AttentionModel(nn.Module):
         with self._amp():
             logits = self._step_logits(cache, traj.current, traj.load_left / cap,
                                        traj.remaining / cap[:, :, None], traj.feasible)
-        logp = torch.log_softmax(logits, -1).gather(2, actions[:, :, None]).squeeze(2)
-        ll = logp.sum(1)
-        return torch.where(traj.valid, ll, torch.full_like(ll, float("-inf")))
+        return torch.log_softmax(logits, -1)
+
+    @torch.no_grad()
+    def own_choices(self, inst: Instances, actions: Tensor, mode: str, uniforms: Tensor | None = None,
+                    traj: Trajectory | None = None, tol: float = CHOICE_TOL) -> Tensor:
+        """[B] bool: whether each route is this policy's own decode of its instance, checked in one
+        teacher-forced pass (no step loop): for `greedy`, every action a most probable node (within
+        `tol` in log-probability: another process's float rounding); for `sample` with `uniforms`
+        (`decode`'s), every action the inverse-CDF draw of that step's number (the number within
+        `tol` of the action's CDF interval). Routes that break the env's rules are False."""
+        if mode not in ("greedy", "sample") or (mode == "sample" and uniforms is None):
+            raise ValueError(f"own_choices needs greedy, or sample with uniforms; got {mode!r}")
+        was = self.training
+        self.eval()
+        try:
+            if traj is None:
+                traj = replay(inst, actions)
+            logp = self._teacher_logp(inst, traj, None)
+        finally:
+            self.train(was)
+        t = actions.shape[1]
+        mine = logp.gather(2, actions[:, :, None]).squeeze(2)  # [B, T]
+        if mode == "greedy":
+            ok = mine >= logp.max(-1).values - tol
+        else:
+            assert uniforms is not None
+            p = logp.exp()
+            cdf = p.cumsum(-1)
+            hi = cdf.gather(2, actions[:, :, None]).squeeze(2)
+            lo = hi - mine.exp()
+            u = uniforms[:, :t].to(cdf.dtype) * cdf[:, :, -1]
+            ok = (u >= lo - tol) & (u <= hi + tol)
+        # steps after a route's return are padding: the depot, the only feasible node, passes both
+        return traj.valid & ok.all(1)
 
     @torch.no_grad()
     def best_of(self, inst: Instances, k: int, generator: torch.Generator | None = None,
@@ -289,6 +345,14 @@ class AttentionModel(nn.Module):
             done += r
         assert best is not None
         return best
+
+
+def inverse_cdf(p: Tensor, u: Tensor) -> Tensor:
+    """[B] the node whose CDF interval holds u [B] in [0, 1) scaled to p's total (p [B, N] >= 0):
+    never a node of probability 0."""
+    cdf = p.cumsum(-1)
+    a = torch.searchsorted(cdf, (u.to(cdf.dtype) * cdf[:, -1])[:, None], right=True).squeeze(1)
+    return a.clamp(max=p.shape[-1] - 1)
 
 
 @torch.no_grad()

@@ -114,6 +114,17 @@ def actor_data_seed(run_seed: int, actor: str, incarnation: int, seq: int) -> in
     return stream_seed(run_seed, Stream.ACTOR_DATA, zlib.crc32(actor.encode()), incarnation, seq)
 
 
+def baseline_uniforms(data_seed: int, batch: int, steps: int, device: str | torch.device = "cpu") -> torch.Tensor:
+    """[batch, steps] the numbers in [0, 1) that the sampled baseline episodes of the batch of
+    `data_seed` are drawn from (inverse CDF, `AttentionModel.decode(uniforms=...)`), wherever they
+    are decoded: an actor's claim is then checkable by the learner (`own_choices`), and the
+    learner's own rollout of a batch gives the same episodes. `steps`: always `max_steps` of the
+    batch (the draw fills rows first, so another width gives other numbers). Drawn on the CPU: the
+    same anywhere."""
+    g = torch.Generator().manual_seed(stream_seed(data_seed, Stream.BASELINE_SAMPLE))
+    return torch.rand(batch, steps, generator=g).to(device)
+
+
 def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -> Instances:
     """The training batch of data seed `seed`, as every actor samples it and the intake redraws it:
     `train.batch_size` instances of the run's distribution, or, with the `group` baseline,

@@ -25,6 +25,7 @@ import hmac
 import logging
 import os
 import secrets
+import time
 
 from common.errors import ConfigError
 from common.wire.messages import WireError
@@ -34,6 +35,8 @@ log = logging.getLogger(__name__)
 
 ENV = "QROUTE_RUN_SECRET"
 MAGIC = b"QRA1"
+QUERY = "query:"  # prefixed to the key a query token is sealed for: never a message's own tag
+QUERY_WINDOW_S = 300.0
 TAG_BYTES = 32
 TRAILER = len(MAGIC) + TAG_BYTES
 
@@ -98,6 +101,23 @@ class RunAuth:
         if self._secret is None:
             return body
         return body + MAGIC + self._tag(key, body)
+
+    def query_token(self, key: str) -> bytes:
+        """The payload of a query on `key`: the time, sealed (empty without a secret). A role that
+        answers with what only the run may read (weights, configuration, statistics) checks it."""
+        return self.seal(QUERY + key, time.time_ns().to_bytes(8, "big")) if self.enabled else b""
+
+    def check_query(self, key: str, payload: bytes | None) -> None:
+        """WireError unless `payload` is a `query_token` for `key` made within QUERY_WINDOW_S of now
+        (either way: clocks of two hosts differ). Without a secret every query passes."""
+        if not self.enabled:
+            return
+        body = self.open(QUERY + key, payload or b"")
+        if len(body) != 8:
+            raise WireError("query: not a query token")
+        age = abs(time.time_ns() - int.from_bytes(body, "big")) / 1e9
+        if age > QUERY_WINDOW_S:
+            raise WireError(f"query: a token {age:.0f} s from now (a replay, or a clock far off)")
 
     def open(self, key: str, payload: bytes) -> bytes:
         """The body of a payload received on `key`; WireError when its tag is missing or wrong."""

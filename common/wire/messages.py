@@ -13,7 +13,7 @@ tag around the payload (common/wire/auth.py).
 - :class:`AckMessage`: the learner's acknowledgements `{actor:incarnation: last sequence number
   handled}` after each batch, which actors use for flow control.
 - :class:`RolloutBatch`: the instances an actor sampled and their data seed, the routes, costs,
-  baseline costs, the actor's log-likelihoods, the policy and baseline versions, the actor id,
+  baseline episodes' routes and costs, the actor's log-likelihoods, the policy and baseline versions, the actor id,
   its incarnation and a sequence number.
 - :class:`QpuJob`: one layer's quantum-head angles for the QPU gateway, with layout, orientation,
   shots, a deadline and the asking client's id.
@@ -211,8 +211,19 @@ class RolloutBatch:
     actions: Tensor  # [B, T] long
     cost: Tensor  # [B]
     log_likelihood: Tensor  # [B] under the actor's policy version
-    baseline_cost: Tensor | None  # [B] greedy cost of the baseline policy, or None
+    baseline_cost: Tensor | None  # [B] cost of the baseline policy's episodes, or None
     data_seed: int = -1
+    baseline_actions: Tensor | None = None  # [B, T'] the baseline episodes' routes (with baseline_cost)
+
+    @staticmethod
+    def max_bytes(batch: int, nodes: int, loads_per_customer: int = 16) -> int:
+        """An upper bound on the encoded size of a batch of `batch` instances of `nodes` nodes whose
+        customers need at most `loads_per_customer` vehicle loads each (`max_steps`): the learner
+        drops a larger payload before copying it."""
+        steps = 2 * (nodes - 1) * (1 + loads_per_customer) + 2
+        action = 2 if nodes < 32000 else 4
+        per_instance = nodes * (8 + 4) + 4 * 5 + 2 * steps * action  # locs, demand; scalars; both routes
+        return 4096 + batch * (per_instance + 64)  # the map's keys and tensor headers
 
     @property
     def source(self) -> tuple[str, int]:
@@ -229,7 +240,8 @@ class RolloutBatch:
             return None if t is None else t.to(device)
 
         return replace(self, inst=self.inst.to(device), actions=self.actions.to(device), cost=self.cost.to(device),
-                       log_likelihood=self.log_likelihood.to(device), baseline_cost=move(self.baseline_cost))
+                       log_likelihood=self.log_likelihood.to(device), baseline_cost=move(self.baseline_cost),
+                       baseline_actions=move(self.baseline_actions))
 
     def encode(self) -> bytes:
         msg = {"schema": SCHEMA, "type": "rollout", "actor": self.actor, "incarnation": self.incarnation,
@@ -241,6 +253,9 @@ class RolloutBatch:
                "cost": pack_tensor(self.cost.float()), "log_likelihood": pack_tensor(self.log_likelihood.float()),
                "baseline_cost": None if self.baseline_cost is None else pack_tensor(self.baseline_cost.float()),
                "fixed_cost": None if self.inst.fixed_cost is None else pack_tensor(self.inst.fixed_cost.float())}
+        if self.baseline_actions is not None:
+            msg["baseline_actions"] = pack_tensor(self.baseline_actions.to(torch.int16 if self.inst.num_nodes < 32000
+                                                                      else torch.int32))
         return msgpack.packb(msg, use_bin_type=True)
 
     @classmethod
@@ -263,6 +278,8 @@ class RolloutBatch:
         cost = unpack_tensor(obj.get("cost"), "rollout.cost")
         ll = unpack_tensor(obj.get("log_likelihood"), "rollout.log_likelihood")
         bl = None if obj.get("baseline_cost") is None else unpack_tensor(obj["baseline_cost"], "rollout.baseline_cost")
+        bla = obj.get("baseline_actions")
+        bla = None if bla is None else unpack_tensor(bla, "rollout.baseline_actions").long()
         fixed = obj.get("fixed_cost")
         fixed = None if fixed is None else unpack_tensor(fixed, "rollout.fixed_cost").float()
         if locs.dim() != 3 or locs.shape[2] != 2 or locs.shape[0] == 0 or locs.shape[1] < 2:
@@ -283,13 +300,16 @@ class RolloutBatch:
             (bool((capacity > 0).all()), "non-positive capacity"),
             (actions.shape[1] >= 1, "empty routes"),
             (actions.numel() == 0 or (int(actions.min()) >= 0 and int(actions.max()) < n), "action out of range"),
+            ((bla is None) == (bl is None), "baseline_cost without baseline_actions or the reverse"),
+            (bla is None or (bla.dim() == 2 and bla.shape[0] == b and bla.shape[1] >= 1), "baseline_actions shape"),
+            (bla is None or (int(bla.min()) >= 0 and int(bla.max()) < n), "baseline action out of range"),
             (bool((ll <= 1e-4).all()), "positive log-likelihood"),
         ]
         for ok, what in checks:
             if not ok:
                 raise WireError(f"rollout: {what}")
         inst = Instances(locs, demand, capacity, split, fixed)
-        return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, data_seed)
+        return cls(actor, inc, seq, pv, bv, inst, actions, cost, ll, bl, data_seed, bla)
 
 
 # ---------------------------------------------------------------------------- QPU gateway

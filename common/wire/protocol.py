@@ -33,10 +33,10 @@ class Stream(IntEnum):
     HELD = 2  # the t-test baseline's held sets, drawn afresh after each update
     INIT = 3  # model initialisation
     CALIB = 4  # the batch-norm calibration batch
-    BASELINE_SAMPLE = 5  # the learner's sampling of baseline episodes (train.baseline_decode = sample)
+    BASELINE_SAMPLE = 5  # the numbers a batch's sampled baseline episodes are drawn from: (data seed)
     ACTOR_DATA = 10  # an actor's batches: (actor, incarnation, seq)
     ACTOR_SAMPLE = 11  # an actor's sampling generator
-    ACTOR_BASELINE_SAMPLE = 12  # an actor's sampling of baseline episodes: (actor, incarnation)
+    ACTOR_BASELINE_SAMPLE = 12  # retired: actors draw baseline episodes from BASELINE_SAMPLE (checkable)
     TEST = 77  # benchmarks/quality.py's test instances
     IMITATION = 78  # benchmarks/imitation_study.py's teacher instances
     EVAL = 99  # launch.eval's random instances of a preset

@@ -57,6 +57,31 @@ class Tls:
         return self
 
 
+MAX_MESSAGE_BYTES = 64 << 20
+"""The largest message a session receives, far above a weights message (2.8 MB for the Kool model)
+and a rollout batch (`RolloutBatch.max_bytes`); Zenoh's default is 1 GiB."""
+MAX_SESSIONS = 256  # open sessions a role accepts (a run's actors, gateway and monitors); Zenoh's: 1,000
+MAX_PENDING = 32  # sessions being opened at once; Zenoh's: 100
+
+
+def _base_config(config_file: str | None) -> zenoh.Config:
+    """The user's --zenoh-config (its own limits), else Zenoh's defaults with the project's limits
+    (Zenoh's own: 1 GiB messages, 1,000 sessions)."""
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise ConfigError(f"zenoh config file {config_file} not found")
+        try:
+            return zenoh.Config.from_file(str(path))
+        except Exception as exc:
+            raise ConfigError(f"zenoh config file {config_file}: {exc}") from None
+    cfg = zenoh.Config()
+    cfg.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    cfg.insert_json5("transport/unicast/max_sessions", str(MAX_SESSIONS))
+    cfg.insert_json5("transport/unicast/accept_pending", str(MAX_PENDING))
+    return cfg
+
+
 def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer",
                 config_file: str | None = None, tls: Tls | None = None, acl: str | None = None) -> zenoh.Config:
     """A zenoh.Config: `mode`, multicast scouting off, the given endpoints (none: listen on a
@@ -64,16 +89,7 @@ def make_config(listen: Sequence[str] = (), connect: Sequence[str] = (), mode: s
     `tls`, the access control block of the JSON5 file `acl`."""
     if mode not in ("peer", "client", "router"):
         raise ConfigError(f"bad zenoh mode {mode!r} (peer, client or router)")
-    if config_file:
-        path = Path(config_file)
-        if not path.is_file():
-            raise ConfigError(f"zenoh config file {config_file} not found")
-        try:
-            cfg = zenoh.Config.from_file(str(path))
-        except Exception as exc:
-            raise ConfigError(f"zenoh config file {config_file}: {exc}") from None
-    else:
-        cfg = zenoh.Config()
+    cfg = _base_config(config_file)
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     listen = check_endpoints(listen, "listen")

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
-from common.model.policy import AttentionModel
+from common.model.policy import AttentionModel, max_steps
 from common.vrp import generate
+from common.vrp.generate import baseline_uniforms
 from learner.baselines import ExponentialBaseline, RolloutBaseline, WarmupBaseline, paper_rule, ttest_rule
 from learner.reinforce import learning_rate, reinforce_loss
 from tests.helpers import small_config
@@ -110,9 +112,11 @@ def test_reinforce_loss_and_schedule() -> None:
     assert learning_rate(cfg, 90) == learning_rate(cfg, 500) == cfg.lr * cfg.lr_decay**90
 
 
-def test_sampled_baseline_episodes_come_from_the_baseline_policy_on_their_own_stream() -> None:
+def test_sampled_baseline_episodes_come_from_the_baseline_policy_and_the_batchs_numbers() -> None:
     """train.baseline_decode = sample (the paper): each episode's baseline is one route sampled from
-    the baseline policy with the baseline's own generator; its state resumes the stream."""
+    the baseline policy by inverse CDF from the numbers of the batch's data seed
+    (`baseline_uniforms`): the same episodes wherever they are decoded, and a state that needs no
+    generator to resume."""
     cfg = small_config("paper")
     assert cfg.train.baseline_decode == "sample"
     torch.manual_seed(0)
@@ -122,18 +126,20 @@ def test_sampled_baseline_episodes_come_from_the_baseline_policy_on_their_own_st
     def held(k: int):
         return generate(cfg.problem, 64, 100 + k)
 
-    bl = RolloutBaseline(policy, "paper", held, decode="sample", sampler=torch.Generator().manual_seed(5))
-    ref = bl.policy.decode(inst, "sample", torch.Generator().manual_seed(5)).cost
+    bl = RolloutBaseline(policy, "paper", held, decode="sample")
+    u = baseline_uniforms(5, 32, max_steps(inst))
+    ref = bl.policy.decode(inst, "sample", uniforms=u)
     cost = torch.full((32,), 1e9)
-    got = bl.from_rollout(inst, cost, None)
-    assert torch.equal(got, ref) and bl.win_share() == 0.0
+    got = bl.from_rollout(inst, cost, None, data_seed=5)
+    assert torch.equal(got, ref.cost) and bl.win_share() == 0.0
+    assert bool(bl.policy.own_choices(inst, ref.actions, "sample", u).all())
     assert not torch.equal(got, bl.greedy_costs(bl.policy, inst))  # not the greedy routes
-    state = bl.state_dict()
-    nxt = bl.episode_costs(inst)
-    other = RolloutBaseline(AttentionModel(cfg), "paper", held, decode="sample",
-                            sampler=torch.Generator().manual_seed(99))
-    other.load_state_dict(state)
-    assert torch.equal(other.episode_costs(inst), nxt)  # weights and sampler state restored
+    assert not torch.equal(bl.episode_costs(inst, 6), got)  # another batch, other numbers
+    with pytest.raises(ValueError, match="data seed"):
+        bl.episode_costs(inst)
+    other = RolloutBaseline(AttentionModel(cfg), "paper", held, decode="sample")
+    other.load_state_dict(bl.state_dict())
+    assert torch.equal(other.episode_costs(inst, 5), got)  # the weights restored, nothing else needed
 
 
 def test_paper_presets_follow_the_paper() -> None:

@@ -8,6 +8,7 @@ right or wrong shape), not only random bytes."""
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import replace
 from typing import Any
@@ -23,14 +24,15 @@ from actors.worker import Actor, ActorOptions
 from common.model.policy import AttentionModel, max_steps
 from common.quantum.remote import GatewayClient, GatewayError, _Replies
 from common.vrp import generate
-from common.vrp.generate import actor_data_seed
+from common.vrp.generate import actor_data_seed, baseline_uniforms
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
 from learner.core import LearnerCore, Rollout
-from learner.intake import Intake, cost_bounds, likelihood_floor
+from learner.intake import BaselineRef, Intake, likelihood_floor
 from qpu_gateway.backends import make_backend
-from qpu_gateway.service import Gateway
+from qpu_gateway.jobs import circuit_count
+from qpu_gateway.service import Gateway, job_work
 from qpu_gateway.topology import load_chip
 from tests.helpers import small_config
 
@@ -45,6 +47,7 @@ def _cfg(preset: str = "kool-cvrp20"):
 
 CFG = _cfg()
 POLICY = AttentionModel(CFG)
+BASELINE = copy.deepcopy(POLICY).eval()  # frozen: never in train mode (which moves norm statistics)
 
 
 def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int = 0,
@@ -55,8 +58,9 @@ def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int
     inst = generate(cfg.problem, cfg.train.batch_size, seed)
     with torch.no_grad():
         roll = policy.train().decode(inst, "sample", torch.Generator().manual_seed(seq))
-        bl = policy.eval().decode(inst, "greedy").cost
-    return RolloutBatch("a0", 11, seq, version, 0, inst, roll.actions, roll.cost, roll.log_likelihood, bl, seed)
+        bl = BASELINE.decode(inst, "greedy")
+    return RolloutBatch("a0", 11, seq, version, 0, inst, roll.actions, roll.cost, roll.log_likelihood, bl.cost, seed,
+                        bl.actions)
 
 
 def admit(intake: Intake, batch: RolloutBatch | bytes, key: str = KEY, version: int = 0, seal: bool = True) -> str:
@@ -70,9 +74,14 @@ def with_field(batch: RolloutBatch, name: str, value: Any) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
+def baseline_ref() -> BaselineRef:
+    """The learner's baseline as the intake sees it: BASELINE at baseline version 0, greedy."""
+    return BaselineRef(BASELINE, 0, "greedy")
+
+
 @pytest.fixture
 def intake() -> Intake:
-    return Intake(CFG, AUTH, max_lag=4)
+    return Intake(CFG, AUTH, max_lag=4, baseline=baseline_ref)
 
 
 def test_a_genuine_batch_is_accepted_with_the_replayed_cost(intake: Intake) -> None:
@@ -105,6 +114,17 @@ def _full(b: RolloutBatch, v: float) -> torch.Tensor:
     return torch.full((b.inst.batch_size,), v)
 
 
+def _one_baseline_route_swapped(b: RolloutBatch) -> RolloutBatch:
+    """Instance 3's baseline route replaced by its sampled route (a real route, its real cost)."""
+    t = max(b.actions.shape[1], b.baseline_actions.shape[1])
+    acts = torch.nn.functional.pad(b.baseline_actions, (0, t - b.baseline_actions.shape[1]))
+    acts[3] = torch.nn.functional.pad(b.actions[3], (0, t - b.actions.shape[1]))
+    cost = b.baseline_cost.clone()
+    cost[3] = b.cost[3]
+    assert not torch.equal(acts[3, :b.baseline_actions.shape[1]], b.baseline_actions[3])
+    return replace(b, baseline_actions=acts, baseline_cost=cost)
+
+
 # case: (expected reason, payload from the genuine batch b, key, seal with the run secret)
 HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
     "data_seed_string": ("garbled", lambda b: with_field(b, "data_seed", "x"), KEY, True),
@@ -126,9 +146,18 @@ HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
                                                                                       b.seq)), KEY, True),
     "cost_3e38": ("cost_mismatch", lambda b: replace(b, cost=_full(b, 3e38)), KEY, True),
     "cost_minus_1000": ("cost_mismatch", lambda b: replace(b, cost=_full(b, -1000.0)), KEY, True),
-    "baseline_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 3e38)), KEY, True),
-    "baseline_minus_3e38": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, -3e38)), KEY, True),
-    "baseline_zero": ("baseline_range", lambda b: replace(b, baseline_cost=_full(b, 0.0)), KEY, True),
+    "baseline_3e38": ("baseline_mismatch", lambda b: replace(b, baseline_cost=_full(b, 3e38)), KEY, True),
+    "baseline_minus_3e38": ("baseline_mismatch", lambda b: replace(b, baseline_cost=_full(b, -3e38)), KEY, True),
+    "baseline_zero": ("baseline_mismatch", lambda b: replace(b, baseline_cost=_full(b, 0.0)), KEY, True),
+    # an insider's baselines: twice the true cost of the true routes; or real, feasible routes with
+    # their true costs that are not the baseline policy's (its own sampled ones; one route changed)
+    "baseline_twice": ("baseline_mismatch", lambda b: replace(b, baseline_cost=2 * b.baseline_cost), KEY, True),
+    "baseline_not_greedy": ("baseline_mismatch", lambda b: replace(b, baseline_cost=b.cost,
+                                                                   baseline_actions=b.actions), KEY, True),
+    "baseline_one_route_swapped": ("baseline_mismatch", lambda b: _one_baseline_route_swapped(b), KEY, True),
+    "baseline_infeasible": ("baseline_mismatch", lambda b: replace(b, baseline_actions=torch.zeros_like(
+        b.baseline_actions)), KEY, True),
+    "baseline_without_routes": ("garbled", lambda b: with_field(b, "baseline_actions", None), KEY, True),
     "likelihood_minus_1e9": ("likelihood_range", lambda b: replace(b, log_likelihood=_full(b, -1e9)), KEY, True),
     "random_routes": ("infeasible", lambda b: replace(b, actions=torch.randint(
         0, b.inst.num_nodes, b.actions.shape, generator=torch.Generator().manual_seed(0)), cost=_full(b, -1000.0)),
@@ -161,16 +190,53 @@ def test_staleness_and_future_versions(intake: Intake) -> None:
     assert intake.stale == 2
 
 
-def test_cost_bounds_hold_for_every_genuine_route() -> None:
-    """The baseline and likelihood ranges are never tighter than real routes: sampled and greedy
-    costs, and the sampled routes' log-likelihoods, lie inside."""
+def test_genuine_log_likelihoods_lie_above_the_floor() -> None:
+    """The likelihood range is never tighter than real routes."""
     for seq in range(4):
         b = genuine(seq)
-        low, high = cost_bounds(b.inst, max_steps(b.inst))
-        for c in (b.cost, b.baseline_cost):
-            assert bool((c >= low - 1e-5).all()) and bool((c <= high).all())
         ll_low = likelihood_floor(CFG, b.inst, b.actions.shape[1])
         assert bool((b.log_likelihood <= 0).all()) and bool((b.log_likelihood >= ll_low).all())
+
+
+def test_baseline_claims_are_verified_or_dropped(intake: Intake) -> None:
+    """A claim at the current baseline version is checked and kept (the replayed cost); one of
+    another version, or while the baseline uses no rollout, is dropped for the learner to roll out."""
+    b = genuine(6)
+    v = intake.admit(AUTH.seal(KEY, b.encode()), KEY, 0)
+    assert v.outcome == "accepted" and v.admitted is not None and intake.verified_baselines == 1
+    assert torch.allclose(v.admitted.batch.baseline_cost, b.baseline_cost, rtol=1e-6)
+    old = replace(genuine(7), baseline_version=3, baseline_cost=3 * genuine(7).baseline_cost)
+    v = intake.admit(AUTH.seal(KEY, old.encode()), KEY, 0)
+    assert v.outcome == "accepted" and v.admitted is not None
+    assert v.admitted.batch.baseline_cost is None and v.admitted.batch.baseline_version is None
+    none = Intake(CFG, AUTH, max_lag=4)  # no rollout baseline: nothing to check against
+    v = none.admit(AUTH.seal(KEY, replace(b, baseline_cost=2 * b.baseline_cost).encode()), KEY, 0)
+    assert v.outcome == "accepted" and v.admitted is not None and v.admitted.batch.baseline_cost is None
+    assert intake.verified_baselines == 1
+
+
+def test_sampled_baseline_episodes_are_checked_against_the_learners_numbers() -> None:
+    """The paper's sampled baseline: episodes drawn from the data seed's numbers pass, the same
+    policy's episodes drawn from other numbers (an actor picking its luckiest draws) do not."""
+    cfg = small_config("paper")
+    assert cfg.train.baseline_decode == "sample"
+    torch.manual_seed(1)
+    policy = AttentionModel(cfg).eval()
+    intake = Intake(cfg, AUTH, max_lag=4, baseline=lambda: BaselineRef(policy, 0, "sample"))
+    seed = actor_data_seed(cfg.train.seed, "a0", 11, 0)
+    inst = generate(cfg.problem, cfg.train.batch_size, seed)
+    with torch.no_grad():
+        roll = policy.decode(inst, "sample", torch.Generator().manual_seed(0))
+        u = baseline_uniforms(seed, inst.batch_size, max_steps(inst))
+        own = policy.decode(inst, "sample", uniforms=u)
+        other = policy.decode(inst, "sample", uniforms=torch.rand(u.shape, generator=torch.Generator().manual_seed(9)))
+
+    def batch(bl) -> RolloutBatch:
+        return RolloutBatch("a0", 11, 0, 0, 0, inst, roll.actions, roll.cost, roll.log_likelihood, bl.cost, seed,
+                            bl.actions)
+
+    assert admit(intake, batch(other)) == "baseline_mismatch"
+    assert admit(intake, batch(own)) == "accepted" and intake.verified_baselines == 1
 
 
 # --------------------------------------------------------------------------- fuzzing: rollouts
@@ -182,13 +248,17 @@ def _learner() -> tuple[LearnerCore, Intake]:
     if not _LEARNER:
         core = LearnerCore(CFG)
         core.begin_epoch()
-        _LEARNER.append((core, Intake(CFG, AUTH, max_lag=CFG.train.max_policy_lag)))
+        frozen = core.baseline.frozen_policy()
+        assert frozen is not None
+        frozen.load_state_dict(BASELINE.state_dict())  # the genuine batches' baseline policy
+        _LEARNER.append((core, Intake(CFG, AUTH, max_lag=CFG.train.max_policy_lag, baseline=core.baseline_ref)))
     return _LEARNER[0]
 
 
 _GENUINE = genuine(5)
 _FIELDS = ["actor", "incarnation", "seq", "policy_version", "baseline_version", "data_seed", "split", "locs",
-           "demand", "capacity", "actions", "cost", "log_likelihood", "baseline_cost", "fixed_cost", "schema", "type"]
+           "demand", "capacity", "actions", "cost", "log_likelihood", "baseline_cost", "baseline_actions", "fixed_cost",
+           "schema", "type"]
 _FLOATS = st.sampled_from([math.nan, math.inf, -math.inf, 3e38, -3e38, 1e-45, 0.0, -1.0, 1e6])
 _INTS = st.sampled_from([-1, 0, 1, 2, (1 << 63) - 1, 1 << 63, (1 << 64) - 1, -(1 << 63)])
 
@@ -241,6 +311,9 @@ class _Payload:
 
     def to_bytes(self) -> bytes:
         return self._d
+
+    def __len__(self) -> int:
+        return len(self._d)
 
 
 class _Sample:
@@ -439,11 +512,11 @@ def test_the_largest_legal_job_is_refused_within_its_budget() -> None:
 
 
 def test_one_client_cannot_take_the_whole_gateway() -> None:
-    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), max_job_work=10_000, max_pending_work=20_000,
-                 client_share=0.5)
-    job = _job(2, 5, 0, client="greedy")  # 2 x 25 x 2 settings = 100 circuits x 1: work 100
-    work = 100
-    first = [gw.submit(replace(job, job_id=f"g{i}")) for i in range(10_000 // work)]
+    job = _job(2, 5, 0, client="greedy")  # 2 x 25 x 2 settings = 100 circuits, no shots
+    work = job_work(100, 0)
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), max_job_work=100 * work,
+                 max_pending_work=200 * work, client_share=0.5)
+    first = [gw.submit(replace(job, job_id=f"g{i}")) for i in range(100)]
     assert all(p.reply is None for p in first)
     over = gw.submit(replace(job, job_id="g-over"))
     assert over.reply is not None and over.reply.error.startswith("busy: client greedy")
@@ -451,6 +524,55 @@ def test_one_client_cannot_take_the_whole_gateway() -> None:
     assert other.reply is None  # another client still gets in
     gw.process([gw._queue.get_nowait() for _ in range(gw._queue.qsize())])
     assert gw.pending_work == 0 and all(p.reply is not None and p.reply.ok for p in [*first, other])
+
+
+def test_work_is_priced_per_circuit_and_per_shot_and_replays_are_refused() -> None:
+    """shots = 1 is not nearly free: a job of many one-shot circuits is over budget as one of few
+    circuits with many shots is; a job asked again (a captured payload) gets a replay error and
+    costs its client's share nothing."""
+    budget = job_work(1000, 500)
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), max_job_work=budget)
+    many = _job(8, 12, 1, job_id="many")  # 8 heads x 144 pairs x 2 settings: 2,304 circuits of one shot
+    assert circuit_count(many) == 2304 and job_work(2304, 1) > budget
+    p = gw.submit(many)
+    assert p.reply is not None and p.reply.error.startswith("over budget") and gw.counters.over_budget == 1
+    ok = _job(1, 3, 100, job_id="once", client="c")
+    q = _Query(JOBS, AUTH.seal(JOBS, ok.encode()))
+    gw.auth = AUTH
+    gw.on_query(q)
+    again = _Query(JOBS, AUTH.seal(JOBS, ok.encode()))  # the same sealed job, replayed
+    gw.on_query(again)
+    rep = QpuReply.decode(AUTH.open(JOBS, again.replies[0]))
+    assert not rep.ok and rep.error.startswith("replay: job once of client c") and gw.counters.replays == 1
+    assert gw.client_work == {"c": job_work(circuit_count(ok), 100)}  # only the first holds a share
+    gw.process([gw._queue.get_nowait()])
+    assert QpuReply.decode(AUTH.open(JOBS, q.replies[0])).ok and gw.pending_work == 0
+
+
+def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulating backend runs a batch in chunks of CHUNK_CIRCUITS: a job whose deadline passes
+    during the first chunk is answered 'timeout' and none of its circuits are in a later chunk."""
+    import qpu_gateway.service as service
+
+    monkeypatch.setattr(service, "CHUNK_CIRCUITS", 64)
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    chunks: list[set[int]] = []
+    run = gw.backend.run_tasks
+
+    def spy(tasks, *args, **kw):
+        chunks.append({t.job for t in tasks})
+        if len(chunks) == 1:
+            late.job = replace(late.job, deadline_ms=1e-3)  # passes while the first chunk runs
+        return run(tasks, *args, **kw)
+
+    gw.backend.run_tasks = spy  # type: ignore[method-assign]
+    late = gw.submit(_job(4, 6, 50, job_id="late"))
+    fine = gw.submit(_job(4, 6, 50, job_id="fine"))
+    gw.process([gw._queue.get_nowait(), gw._queue.get_nowait()])
+    assert len(chunks) > 2 and 0 in chunks[0]
+    assert all(0 not in c for c in chunks[1:])  # the late job left the later chunks
+    assert late.reply is not None and late.reply.error.startswith("timeout")
+    assert fine.reply is not None and fine.reply.ok and gw.counters.timeouts == 1
 
 
 def test_a_deadline_is_checked_between_calls() -> None:
@@ -532,3 +654,28 @@ def test_acks_stay_bounded_over_5000_actor_incarnations() -> None:
     assert acks["a0:11"] == 4999
     got = AckMessage.decode(AckMessage(9, acks).encode())
     assert got.acks == acks
+
+
+# --------------------------------------------------------------------------- the learner's queues
+def test_each_actor_id_gets_its_credit_and_its_turn() -> None:
+    """The Zenoh callback screens (size, tag, replays) and queues per actor id at most `credit`
+    deep; the loop serves the ids in turn, so a flood from a0 takes a0's credit and nothing more."""
+    from learner.distributed import ZenohSource
+
+    src = ZenohSource(CFG, None, RUN, AUTH, lambda what: None, credit=2)  # type: ignore[arg-type]
+    k0, k1 = keys.rollouts(RUN, "a0"), keys.rollouts(RUN, "a1")
+    flood = [AUTH.seal(k0, replace(_GENUINE, seq=i).encode()) for i in range(6)]
+    for p in flood:
+        src._on_rollout(_Sample(k0, p))  # type: ignore[arg-type]
+    src._on_rollout(_Sample(k0, flood[0]))  # type: ignore[arg-type]  # a replay: no queue place
+    other = [AUTH.seal(k1, replace(_GENUINE, actor="a1", seq=i).encode()) for i in range(2)]
+    for p in other:
+        src._on_rollout(_Sample(k1, p))  # type: ignore[arg-type]
+    src._on_rollout(_Sample(k1, b"\x00" * (src.intake.max_bytes + 1)))  # type: ignore[arg-type]
+    src._on_rollout(_Sample(k1, b"unsealed"))  # type: ignore[arg-type]
+    served = [src._take(0.0) for _ in range(5)]
+    assert [s[0] if s else None for s in served] == [k0, k1, k0, k1, None]
+    assert [s[1] for s in served if s] == [AUTH.open(k, p) for k, p in
+                                          ((k0, flood[0]), (k1, other[0]), (k0, flood[1]), (k1, other[1]))]
+    assert src.intake.to_dict()["rejected"] == {"over_credit": 4, "oversized": 1, "unauthenticated": 1}
+    assert src.intake.duplicates == 1

@@ -189,8 +189,8 @@ def test_stale_and_garbled_batches_are_dropped_and_counted(tmp_path: Path) -> No
                             None).encode()]  # wrong problem size for this run
     with open_session(connect=[endpoint]) as s:
         _wait(lambda: any(r.ok is not None for r in s.get(keys.weights("st"), timeout=1.0)), 120)
-        for g in garbage:
-            s.put(keys.rollouts("st", "x"), g)
+        for i, g in enumerate(garbage):  # on keys of their own: one id's burst beyond its credit is refused
+            s.put(keys.rollouts("st", "x" if i == len(garbage) - 1 else f"g{i}"), g)
         actor = subprocess.run([sys.executable, "-m", "actors", "--run-id", "st", "--actor-id", "lag",
                                 "--connect", endpoint, "--weights-every", "6"], capture_output=True, text=True,
                                env=ENV, timeout=600)
