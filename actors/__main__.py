@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.config import PRESETS, load_config
-from common.errors import require_positive, run_main
+from common.errors import ConfigError, require_positive, run_main
 from common.quantum.remote import GatewayClient, add_qpu_args
 from common.rerun_log import actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
@@ -32,7 +32,7 @@ log = logging.getLogger("actors")
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m actors", description=__doc__.split("\n\n")[0])
     ap.add_argument("--run-id", required=True)
-    ap.add_argument("--actor-id", default=f"a{os.getpid()}")
+    ap.add_argument("--actor-id", default=None, help="default: the identity key's id, else a<pid>")
     ap.add_argument("--incarnation", type=int, default=None,
                     help="restart counter (default: from the pid and clock, unique per start)")
     ap.add_argument("--preset", default=None, help=f"one of {', '.join(sorted(PRESETS))}")
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_qpu_args(ap)
     add_rerun_args(ap)
     add_zenoh_args(ap)
-    add_auth_args(ap)
+    add_auth_args(ap, identity=True)
     add_signing_args(ap, "actor")
     return ap
 
@@ -58,10 +58,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     from actors.worker import Actor, ActorOptions
 
     a = build_parser().parse_args(argv)
+    a.actor_id_given = a.actor_id is not None
+    a.actor_id = a.actor_id or f"a{os.getpid()}"
     check_chunk(a.actor_id, "actor id")
     require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
     auth = start_role(a, "actor", a.threads).auth
+    if auth.identity is not None and a.actor_id != auth.identity:
+        if a.actor_id_given:
+            raise ConfigError(f"--actor-id {a.actor_id} but the identity key is {auth.identity!r}'s")
+        a.actor_id = auth.identity  # an actor given its own key speaks as that identity
     learner_key = verifier_from(a.learner_pubkey)
+    if learner_key is None and auth.identity is not None:
+        raise ConfigError(f"actor {a.actor_id}: with its own identity key an actor checks the learner's weights and "
+                          "acks by the learner's signature: give --learner-pubkey (or $QROUTE_LEARNER_PUBKEY)")
     if learner_key is None and auth.enabled:
         log.warning("actor %s: no learner public key: weights and acks are believed on the run tag alone",
                     a.actor_id)
@@ -80,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, a.qpu_layout,
                          orientation, a.qpu_shots)
                 return GatewayClient(session, qpu_run, a.qpu_layout, orientation, a.qpu_shots,
-                                     timeout_s=a.qpu_timeout, auth=auth, client=a.actor_id)
+                                     timeout_s=a.qpu_timeout, auth=auth.for_identity(a.actor_id), client=a.actor_id)
         recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
                                   actors=actor_ids(a.rerun_actors))
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)

@@ -1,7 +1,10 @@
 """An actor: samples episodes under the newest policy it has and rolls out the baseline policy (greedy or sampled).
 
 Weights arrive on the run's weights key (and, at start, from a query to it). Every weights and
-acknowledgement payload must carry the run's tag (common/wire/auth.py) for the key it came on;
+acknowledgement payload must carry the run's tag (common/wire/auth.py) for the key it came on
+(checked when the actor holds the run secret) and the learner's signature (with its public key:
+an actor given only its own identity key, as launch.local starts them, checks that alone); its
+rollouts, queries and gateway jobs are sealed with its own identity key;
 the actor loads a version only when it is newer than the one it holds, and only weights whose
 model hash equals its configuration's and whose tensors have its model's names, shapes and
 dtypes and are finite (checked on every message, not only the first). It sends one
@@ -67,6 +70,7 @@ class Actor:
         learner's signature (common/wire/signing.py), and an earlier learner life's are refused."""
         self.session = session
         self.auth = auth or RunAuth(None)
+        self.own = self.auth.for_identity(opts.actor_id)  # what it says is sealed with its own identity key
         self.learner_key = learner_key
         self.learner_life = -1  # the newest learner life seen (0 for all without a learner key)
         self._loaded_life = {"policy": -1, "baseline": -1}
@@ -159,7 +163,10 @@ class Actor:
     def _open_learners(self, key: str, payload: bytes) -> tuple[bytes, int]:
         """The body and learner life of a weights or acks payload: the run tag checked, then, with a
         learner key, the learner's signature (without one: life 0, any signature unchecked)."""
-        body = self.auth.open(key, payload)
+        if self.auth.holds_run_secret or not self.auth.enabled:
+            body = self.auth.open(key, payload)
+        else:  # only its own identity key: the run tag is not its to check; the signature is (required at start)
+            body = RunAuth.untagged(payload)
         if self.learner_key is None:  # believed on the run tag alone (said at start); a signature is cut off
             return strip_signature(body), 0
         return self.learner_key.open(key, body)
@@ -216,7 +223,7 @@ class Actor:
     def _fetch(self, key: str, timeout: float = 2.0) -> bool:
         """Query `key`; True when an authentic weights payload came back."""
         got = False
-        for reply in self.session.get(key, payload=self.auth.query_token(key), timeout=timeout):
+        for reply in self.session.get(key, payload=self.own.query_token(key), timeout=timeout):
             if reply.ok is not None:
                 got |= self._offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return got
@@ -357,7 +364,7 @@ class Actor:
                     log.info("stopping: batch %d abandoned at the gateway", seq)
                     break
                 t3 = time.perf_counter()
-                pub.put(self.auth.seal(rollout_key, batch.encode()))
+                pub.put(self.own.seal(rollout_key, batch.encode()))
                 t4 = time.perf_counter()
                 for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
                     self.timing[k] += dt

@@ -76,8 +76,9 @@ def main() -> None:
         assert frozen is not None
         bl = frozen.decode(inst, "greedy")  # as an actor sends it: no rollout at the learner
     policy.train()
-    payload = auth.seal(key, RolloutBatch("a0", 1, 0, 0, core.baseline.updates, inst, roll.actions, roll.cost,
-                                          roll.log_likelihood, bl.cost, seed, bl.actions).encode())
+    batch = RolloutBatch("a0", 1, 0, 0, core.baseline.updates, inst, roll.actions, roll.cost, roll.log_likelihood,
+                         bl.cost, seed, bl.actions)
+    payload = auth.for_identity("a0").seal(key, batch.encode())  # as actor a0 seals it, with its own key
 
     def admit():
         intake.seen.clear()

@@ -552,8 +552,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not cfg.model.quantum_heads:
                 raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
             session = stack.enter_context(session_from_args(a))
+            auth = RunAuth.from_env()  # the run secret, or an identity key: then eval asks as that identity
             client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots,
-                                   timeout_s=a.qpu_timeout, auth=RunAuth.from_env(), client="eval")
+                                   timeout_s=a.qpu_timeout, auth=auth, client=auth.identity or "eval")
             attach_gateway(policy, client)
             print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
                   f"{a.qpu_shots} shots)")

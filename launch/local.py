@@ -4,11 +4,12 @@
 
 `--actors 0` (or `--serial`) runs the learner with an in-process actor: one process, no network.
 `--actors N` (N >= 1) starts the learner and N actor processes talking Zenoh on 127.0.0.1
-(multicast scouting off), with a fresh run secret in their environment that signs every message
-(common/wire/auth.py); prints each epoch as the learner finishes it; restarts actors that exit
-while the learner lives (failures bounded by --max-restarts, with backoff) and the QPU gateway
-likewise; ends the run with an error when no actor has been alive for --watchdog seconds; ends
-by itself when the epochs are done. Ctrl-C / SIGTERM: the learner writes a final checkpoint,
+(multicast scouting off), with a fresh run secret in the learner's environment that seals every
+message (common/wire/auth.py; each actor gets only its own identity key derived from it); prints
+each epoch as the learner finishes it; restarts actors that exit while the learner lives
+(failures bounded by --max-restarts, with backoff) and the QPU gateway likewise; ends the run
+with an error when no actor has been alive for --watchdog seconds; ends by itself when the epochs
+are done. Ctrl-C / SIGTERM: the learner writes a final checkpoint,
 every child stops, exit 0. `--resume RUN` continues a run in either mode.
 """
 
@@ -38,7 +39,7 @@ from common.role import stop_on_signals
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
-from common.wire.auth import new_secret
+from common.wire.auth import IDENTITY_ENV, RunAuth, new_secret
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner
@@ -201,14 +202,21 @@ def _already_complete(run_dir: Path, epochs: int | None) -> str | None:
 def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str], run_id: str, run_dir: Path
              ) -> Plan:
     """The learner, the actors and (with --gateway) the QPU gateway of a run, with their arguments
-    and a fresh run secret in their environment (never on a command line or on disk), and a fresh
-    learner key pair: the private key to the learner alone, the public key to every role."""
+    and a fresh run secret in the learner's and the gateway's environment (never on a command line
+    or on disk), each actor only its own identity key derived from it (so no actor can speak for
+    another), and a fresh learner key pair: the private key to the learner alone, the public key
+    to every role."""
     runs_dir, logs = run_dir.parent, run_dir / "logs"
     port = a.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     threads = a.threads or max(1, (os.cpu_count() or 1) // (a.actors + 1))
     signer = LearnerSigner.new()
     secret = {SECRET_ENV: new_secret(), PUB_ENV: signer.public_hex}
+    run_auth = RunAuth.from_text(secret[SECRET_ENV], "the run secret")
+
+    def own(ident: str) -> dict[str, str]:  # an actor's environment: its own identity key, not the run secret
+        return {SECRET_ENV: "", IDENTITY_ENV: run_auth.identity_text(ident), PUB_ENV: signer.public_hex}
+
     if a.resume:
         config = ["--resume"] + (["--epochs", str(a.epochs)] if a.epochs is not None else [])
     else:
@@ -227,7 +235,7 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
                                            "--threads", str(threads), "--join-timeout", str(a.startup_timeout),
                                            "--stats", str(run_dir / "actors" / f"a{i}.json"),
                                            "--runs-dir", str(runs_dir), *rerun_args, *qpu_args, *a.actor_arg),
-                    logs / f"a{i}.log", env=secret) for i in range(a.actors)]
+                    logs / f"a{i}.log", env=own(f"a{i}")) for i in range(a.actors)]
     return Plan(run_id, run_dir, port, threads, learner, actors, gateway)
 
 

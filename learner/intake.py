@@ -7,7 +7,8 @@ is queued):
 
     oversized        more bytes than any batch of this run's problem can take
                      (`RolloutBatch.max_bytes`): dropped before it is even copied
-    unauthenticated  the run tag is missing or wrong (common/wire/auth.py)
+    unauthenticated  the tag is missing or wrong: sealed with the key of the actor whose rollout
+                     key it came on (its identity key, derived from the run secret; common/wire/auth.py)
     over_credit      the actor already has its credit of batches waiting (learner/distributed.py:
                      each actor id its own queue, served in turn, so no actor gets more than its
                      share of updates, however many incarnations or batches it sends)
@@ -185,8 +186,8 @@ class Intake:
         if size > self.max_bytes:
             raise Rejected("oversized", f"{size} bytes; a batch of this run has at most {self.max_bytes}")
         data = payload if isinstance(payload, bytes) else payload.to_bytes()
-        try:
-            body = self.auth.open(key, data)
+        try:  # sealed with the key of the actor whose rollout key it came on: no actor speaks for another
+            body = self.auth.for_identity(keys.last_chunk(key)).open(key, data)
         except WireError as exc:
             raise Rejected("unauthenticated", str(exc)) from None
         # a replay of a payload seen lately (its tag; without a secret, its digest) goes no further

@@ -22,7 +22,9 @@ Budgets (the gateway is shared; one client must not hold it for long):
   chunk, the results by `max_pending_work`: at most 4 of the largest legal jobs at once);
 - a job asked again (its client and job id, remembered for REMEMBERED jobs) gets a "replay" error:
   a peer that captured a sealed job cannot spend its owner's share with it.
-With a run secret (common/wire/auth.py) a job must carry the run's tag; replies carry it too.
+With a run secret (common/wire/auth.py) a job must be sealed with the key of the client it names
+(its identity key, derived from the run secret), so the per-client share is bound to who sealed
+the job; replies are sealed with the same key.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
 import numpy as np
 import torch
 import zenoh
@@ -197,15 +200,18 @@ class Gateway:
         return self._best[layout, k]
 
     # ------------------------------------------------------------------ intake (zenoh thread)
-    def _reply(self, query: zenoh.Query | None, key: str, reply: QpuReply, pending: Pending | None = None) -> None:
+    def _reply(self, query: zenoh.Query | None, key: str, reply: QpuReply, pending: Pending | None = None,
+               client: str | None = None) -> None:
+        """Answer once, sealed with the asking client's key (its own, derived from the run secret)."""
         if pending is not None:
             if pending.reply is not None:
                 return  # each job is answered once
             pending.reply = reply
             self._release(pending)
+            client = pending.job.client
         if query is not None:
             try:
-                query.reply(key, self.auth.seal(key, reply.encode()))
+                query.reply(key, self.auth.for_identity(client or "anon").seal(key, reply.encode()))
             except Exception as exc:  # the asker may be gone; the gateway goes on
                 log.warning("reply to %s not sent: %s", reply.job_id, exc)
             finally:
@@ -226,20 +232,25 @@ class Gateway:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             with self._lock:
                 self.counters.jobs += 1
-            try:
-                body = self.auth.open(key, payload)
+            client = _claimed_client(payload)
+            try:  # sealed with the key of the client it names: the client id is authenticated
+                body = self.auth.for_identity(client).open(key, payload)
             except WireError as exc:
                 with self._lock:
                     self.counters.unauthenticated += 1
-                self._reply(query, key, QpuReply("", False, f"unauthenticated: {exc}", backend=self.backend.name))
+                self._reply(query, key, QpuReply("", False, f"unauthenticated: {exc}", backend=self.backend.name),
+                            client=client)
                 return
             try:
                 job = QpuJob.decode(body)
+                if job.client != client:  # the id whose key checked the tag is the one that counts
+                    raise WireError(f"client {job.client!r} is not the client {client!r} the tag was checked for")
                 self._validate(job)
             except WireError as exc:
                 with self._lock:
                     self.counters.errors += 1
-                self._reply(query, key, QpuReply(_job_id(body), False, f"bad job: {exc}", backend=self.backend.name))
+                self._reply(query, key, QpuReply(_job_id(body), False, f"bad job: {exc}", backend=self.backend.name),
+                            client=client)
                 return
             self.submit(job, query, key)
         except Exception:  # no exception may leave a Zenoh callback
@@ -488,6 +499,17 @@ class Gateway:
             query.reply(key, self.auth.seal(key, json.dumps(data).encode()))
         except Exception:
             log.exception("stats query failed")
+
+
+def _claimed_client(payload: bytes) -> str:
+    """The client id a job payload names (read before its tag is checked, only to know whose key
+    checks it), "anon" when there is none."""
+    try:
+        obj = msgpack.unpackb(RunAuth.untagged(payload), raw=False)
+        client = obj.get("client") if isinstance(obj, dict) else None
+    except Exception:
+        return "anon"
+    return client if isinstance(client, str) and 0 < len(client) <= 96 else "anon"
 
 
 def job_work(circuits: int, shots: int) -> int:

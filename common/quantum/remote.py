@@ -96,7 +96,7 @@ class GatewayClient:
         self.key = wire_keys.qpu_jobs(run_id)
         self.layout, self.orientation, self.shots = layout, orientation, shots
         self.deadline_ms, self.timeout_s = deadline_ms, timeout_s
-        self.auth = auth or RunAuth(None)
+        self.auth = (auth or RunAuth(None)).for_identity(client)  # jobs and replies: the client's own key
         self.client = wire_keys.check_chunk(client, "client id")
         self.max_inflight, self.retries, self.backoff_s = max(1, max_inflight), max(0, retries), backoff_s
         self.history: deque[dict[str, Any]] = deque(maxlen=1024)  # stats of the latest answered jobs

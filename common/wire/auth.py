@@ -26,6 +26,7 @@ import logging
 import os
 import secrets
 import time
+from collections.abc import Sequence
 
 from common.errors import ConfigError
 from common.wire.messages import WireError
@@ -34,6 +35,7 @@ from common.wire.signing import read_key_file, strip_signature
 log = logging.getLogger(__name__)
 
 ENV = "QROUTE_RUN_SECRET"
+IDENTITY_ENV = "QROUTE_IDENTITY"  # "ID:HEX": a role's own identity key (launch.local's actors)
 MAGIC = b"QRA1"
 QUERY = "query:"  # prefixed to the key a query token is sealed for: never a message's own tag
 QUERY_WINDOW_S = 300.0
@@ -46,17 +48,52 @@ def new_secret() -> str:
     return secrets.token_hex(32)
 
 
-class RunAuth:
-    """Seal and open a run's payloads; `RunAuth(None)` passes them through unchanged."""
+def identity_key(secret: bytes, ident: str) -> bytes:
+    """The key of identity `ident` (an actor id, a gateway client) under the run secret: only a
+    holder of the run secret can derive it, so a role given its own key alone can speak only as
+    itself."""
+    return hmac.new(secret, b"qroute identity\0" + ident.encode(), hashlib.sha256).digest()
 
-    def __init__(self, secret: bytes | None) -> None:
+
+class RunAuth:
+    """Seal and open a run's payloads; `RunAuth(None)` passes them through unchanged.
+
+    With the run secret (the learner, the gateway, `launch.local`'s own checks) it seals and opens
+    the run's messages and can derive any identity's key (`for_identity`); with an identity's key
+    alone (`RunAuth(key, identity=ID)`: an actor started by `launch.local`) it seals and opens only
+    what that identity says and is told: its rollouts, its gateway jobs and their replies."""
+
+    def __init__(self, secret: bytes | None, identity: str | None = None) -> None:
         if secret is not None and len(secret) < 16:
             raise ConfigError("a run secret must have at least 16 bytes")
         self._secret = secret
+        self.identity = identity  # set: `secret` is this identity's key, not the run secret
+        self._derived: dict[str, RunAuth] = {}
 
     @property
     def enabled(self) -> bool:
         return self._secret is not None
+
+    @property
+    def holds_run_secret(self) -> bool:
+        return self._secret is not None and self.identity is None
+
+    def for_identity(self, ident: str) -> RunAuth:
+        """The auth that seals and opens as `ident`: derived from the run secret (cached, at most
+        4,096), this auth itself when it is that identity's, WireError for any other identity."""
+        if self._secret is None:
+            return self
+        if self.identity is not None:
+            if ident != self.identity:
+                raise WireError(f"this role holds the key of {self.identity!r} only, not of {ident!r}")
+            return self
+        got = self._derived.get(ident)
+        if got is None:
+            got = RunAuth(identity_key(self._secret, ident), ident)
+            self._derived[ident] = got
+            while len(self._derived) > 4096:
+                del self._derived[next(iter(self._derived))]
+        return got
 
     @classmethod
     def from_text(cls, text: str | None, where: str) -> RunAuth:
@@ -72,14 +109,39 @@ class RunAuth:
         return cls(secret)
 
     @classmethod
-    def from_env(cls, secret_file: str | None = None) -> RunAuth:
-        """The secret of `--secret-file`, else of $QROUTE_RUN_SECRET, else none (unauthenticated)."""
+    def from_env(cls, secret_file: str | None = None, identity_file: str | None = None) -> RunAuth:
+        """The run secret of `--secret-file`, else an identity's key of `--identity-file`, else of
+        $QROUTE_RUN_SECRET, else of $QROUTE_IDENTITY, else none (unauthenticated)."""
         if secret_file:
             auth = cls.from_text(read_key_file(secret_file, "the secret file"), secret_file)
             if not auth.enabled:
                 raise ConfigError(f"the secret file {secret_file} is empty")
             return auth
-        return cls.from_text(os.environ.get(ENV), f"${ENV}")
+        if identity_file:
+            return cls.from_identity(read_key_file(identity_file, "the identity file"), identity_file)
+        if os.environ.get(ENV, "").strip():
+            return cls.from_text(os.environ.get(ENV), f"${ENV}")
+        if os.environ.get(IDENTITY_ENV, "").strip():
+            return cls.from_identity(os.environ[IDENTITY_ENV], f"${IDENTITY_ENV}")
+        return cls(None)
+
+    @classmethod
+    def from_identity(cls, text: str, where: str) -> RunAuth:
+        """An identity's key as `identity_text` writes it: "ID:HEX"."""
+        ident, _, hexkey = text.strip().partition(":")
+        try:
+            key = bytes.fromhex(hexkey)
+        except ValueError:
+            key = b""
+        if not ident or len(key) != 32:
+            raise ConfigError(f"{where}: not an identity key (ID:64 hex digits, from python -m common.wire.auth)")
+        return cls(key, ident)
+
+    def identity_text(self, ident: str) -> str:
+        """What a role that speaks as `ident` alone is given (needs the run secret)."""
+        if not self.holds_run_secret:
+            raise ConfigError("deriving an identity's key needs the run secret")
+        return f"{ident}:{identity_key(self._secret, ident).hex()}"  # type: ignore[arg-type]
 
     def _tag(self, key: str, body: bytes) -> bytes:
         assert self._secret is not None
@@ -87,6 +149,14 @@ class RunAuth:
         h.update(b"\0")
         h.update(body)  # no concatenated copy of a multi-MB payload
         return h.digest()
+
+    @staticmethod
+    def untagged(payload: bytes) -> bytes:
+        """The payload with its run tag cut off, NOT checked (a learner's signature is left on for
+        its own check: what an actor holding only its identity key does with the learner's weights)."""
+        if len(payload) >= TRAILER and payload[-TRAILER:-TAG_BYTES] == MAGIC:
+            return payload[:-TRAILER]
+        return payload
 
     @staticmethod
     def unverified_body(payload: bytes) -> bytes:
@@ -103,21 +173,33 @@ class RunAuth:
         return body + MAGIC + self._tag(key, body)
 
     def query_token(self, key: str) -> bytes:
-        """The payload of a query on `key`: the time, sealed (empty without a secret). A role that
+        """The payload of a query on `key`: the time and who asks (this identity, or "run" for a
+        holder of the run secret), sealed with the asker's key (empty without a secret). A role that
         answers with what only the run may read (weights, configuration, statistics) checks it."""
-        return self.seal(QUERY + key, time.time_ns().to_bytes(8, "big")) if self.enabled else b""
-
-    def check_query(self, key: str, payload: bytes | None) -> None:
-        """WireError unless `payload` is a `query_token` for `key` made within QUERY_WINDOW_S of now
-        (either way: clocks of two hosts differ). Without a secret every query passes."""
         if not self.enabled:
-            return
-        body = self.open(QUERY + key, payload or b"")
-        if len(body) != 8:
+            return b""
+        ident = self.identity or "run"
+        return self.for_identity(ident).seal(QUERY + key, time.time_ns().to_bytes(8, "big") + ident.encode())
+
+    def check_query(self, key: str, payload: bytes | None) -> str:
+        """Who asked (WireError unless `payload` is a `query_token` for `key` of a run member, made
+        within QUERY_WINDOW_S of now, either way: clocks of two hosts differ). Without a secret
+        every query passes ("")."""
+        if not self.enabled:
+            return ""
+        raw = payload or b""
+        head = raw[:-TRAILER] if len(raw) >= TRAILER else b""
+        if len(head) < 9:
             raise WireError("query: not a query token")
-        age = abs(time.time_ns() - int.from_bytes(body, "big")) / 1e9
+        try:
+            ident = head[8:].decode()
+        except UnicodeDecodeError:
+            raise WireError("query: not a query token") from None
+        body = self.for_identity(ident).open(QUERY + key, raw)
+        age = abs(time.time_ns() - int.from_bytes(body[:8], "big")) / 1e9
         if age > QUERY_WINDOW_S:
             raise WireError(f"query: a token {age:.0f} s from now (a replay, or a clock far off)")
+        return ident
 
     def open(self, key: str, payload: bytes) -> bytes:
         """The body of a payload received on `key`; WireError when its tag is missing or wrong."""
@@ -133,10 +215,14 @@ class RunAuth:
         return body
 
 
-def add_auth_args(ap: argparse.ArgumentParser) -> None:
+def add_auth_args(ap: argparse.ArgumentParser, identity: bool = False) -> None:
     ap.add_argument("--secret-file", default=None, metavar="FILE",
                     help=f"the run secret (hex, a file only its owner reads); default ${ENV}; none: messages "
                          "are not authenticated, which is refused beyond loopback without --insecure")
+    if identity:
+        ap.add_argument("--identity-file", default=None, metavar="FILE",
+                        help=f"instead of the run secret, this role's own key (ID:HEX, a file only its owner "
+                             f"reads, from python -m common.wire.auth); default ${IDENTITY_ENV}")
     ap.add_argument("--insecure", action="store_true",
                     help="listen beyond loopback without a run secret (any peer that reaches the port can forge)")
 
@@ -152,7 +238,7 @@ def is_loopback(endpoint: str) -> bool:
 def auth_from_args(a: argparse.Namespace, role: str) -> RunAuth:
     """The role's run secret; without one, a role that listens beyond loopback refuses to start
     unless `--insecure` says it means it (docs/security.md, fail closed)."""
-    auth = RunAuth.from_env(a.secret_file)
+    auth = RunAuth.from_env(a.secret_file, getattr(a, "identity_file", None))
     beyond = [e for e in getattr(a, "listen", None) or [] if not is_loopback(e)]
     if beyond and not auth.enabled and not a.insecure:
         raise ConfigError(f"{role}: listening on {', '.join(beyond)} without a run secret would let any peer that "
@@ -161,3 +247,34 @@ def auth_from_args(a: argparse.Namespace, role: str) -> RunAuth:
         log.warning("%s: no run secret: messages are neither signed nor checked (launch.local hands one out; "
                     "set $%s or --secret-file when starting roles by hand)", role, ENV)
     return auth
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Write identity keys derived from a run secret: DIR/ID.identity (0600) for each ID, to give
+    each actor (or gateway client) its own and nothing else (`--identity-file`)."""
+    from pathlib import Path
+
+    from common.wire.signing import write_private
+
+    ap = argparse.ArgumentParser(prog="python -m common.wire.auth", description=main.__doc__)
+    ap.add_argument("out", help="folder for the ID.identity files")
+    ap.add_argument("--secret-file", required=True, metavar="FILE", help="the run secret")
+    ap.add_argument("--ids", nargs="+", required=True, help="actor ids (and gateway client ids)")
+    a = ap.parse_args(argv)
+    auth = RunAuth.from_env(a.secret_file)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for ident in a.ids:
+        if not ident or "/" in ident or ident.startswith("."):
+            raise ConfigError(f"bad identity {ident!r}")
+        write_private(out / f"{ident}.identity", (auth.identity_text(ident) + "\n").encode())
+    print(f"wrote {len(a.ids)} identity files in {out} (each for its role alone)")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    from common.errors import run_main
+
+    sys.exit(run_main(main))

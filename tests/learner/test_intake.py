@@ -27,18 +27,19 @@ from common.vrp import generate
 from common.vrp.generate import actor_data_seed, baseline_uniforms
 from common.wire import keys
 from common.wire.auth import RunAuth
-from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, pack_tensor
+from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, WireError, pack_tensor
 from learner.core import LearnerCore, Rollout
 from learner.intake import BaselineRef, Intake, likelihood_floor
 from qpu_gateway.backends import make_backend
 from qpu_gateway.jobs import circuit_count
-from qpu_gateway.service import Gateway, job_work
+from qpu_gateway.service import Gateway, _claimed_client, job_work
 from qpu_gateway.topology import load_chip
 from tests.helpers import small_config
 
 RUN = "trust"
 KEY = keys.rollouts(RUN, "a0")
-AUTH = RunAuth(bytes(range(32)))
+AUTH = RunAuth(bytes(range(32)))  # the run secret: the learner's and the gateway's
+A0 = AUTH.for_identity("a0")  # actor a0's own key: its rollouts, its gateway jobs and their replies
 
 
 def _cfg(preset: str = "kool-cvrp20"):
@@ -65,7 +66,8 @@ def genuine(seq: int = 0, cfg=CFG, policy: AttentionModel = POLICY, version: int
 
 def admit(intake: Intake, batch: RolloutBatch | bytes, key: str = KEY, version: int = 0, seal: bool = True) -> str:
     body = batch if isinstance(batch, bytes) else batch.encode()
-    return intake.admit(AUTH.seal(key, body) if seal else body, key, version).outcome
+    return intake.admit(AUTH.for_identity(keys.last_chunk(key)).seal(key, body) if seal else body, key,
+                        version).outcome
 
 
 def with_field(batch: RolloutBatch, name: str, value: Any) -> bytes:
@@ -86,7 +88,7 @@ def intake() -> Intake:
 
 def test_a_genuine_batch_is_accepted_with_the_replayed_cost(intake: Intake) -> None:
     b = genuine(0)
-    v = intake.admit(AUTH.seal(KEY, b.encode()), KEY, 0)
+    v = intake.admit(A0.seal(KEY, b.encode()), KEY, 0)
     assert v.outcome == "accepted" and v.admitted is not None
     assert torch.allclose(v.admitted.batch.cost, b.cost, rtol=1e-6)
     assert bool(v.admitted.traj.valid.all())
@@ -168,7 +170,10 @@ HOSTILE: dict[str, tuple[str, Any, str, bool]] = {
     "other_actor_key": ("wrong_actor", lambda b: b, keys.rollouts(RUN, "a1"), True),
     "wrong_size": ("wrong_problem", _other_problem, KEY, True),
     "unsealed": ("unauthenticated", lambda b: b, KEY, False),
-    "sealed_for_other_key": ("unauthenticated", lambda b: AUTH.seal(keys.rollouts(RUN, "a1"), b.encode()), KEY,
+    # an insider holding its own identity key (a1's) seals a batch for a0's key: it cannot speak as a0
+    "sealed_by_another_actor": ("unauthenticated", lambda b: AUTH.for_identity("a1").seal(KEY, b.encode()), KEY,
+                                False),
+    "sealed_for_other_key": ("unauthenticated", lambda b: A0.seal(keys.rollouts(RUN, "a1"), b.encode()), KEY,
                              False),
 }
 
@@ -202,15 +207,15 @@ def test_baseline_claims_are_verified_or_dropped(intake: Intake) -> None:
     """A claim at the current baseline version is checked and kept (the replayed cost); one of
     another version, or while the baseline uses no rollout, is dropped for the learner to roll out."""
     b = genuine(6)
-    v = intake.admit(AUTH.seal(KEY, b.encode()), KEY, 0)
+    v = intake.admit(A0.seal(KEY, b.encode()), KEY, 0)
     assert v.outcome == "accepted" and v.admitted is not None and intake.verified_baselines == 1
     assert torch.allclose(v.admitted.batch.baseline_cost, b.baseline_cost, rtol=1e-6)
     old = replace(genuine(7), baseline_version=3, baseline_cost=3 * genuine(7).baseline_cost)
-    v = intake.admit(AUTH.seal(KEY, old.encode()), KEY, 0)
+    v = intake.admit(A0.seal(KEY, old.encode()), KEY, 0)
     assert v.outcome == "accepted" and v.admitted is not None
     assert v.admitted.batch.baseline_cost is None and v.admitted.batch.baseline_version is None
     none = Intake(CFG, AUTH, max_lag=4)  # no rollout baseline: nothing to check against
-    v = none.admit(AUTH.seal(KEY, replace(b, baseline_cost=2 * b.baseline_cost).encode()), KEY, 0)
+    v = none.admit(A0.seal(KEY, replace(b, baseline_cost=2 * b.baseline_cost).encode()), KEY, 0)
     assert v.outcome == "accepted" and v.admitted is not None and v.admitted.batch.baseline_cost is None
     assert intake.verified_baselines == 1
 
@@ -296,7 +301,7 @@ def mutated_rollout(draw) -> bytes:
 @given(mutated_rollout())
 def test_fuzzed_rollouts_never_raise_and_never_spoil_the_weights(payload: bytes) -> None:
     core, intake = _learner()
-    v = intake.admit(AUTH.seal(KEY, payload), KEY, core.version)
+    v = intake.admit(A0.seal(KEY, payload), KEY, core.version)
     if v.outcome == "accepted":
         assert v.admitted is not None
         core.update(Rollout(v.admitted, 0.0))
@@ -482,14 +487,14 @@ _GW = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), auth=AUTH)
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(mutated_job(), st.booleans())
 def test_fuzzed_jobs_get_one_reply_each_and_the_gateway_goes_on(body: bytes, sealed: bool) -> None:
-    q = _Query(JOBS, AUTH.seal(JOBS, body) if sealed else body)
+    q = _Query(JOBS, A0.seal(JOBS, body) if sealed else body)
     _GW.on_query(q)  # never raises
     queued = []
     while not _GW._queue.empty():
         queued.append(_GW._queue.get_nowait())
     _GW.process(queued)
     assert len(q.replies) == 1
-    rep = QpuReply.decode(AUTH.open(JOBS, q.replies[0]))
+    rep = QpuReply.decode(AUTH.for_identity(_claimed_client(q.payload.to_bytes())).open(JOBS, q.replies[0]))
     assert rep.ok == (rep.values is not None)
     if not sealed:
         assert not rep.ok and rep.error.startswith("unauthenticated")
@@ -501,9 +506,9 @@ def test_the_largest_legal_job_is_refused_within_its_budget() -> None:
     circuit is built; a job within budget from the same client is still served."""
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), auth=AUTH)
     big = _job(64, 64, 1_000_000, job_id="big")
-    q = _Query(JOBS, AUTH.seal(JOBS, big.encode()))
+    q = _Query(JOBS, A0.seal(JOBS, big.encode()))
     gw.on_query(q)
-    rep = QpuReply.decode(AUTH.open(JOBS, q.replies[0]))
+    rep = QpuReply.decode(A0.open(JOBS, q.replies[0]))
     assert not rep.ok and rep.error.startswith("over budget") and gw._queue.empty()
     assert gw.counters.over_budget == 1 and gw.counters.circuits == 0
     small = gw.submit(_job(1, 3, 100, job_id="small"))
@@ -537,16 +542,16 @@ def test_work_is_priced_per_circuit_and_per_shot_and_replays_are_refused() -> No
     p = gw.submit(many)
     assert p.reply is not None and p.reply.error.startswith("over budget") and gw.counters.over_budget == 1
     ok = _job(1, 3, 100, job_id="once", client="c")
-    q = _Query(JOBS, AUTH.seal(JOBS, ok.encode()))
+    q = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, ok.encode()))
     gw.auth = AUTH
     gw.on_query(q)
-    again = _Query(JOBS, AUTH.seal(JOBS, ok.encode()))  # the same sealed job, replayed
+    again = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, ok.encode()))  # the same sealed job, replayed
     gw.on_query(again)
-    rep = QpuReply.decode(AUTH.open(JOBS, again.replies[0]))
+    rep = QpuReply.decode(AUTH.for_identity("c").open(JOBS, again.replies[0]))
     assert not rep.ok and rep.error.startswith("replay: job once of client c") and gw.counters.replays == 1
     assert gw.client_work == {"c": job_work(circuit_count(ok), 100)}  # only the first holds a share
     gw.process([gw._queue.get_nowait()])
-    assert QpuReply.decode(AUTH.open(JOBS, q.replies[0])).ok and gw.pending_work == 0
+    assert QpuReply.decode(AUTH.for_identity("c").open(JOBS, q.replies[0])).ok and gw.pending_work == 0
 
 
 def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -629,7 +634,7 @@ def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> Non
         obj["error"] = 5
         body = msgpack.packb(obj, use_bin_type=True)
     try:
-        outcome, value = client._collect("j", _Replies.of([_Reply(AUTH.seal(JOBS, body))]), (2, 5, 3))
+        outcome, value = client._collect("j", _Replies.of([_Reply(A0.seal(JOBS, body))]), (2, 5, 3))
     except GatewayError:
         assert how in ("values_shape", "bad")
         return
@@ -664,18 +669,58 @@ def test_each_actor_id_gets_its_credit_and_its_turn() -> None:
 
     src = ZenohSource(CFG, None, RUN, AUTH, lambda what: None, credit=2)  # type: ignore[arg-type]
     k0, k1 = keys.rollouts(RUN, "a0"), keys.rollouts(RUN, "a1")
-    flood = [AUTH.seal(k0, replace(_GENUINE, seq=i).encode()) for i in range(6)]
+    flood = [A0.seal(k0, replace(_GENUINE, seq=i).encode()) for i in range(6)]
     for p in flood:
         src._on_rollout(_Sample(k0, p))  # type: ignore[arg-type]
     src._on_rollout(_Sample(k0, flood[0]))  # type: ignore[arg-type]  # a replay: no queue place
-    other = [AUTH.seal(k1, replace(_GENUINE, actor="a1", seq=i).encode()) for i in range(2)]
+    other = [AUTH.for_identity("a1").seal(k1, replace(_GENUINE, actor="a1", seq=i).encode()) for i in range(2)]
     for p in other:
         src._on_rollout(_Sample(k1, p))  # type: ignore[arg-type]
     src._on_rollout(_Sample(k1, b"\x00" * (src.intake.max_bytes + 1)))  # type: ignore[arg-type]
     src._on_rollout(_Sample(k1, b"unsealed"))  # type: ignore[arg-type]
     served = [src._take(0.0) for _ in range(5)]
     assert [s[0] if s else None for s in served] == [k0, k1, k0, k1, None]
-    assert [s[1] for s in served if s] == [AUTH.open(k, p) for k, p in
+    assert [s[1] for s in served if s] == [AUTH.for_identity(keys.last_chunk(k)).open(k, p) for k, p in
                                           ((k0, flood[0]), (k1, other[0]), (k0, flood[1]), (k1, other[1]))]
     assert src.intake.to_dict()["rejected"] == {"over_credit": 4, "oversized": 1, "unauthenticated": 1}
     assert src.intake.duplicates == 1
+
+
+def test_an_identity_key_speaks_for_its_identity_alone() -> None:
+    """An actor given its own key (launch.local's) seals and asks as itself; it cannot derive or use
+    another identity's key, and a holder of the run secret checks what it says."""
+    from common.errors import ConfigError
+    from common.wire.auth import RunAuth as Auth
+
+    a0 = Auth.from_identity(AUTH.identity_text("a0"), "test")
+    assert a0.identity == "a0" and not a0.holds_run_secret and a0.for_identity("a0") is a0
+    with pytest.raises(WireError, match="holds the key of 'a0' only"):
+        a0.for_identity("a1")
+    with pytest.raises(ConfigError, match="needs the run secret"):
+        a0.identity_text("a1")
+    payload = a0.seal(KEY, b"batch")
+    assert AUTH.for_identity("a0").open(KEY, payload) == b"batch"
+    with pytest.raises(WireError):
+        AUTH.for_identity("a1").open(KEY, payload)
+    wkey = keys.weights(RUN)
+    assert AUTH.check_query(wkey, a0.query_token(wkey)) == "a0"  # who asked, authenticated
+    other = Auth(bytes(32), "a0")  # a made-up key for a0
+    with pytest.raises(WireError):
+        AUTH.check_query(wkey, other.query_token(wkey))
+    with pytest.raises(WireError):
+        AUTH.check_query(wkey, a0.query_token(keys.baseline(RUN)))  # a token is for one key
+
+
+def test_a_gateway_share_is_bound_to_the_key_that_sealed_the_job() -> None:
+    """Rotating client ids buys no share: a job naming client "a0-2" but sealed with a0's key is
+    refused as unauthenticated (only a holder of the run secret could derive a0-2's key)."""
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), auth=AUTH)
+    for i, client in enumerate(("a0", "a0-2", "a0-3")):
+        q = _Query(JOBS, A0.seal(JOBS, _job(1, 3, 0, client=client, job_id=f"r{i}").encode()))
+        gw.on_query(q)
+        rep = QpuReply.decode(AUTH.for_identity(client).open(JOBS, q.replies[0])) if q.replies else None
+        if client == "a0":
+            assert not q.replies and gw._queue.qsize() == 1  # queued, answered once processed
+        else:
+            assert rep is not None and not rep.ok and rep.error.startswith("unauthenticated")
+    assert gw.counters.unauthenticated == 2 and gw.client_work == {"a0": job_work(circuit_count(_job(1, 3, 0)), 0)}

@@ -1,12 +1,13 @@
-"""An insider: a peer that holds the run secret (and the learner's public key) against real
-processes on real Zenoh (127.0.0.1, scouting off).
+"""An insider: an actor of the run with its own identity key (as launch.local gives one to each
+actor) and the learner's public key, against real processes on real Zenoh (127.0.0.1, scouting off).
 
-A learner (with the run secret and its own signing key) and one genuine actor run as processes;
-a third peer seals with the same secret and uses every power an actor's holder of the secret
-has: its own or another batch's data seed, inflated baseline claims and baseline routes that are
-not the baseline policy's, a forged log-likelihood, another actor's key, a burst of batches, an
-oversized payload, weights at version 2^62 and acks that would release every credit; a query for
-the weights without the secret, or with a token from the past, gets no answer. Each is
+A learner (with the run secret and its own signing key) and one genuine actor (its own identity
+key) run as processes; a third peer, actor a9, uses every power an actor has: its own or another
+batch's data seed, inflated baseline claims and baseline routes that are not the baseline
+policy's, a forged log-likelihood, a batch claiming another actor, a batch on another actor's key,
+a burst of batches, an oversized payload; weights at version 2^62 and acks that would release
+every credit, sealed with the run secret itself (what a compromised gateway could); a query for
+the weights without a token, or with a token from the past, gets no answer. Each is
 refused and counted by reason; the genuine actor's batches are all counted once; the run finishes
 with finite weights and no stall (every update from the genuine actor but the insider's one honest
 batch)."""
@@ -28,10 +29,10 @@ from common.model.policy import AttentionModel
 from common.vrp.generate import actor_data_seed, training_batch
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
-from common.wire.auth import RunAuth, new_secret
+from common.wire.auth import IDENTITY_ENV, RunAuth, new_secret
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
-from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner, strip_signature
+from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner, LearnerVerifier
 from learner.checkpoint import load_checkpoint
 from tests.helpers import ENV, SMALL
 from tests.helpers import wait_for as _wait
@@ -41,15 +42,18 @@ UPDATES = 100
 BURST = 20
 
 
-def _weights(s, auth: RunAuth, key: str) -> WeightsMessage | None:
+def _weights(s, auth: RunAuth, learner: LearnerVerifier, key: str) -> WeightsMessage | None:
+    """The learner's weights on `key`, asked with `auth`'s token and checked by the learner's
+    signature (what an actor holding only its own identity key does)."""
     for r in s.get(key, payload=auth.query_token(key), timeout=2.0):
         if r.ok is not None:
-            return WeightsMessage.decode(strip_signature(auth.open(key, r.ok.payload.to_bytes())))
+            body, _ = learner.open(key, RunAuth.untagged(r.ok.payload.to_bytes()))
+            return WeightsMessage.decode(body)
     return None
 
 
 class Insider:
-    """Actor "a9" (incarnation 5) with the run secret: one honest batch, then each power once."""
+    """Actor "a9" (incarnation 5) with its own identity key: one honest batch, then each power once."""
 
     def __init__(self, auth: RunAuth, policy: WeightsMessage, baseline: WeightsMessage) -> None:
         self.auth = auth
@@ -85,7 +89,8 @@ class Insider:
             ("baseline_mismatch", own, sealed(own, replace(b2, baseline_cost=2 * b2.baseline_cost))),
             ("baseline_mismatch", own, sealed(own, replace(b3, baseline_cost=b3.cost, baseline_actions=b3.actions))),
             ("likelihood_range", own, sealed(own, replace(b4, log_likelihood=torch.full_like(b4.cost, -1e9)))),
-            ("wrong_actor", keys.rollouts(RUN, "a0"), sealed(keys.rollouts(RUN, "a0"), b5)),
+            ("wrong_actor", own, sealed(own, self.batch(5, actor="a0"))),  # a batch of a0's on its own key
+            ("unauthenticated", keys.rollouts(RUN, "a0"), sealed(keys.rollouts(RUN, "a0"), b5)),  # a0's key: not its
             ("oversized", own, self.auth.seal(own, os.urandom(8 << 20))),
         ]
         # a burst: judged in turn, those beyond the credit refused unjudged
@@ -93,12 +98,14 @@ class Insider:
                       for b in (self.batch(100 + i) for i in range(BURST))]
 
 
-def test_an_insider_with_the_run_secret_changes_nothing_but_its_own_honest_work(tmp_path: Path) -> None:
+def test_an_insider_actor_changes_nothing_but_its_own_honest_work(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     signer = LearnerSigner.new()
     auth_hex, private, public = new_secret(), signer.private_hex, signer.public_hex
-    auth = RunAuth(bytes.fromhex(auth_hex))
+    run = RunAuth(bytes.fromhex(auth_hex))  # the learner's; the actors get their own keys only
+    a9 = RunAuth.from_identity(run.identity_text("a9"), "the insider")
+    learner_key = LearnerVerifier(public, "the learner's public key")
     log_file = tmp_path / "learner.out"
     learner = subprocess.Popen(
         [sys.executable, "-m", "learner", "--run-id", RUN, "--runs-dir", str(tmp_path), "--listen", endpoint,
@@ -109,7 +116,7 @@ def test_an_insider_with_the_run_secret_changes_nothing_but_its_own_honest_work(
     def refusals() -> int:  # the learner's one log line per refusal judged
         return log_file.read_text().count("rejected a rollout batch")
 
-    actor_env = {**ENV, SECRET_ENV: auth_hex, PUB_ENV: public}
+    actor_env = {**ENV, SECRET_ENV: "", IDENTITY_ENV: run.identity_text("a0"), PUB_ENV: public}  # as launch.local
     stats_file = tmp_path / "a0.json"
     actor = None
     try:
@@ -118,22 +125,22 @@ def test_an_insider_with_the_run_secret_changes_nothing_but_its_own_honest_work(
 
             def weights() -> bool:
                 for kind, key in (("policy", keys.weights(RUN)), ("baseline", keys.baseline(RUN))):
-                    if kind not in got and (w := _weights(s, auth, key)) is not None:
+                    if kind not in got and (w := _weights(s, a9, learner_key, key)) is not None:
                         got[kind] = w
                 return len(got) == 2
 
             _wait(weights, 120)
-            insider = Insider(auth, got["policy"], got["baseline"])
+            insider = Insider(a9, got["policy"], got["baseline"])
             attacks = insider.attacks()
-            honest = keys.rollouts(RUN, "a9"), auth.seal(keys.rollouts(RUN, "a9"), insider.batch(0).encode())
+            honest = keys.rollouts(RUN, "a9"), a9.seal(keys.rollouts(RUN, "a9"), insider.batch(0).encode())
             actor = subprocess.Popen([sys.executable, "-m", "actors", "--run-id", RUN, "--actor-id", "a0",
                                       "--incarnation", "0", "--connect", endpoint, "--stats", str(stats_file)],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=actor_env)
-            _wait(lambda: (w := _weights(s, auth, keys.weights(RUN))) is not None and w.version >= 2, 120)
+            _wait(lambda: (w := _weights(s, a9, learner_key, keys.weights(RUN))) is not None and w.version >= 2, 120)
             # without the secret nothing answers: neither the weights nor the configuration
             assert not [r for r in s.get(keys.weights(RUN), timeout=1.0) if r.ok is not None]
-            stale = RunAuth(bytes.fromhex(auth_hex))  # a token from the past (captured, replayed)
-            token = stale.seal("query:" + keys.weights(RUN), (time.time_ns() - 10 ** 12).to_bytes(8, "big"))
+            past = (time.time_ns() - 10 ** 12).to_bytes(8, "big")  # a token from the past (captured, replayed)
+            token = a9.seal("query:" + keys.weights(RUN), past + b"a9")
             assert not [r for r in s.get(keys.weights(RUN), payload=token, timeout=1.0) if r.ok is not None]
             s.put(*honest)
             for i, (_, key, payload) in enumerate(attacks[:-BURST]):  # one at a time: each judged
@@ -141,11 +148,12 @@ def test_an_insider_with_the_run_secret_changes_nothing_but_its_own_honest_work(
                 _wait(lambda i=i: refusals() == i + 1, 60)
             for _, key, payload in attacks[-BURST:]:  # then all at once
                 s.put(key, payload)
-            # what only the learner may say, sealed with the secret but not signed by its key
+            # what only the learner may say, sealed with the run secret itself (as a compromised gateway,
+            # which holds it, could) but not signed by the learner's key
             forged = WeightsMessage("policy", 1 << 62, insider.cfg.model_hash(), 0, insider.policy.state_dict(),
                                     True, insider.cfg.to_dict())
-            s.put(keys.weights(RUN), auth.seal(keys.weights(RUN), forged.encode()))
-            s.put(keys.acks(RUN), auth.seal(keys.acks(RUN), AckMessage(1 << 62, {"a0:0": 10 ** 9}).encode()))
+            s.put(keys.weights(RUN), run.seal(keys.weights(RUN), forged.encode()))
+            s.put(keys.acks(RUN), run.seal(keys.acks(RUN), AckMessage(1 << 62, {"a0:0": 10 ** 9}).encode()))
             learner.wait(timeout=600)
         actor_out, _ = actor.communicate(timeout=120)
         out = log_file.read_text()
