@@ -34,7 +34,7 @@ from typing import Any
 import torch
 
 from common.errors import CheckpointError
-from learner.runfiles import write_atomic
+from learner.runfiles import sync_dir, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -61,18 +61,6 @@ def _digest_path(path: Path) -> Path:
     return path.with_name(path.name + DIGEST)
 
 
-def _sync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
 
 def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], keep: int = 3,
                     protect: Iterable[int] = ()) -> Path:
@@ -89,12 +77,9 @@ def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], 
     over = bool(earlier) and earlier != [digest]  # an intact earlier save with other content under the name
     # (1) the digest file: with `over`, both the save under the name and this one match
     write_atomic(_digest_path(path), (line + "".join(f"{d}  {path.name}\n" for d in earlier if over)).encode())
-    _sync_dir(directory)
-    write_atomic(path, data)  # (2)
-    _sync_dir(directory)
+    write_atomic(path, data)  # (2); each write_atomic fsyncs the folder after its rename
     if over:
         write_atomic(_digest_path(path), line.encode())  # (3)
-        _sync_dir(directory)
     rotate(directory, keep, {version, *protect}, fresh=path)
     return path
 
@@ -115,7 +100,7 @@ def rotate(directory: Path, keep: int, protect: set[int], fresh: Path | None = N
         log.warning("moving a damaged checkpoint aside: %s (%s)", p.name, problem)
         os.replace(p, p.with_name(p.name + ".damaged"))
         _digest_path(p).unlink(missing_ok=True)
-    _sync_dir(directory)
+    sync_dir(directory)
     for d in directory.glob(f"ckpt_*.pt{DIGEST}"):  # digests whose checkpoint never landed
         if not d.with_name(d.name[: -len(DIGEST)]).exists():
             d.unlink(missing_ok=True)

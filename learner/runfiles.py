@@ -26,6 +26,7 @@ from common.process import file_mode
 
 
 def write_atomic(path: Path, data: bytes) -> None:
+    """Write `path` whole or not at all: a temp file beside it, fsync, rename, the folder fsynced."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -35,9 +36,24 @@ def write_atomic(path: Path, data: bytes) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, file_mode())  # readable by others as the umask allows (mkstemp gives 0o600)
         os.replace(tmp, path)
+        sync_dir(path.parent)  # the rename itself survives a power cut
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def sync_dir(directory: Path) -> None:
+    """fsync a folder (its entries: a rename in it), where the platform allows it."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def write_metrics(path: Path, rows: Sequence[dict[str, Any]], fields: Sequence[str]) -> None:

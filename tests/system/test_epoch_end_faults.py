@@ -1,0 +1,89 @@
+"""A kill -9 at every write of an epoch end, with a real learner process: nothing that finished is
+lost, and the resumed run ends where a run without the kill ends.
+
+The second epoch's end of a small serial run writes, in order: the new checkpoint's digest and
+data (version 6), metrics.csv, the epoch end's second save of version 6 (both digests, the data,
+the digest alone). `tests/faults/sitecustomize.py` makes the learner kill itself halfway through
+one of those writes (a temp file half written); `--resume` must then land on the newest version
+whose save finished (6 once its first data write is done, else 3; the run complete once the
+second's data write is done), every checkpoint on disk must pass its digest, and the finished
+run's metrics must equal those of the same run never killed.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from learner.checkpoint import checkpoint_files, load_checkpoint, verify, version_of
+from tests.helpers import ENV, ROOT
+
+ARGS = ["--serial", "--epochs", "2", "--batches", "3", "--preset", "kool-cvrp20", "--batch-size", "32",
+        "--set", "model.embed_dim=16", "--set", "model.ff_hidden=32", "--set", "model.encoder_layers=1",
+        "--set", "train.val_size=64", "--set", "train.ttest_size=64", "--no-rerun", "--no-progress"]
+EPOCH_END = ["ckpt_000000006.pt.sha256#1", "ckpt_000000006.pt#1", "metrics.csv#2", "ckpt_000000006.pt.sha256#2",
+             "ckpt_000000006.pt#2", "ckpt_000000006.pt.sha256#3"]
+
+
+def _launch(runs: Path, *args: str, kill_at: str | None = None, log: Path | None = None
+            ) -> subprocess.CompletedProcess[str]:
+    env = dict(ENV)
+    if kill_at is not None:
+        env.update({"PYTHONPATH": str(ROOT / "tests" / "faults"), "QROUTE_KILL_AT_WRITE": kill_at,
+                    "QROUTE_WRITE_LOG": str(log)})
+    return subprocess.run([sys.executable, "-m", "launch.local", "--runs-dir", str(runs), *args], capture_output=True,
+                          text=True, env=env, cwd=ROOT, timeout=600)
+
+
+def _rows(run_dir: Path) -> list[tuple[str, ...]]:
+    with (run_dir / "metrics.csv").open(newline="") as f:
+        return [(r["epoch"], r["version"], r["cost"], r["baseline_cost"], r["val_cost"]) for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[tuple[str, ...]], list[str]]:
+    """The run never killed: its metrics rows, and the writes it made (the epoch end's among them)."""
+    runs = tmp_path_factory.mktemp("reference")
+    log = runs / "writes.txt"
+    r = _launch(runs, "--run-id", "r", *ARGS, kill_at="", log=log)
+    assert r.returncode == 0, r.stderr
+    writes = log.read_text().split()
+    at = writes.index(EPOCH_END[0])
+    assert writes[at:at + len(EPOCH_END)] == EPOCH_END, writes  # the epoch end writes what this test kills
+    return _rows(runs / "r"), writes
+
+
+@pytest.mark.parametrize("at", EPOCH_END)
+def test_a_kill_at_any_write_of_an_epoch_end_loses_nothing_that_finished(
+        tmp_path: Path, at: str, reference: tuple[list[tuple[str, ...]], list[str]]) -> None:
+    rows, _ = reference
+    log = tmp_path / "writes.txt"
+    killed = _launch(tmp_path, "--run-id", "r", *ARGS, kill_at=at, log=log)
+    assert killed.returncode == -9, killed.stderr  # it died at that write
+    finished = log.read_text().split()
+    assert at not in finished and all(w in finished for w in EPOCH_END[:EPOCH_END.index(at)])
+    run_dir = tmp_path / "r"
+    newest = 6 if "ckpt_000000006.pt#1" in finished else 3
+    files = checkpoint_files(run_dir / "checkpoints")
+    assert all(verify(f) is None for f in files)  # whatever the kill interrupted, every checkpoint is whole
+    assert max(version_of(f) for f in files) == newest  # nothing that finished was lost
+    resumed = _launch(tmp_path, "--resume", str(run_dir), "--no-rerun", "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    out = resumed.stderr + resumed.stdout
+    started = re.search(r"resuming \S+ at epoch \d+, version (\d+)", out)
+    if started is None:  # the second save of version 6 (the epoch done) had landed: nothing left to train
+        assert "is complete: 2 of 2 epochs done" in out and "ckpt_000000006.pt#2" in finished, out
+    else:
+        assert int(started.group(1)) == newest  # from the newest save that finished
+    assert _rows(run_dir) == rows  # and ends as the run that was never killed
+    final = load_checkpoint(run_dir)
+    assert final["version"] == 6 and final["epoch"] == 2
+    if started is not None:  # a learner that starts (holding the run's lock) removes what a killed write left
+        assert not list(run_dir.rglob(".*.tmp"))
+    assert os.path.exists(run_dir / "checkpoints" / "ckpt_000000006.pt.sha256")
