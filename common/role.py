@@ -11,6 +11,7 @@ import argparse
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from common.process import die_with_parent, survive_full_disk
@@ -36,10 +37,27 @@ def start_role(a: argparse.Namespace, role: str, threads: int) -> RoleStart:
     return RoleStart(run_id, auth)
 
 
-def stop_on_signals(stop: threading.Event, role: str) -> None:
+def stopping_handler(stop: threading.Event, said: str = "") -> Callable[[int, object], None]:
+    """A signal handler that sets `stop` once. Handlers can nest (a second signal runs its handler
+    inside the first's, between two bytecodes): were one to wait on a lock the outer one holds
+    (the Event's, logging's), the process would hang for good, as a learner sent three SIGTERMs at
+    once did. So its first bytecode marks the signal seen and every later call returns at once."""
+    fired: list[int] = []
+
     def on_signal(signum: int, frame: object) -> None:
-        log.info("%s: signal %d: stopping after the current step", role, signum)
+        if fired:
+            return
+        fired.append(signum)
         stop.set()
+        if said:
+            log.info("%s: signal %d: stopping after the current step", said, signum)
+
+    return on_signal
+
+
+def stop_on_signals(stop: threading.Event, role: str) -> None:
+    """SIGTERM / SIGINT set `stop` (`stopping_handler`)."""
+    on_signal = stopping_handler(stop, role)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)

@@ -35,7 +35,7 @@ from common.device import resolve_device
 from common.errors import ConfigError, QrouteError, run_main
 from common.process import survive_full_disk
 from common.rerun_log import Recorder, open_recording
-from common.role import stop_on_signals
+from common.role import stop_on_signals, stopping_handler
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
@@ -339,7 +339,8 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     rerun_args = ["--rerun", mode, "--rerun-actors", ",".join(f"a{i}" for i in range(a.actors))]
     plan = plan_run(a, overrides, rerun_args + (["--rerun-url", url] if url else []), run_id, run_dir)
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda s, f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    handler = stopping_handler(stop)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {plan.run_dir} (logs in {plan.run_dir / 'logs'})")
     print(f"learner on {plan.endpoint}, {a.actors} actor(s){' + QPU gateway' if a.gateway else ''}, "
           f"{plan.threads} torch thread(s) per process")
@@ -359,8 +360,8 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     finally:
         _stop_roles(plan)
         _keep_serving(viewer, a.serve)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
     print(f"results in {plan.run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
     return rc
 
