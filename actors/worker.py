@@ -296,7 +296,8 @@ class Actor:
             else:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
-                    self.baseline_on_gateway = attach_gateway(self.baseline, self._gateway()) > 0
+                    gateway = self._gateway()
+                    self.baseline_on_gateway = attach_gateway(self.baseline, gateway) > 0 and gateway is not None
                 problem = self._fits(msg, self.baseline)
                 if problem is not None:
                     self._reject("weights", f"baseline version {msg.version} not loaded: {problem}")

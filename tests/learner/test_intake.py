@@ -724,3 +724,23 @@ def test_a_gateway_share_is_bound_to_the_key_that_sealed_the_job() -> None:
         else:
             assert rep is not None and not rep.ok and rep.error.startswith("unauthenticated")
     assert gw.counters.unauthenticated == 2 and gw.client_work == {"a0": job_work(circuit_count(_job(1, 3, 0)), 0)}
+
+
+def test_an_actor_without_a_gateway_sends_the_paper_models_baseline_episodes_and_they_pass() -> None:
+    """The paper's quantum model and sampled baseline, no gateway: the actor sends its baseline
+    episodes (their heads are exact, so checkable) and the learner's check accepts them."""
+    cfg = small_config("paper", warmup_epochs=0)
+    assert cfg.model.quantum_heads > 0 and cfg.train.baseline_decode == "sample"
+    torch.manual_seed(3)
+    policy = AttentionModel(cfg)
+    a = Actor(None, ActorOptions(RUN, "a0", 11), cfg, auth=AUTH)  # type: ignore[arg-type]
+    for kind, key in (("policy", keys.weights(RUN)), ("baseline", keys.baseline(RUN))):
+        msg = WeightsMessage(kind, 1, cfg.model_hash(), 1, policy.state_dict(), True, cfg.to_dict())
+        assert a._offer(AUTH.seal(key, msg.encode()), key)
+    assert a.apply_pending() and a.baseline is not None and not a.baseline_on_gateway
+    batch = a.rollout(0, torch.Generator().manual_seed(0))
+    assert batch.baseline_actions is not None and batch.baseline_version == 1
+    frozen = a.baseline
+    intake = Intake(cfg, AUTH, max_lag=4, baseline=lambda: BaselineRef(frozen, 1, "sample"))
+    assert intake.admit(A0.seal(KEY, batch.encode()), KEY, 1).outcome == "accepted"
+    assert intake.verified_baselines == 1
