@@ -34,7 +34,7 @@ import zenoh
 
 from common.config import Config, config_from_dict
 from common.errors import ConfigError
-from common.model.policy import AttentionModel, max_steps
+from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayCancelled, GatewayClient, attach_gateway
 from common.rerun_log import Recorder
 from common.vrp import stream_seed
@@ -296,8 +296,7 @@ class Actor:
             else:
                 if self.baseline is None:
                     self.baseline = self._model(msg).eval()
-                    gateway = self._gateway()
-                    self.baseline_on_gateway = attach_gateway(self.baseline, gateway) > 0 and gateway is not None
+                    self.baseline_on_gateway = attach_gateway(self.baseline, self._gateway()) > 0
                 problem = self._fits(msg, self.baseline)
                 if problem is not None:
                     self._reject("weights", f"baseline version {msg.version} not loaded: {problem}")
@@ -322,7 +321,7 @@ class Actor:
             # gateway's heads are estimates the learner cannot check: then it rolls out itself.
             mode = self.cfg.train.baseline_decode
             bl = self.baseline.decode(inst, mode, uniforms=None if mode == "greedy" else
-                                      baseline_uniforms(seed, inst.batch_size, max_steps(inst)))
+                                      baseline_uniforms(seed, inst))
             bl_version = self.baseline_version
         return RolloutBatch(self.o.actor_id, self.o.incarnation, seq, self.version, bl_version, inst, roll.actions,
                             roll.cost, roll.log_likelihood, None if bl is None else bl.cost, seed,

@@ -17,7 +17,7 @@ import torch
 from scipy import stats
 from torch import Tensor
 
-from common.model.policy import AttentionModel, greedy_costs, max_steps
+from common.model.policy import AttentionModel, greedy_costs
 from common.vrp.env import Instances, as_sets
 from common.vrp.generate import baseline_uniforms
 
@@ -190,7 +190,7 @@ class RolloutBaseline(Baseline):
             return self.greedy_costs(self.policy, inst)
         if data_seed < 0:
             raise ValueError("sampled baseline episodes need the batch's data seed")
-        u = baseline_uniforms(data_seed, inst.batch_size, max_steps(inst), inst.locs.device)
+        u = baseline_uniforms(data_seed, inst)
         return torch.cat([self.policy.decode(inst.index(slice(i, i + self.batch)), "sample",
                                              uniforms=u[i:i + self.batch]).cost
                           for i in range(0, inst.batch_size, self.batch)])

@@ -61,7 +61,6 @@ def _digest_path(path: Path) -> Path:
     return path.with_name(path.name + DIGEST)
 
 
-
 def save_checkpoint(directory: str | Path, version: int, state: dict[str, Any], keep: int = 3,
                     protect: Iterable[int] = ()) -> Path:
     """Write `state` as ckpt_<version>.pt with its digest; rotate (see the module doc)."""

@@ -278,8 +278,8 @@ class ZenohSource:
         try:
             key = str(query.key_expr)
             kind = "baseline" if key.endswith("/baseline") else "policy"
+            asked = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
             try:
-                asked = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
                 self.auth.check_query(asked, None if query.payload is None else query.payload.to_bytes())
             except WireError as exc:
                 with self._lock:
@@ -289,7 +289,7 @@ class ZenohSource:
             with self._lock:
                 payload = self._latest.get(kind)
             if payload is not None:
-                query.reply(keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id), payload)
+                query.reply(asked, payload)
         except Exception:
             log.exception("weights query failed")
 

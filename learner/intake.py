@@ -208,7 +208,8 @@ class Intake:
             raise Rejected("garbled", str(exc)) from None
         src = ack_key(*batch.source)
         if batch.seq in self.seen.get(src, ()):  # looked up first (adding no entry): a replay costs no replay
-            self.duplicates += 1
+            with self._lock:  # the screen counts duplicates from the Zenoh callback's thread
+                self.duplicates += 1
             return Verdict("duplicate", source=src)
         admitted = self._check(batch, keys.last_chunk(key))
         self.seen[src].add(batch.seq)  # marked only once every check passed
@@ -275,8 +276,7 @@ class Intake:
             raise Rejected("baseline_mismatch", f"{int((~traj.valid).sum())} baseline routes break the rules or do "
                                                 "not finish")
         cost = replayed_cost(batch.baseline_cost, traj.cost, "baseline_mismatch", "baseline cost")
-        uniforms = None if ref.decode == "greedy" else baseline_uniforms(batch.data_seed, inst.batch_size, bound,
-                                                                         acts.device)  # drawn as the actor did
+        uniforms = None if ref.decode == "greedy" else baseline_uniforms(batch.data_seed, inst)  # as the actor drew
         with torch.no_grad():
             own = ref.policy.own_choices(inst, acts, ref.decode, uniforms, traj)
         if not bool(own.all()):

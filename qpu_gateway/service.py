@@ -264,7 +264,12 @@ class Gateway:
         refusal = None
         with self._lock:
             seen = (job.client, job.job_id)
-            if seen in self._asked:
+            replay = seen in self._asked
+            if not replay:  # remembered whatever comes of it: the same job asked again is a replay
+                self._asked[seen] = None
+                while len(self._asked) > REMEMBERED:
+                    del self._asked[next(iter(self._asked))]
+            if replay:
                 self.counters.replays += 1
                 refusal = f"replay: job {job.job_id} of client {job.client} was asked before"
             elif work > self.max_job_work:
@@ -281,10 +286,6 @@ class Gateway:
                 p.work = work
                 self.pending_work += work
                 self.client_work[job.client] = self.client_work.get(job.client, 0) + work
-            if not refusal or not refusal.startswith("replay"):
-                self._asked[seen] = None
-                while len(self._asked) > REMEMBERED:
-                    del self._asked[next(iter(self._asked))]
         if refusal is not None:
             self._reply(query, key, QpuReply(job.job_id, False, refusal, backend=self.backend.name), p)
             return p

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from common.config import Config
 from common.device import autocast_dtype
 from common.model.attention import EncoderLayer
-from common.vrp.env import Instances, Trajectory, VRPState, as_sets, replay
+from common.vrp.env import Instances, Trajectory, VRPState, as_sets, max_steps, replay
 
 
 class DecodeTimeout(Exception):
@@ -74,13 +74,6 @@ class DecoderCache:
     glimpse_k: Tensor  # [B, H, N, dk]
     glimpse_v: Tensor  # [B, H, N, dk]
     logit_k: Tensor  # [B, N, d]
-
-
-def max_steps(inst: Instances) -> int:
-    """An upper bound on episode length: each customer visit finishes a customer or empties the
-    vehicle (at most ceil(total / capacity) times), and depot visits alternate with them."""
-    total = (inst.demand.sum(-1) / inst.capacity).max().item()
-    return int(2 * (inst.num_nodes - 1 + math.ceil(total)) + 2)
 
 
 class AttentionModel(nn.Module):

@@ -207,7 +207,8 @@ class GatewayClient:
 
 def attach_gateway(policy: torch.nn.Module, client: GatewayClient | None) -> int:
     """Route every quantum head of `policy` through `client` (None: back to the analytic path).
-    Each layer sends one job per instance of the batch, all at once. Returns the heads attached."""
+    Each layer sends one job per instance of the batch, all at once. Returns the heads attached
+    (0 with `client` None: each head is back on its exact, analytic path)."""
     from common.model.attention import QuantumCompat
 
     n = 0
@@ -220,7 +221,7 @@ def attach_gateway(policy: torch.nn.Module, client: GatewayClient | None) -> int
                     out = c.evaluate_many([(key[b], query[b]) for b in range(key.shape[0])])
                     return torch.stack([v for v, _, _ in out])
                 m.expectations = run
-            n += 1
+                n += 1
     return n
 
 

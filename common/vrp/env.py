@@ -291,3 +291,10 @@ def tour_length(locs: Tensor, actions: Tensor) -> Tensor:
     seq = torch.cat([zero, actions, zero], 1)
     pts = locs.gather(1, seq[:, :, None].expand(-1, -1, 2))
     return (pts[:, 1:] - pts[:, :-1]).norm(dim=-1).sum(-1)
+
+
+def max_steps(inst: Instances) -> int:
+    """An upper bound on episode length: each customer visit finishes a customer or empties the
+    vehicle (at most ceil(total / capacity) times), and depot visits alternate with them."""
+    total = (inst.demand.sum(-1) / inst.capacity).max().item()
+    return int(2 * (inst.num_nodes - 1 + math.ceil(total)) + 2)

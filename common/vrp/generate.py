@@ -10,7 +10,7 @@ import torch
 
 from common import data_path
 from common.config import Config, ProblemConfig
-from common.vrp.env import Instances
+from common.vrp.env import Instances, max_steps
 from common.vrp.haul import take_out_long_hauls
 from common.vrp.uchoa import generate_uchoa
 from common.wire.protocol import Stream
@@ -114,15 +114,14 @@ def actor_data_seed(run_seed: int, actor: str, incarnation: int, seq: int) -> in
     return stream_seed(run_seed, Stream.ACTOR_DATA, zlib.crc32(actor.encode()), incarnation, seq)
 
 
-def baseline_uniforms(data_seed: int, batch: int, steps: int, device: str | torch.device = "cpu") -> torch.Tensor:
-    """[batch, steps] the numbers in [0, 1) that the sampled baseline episodes of the batch of
-    `data_seed` are drawn from (inverse CDF, `AttentionModel.decode(uniforms=...)`), wherever they
-    are decoded: an actor's claim is then checkable by the learner (`own_choices`), and the
-    learner's own rollout of a batch gives the same episodes. `steps`: always `max_steps` of the
-    batch (the draw fills rows first, so another width gives other numbers). Drawn on the CPU: the
-    same anywhere."""
+def baseline_uniforms(data_seed: int, inst: Instances) -> torch.Tensor:
+    """[B, max_steps(inst)] the numbers in [0, 1) that the sampled baseline episodes of the batch
+    of `data_seed` are drawn from (inverse CDF, `AttentionModel.decode(uniforms=...)`), wherever
+    they are decoded: an actor's claim is then checkable by the learner (`own_choices`), and the
+    learner's own rollout of a batch gives the same episodes. Drawn on the CPU (the same anywhere),
+    returned on the instances' device."""
     g = torch.Generator().manual_seed(stream_seed(data_seed, Stream.BASELINE_SAMPLE))
-    return torch.rand(batch, steps, generator=g).to(device)
+    return torch.rand(inst.batch_size, max_steps(inst), generator=g).to(inst.locs.device)
 
 
 def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -> Instances:

@@ -163,9 +163,7 @@ class RunAuth:
         """The body of a payload with its tag (and a learner's signature) cut off, NOT checked: for
         monitors and tests that hold no secret and only read (a version number, say); never for
         anything that acts."""
-        if len(payload) >= TRAILER and payload[-TRAILER:-TAG_BYTES] == MAGIC:
-            payload = payload[:-TRAILER]
-        return strip_signature(payload)
+        return strip_signature(RunAuth.untagged(payload))
 
     def seal(self, key: str, body: bytes) -> bytes:
         if self._secret is None:
@@ -188,8 +186,8 @@ class RunAuth:
         if not self.enabled:
             return ""
         raw = payload or b""
-        head = raw[:-TRAILER] if len(raw) >= TRAILER else b""
-        if len(head) < 9:
+        head = RunAuth.untagged(raw)  # read to know whose key checks it; the tag is checked next
+        if head is raw or len(head) < 9:
             raise WireError("query: not a query token")
         try:
             ident = head[8:].decode()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.model.policy import AttentionModel, max_steps
+from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.vrp.generate import baseline_uniforms
 from learner.baselines import ExponentialBaseline, RolloutBaseline, WarmupBaseline, paper_rule, ttest_rule
@@ -127,7 +127,7 @@ def test_sampled_baseline_episodes_come_from_the_baseline_policy_and_the_batchs_
         return generate(cfg.problem, 64, 100 + k)
 
     bl = RolloutBaseline(policy, "paper", held, decode="sample")
-    u = baseline_uniforms(5, 32, max_steps(inst))
+    u = baseline_uniforms(5, inst)
     ref = bl.policy.decode(inst, "sample", uniforms=u)
     cost = torch.full((32,), 1e9)
     got = bl.from_rollout(inst, cost, None, data_seed=5)

@@ -232,7 +232,7 @@ def test_sampled_baseline_episodes_are_checked_against_the_learners_numbers() ->
     inst = generate(cfg.problem, cfg.train.batch_size, seed)
     with torch.no_grad():
         roll = policy.decode(inst, "sample", torch.Generator().manual_seed(0))
-        u = baseline_uniforms(seed, inst.batch_size, max_steps(inst))
+        u = baseline_uniforms(seed, inst)
         own = policy.decode(inst, "sample", uniforms=u)
         other = policy.decode(inst, "sample", uniforms=torch.rand(u.shape, generator=torch.Generator().manual_seed(9)))
 
