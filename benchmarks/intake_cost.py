@@ -9,7 +9,9 @@ update that follows (`LearnerCore.update`: teacher-forced log-likelihood with th
 backward, clip, Adam). The update no longer replays the routes itself, so the intake's *net* cost
 is its time minus that replay. Also the serial step with and without the intake, and the
 baseline check against its alternative, the learner rolling the baseline out itself (greedy
-decode of the batch, step by step).
+decode of the batch, step by step), and the distributed source's recompute of a lagged batch's
+behaviour log-likelihood under the weights it published as the batch's version
+(`PublishedPolicies`: one teacher-forced pass without gradients, instead of the actor's claim).
 
     python benchmarks/intake_cost.py [--n 20] [--batch 512] [--reps 10] [--threads 2]
 
@@ -38,6 +40,7 @@ from common.wire import keys  # noqa: E402
 from common.wire.auth import RunAuth  # noqa: E402
 from common.wire.messages import RolloutBatch  # noqa: E402
 from learner.core import LearnerCore, Rollout, update  # noqa: E402
+from learner.distributed import PublishedPolicies  # noqa: E402
 from learner.intake import Intake  # noqa: E402
 from learner.sources import InProcessActor  # noqa: E402
 
@@ -102,6 +105,9 @@ def main() -> None:
 
     apply()
     update_s = _median(apply, a.reps)
+    published = PublishedPolicies(cfg.train.max_policy_lag)
+    published.record(0, policy)
+    behaviour_s = _median(lambda: published.log_likelihood(0, inst, batch.actions, v.admitted.traj), a.reps)
     # the serial step (the in-process actor's fused encode and sample, then the update), with and
     # without the intake
     actor = InProcessActor(cfg)
@@ -127,7 +133,8 @@ def main() -> None:
     res = {"n": a.n, "batch": a.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
            "replay_ms": 1e3 * replay_s, "update_ms": 1e3 * update_s,
            "baseline_verify_ms": 1e3 * verify_s, "baseline_rollout_ms": 1e3 * rollout_s,
-           "verify_vs_rollout": verify_s / rollout_s,
+           "verify_vs_rollout": verify_s / rollout_s, "behaviour_ll_ms": 1e3 * behaviour_s,
+           "behaviour_ll_vs_update": behaviour_s / update_s,
            "intake_share_of_learner": intake_s / (intake_s + update_s),
            "net_intake_share": (intake_s - replay_s) / (intake_s + update_s),
            "serial_step_ms_with_intake": 1e3 * serial_with, "serial_step_ms_without": 1e3 * serial_without,

@@ -79,13 +79,16 @@ class Rollout:
 
     `h`: the encoder output with its autograd graph when the source encoded the batch with the
     current weights (the in-process actor's fused encode), else None (the update encodes);
-    `on_policy`: the routes were sampled by the current weights (no importance weights);
+    `behaviour_ll`: the routes' log-likelihood [B] under the weights that sampled them, when those
+    are not the current ones (the update weights the batch by the truncated importance ratio); None:
+    sampled by the current weights. The source computes it (the distributed source recomputes it
+    under the published weights of the batch's version, `PublishedPolicies`; never an actor's claim);
     `started`: perf_counter when the batch's production (serial) or arrival (distributed) began."""
 
     admitted: Admitted
     started: float
     h: Tensor | None = None
-    on_policy: bool = False
+    behaviour_ll: Tensor | None = None
 
     @property
     def episodes(self) -> int:
@@ -158,7 +161,8 @@ class LearnerCore:
             self.recomputed_baselines += 1
         bl = self.baseline.from_rollout(batch.inst, batch.cost, use, batch.data_seed)
         s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
-                   h=r.h, behaviour_ll=None if r.on_policy else batch.log_likelihood, traj=admitted.traj)
+                   h=r.h, behaviour_ll=None if r.behaviour_ll is None else r.behaviour_ll.to(self.device),
+                   traj=admitted.traj)
         s.lag = self.version - batch.policy_version
         if s.skipped:
             self.count(s.skipped)

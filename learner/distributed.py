@@ -12,8 +12,10 @@ mode (learner/trainer.py `Trainer.run`):
   (actor, incarnation, sequence number) handled at most once, staleness); a rejected payload is
   one log line and a counter by reason, never an exception;
 - a batch whose policy version lags the learner's by more than `max_policy_lag` is dropped and
-  counted; the rest are weighted by the truncated importance ratio `min(1, p_theta / p_theta_v)`
-  of the routes' log-likelihood recomputed under the current weights;
+  counted; the rest are weighted by the truncated importance ratio `min(1, p_theta / p_theta_v)`,
+  both log-likelihoods computed by the learner: under the current weights (the update) and under
+  the weights it published as version v (:class:`PublishedPolicies`, one teacher-forced pass
+  without gradients per lagged batch); an actor's claimed log-likelihood is never used;
 - after each update the weights are published (every `publish_every` versions) -- never when
   they are not finite -- then the acknowledgements (on their own small key) that actors use for
   flow control; the latest weights also answer queries on the weights key, so a late-joining
@@ -24,6 +26,7 @@ mode (learner/trainer.py `Trainer.run`):
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 import time
@@ -33,9 +36,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 import zenoh
+from torch import Tensor
 
 from common.config import Config
+from common.model.policy import AttentionModel
+from common.vrp.env import Instances, Trajectory
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, WeightsMessage, WireError
@@ -75,6 +82,53 @@ def note_ack(acks: dict[str, int], source: str, seq: int, window: int = ACK_WIND
         del acks[next(iter(acks))]
 
 
+class PublishedPolicies:
+    """The policy weights the learner published lately, by version, and the log-likelihood of
+    routes under any of them: the behaviour policy of a lagged batch, recomputed instead of believed.
+
+    Actors sample in train mode (batch statistics), so a version's parameters and buffers as
+    published define its routes' probabilities; a republication under the same version (the epoch
+    end's, recalibrated norms) replaces the entry. Versions older than `max_lag` behind the newest
+    are dropped: a batch that old is stale anyway. After a restart the history starts empty, and a
+    lagged batch of a version not published by this learner life has no behaviour policy here
+    (`log_likelihood` returns None; the source drops it as stale)."""
+
+    def __init__(self, max_lag: int) -> None:
+        self.max_lag = max_lag
+        self._states: dict[int, dict[str, Tensor]] = {}
+        self._scratch: AttentionModel | None = None
+        self.recomputed = 0
+        self.time_s = 0.0
+
+    def record(self, version: int, policy: AttentionModel) -> None:
+        self._states[version] = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        for v in [v for v in self._states if v < version - self.max_lag]:
+            del self._states[v]
+        if self._scratch is None:
+            self._scratch = copy.deepcopy(policy)
+
+    def versions(self) -> list[int]:
+        return sorted(self._states)
+
+    @torch.no_grad()
+    def log_likelihood(self, version: int, inst: Instances, actions: Tensor, traj: Trajectory) -> Tensor | None:
+        """[B] the routes' log-likelihood under the weights published as `version` (teacher
+        forcing, train mode as the actors sample), or None when this learner did not publish it
+        lately."""
+        state = self._states.get(version)
+        if state is None or self._scratch is None:
+            return None
+        t0 = time.perf_counter()
+        model = self._scratch
+        model.load_state_dict(state)
+        model.train()
+        dev = next(model.parameters()).device
+        ll = model.evaluate(inst.to(dev), actions.to(dev), traj=traj.to(dev))
+        self.recomputed += 1
+        self.time_s += time.perf_counter() - t0
+        return ll
+
+
 class ZenohSource:
     """Rollout batches from the actors of run `run_id` on `session`; weights and acks published.
 
@@ -94,6 +148,7 @@ class ZenohSource:
         self.auth = auth
         self.refuse_nonfinite = refuse_nonfinite
         self.intake = Intake(cfg, auth, max_lag=cfg.train.max_policy_lag)
+        self.published = PublishedPolicies(cfg.train.max_policy_lag)
         self.publish_every = max(1, publish_every)
         self.counters = Counters()
         self.acks: dict[str, int] = {}
@@ -184,10 +239,17 @@ class ZenohSource:
         batch = verdict.admitted.batch
         self.counters.received[verdict.source] += 1
         note_ack(self.acks, verdict.source, batch.seq)
+        behaviour = None
+        if verdict.outcome == "accepted" and batch.policy_version != self.core.version:
+            behaviour = self.published.log_likelihood(batch.policy_version, batch.inst, batch.actions,
+                                                      verdict.admitted.traj)
+            if behaviour is None:  # a version this learner life did not publish (a restart): no weights to weigh by
+                self.intake.count_stale()
+                verdict.outcome = "stale"
         if verdict.outcome == "stale":
             self.publish_acks()
             return None
-        return Rollout(verdict.admitted, t0)
+        return Rollout(verdict.admitted, t0, behaviour_ll=behaviour)
 
     def after_step(self, r: Rollout, s: StepStats) -> None:
         """Counted; the weights (every `publish_every` versions), then the acknowledgements, out."""
@@ -244,7 +306,9 @@ class ZenohSource:
     def counts(self) -> dict[str, Any]:
         c = self.counters
         return {"received": dict(c.received), "accepted": c.accepted, "skipped_steps": c.skipped,
-                "overflow": c.overflow, "unauthenticated_queries": c.unauthenticated_queries, **self.intake.to_dict()}
+                "overflow": c.overflow, "unauthenticated_queries": c.unauthenticated_queries,
+                "recomputed_likelihoods": self.published.recomputed, "likelihood_s": self.published.time_s,
+                **self.intake.to_dict()}
 
     # ------------------------------------------------------------------ zenoh callbacks (other threads)
     def _on_rollout(self, sample: zenoh.Sample) -> None:
@@ -323,6 +387,8 @@ class ZenohSource:
             self.refuse_nonfinite("publication")
         key = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
         payload = self._seal(key, self._weights_message(kind).encode())
+        if kind == "policy":
+            self.published.record(self.core.version, self.core.policy)
         with self._lock:
             self._latest[kind] = payload
         self.session.put(key, payload)

@@ -32,13 +32,16 @@ is queued):
                      older baseline version are dropped unchecked and the learner rolls out itself
     likelihood_range a claimed log-likelihood no route can have under any weights of this model:
                      above 0, or below steps x (2 x tanh_clip + log N), the least a step's
-                     clipped logits allow (the claim sets the truncated importance weight, which
-                     a forged -1e9 would force to 1)
+                     clipped logits allow: a malformed batch. The claim is never used: the
+                     distributed source recomputes a lagged batch's log-likelihood under the
+                     weights it published as the batch's version (learner/distributed.py
+                     `PublishedPolicies`), and a batch of the current version is on-policy
     internal         anything unexpected (logged with its traceback; never raised)
 
 with `duplicate` (a payload seen lately, by its tag, at the screen; or this (actor, incarnation,
 seq) handled before: looked up right after decoding, so a replay costs no replay of its routes)
-and, for an admitted batch, `stale` (policy version too old or from the future). A sequence
+and, for an admitted batch, `stale` (policy version too old or from the future, or, at the
+distributed source, a version this learner life has not published). A sequence
 number is marked handled only once the batch passed every check, so a rejected forgery cannot
 burn a genuine actor's number.
 The learner trains on the replayed costs, never on the claimed ones, and on baseline costs it
@@ -143,6 +146,11 @@ class Intake:
         """One rejection counted (from the Zenoh callback's thread too)."""
         with self._lock:
             self.rejected[reason] += 1
+
+    def count_stale(self) -> None:
+        """One admitted batch dropped as stale by the source (no behaviour policy to weigh it by)."""
+        with self._lock:
+            self.stale += 1
 
     def screen(self, key: str, payload: Any) -> bytes | None:
         """The cheap checks (size before any copy, then the run tag) of a payload (bytes, or a

@@ -126,7 +126,7 @@ class InProcessActor:
         batch = RolloutBatch(actor="serial", incarnation=0, seq=0, policy_version=core.version, baseline_version=None,
                              inst=inst, actions=roll.actions, cost=roll.cost, log_likelihood=roll.log_likelihood,
                              baseline_cost=None, data_seed=data_seed)
-        return Rollout(self.intake.check(batch), started, h=h, on_policy=True)
+        return Rollout(self.intake.check(batch), started, h=h)
 
     def after_step(self, r: Rollout, s: StepStats) -> None:
         if self._bar is not None:

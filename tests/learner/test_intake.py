@@ -744,3 +744,54 @@ def test_an_actor_without_a_gateway_sends_the_paper_models_baseline_episodes_and
     intake = Intake(cfg, AUTH, max_lag=4, baseline=lambda: BaselineRef(frozen, 1, "sample"))
     assert intake.admit(A0.seal(KEY, batch.encode()), KEY, 1).outcome == "accepted"
     assert intake.verified_baselines == 1
+
+
+def test_a_lagged_batch_is_weighted_by_the_learners_own_likelihood_never_the_claim() -> None:
+    """The distributed source recomputes a lagged batch's behaviour log-likelihood under the weights
+    it published as the batch's version: a forged claim (inside the plausible range) changes
+    nothing; the value equals the actor's own step-by-step sampling likelihood (an independent
+    computation); a batch of the current version is on-policy; a version this learner life never
+    published is stale."""
+    from learner.distributed import ZenohSource
+
+    cfg = _cfg()
+    core = LearnerCore(cfg)
+    core.begin_epoch()
+    frozen = core.baseline.frozen_policy()
+    assert frozen is not None
+    frozen.load_state_dict(BASELINE.state_dict())
+    src = ZenohSource(cfg, None, RUN, AUTH, lambda what: None)  # type: ignore[arg-type]
+    src._core = core
+    src.intake.baseline = core.baseline_ref
+    v0 = copy.deepcopy(core.policy)
+    src.published.record(0, core.policy)  # what publish() records
+    honest, other = genuine(0, cfg, v0), genuine(1, cfg, v0)
+    forged = replace(other, log_likelihood=other.log_likelihood * 0.5)  # the actor's claim, halved
+    first = src.admit(genuine(2, cfg, v0).encode(), KEY, 0.0)  # a body as the screen hands it on
+    assert first is not None and first.behaviour_ll is None  # version 0 at version 0: on-policy
+    core.update(first)
+    src.published.record(1, core.policy)
+    assert core.version == 1 and src.published.versions() == [0, 1]
+    lagged = [src.admit(b.encode(), KEY, 0.0) for b in (honest, forged)]
+    for r, true in zip(lagged, (honest, other)):
+        assert r is not None and r.behaviour_ll is not None
+        assert torch.allclose(r.behaviour_ll, true.log_likelihood, atol=1e-3, rtol=1e-4)
+    assert not torch.allclose(lagged[1].behaviour_ll, forged.log_likelihood, atol=1e-1)  # type: ignore[union-attr]
+    s = core.update(lagged[1])  # type: ignore[arg-type]
+    assert s.lag == 1 and 0.0 < s.importance <= 1.0
+    assert src.published.recomputed == 2
+
+    class _Puts:  # the stale batch is acknowledged: its put recorded
+        def __init__(self) -> None:
+            self.keys: list[str] = []
+
+        def put(self, key: str, payload: bytes) -> None:
+            self.keys.append(key)
+
+    puts = _Puts()
+    fresh = ZenohSource(cfg, puts, RUN, AUTH, lambda what: None)  # type: ignore[arg-type]  # a restarted learner
+    fresh._core = core
+    fresh.intake.baseline = core.baseline_ref
+    fresh.published.record(1, core.policy)
+    assert fresh.admit(genuine(3, cfg, v0).encode(), KEY, 0.0) is None
+    assert fresh.intake.stale == 1 and fresh.published.recomputed == 0 and puts.keys == [keys.acks(RUN)]

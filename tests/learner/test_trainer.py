@@ -167,7 +167,8 @@ class _Scripted:
         if self.handed % 3 == 2:  # nothing ready now and then: the loop asks again
             self.handed += 1
             return None
-        r = Rollout(self.batches[self.handed % len(self.batches)], time.perf_counter())
+        a = self.batches[self.handed % len(self.batches)]
+        r = Rollout(a, time.perf_counter(), behaviour_ll=a.batch.log_likelihood)  # claims believed: a test source
         self.handed += 1
         return r
 
