@@ -20,8 +20,12 @@ Budgets (the gateway is shared; one client must not hold it for long):
   dropped from the later calls; a simulating backend runs a batch in chunks of at most
   CHUNK_CIRCUITS circuits with the deadlines checked between them (and its memory bounded by a
   chunk, the results by `max_pending_work`: at most 4 of the largest legal jobs at once);
-- a job asked again (its client and job id, remembered for REMEMBERED jobs) gets a "replay" error:
-  a peer that captured a sealed job cannot spend its owner's share with it.
+- a job asked again gets a "replay" error, so a peer that captured a sealed job cannot spend its
+  owner's share with it: a job states when it was sent (`sent_at`, the client's clock, under its
+  seal), one sent more than its deadline plus CLOCK_SKEW_S ago (or CLOCK_SKEW_S ahead) is refused
+  as "stale", and each client's job ids are remembered until that span has passed, so no replay
+  outlives the memory; a client with REMEMBERED_PER_CLIENT jobs in its span gets "busy" (clients
+  on two hosts need clocks within CLOCK_SKEW_S, e.g. NTP).
 With a run secret (common/wire/auth.py) a job must be sealed with the key of the client it names
 (its identity key, derived from the run secret), so the per-client share is bound to who sealed
 the job; replies are sealed with the same key.
@@ -65,7 +69,9 @@ program. 1,000 makes the circuits the larger part of a job's price without makin
 # shot-equivalents; 6e7 is about 11 paper jobs, a few minutes of the worker at most.
 MAX_JOB_WORK = 60_000_000
 CHUNK_CIRCUITS = 8192  # circuits a simulating backend runs at once (~25 MB), deadlines checked between chunks
-REMEMBERED = 65536  # (client, job id) pairs remembered against replays, oldest forgotten first
+REMEMBERED_PER_CLIENT = 65536  # job ids a client may have in its replay span at once (more: "busy")
+MAX_CLIENTS = 4096  # client ids with jobs in their replay span at once (without a secret ids are free)
+CLOCK_SKEW_S = 30.0  # how far a client's clock may be from the gateway's
 
 
 @dataclass
@@ -144,7 +150,7 @@ class Gateway:
         self.auth = auth or RunAuth(None)
         self.pending_work = 0
         self.client_work: dict[str, int] = {}
-        self._asked: dict[tuple[str, str], None] = {}  # (client, job id) of jobs asked, oldest first
+        self._asked: dict[str, dict[str, float]] = {}  # per client: job id -> when a replay of it turns stale
         self.backend = backend
         self.window = window_ms / 1000.0
         self.max_batch = max_batch
@@ -263,15 +269,9 @@ class Gateway:
         work = job_work(circuits, job.shots)
         refusal = None
         with self._lock:
-            seen = (job.client, job.job_id)
-            replay = seen in self._asked
-            if not replay:  # remembered whatever comes of it: the same job asked again is a replay
-                self._asked[seen] = None
-                while len(self._asked) > REMEMBERED:
-                    del self._asked[next(iter(self._asked))]
-            if replay:
+            refusal = self._replay_refusal(job, time.time())
+            if refusal is not None:
                 self.counters.replays += 1
-                refusal = f"replay: job {job.job_id} of client {job.client} was asked before"
             elif work > self.max_job_work:
                 self.counters.over_budget += 1
                 refusal = (f"over budget: {work:.3g} shot-equivalents ({circuits} circuits x ({CIRCUIT_SHOTS} + "
@@ -299,6 +299,28 @@ class Gateway:
         with self._lock:
             self.counters.queue_depth = self._queue.qsize()
         return p
+
+    def _replay_refusal(self, job: QpuJob, now: float) -> str | None:
+        """Why `job` is refused as a replay (stale, asked before, or its client's memory full), or
+        None, and then it is remembered whatever comes of it (under the gateway's lock)."""
+        age = now - job.sent_at
+        span = job.deadline_ms / 1000.0 + CLOCK_SKEW_S
+        if age > span or age < -CLOCK_SKEW_S:
+            return (f"stale: job {job.job_id} of client {job.client} was sent {age:.0f} s ago (a replay, or a "
+                    f"clock more than {CLOCK_SKEW_S:.0f} s off); its deadline allows {span:.0f} s")
+        if job.client not in self._asked and len(self._asked) >= MAX_CLIENTS:  # forget clients whose span passed
+            self._asked = {c: ids for c, ids in self._asked.items() if max(ids.values(), default=0.0) >= now}
+            if len(self._asked) >= MAX_CLIENTS:
+                return f"busy: {len(self._asked)} clients have jobs in their replay span, retry later"
+        asked = self._asked.setdefault(job.client, {})
+        if job.job_id in asked:
+            return f"replay: job {job.job_id} of client {job.client} was asked before"
+        while asked and next(iter(asked.values())) < now:  # forgotten once no replay can pass the age check
+            del asked[next(iter(asked))]
+        if len(asked) >= REMEMBERED_PER_CLIENT:
+            return f"busy: client {job.client} has {len(asked)} jobs in their replay span, retry later"
+        asked[job.job_id] = job.sent_at + span
+        return None
 
     def _validate(self, job: QpuJob) -> None:
         if job.shots == 0 and self.backend.runs_circuits:

@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, replace
+import time
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import msgpack
@@ -330,10 +331,11 @@ class QpuJob:
     keys: Tensor
     queries: Tensor
     client: str = "anon"  # who asked: the gateway's per-client share counts per client id
+    sent_at: float = field(default_factory=time.time)  # the client's clock (Unix s): a job's age bounds its replays
 
     def encode(self) -> bytes:
         return msgpack.packb({"schema": SCHEMA, "type": "qpu_job", "job_id": self.job_id, "client": self.client,
-                              "layout": self.layout,
+                              "sent_at": self.sent_at, "layout": self.layout,
                               "orientation": self.orientation, "shots": self.shots, "deadline_ms": self.deadline_ms,
                               "keys": pack_tensor(self.keys.double()), "queries": pack_tensor(self.queries.double())},
                              use_bin_type=True)
@@ -358,6 +360,9 @@ class QpuJob:
         deadline = obj.get("deadline_ms")
         if isinstance(deadline, bool) or not isinstance(deadline, int | float) or not 0 < deadline <= 3.6e6:
             raise WireError("qpu_job: deadline_ms must be a number in (0, 3.6e6]")
+        sent_at = obj.get("sent_at")
+        if isinstance(sent_at, bool) or not isinstance(sent_at, int | float) or not 0 <= sent_at <= 1e11:
+            raise WireError("qpu_job: sent_at must be a time in Unix seconds")
         keys = unpack_tensor(obj.get("keys"), "qpu_job.keys")
         queries = unpack_tensor(obj.get("queries"), "qpu_job.queries")
         for name, t in (("keys", keys), ("queries", queries)):
@@ -369,7 +374,8 @@ class QpuJob:
                 raise WireError(f"qpu_job: {name} must be finite floats")
         if keys.shape != queries.shape:
             raise WireError(f"qpu_job: keys {list(keys.shape)} and queries {list(queries.shape)} differ")
-        return cls(job_id, layout, orientation, shots, float(deadline), keys.double(), queries.double(), client)
+        return cls(job_id, layout, orientation, shots, float(deadline), keys.double(), queries.double(), client,
+                   float(sent_at))
 
 
 @dataclass

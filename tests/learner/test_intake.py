@@ -554,6 +554,36 @@ def test_work_is_priced_per_circuit_and_per_shot_and_replays_are_refused() -> No
     assert QpuReply.decode(AUTH.for_identity("c").open(JOBS, q.replies[0])).ok and gw.pending_work == 0
 
 
+def test_no_replay_outlives_the_gateways_memory(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A job states when it was sent, under its seal: one older than its deadline plus the clock
+    skew (or from the future) is refused as stale, so a job id need only be remembered for that
+    span; forgotten after it, a replay of the job is still refused (stale), however many jobs came
+    between; a client holding REMEMBERED_PER_CLIENT ids in their span is refused as busy."""
+    import qpu_gateway.service as service
+
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    now = 1_000_000.0
+    job = replace(_job(1, 3, 100, job_id="old", client="c"), deadline_ms=10_000.0, sent_at=now)
+    assert gw._replay_refusal(job, now + 1) is None
+    assert gw._replay_refusal(job, now + 2).startswith("replay: job old")  # type: ignore[union-attr]
+    span = 10.0 + service.CLOCK_SKEW_S
+    later = replace(job, job_id="new", sent_at=now + span + 1)
+    assert gw._replay_refusal(later, now + span + 1) is None  # forgets "old": no replay of it can pass now
+    assert list(gw._asked["c"]) == ["new"]
+    assert gw._replay_refusal(job, now + span + 1).startswith("stale: job old of client c")  # type: ignore[union-attr]
+    ahead = replace(job, job_id="ahead", sent_at=now + span + 1 + service.CLOCK_SKEW_S + 5)
+    assert gw._replay_refusal(ahead, now + span + 1).startswith("stale")  # type: ignore[union-attr]
+    monkeypatch.setattr(service, "REMEMBERED_PER_CLIENT", 3)
+    t = now + span + 2
+    got = [gw._replay_refusal(replace(job, job_id=f"f{i}", sent_at=t), t) for i in range(3)]
+    assert got[:2] == [None, None] and got[2].startswith("busy: client c has 3 jobs")  # type: ignore[union-attr]
+    sealed = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, replace(job, job_id="w", sent_at=1.0).encode()))
+    gw.auth = AUTH
+    gw.on_query(sealed)  # the real intake: a job captured long ago
+    rep = QpuReply.decode(AUTH.for_identity("c").open(JOBS, sealed.replies[0]))
+    assert not rep.ok and rep.error.startswith("stale: job w") and gw.pending_work == 0
+
+
 def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: pytest.MonkeyPatch) -> None:
     """A simulating backend runs a batch in chunks of CHUNK_CIRCUITS: a job whose deadline passes
     during the first chunk is answered 'timeout' and none of its circuits are in a later chunk."""
