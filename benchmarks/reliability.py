@@ -9,7 +9,9 @@
    from the checkpoint's version to the end;
 3. gateway kill -9: the launcher restarts it; the actor's jobs are retried; the run ends rc 0;
 4. a full disk: a serial run resumed with every file limited to 200 bytes (RLIMIT_FSIZE):
-   every write fails, the run ends rc 0, and every earlier checkpoint is byte for byte intact.
+   every write fails, the run trains to its end, tries its last writes once more and then fails
+   with one line saying what was not saved (a CheckpointError, never a traceback), and every
+   earlier checkpoint is byte for byte intact.
 
 Prints the machine, one line per scenario, and a final RESULT JSON line. A small model (d_h 32,
 2 layers, batch 64) keeps it to a few minutes on 2 cores.
@@ -130,8 +132,12 @@ def disk_full(out: Path) -> dict:
             from common.process import survive_full_disk
             resource.setrlimit(resource.RLIMIT_FSIZE, (200, 200))
             survive_full_disk()
+            from common.errors import CheckpointError
             t = Trainer.resume({str(run)!r}, False, {{"epochs": 4}})
-            t.run()
+            try:
+                t.run()
+            except CheckpointError as exc:
+                print("refused", exc)
             print("write_failures", t.log.write_failures)
     """
     first = subprocess.run([sys.executable, "-c", textwrap.dedent(code), "first"], cwd=ROOT, env=ENV,
@@ -142,6 +148,7 @@ def disk_full(out: Path) -> dict:
     after = {f.name: f.read_bytes() for f in checkpoint_files(run / "checkpoints")}
     failures = int(full.stdout.split("write_failures")[1]) if "write_failures" in full.stdout else -1
     return {"rc_first": first.returncode, "rc_full": full.returncode, "failed_writes_survived": failures,
+            "end_refused_in_one_line": "refused" in full.stdout and "could not be written" in full.stdout,
             "earlier_checkpoints_intact": before == after and bool(before)}
 
 

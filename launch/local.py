@@ -32,7 +32,7 @@ import zenoh
 
 from common.config import Config, add_config_args, load_config, overrides_from_args
 from common.device import resolve_device
-from common.errors import ConfigError, QrouteError, run_main
+from common.errors import CheckpointError, ConfigError, QrouteError, run_main
 from common.process import survive_full_disk
 from common.rerun_log import Recorder, open_recording
 from common.role import stop_on_signals, stopping_handler
@@ -188,13 +188,25 @@ def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path,
 
 
 def _already_complete(run_dir: Path, epochs: int | None) -> str | None:
-    """What to say when a resumed run has nothing left to do (its epochs, or --epochs, all done)."""
+    """What to say when a resumed run has nothing left to do (its epochs, or --epochs, all done).
+    A metrics.csv with fewer rows than the checkpoint holds (its last write refused by a full disk)
+    is rewritten from the checkpoint first, as a resume that trains would."""
     from learner.checkpoint import load_checkpoint
+    from learner.epoch_log import METRICS
+    from learner.runfiles import read_metrics, write_metrics
 
     state = load_checkpoint(run_dir)
     done, total = int(state["epoch"]), int(state["config"]["train"]["epochs"]) if epochs is None else epochs
     if done < total:
         return None
+    rows = list(state.get("metrics", []))
+    if len(read_metrics(run_dir / "metrics.csv")) < len(rows):
+        try:
+            write_metrics(run_dir / "metrics.csv", rows, METRICS)
+            log.info("metrics.csv lacked rows the checkpoint holds: rewritten (%d rows)", len(rows))
+        except OSError as exc:
+            raise CheckpointError(f"metrics.csv lacks rows the checkpoint holds and could not be rewritten: "
+                                  f"{exc.strerror or exc}") from None
     return (f"run {run_dir.name} is complete: {done} of {total} epochs done; nothing to train. Extend it with "
             f"python -m launch.local --resume {run_dir} --epochs {done + 10} (or any count above {done})")
 

@@ -81,12 +81,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("learner of run %s: version %d, listening on %s", run_id, core.version, a.listen)
         try:
             rows = trainer.run(source=source, checkpoint_every=a.checkpoint_every)
-        finally:
+        finally:  # the counters are written however the run ended
             trainer.log.recorder.close()
-        try:
-            write_stats(run_dir / "learner_stats.json", trainer, source)
-        except OSError as exc:
-            log.error("learner_stats.json not written: %s", exc.strerror or exc)
+            try:
+                write_stats(run_dir / "learner_stats.json", trainer, source)
+            except OSError as exc:
+                log.error("learner_stats.json not written: %s", exc.strerror or exc)
     c = source.counts()
     log.info("stopped at epoch %d, version %d: %d batches accepted, %d stale, %d duplicates, rejected %s, "
              "%d steps skipped", core.epoch, core.version, c["accepted"], c["dropped_stale"], c["duplicates"],

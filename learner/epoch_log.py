@@ -44,6 +44,7 @@ class EpochLog:
         self.rows: list[dict[str, Any]] = []  # every epoch's row
         self.best: dict[str, float] = {}  # {"version", "val_cost"} of the best epoch so far
         self.write_failures = 0
+        self.metrics_behind = False  # the last metrics.csv write failed: the file lacks rows the run has
         self._t0 = self._t_last = time.perf_counter()
         self._stats: list[StepStats] = []
         self._episodes = 0
@@ -113,8 +114,10 @@ class EpochLog:
         """metrics.csv from every row so far (atomically); False, logged and counted, when it fails."""
         try:
             write_metrics(self.run_dir / "metrics.csv", self.rows, METRICS)
+            self.metrics_behind = False
             return True
         except OSError as exc:
+            self.metrics_behind = True
             self.write_failures += 1
             log.error("metrics.csv not updated (%s); the previous file is intact, the next epoch retries",
                       exc.strerror or exc)

@@ -13,7 +13,9 @@ Numeric guards: a step whose loss or gradient norm is not finite is skipped and 
 (`skipped_steps`); weights that are not finite are never checkpointed (nor published by the
 distributed learner): the trainer restores the newest intact checkpoint's weights instead.
 A checkpoint or metrics write that fails (disk full) is logged and counted; nothing written
-before is touched, and the next epoch writes again.
+before is touched, and the next epoch writes again. At the run's end a failed last write is tried
+once more; if it fails again the run ends with a CheckpointError (one line, a non-zero exit) that
+says what `--resume` will continue from, so that a run never looks finished while its end is unsaved.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import torch
 
 from common.config import Config, config_from_dict
 from common.device import resolve_device
-from common.errors import ConfigError, QrouteError
+from common.errors import CheckpointError, ConfigError, QrouteError
 from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
@@ -65,6 +67,7 @@ class Trainer:
         show = mid.index(slice(0, min(4, mid.batch_size)))
         self.log = EpochLog(cfg, self.run_dir, recorder or Recorder(), show)
         self.resumed_from: Path | None = None  # the checkpoint a resumed trainer was loaded from
+        self.save_failed = False  # the last checkpoint write failed (disk full): tried again at the run's end
         self.ending = False  # within an epoch end (an interrupt there keeps the checkpoint taken before it)
         self.source_state: dict[str, Any] = {}  # the rollout source's state from that checkpoint
         self.source: RolloutSource | None = None  # the source of the running (or last) loop
@@ -116,20 +119,33 @@ class Trainer:
                     last_ckpt = core.version
         finally:
             try:
-                if self.ending:  # interrupted in the epoch end: the state may be half-updated; no save
-                    log.info("stopped in the epoch end of epoch %d; the checkpoint taken before it stands "
-                             "(a resume runs the epoch end, no further step)", core.epoch)
-                elif core.version != last_ckpt or src.stopped():
-                    self.save()
+                self._save_end(core.version != last_ckpt or src.stopped())
             finally:
                 src.close()
                 self.close_run()
+        if self.save_failed or self.log.metrics_behind:
+            what = " and ".join(w for w, bad in ((f"the checkpoint of version {core.version}", self.save_failed),
+                                                 ("metrics.csv", self.log.metrics_behind)) if bad)
+            raise CheckpointError(f"{what} could not be written at the run's end (disk full?); free space, then "
+                                  f"--resume {self.run_dir} continues from the newest intact checkpoint")
         if rows:
             try:
                 self.log.write_plots(core.policy, core.epoch, core.version)
             except OSError as exc:
                 log.error("curves.png / routes.png not written: %s", exc.strerror or exc)
         return rows
+
+    def _save_end(self, changed: bool) -> None:
+        """The run's end: a checkpoint when the state changed since the last (or the last failed),
+        metrics.csv again when its last write failed; none inside an interrupted epoch end."""
+        if self.ending:  # interrupted in the epoch end: the state may be half-updated; no save
+            log.info("stopped in the epoch end of epoch %d; the checkpoint taken before it stands "
+                     "(a resume runs the epoch end, no further step)", self.core.epoch)
+            return
+        if changed or self.save_failed:
+            self.save()  # the end's state, or another try of a save the disk refused
+        if self.log.metrics_behind:
+            self.log.write_metrics()
 
     def end_epoch(self) -> dict[str, Any]:
         """The epoch's bookkeeping: the core's epoch end, validation, the metrics row, a checkpoint.
@@ -212,9 +228,12 @@ class Trainer:
             return None
         best = self.log.best
         try:
-            return save_checkpoint(self.run_dir / "checkpoints", self.core.version, self.state_dict(),
+            path = save_checkpoint(self.run_dir / "checkpoints", self.core.version, self.state_dict(),
                                    protect=[int(best["version"])] if best else [])
+            self.save_failed = False
+            return path
         except OSError as exc:
+            self.save_failed = True
             self.log.write_failures += 1
             log.error("checkpoint of version %d not written (%s); the earlier checkpoints are intact",
                       self.core.version, exc.strerror or exc)

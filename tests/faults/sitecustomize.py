@@ -1,23 +1,28 @@
-"""A learner that dies by SIGKILL at one of its file writes, for every Python process that starts
-with this folder on its path and QROUTE_KILL_AT_WRITE=NAME#K in its environment:
+"""A learner that dies by SIGKILL at one of its file writes, or finds the disk full at some, for
+every Python process that starts with this folder on its path and QROUTE_KILL_AT_WRITE=NAME#K (or
+QROUTE_FULL_AT_WRITE=NAME#K,NAME#K,...) in its environment:
 
     QROUTE_KILL_AT_WRITE=metrics.csv#2 QROUTE_WRITE_LOG=w.txt PYTHONPATH=tests/faults python -m launch.local ...
 
 Every write of the learner's files goes through `learner.runfiles.write_atomic` (checkpoints,
 their digests, metrics.csv, progress and stats files). The K-th write of the file NAME writes half
 its data to a temp file beside it, then the process kills itself, as a power cut mid-write would;
-each write that finished before is appended (fsynced) to QROUTE_WRITE_LOG as "NAME#K". An empty
-spec: no kill, only the log. tests/system/test_epoch_end_faults.py uses it; nothing else puts this
-folder on a path.
+a write named in QROUTE_FULL_AT_WRITE writes half its data to a temp file, removes it and raises
+OSError(ENOSPC), as `write_atomic` does when the disk fills mid-write (the process goes on).
+Each write that finished is appended (fsynced) to QROUTE_WRITE_LOG as "NAME#K", each that found
+the disk full as "full:NAME#K". An empty spec: no fault, only the log.
+tests/system/test_epoch_end_faults.py uses it; nothing else puts this folder on a path.
 """
 
+import errno
 import os
 import signal
 import sys
 from pathlib import Path
 
 _AT = os.environ.get("QROUTE_KILL_AT_WRITE")
-if _AT is not None:
+_FULL = set(filter(None, os.environ.get("QROUTE_FULL_AT_WRITE", "").split(",")))
+if _AT is not None or _FULL:
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     import learner.checkpoint as _ck
     import learner.runfiles as _rf
@@ -27,17 +32,26 @@ if _AT is not None:
     _count: dict[str, int] = {}
     _log = os.environ.get("QROUTE_WRITE_LOG")
 
+    def _note(line: str) -> None:
+        if _log:
+            with open(_log, "a") as f:
+                f.write(line + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+
     def _faulty(path: Path, data: bytes) -> None:
         _count[path.name] = _count.get(path.name, 0) + 1
         this = f"{path.name}#{_count[path.name]}"
         if this == _AT:
             (path.parent / f".{path.name}.killed.tmp").write_bytes(data[: len(data) // 2])
             os.kill(os.getpid(), signal.SIGKILL)
+        if this in _FULL:
+            tmp = path.parent / f".{path.name}.full.tmp"
+            tmp.write_bytes(data[: len(data) // 2])
+            tmp.unlink()
+            _note("full:" + this)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         _real(path, data)
-        if _log:
-            with open(_log, "a") as f:
-                f.write(this + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+        _note(this)
 
     _rf.write_atomic = _ck.write_atomic = _tr.write_atomic = _faulty

@@ -51,19 +51,24 @@ def test_a_full_disk_during_checkpoint_and_metrics_writes_loses_nothing(tmp_path
     before_metrics = (run / "metrics.csv").read_text()
     assert len(read_metrics(run / "metrics.csv")) == 1
     # Resume to 3 epochs with every file limited to 200 bytes: no checkpoint and no metrics.csv
-    # can be written, the run goes on to its end, and says so.
+    # can be written, the run goes on to its end, tries once more there, and fails saying so.
     out = _child(f"""
         import logging, sys
         logging.basicConfig(level=logging.INFO)
+        from common.errors import CheckpointError
         from learner.trainer import Trainer
         t = Trainer.resume({str(run)!r}, False, {{"epochs": 3}})
-        rows = t.run()
-        print("rows", len(rows), "write_failures", t.log.write_failures)
+        try:
+            t.run()
+        except CheckpointError as exc:
+            print("refused:", exc)
+        print("rows", len(t.log.rows), "write_failures", t.log.write_failures)
     """, limit=200)
     assert out.returncode == 0, out.stderr
     # config.toml (its epochs extended) + metrics at resume + 2 epochs x (the checkpoint before the
-    # epoch end + metrics + the checkpoint after it)
-    assert "rows 2 write_failures 8" in out.stdout
+    # epoch end + metrics + the checkpoint after it) + the end's retry of the checkpoint and metrics
+    assert "rows 3 write_failures 10" in out.stdout, out.stdout
+    assert "refused: the checkpoint of version 6 and metrics.csv could not be written at the run's end" in out.stdout
     assert "not written" in out.stderr and "intact" in out.stderr
     after = {p.name: p.read_bytes() for p in checkpoint_files(run / "checkpoints")}
     assert after == before_ckpt  # every earlier checkpoint byte for byte

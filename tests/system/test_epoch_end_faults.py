@@ -8,6 +8,12 @@ one of those writes (a temp file half written); `--resume` must then land on the
 whose save finished (6 once its first data write is done, else 3; the run complete once the
 second's data write is done), every checkpoint on disk must pass its digest, and the finished
 run's metrics must equal those of the same run never killed.
+
+A full disk at each of the same six writes (two per run, at the two epoch ends, three runs): the
+learner says so in one line, goes on to the run's end (where a failed last write is tried once
+more), every checkpoint on disk passes its digest, the newest is the finished version 6, and the
+metrics equal those of the run never hit. When the disk is still full at that retry, the run ends
+with one line and exit 2, and `--resume` finishes it to the same metrics.
 """
 
 from __future__ import annotations
@@ -31,12 +37,15 @@ EPOCH_END = ["ckpt_000000006.pt.sha256#1", "ckpt_000000006.pt#1", "metrics.csv#2
              "ckpt_000000006.pt#2", "ckpt_000000006.pt.sha256#3"]
 
 
-def _launch(runs: Path, *args: str, kill_at: str | None = None, log: Path | None = None
-            ) -> subprocess.CompletedProcess[str]:
+def _launch(runs: Path, *args: str, kill_at: str | None = None, log: Path | None = None,
+            full_at: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
     env = dict(ENV)
+    if kill_at is not None or full_at:
+        env.update({"PYTHONPATH": str(ROOT / "tests" / "faults"), "QROUTE_WRITE_LOG": str(log)})
     if kill_at is not None:
-        env.update({"PYTHONPATH": str(ROOT / "tests" / "faults"), "QROUTE_KILL_AT_WRITE": kill_at,
-                    "QROUTE_WRITE_LOG": str(log)})
+        env["QROUTE_KILL_AT_WRITE"] = kill_at
+    if full_at:
+        env["QROUTE_FULL_AT_WRITE"] = ",".join(full_at)
     return subprocess.run([sys.executable, "-m", "launch.local", "--runs-dir", str(runs), *args], capture_output=True,
                           text=True, env=env, cwd=ROOT, timeout=600)
 
@@ -87,3 +96,45 @@ def test_a_kill_at_any_write_of_an_epoch_end_loses_nothing_that_finished(
     if started is not None:  # a learner that starts (holding the run's lock) removes what a killed write left
         assert not list(run_dir.rglob(".*.tmp"))
     assert os.path.exists(run_dir / "checkpoints" / "ckpt_000000006.pt.sha256")
+
+
+# each run: one write of the first epoch end (version 3) and a different one of the second (version
+# 6); the three runs refuse each of the six writes once
+FULL = [("ckpt_000000003.pt.sha256#1", "ckpt_000000006.pt#1"), ("metrics.csv#1", "ckpt_000000006.pt.sha256#2"),
+        ("ckpt_000000003.pt#2", "ckpt_000000006.pt.sha256#3")]
+# the epoch end's second save, or its metrics, refused again when the run's end tries once more
+STAYS_FULL = [("ckpt_000000006.pt.sha256#2", "ckpt_000000006.pt.sha256#3"), ("metrics.csv#2", "metrics.csv#3")]
+
+
+@pytest.mark.parametrize("full", FULL + STAYS_FULL, ids=lambda f: "+".join(f))
+def test_a_full_disk_at_writes_of_an_epoch_end_loses_nothing(
+        tmp_path: Path, full: tuple[str, ...], reference: tuple[list[tuple[str, ...]], list[str]]) -> None:
+    rows, writes = reference
+    assert full in STAYS_FULL or all(w in writes for w in full)  # writes the run makes
+    log = tmp_path / "writes.txt"
+    hit = _launch(tmp_path, "--run-id", "r", *ARGS, log=log, full_at=full)
+    done = log.read_text().split()
+    assert [w for w in done if w.startswith("full:")] == [f"full:{w}" for w in full]
+    out = hit.stderr + hit.stdout
+    checkpoints = sum(1 for w in full if w.startswith("ckpt_"))  # one line each, naming what was not saved
+    assert out.count("not written (No space left on device)") == checkpoints, out
+    assert out.count("No space left on device") == len(full), out
+    assert out.count("metrics.csv not updated") == len(full) - checkpoints, out
+    run_dir = tmp_path / "r"
+    files = checkpoint_files(run_dir / "checkpoints")
+    assert all(verify(f) is None for f in files)  # whatever failed, every checkpoint is whole
+    assert max(version_of(f) for f in files) == 6  # and version 6's save (one of the two) finished
+    assert not list(run_dir.rglob(".*.tmp"))
+    final = load_checkpoint(run_dir)
+    if full not in STAYS_FULL:  # one write refused: survived, the run's end saved, the metrics complete
+        assert hit.returncode == 0, hit.stderr
+        assert (final["version"], final["epoch"]) == (6, 2)
+        assert _rows(run_dir) == rows
+        return
+    # the disk still full at the end's retry: the run says so and fails; --resume finishes it
+    assert hit.returncode == 2 and "could not be written at the run's end" in hit.stderr, hit.stderr
+    resumed = _launch(tmp_path, "--resume", str(run_dir), "--no-rerun", "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert _rows(run_dir) == rows
+    final = load_checkpoint(run_dir)
+    assert (final["version"], final["epoch"]) == (6, 2)
