@@ -21,7 +21,7 @@ from common.errors import ConfigError, require_positive, run_main
 from common.quantum.remote import GatewayClient, add_qpu_args
 from common.rerun_log import actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
-from common.wire.auth import add_auth_args
+from common.wire.auth import QPU, add_auth_args
 from common.wire.keys import check_chunk
 from common.wire.session import DEFAULT_PORT, add_zenoh_args, session_from_args
 from common.wire.signing import add_signing_args, verifier_from
@@ -89,7 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, a.qpu_layout,
                          orientation, a.qpu_shots)
                 return GatewayClient(session, qpu_run, a.qpu_layout, orientation, a.qpu_shots,
-                                     timeout_s=a.qpu_timeout, auth=auth.for_identity(a.actor_id), client=a.actor_id)
+                                     timeout_s=a.qpu_timeout, auth=auth.for_service(QPU).for_identity(a.actor_id),
+                                     client=a.actor_id)
         recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
                                   actors=actor_ids(a.rerun_actors))
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)

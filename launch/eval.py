@@ -51,7 +51,7 @@ from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import polish, solve_pyvrp
 from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
-from common.wire.auth import RunAuth
+from common.wire.auth import QPU, RunAuth
 from common.wire.protocol import Stream
 from common.wire.session import add_zenoh_args, session_from_args
 
@@ -552,7 +552,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not cfg.model.quantum_heads:
                 raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
             session = stack.enter_context(session_from_args(a))
-            auth = RunAuth.from_env()  # the run secret, or an identity key: then eval asks as that identity
+            auth = RunAuth.from_env().for_service(QPU)  # the run secret, or an identity key: then eval asks as it
             client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots,
                                    timeout_s=a.qpu_timeout, auth=auth, client=auth.identity or "eval")
             attach_gateway(policy, client)

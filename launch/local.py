@@ -39,7 +39,7 @@ from common.role import stop_on_signals, stopping_handler
 from common.threads import set_threads
 from common.wire import keys
 from common.wire.auth import ENV as SECRET_ENV
-from common.wire.auth import IDENTITY_ENV, RunAuth, new_secret
+from common.wire.auth import IDENTITY_ENV, QPU, RunAuth, new_secret
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner
@@ -214,8 +214,9 @@ def _already_complete(run_dir: Path, epochs: int | None) -> str | None:
 def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str], run_id: str, run_dir: Path
              ) -> Plan:
     """The learner, the actors and (with --gateway) the QPU gateway of a run, with their arguments
-    and a fresh run secret in the learner's and the gateway's environment (never on a command line
-    or on disk), each actor only its own identity key derived from it (so no actor can speak for
+    and a fresh run secret in the learner's environment alone (never on a command line or on disk),
+    the gateway its service's secret derived from it (so it can check its clients but speak for no
+    actor to the learner), each actor only its own identity keys (so no actor can speak for
     another), and a fresh learner key pair: the private key to the learner alone, the public key
     to every role."""
     runs_dir, logs = run_dir.parent, run_dir / "logs"
@@ -240,7 +241,7 @@ def plan_run(a: argparse.Namespace, overrides: list[str], rerun_args: list[str],
                     env={**secret, KEY_ENV: signer.private_hex})
     gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
                                              str(runs_dir), *rerun_args, *a.gateway_arg),
-                    logs / "gateway.log", env=secret) if a.gateway else None
+                    logs / "gateway.log", env={**secret, SECRET_ENV: run_auth.service_text(QPU)}) if a.gateway else None
     qpu_args = ["--qpu-gateway", run_id, "--qpu-layout", a.qpu_layout, "--qpu-shots", str(a.qpu_shots)] \
         if a.gateway else []
     actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,

@@ -48,6 +48,17 @@ def new_secret() -> str:
     return secrets.token_hex(32)
 
 
+QPU = "qpu"  # the QPU gateway's service: its own secret, derived from the run secret
+SERVICES = (QPU,)
+
+
+def service_secret(secret: bytes, service: str) -> bytes:
+    """The secret of a service (the QPU gateway) under the run secret: the service holds it instead
+    of the run secret, so it can check (and derive) its clients' keys for that service but not
+    the keys the learner checks rollouts by: a gateway can speak for no actor to the learner."""
+    return hmac.new(secret, b"qroute service\0" + service.encode(), hashlib.sha256).digest()
+
+
 def identity_key(secret: bytes, ident: str) -> bytes:
     """The key of identity `ident` (an actor id, a gateway client) under the run secret: only a
     holder of the run secret can derive it, so a role given its own key alone can speak only as
@@ -63,12 +74,29 @@ class RunAuth:
     alone (`RunAuth(key, identity=ID)`: an actor started by `launch.local`) it seals and opens only
     what that identity says and is told: its rollouts, its gateway jobs and their replies."""
 
-    def __init__(self, secret: bytes | None, identity: str | None = None) -> None:
+    def __init__(self, secret: bytes | None, identity: str | None = None,
+                 services: dict[str, bytes] | None = None) -> None:
+        """`services`: with an identity, its keys for the services (the QPU gateway's jobs)."""
         if secret is not None and len(secret) < 16:
             raise ConfigError("a run secret must have at least 16 bytes")
         self._secret = secret
         self.identity = identity  # set: `secret` is this identity's key, not the run secret
+        self._services = dict(services or {})
         self._derived: dict[str, RunAuth] = {}
+
+    def for_service(self, service: str) -> RunAuth:
+        """The auth of `service` (the QPU gateway's jobs, replies and statistics): from the run
+        secret, the service's own secret (`service_secret`); from an identity's key, that identity's
+        key for the service (ConfigError when it was given none); unchanged without a secret."""
+        if self._secret is None:
+            return self
+        if self.identity is None:
+            return RunAuth(service_secret(self._secret, service))
+        key = self._services.get(service)
+        if key is None:
+            raise ConfigError(f"the identity {self.identity!r} holds no key for the {service} service (give it an "
+                              "identity written by launch.local or python -m common.wire.auth)")
+        return RunAuth(key, self.identity)
 
     @property
     def enabled(self) -> bool:
@@ -127,21 +155,42 @@ class RunAuth:
 
     @classmethod
     def from_identity(cls, text: str, where: str) -> RunAuth:
-        """An identity's key as `identity_text` writes it: "ID:HEX"."""
-        ident, _, hexkey = text.strip().partition(":")
-        try:
-            key = bytes.fromhex(hexkey)
-        except ValueError:
-            key = b""
-        if not ident or len(key) != 32:
-            raise ConfigError(f"{where}: not an identity key (ID:64 hex digits, from python -m common.wire.auth)")
-        return cls(key, ident)
+        """An identity's keys as `identity_text` writes them: "ID:HEX" then ",SERVICE:HEX" for each
+        service."""
+        first, *rest = text.strip().split(",")
+        keys: dict[str, bytes] = {}
+        ident = ""
+        for i, part in enumerate([first, *rest]):
+            name, _, hexkey = part.strip().partition(":")
+            try:
+                key = bytes.fromhex(hexkey)
+            except ValueError:
+                key = b""
+            if not name or len(key) != 32 or (i > 0 and name not in SERVICES):
+                raise ConfigError(f"{where}: not an identity key (ID:64 hex digits[,qpu:64 hex digits], from "
+                                  "python -m common.wire.auth)")
+            if i == 0:
+                ident = name
+            keys[name if i else ""] = key
+        own = keys.pop("")
+        return cls(own, ident, keys)
 
     def identity_text(self, ident: str) -> str:
-        """What a role that speaks as `ident` alone is given (needs the run secret)."""
+        """What a role that speaks as `ident` alone is given (needs the run secret): its key for the
+        learner, then its key for each service."""
         if not self.holds_run_secret:
             raise ConfigError("deriving an identity's key needs the run secret")
-        return f"{ident}:{identity_key(self._secret, ident).hex()}"  # type: ignore[arg-type]
+        assert self._secret is not None
+        parts = [f"{ident}:{identity_key(self._secret, ident).hex()}"]
+        parts += [f"{svc}:{identity_key(service_secret(self._secret, svc), ident).hex()}" for svc in SERVICES]
+        return ",".join(parts)
+
+    def service_text(self, service: str) -> str:
+        """What the service's own role is given instead of the run secret (hex; needs the run secret)."""
+        if not self.holds_run_secret:
+            raise ConfigError("deriving a service's secret needs the run secret")
+        assert self._secret is not None
+        return service_secret(self._secret, service).hex()
 
     def _tag(self, key: str, body: bytes) -> bytes:
         assert self._secret is not None
@@ -258,6 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("out", help="folder for the ID.identity files")
     ap.add_argument("--secret-file", required=True, metavar="FILE", help="the run secret")
     ap.add_argument("--ids", nargs="+", required=True, help="actor ids (and gateway client ids)")
+    ap.add_argument("--gateway", action="store_true",
+                    help="also DIR/qpu.secret: the QPU gateway's own secret, to give it instead of the run secret")
     a = ap.parse_args(argv)
     auth = RunAuth.from_env(a.secret_file)
     out = Path(a.out)
@@ -266,7 +317,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not ident or "/" in ident or ident.startswith("."):
             raise ConfigError(f"bad identity {ident!r}")
         write_private(out / f"{ident}.identity", (auth.identity_text(ident) + "\n").encode())
-    print(f"wrote {len(a.ids)} identity files in {out} (each for its role alone)")
+    if a.gateway:
+        write_private(out / "qpu.secret", (auth.service_text(QPU) + "\n").encode())
+    print(f"wrote {len(a.ids)} identity files in {out} (each for its role alone)"
+          + (" and qpu.secret (the gateway's, as its --secret-file)" if a.gateway else ""))
     return 0
 
 

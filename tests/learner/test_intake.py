@@ -825,3 +825,33 @@ def test_a_lagged_batch_is_weighted_by_the_learners_own_likelihood_never_the_cla
     fresh.published.record(1, core.policy)
     assert fresh.admit(genuine(3, cfg, v0).encode(), KEY, 0.0) is None
     assert fresh.intake.stale == 1 and fresh.published.recomputed == 0 and puts.keys == [keys.acks(RUN)]
+
+
+def test_the_gateways_secret_checks_its_clients_and_speaks_for_no_actor() -> None:
+    """The QPU gateway holds its service's secret, not the run secret: an actor's identity (both
+    of its keys, as launch.local and `python -m common.wire.auth` write it) seals jobs the gateway
+    opens and opens its replies; the gateway can derive every client's job key but no key the
+    learner checks rollouts by, and its identity keys are not the actors' rollout keys."""
+    from common.errors import ConfigError
+    from common.wire.auth import QPU
+    from common.wire.auth import RunAuth as Auth
+
+    gateway = Auth.from_text(AUTH.service_text(QPU), "the gateway's secret")
+    a0 = Auth.from_identity(AUTH.identity_text("a0"), "a0's identity")
+    job = _job(1, 3, 100, client="a0").encode()
+    sealed = a0.for_service(QPU).seal(JOBS, job)
+    assert gateway.for_identity("a0").open(JOBS, sealed) == job  # the gateway checks a0's jobs
+    assert AUTH.for_service(QPU).for_identity("a0").open(JOBS, sealed) == job  # as the run secret's holder derives
+    with pytest.raises(WireError):
+        AUTH.for_identity("a0").open(JOBS, sealed)  # a0's rollout key is another key
+    forged = gateway.for_identity("a0").seal(KEY, genuine(7).encode())  # the gateway speaking for a0
+    intake = Intake(CFG, AUTH, max_lag=4, baseline=baseline_ref)
+    assert intake.screen(KEY, forged) is None and intake.rejected["unauthenticated"] == 1
+    with pytest.raises(ConfigError, match="needs the run secret"):
+        gateway.for_identity("a0").identity_text("a0")
+    old = Auth.from_identity(f"a0:{'11' * 32}", "an identity without a gateway key")
+    with pytest.raises(ConfigError, match="holds no key for the qpu service"):
+        old.for_service(QPU)
+    for bad in (f"a0:{'11' * 32},x:{'22' * 32}", f"a0:{'11' * 32},qpu:12", "a0"):
+        with pytest.raises(ConfigError, match="not an identity key"):
+            Auth.from_identity(bad, "a file")
