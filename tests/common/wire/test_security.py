@@ -168,3 +168,37 @@ def test_roles_fail_closed_on_an_open_secret_file_and_on_listening_beyond_loopba
     key.chmod(0o644)
     make_pki(tmp_path / "pki", ["a0"])
     assert key.stat().st_mode & 0o077 == 0
+
+
+def test_each_certificate_names_only_its_host_and_the_ca_key_stays_apart(tmp_path: Path) -> None:
+    """`NAME=HOST` certificates are valid for their own host (and loopback) only; `--hosts` adds to
+    every one; the CA's key is written apart from what hosts receive (0600), and an old `ca.key`
+    among the hosts' files is removed; a CA-key folder equal to the hosts' one is refused."""
+    from cryptography import x509
+
+    from common.errors import ConfigError
+    from common.wire.pki import main
+
+    out = tmp_path / "certs"
+    (out).mkdir()
+    (out / "ca.key").write_text("an older layout's CA key")
+    assert main(["--out", str(out), "--names", "learner=10.0.0.5", "a0=host-b+10.0.0.6", "a1",
+                 "--hosts", "shared.lan"]) == 0
+
+    def sans(name: str) -> set[str]:
+        cert = x509.load_pem_x509_certificate((out / f"{name}.pem").read_bytes())
+        ext = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        return {str(v) for v in ext.get_values_for_type(x509.DNSName)} | \
+               {str(v) for v in ext.get_values_for_type(x509.IPAddress)}
+
+    base = {"localhost", "127.0.0.1", "shared.lan"}
+    assert sans("learner") == base | {"10.0.0.5"}
+    assert sans("a0") == base | {"host-b", "10.0.0.6"} and sans("a1") == base
+    assert not (out / "ca.key").exists()  # nothing a host receives holds the CA's key
+    ca_key = tmp_path / "certs-ca" / "ca.key"
+    assert ca_key.exists() and ca_key.stat().st_mode & 0o077 == 0
+    assert all((out / f"{n}.key").stat().st_mode & 0o077 == 0 for n in ("learner", "a0", "a1"))
+    with pytest.raises(ConfigError, match="apart from --out"):
+        main(["--out", str(out), "--names", "a0", "--ca-dir", str(out)])
+    with pytest.raises(ConfigError, match="given twice"):
+        main(["--out", str(out), "--names", "a0=x", "a0=y"])
