@@ -9,8 +9,10 @@ their digests, metrics.csv, progress and stats files). The K-th write of the fil
 its data to a temp file beside it, then the process kills itself, as a power cut mid-write would;
 a write named in QROUTE_FULL_AT_WRITE writes half its data to a temp file, removes it and raises
 OSError(ENOSPC), as `write_atomic` does when the disk fills mid-write (the process goes on).
-Each write that finished is appended (fsynced) to QROUTE_WRITE_LOG as "NAME#K", each that found
-the disk full as "full:NAME#K". An empty spec: no fault, only the log.
+QROUTE_KILL_AT_UNLINK=NAME#K kills the process at the K-th deletion of the checkpoint file NAME
+(the rotation's, `learner.checkpoint.rotate`), before it happens. Each write that finished is
+appended (fsynced) to QROUTE_WRITE_LOG as "NAME#K", each that found the disk full as
+"full:NAME#K", each checkpoint file deleted as "unlink:NAME#K". An empty spec: no fault, only the log.
 tests/system/test_epoch_end_faults.py uses it; nothing else puts this folder on a path.
 """
 
@@ -21,8 +23,9 @@ import sys
 from pathlib import Path
 
 _AT = os.environ.get("QROUTE_KILL_AT_WRITE")
+_UNLINK = os.environ.get("QROUTE_KILL_AT_UNLINK")
 _FULL = set(filter(None, os.environ.get("QROUTE_FULL_AT_WRITE", "").split(",")))
-if _AT is not None or _FULL:
+if _AT is not None or _FULL or _UNLINK is not None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     import learner.checkpoint as _ck
     import learner.runfiles as _rf
@@ -55,3 +58,20 @@ if _AT is not None or _FULL:
         _note(this)
 
     _rf.write_atomic = _ck.write_atomic = _tr.write_atomic = _faulty
+
+    _real_unlink = Path.unlink
+    _unlinks: dict[str, int] = {}
+
+    def _unlink(self: Path, missing_ok: bool = False) -> None:  # the rotation's deletions
+        if not self.name.startswith("ckpt_"):
+            return _real_unlink(self, missing_ok=missing_ok)
+        _unlinks[self.name] = _unlinks.get(self.name, 0) + 1
+        this = f"{self.name}#{_unlinks[self.name]}"
+        if this == _UNLINK:
+            os.kill(os.getpid(), signal.SIGKILL)
+        existed = self.exists()
+        _real_unlink(self, missing_ok=missing_ok)
+        if existed:
+            _note("unlink:" + this)
+
+    Path.unlink = _unlink  # type: ignore[method-assign]

@@ -7,7 +7,8 @@ the digest alone). `tests/faults/sitecustomize.py` makes the learner kill itself
 one of those writes (a temp file half written); `--resume` must then land on the newest version
 whose save finished (6 once its first data write is done, else 3; the run complete once the
 second's data write is done), every checkpoint on disk must pass its digest, and the finished
-run's metrics must equal those of the same run never killed.
+run's metrics must equal those of the same run never killed. A kill at each deletion of the
+rotation (a four-epoch run, whose last epoch end rotates the oldest checkpoint out) likewise.
 
 A full disk at each of the same six writes (two per run, at the two epoch ends, three runs): the
 learner says so in one line, goes on to the run's end (where a failed last write is tried once
@@ -38,12 +39,14 @@ EPOCH_END = ["ckpt_000000006.pt.sha256#1", "ckpt_000000006.pt#1", "metrics.csv#2
 
 
 def _launch(runs: Path, *args: str, kill_at: str | None = None, log: Path | None = None,
-            full_at: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
+            full_at: tuple[str, ...] = (), kill_at_unlink: str | None = None) -> subprocess.CompletedProcess[str]:
     env = dict(ENV)
-    if kill_at is not None or full_at:
+    if kill_at is not None or full_at or kill_at_unlink is not None:
         env.update({"PYTHONPATH": str(ROOT / "tests" / "faults"), "QROUTE_WRITE_LOG": str(log)})
     if kill_at is not None:
         env["QROUTE_KILL_AT_WRITE"] = kill_at
+    if kill_at_unlink is not None:
+        env["QROUTE_KILL_AT_UNLINK"] = kill_at_unlink
     if full_at:
         env["QROUTE_FULL_AT_WRITE"] = ",".join(full_at)
     return subprocess.run([sys.executable, "-m", "launch.local", "--runs-dir", str(runs), *args], capture_output=True,
@@ -138,3 +141,37 @@ def test_a_full_disk_at_writes_of_an_epoch_end_loses_nothing(
     assert _rows(run_dir) == rows
     final = load_checkpoint(run_dir)
     assert (final["version"], final["epoch"]) == (6, 2)
+
+
+# four epochs: the fourth epoch end's first save (version 12) rotates version 3 out (three kept)
+ROTATION = ["ckpt_000000003.pt#1", "ckpt_000000003.pt.sha256#1"]
+
+
+@pytest.fixture(scope="module")
+def reference4(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[str, ...]]:
+    runs = tmp_path_factory.mktemp("reference4")
+    log = runs / "writes.txt"
+    r = _launch(runs, "--run-id", "r", *ARGS, "--epochs", "4", kill_at="", log=log)
+    assert r.returncode == 0, r.stderr
+    done = log.read_text().split()
+    assert [w for w in done if w.startswith("unlink:")] == [f"unlink:{w}" for w in ROTATION], done
+    return _rows(runs / "r")
+
+
+@pytest.mark.parametrize("at", ROTATION)
+def test_a_kill_in_the_rotation_loses_nothing(tmp_path: Path, at: str, reference4: list[tuple[str, ...]]) -> None:
+    """kill -9 at each deletion of the rotation (the old checkpoint, then its digest): the files
+    left pass their digests, version 12 is there, and the resumed run ends as the one never killed."""
+    log = tmp_path / "writes.txt"
+    killed = _launch(tmp_path, "--run-id", "r", *ARGS, "--epochs", "4", kill_at_unlink=at, log=log)
+    assert killed.returncode == -9, killed.stderr
+    run_dir = tmp_path / "r"
+    files = checkpoint_files(run_dir / "checkpoints")
+    assert all(verify(f) is None for f in files) and max(version_of(f) for f in files) == 12
+    resumed = _launch(tmp_path, "--resume", str(run_dir), "--no-rerun", "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert _rows(run_dir) == reference4
+    final = load_checkpoint(run_dir)
+    assert (final["version"], final["epoch"]) == (12, 4)
+    left = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    assert "ckpt_000000003.pt" not in left and "ckpt_000000003.pt.sha256" not in left  # the rotation finished
