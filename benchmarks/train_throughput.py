@@ -1,6 +1,7 @@
 """Training and greedy-inference throughput of qroute's Attention Model on this machine.
 
-Same work as ../shared/peers/bench_rl4co.py, so the two can be run back to back and compared:
+Same work per batch as the timing recipe for rl4co 0.7.0's Attention Model, so the two can be run
+back to back and compared:
 per training batch, a greedy rollout of the frozen baseline policy (eval mode, no grad) plus one
 REINFORCE step (sampling + log-likelihood + backward + grad clip 1.0 + Adam); inference is greedy
 decoding of `--infer` instances in batches of `--infer-bs`. d_h 128, 3 layers, 8 heads, FF 512.
