@@ -26,9 +26,10 @@ Budgets (the gateway is shared; one client must not hold it for long):
   as "stale", and each client's job ids are remembered until that span has passed, so no replay
   outlives the memory; a client with REMEMBERED_PER_CLIENT jobs in its span gets "busy" (clients
   on two hosts need clocks within CLOCK_SKEW_S, e.g. NTP).
-With a run secret (common/wire/auth.py) a job must be sealed with the key of the client it names
-(its identity key, derived from the run secret), so the per-client share is bound to who sealed
-the job; replies are sealed with the same key.
+With a secret (common/wire/auth.py: the gateway holds its service's secret, derived from the run
+secret, not the run secret itself) a job must be sealed with the key of the client it names (its
+identity key for the gateway, derived from that secret), so the per-client share is bound to who
+sealed the job; replies are sealed with the same key.
 """
 
 from __future__ import annotations
@@ -267,7 +268,6 @@ class Gateway:
         p = Pending(job, query, time.monotonic())
         circuits = circuit_count(job)
         work = job_work(circuits, job.shots)
-        refusal = None
         with self._lock:
             refusal = self._replay_refusal(job, time.time())
             if refusal is not None:

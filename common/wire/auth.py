@@ -157,23 +157,20 @@ class RunAuth:
     def from_identity(cls, text: str, where: str) -> RunAuth:
         """An identity's keys as `identity_text` writes them: "ID:HEX" then ",SERVICE:HEX" for each
         service."""
-        first, *rest = text.strip().split(",")
-        keys: dict[str, bytes] = {}
-        ident = ""
-        for i, part in enumerate([first, *rest]):
+        parts = []
+        for part in text.strip().split(","):
             name, _, hexkey = part.strip().partition(":")
             try:
-                key = bytes.fromhex(hexkey)
+                parts.append((name, bytes.fromhex(hexkey)))
             except ValueError:
-                key = b""
-            if not name or len(key) != 32 or (i > 0 and name not in SERVICES):
-                raise ConfigError(f"{where}: not an identity key (ID:64 hex digits[,qpu:64 hex digits], from "
-                                  "python -m common.wire.auth)")
-            if i == 0:
-                ident = name
-            keys[name if i else ""] = key
-        own = keys.pop("")
-        return cls(own, ident, keys)
+                parts.append((name, b""))
+        (ident, own), *services = parts
+        names = [name for name, _ in services]
+        if not all(name and len(key) == 32 for name, key in parts) or not set(names) <= set(SERVICES) \
+                or len(set(names)) != len(names):
+            raise ConfigError(f"{where}: not an identity key (ID:64 hex digits[,qpu:64 hex digits], from "
+                              "python -m common.wire.auth)")
+        return cls(own, ident, dict(services))
 
     def identity_text(self, ident: str) -> str:
         """What a role that speaks as `ident` alone is given (needs the run secret): its key for the

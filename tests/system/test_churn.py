@@ -50,8 +50,8 @@ class Client:
     """What an actor does with the learner's messages: the newest signed weights adopted, every
     ack message decoded (MAX_ACKS) and checked by the learner's signature, its size recorded."""
 
-    def __init__(self, learner: LearnerVerifier, auth: RunAuth) -> None:
-        self.learner, self.auth = learner, auth
+    def __init__(self, learner: LearnerVerifier) -> None:
+        self.learner = learner
         self.weights: WeightsMessage | None = None
         self.acked: dict[str, int] = {}
         self.sizes: list[int] = []
@@ -100,7 +100,7 @@ def test_five_thousand_incarnations_keep_acks_bounded_and_no_batch_waits(tmp_pat
          "--epochs", "1", "--batches", str(INCARNATIONS), "--threads", "1", *TINY],
         stdout=log_file.open("w"), stderr=subprocess.STDOUT, text=True,
         env={**ENV, SECRET_ENV: secret, KEY_ENV: signer.private_hex, PUB_ENV: signer.public_hex})
-    client = Client(LearnerVerifier(signer.public_hex, "the learner's public key"), a0)
+    client = Client(LearnerVerifier(signer.public_hex, "the learner's public key"))
     waits: list[float] = []
     torch.set_num_threads(1)
     try:
