@@ -241,8 +241,14 @@ class ZenohSource:
         note_ack(self.acks, verdict.source, batch.seq)
         behaviour = None
         if verdict.outcome == "accepted" and batch.policy_version != self.core.version:
-            behaviour = self.published.log_likelihood(batch.policy_version, batch.inst, batch.actions,
-                                                      verdict.admitted.traj)
+            try:
+                behaviour = self.published.log_likelihood(batch.policy_version, batch.inst, batch.actions,
+                                                          verdict.admitted.traj)
+            except Exception as exc:  # a bug of ours must not stop the learner: the batch is refused
+                self.intake.count("internal")
+                log.exception("rejected a rollout batch of %s: internal error %s", verdict.source, type(exc).__name__)
+                self.publish_acks()
+                return None
             if behaviour is None:  # a version this learner life did not publish (a restart): no weights to weigh by
                 self.intake.count_stale()
                 verdict.outcome = "stale"

@@ -826,6 +826,13 @@ def test_a_lagged_batch_is_weighted_by_the_learners_own_likelihood_never_the_cla
     assert fresh.admit(genuine(3, cfg, v0).encode(), KEY, 0.0) is None
     assert fresh.intake.stale == 1 and fresh.published.recomputed == 0 and puts.keys == [keys.acks(RUN)]
 
+    def broken(*args: Any) -> None:
+        raise RuntimeError("a bug of ours")
+
+    fresh.published.log_likelihood = broken  # type: ignore[method-assign]
+    assert fresh.admit(genuine(4, cfg, v0).encode(), KEY, 0.0) is None  # refused, never raised
+    assert fresh.intake.rejected["internal"] == 1 and puts.keys == [keys.acks(RUN)] * 2
+
 
 def test_the_gateways_secret_checks_its_clients_and_speaks_for_no_actor() -> None:
     """The QPU gateway holds its service's secret, not the run secret: an actor's identity (both
