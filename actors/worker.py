@@ -236,6 +236,9 @@ class Actor:
         if self.cfg.model_hash() != msg.config_hash:
             raise ConfigError(f"model mismatch: this actor's config hash {self.cfg.model_hash()} != the learner's "
                               f"{msg.config_hash} (start the actor with the learner's preset and overrides)")
+        learned = msg.config.get("train", {}).get("precision") if isinstance(msg.config, dict) else None
+        if learned in ("fp32", "bf16"):  # the learner's resolved precision: its baseline check replays ours
+            self.cfg.train.precision = learned
         return AttentionModel(self.cfg)
 
     def _gateway(self) -> GatewayClient | None:

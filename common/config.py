@@ -153,10 +153,12 @@ class TrainConfig:
     remaining-demand projection the SDVRP model adds starts at zero: learner/trainer.py
     `init_weights`). Optimizer, baseline (a copy of the loaded policy), counters and epochs start
     afresh; a resumed run reads its own checkpoint, not this one. Empty: random initial weights."""
-    precision: str = "fp32"
+    precision: str = "auto"
     """`fp32`, `bf16` (autocast of the encoder and decoder matmuls; costs, masks, softmax of the
-    logits, log-likelihoods and the optimizer in fp32) or `auto` (bf16 only where a start-up probe
-    shows bf16 GEMMs at least 2x faster: CPUs with AMX or AVX512-BF16, GPUs with bf16)."""
+    logits, log-likelihoods and the optimizer in fp32) or `auto`, the default (bf16 only where a
+    start-up probe shows bf16 GEMMs at least 2x faster: CPUs with AMX or AVX512-BF16, GPUs with
+    bf16; fp32 elsewhere). The learner resolves `auto` at its start and records the choice in the
+    run's config.toml, checkpoints and machines.json; its actors use the learner's choice."""
 
 
 @dataclass

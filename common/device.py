@@ -3,6 +3,7 @@
     resolve_device("auto")          -> cuda when present, else mps when present, else cpu
     resolve_device("cuda:1")        -> ConfigError unless that GPU exists
     autocast_dtype("auto", device)  -> torch.bfloat16 where bf16 pays on this machine, else None
+    resolve_precision("auto", device) -> "bf16" or "fp32": what a run records and its actors use
 
 `bf16` autocasts the encoder's and decoder's matmuls (common/model/policy.py); costs, masks, the
 logits' softmax, log-likelihood sums, the encoder's CPU attention kernel and the optimizer stay
@@ -67,6 +68,13 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     if precision == "bf16":
         return torch.bfloat16
     return torch.bfloat16 if bf16_pays(device.type) else None
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """`fp32` or `bf16`: the precision a run trains in. The learner resolves `auto` once, before
+    its model exists, so that its config.toml, checkpoints, weights messages (its actors' precision)
+    and model card say what was used, and a resume keeps it."""
+    return "bf16" if autocast_dtype(precision, device) is torch.bfloat16 else "fp32"
 
 
 @functools.cache

@@ -107,7 +107,7 @@ def _train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool, t
         return done
     if any((run_dir / "checkpoints").glob("*.pt")):
         saved = config_from_dict(load_checkpoint(run_dir)["config"])
-        if _without_epochs(saved) != _without_epochs(cfg):
+        if _without_epochs(saved, cfg) != _without_epochs(cfg, saved):
             raise ConfigError(f"{run_dir} was trained with another configuration than this study's "
                               "(--preset/--set/--batches/--batch-size differ); resume with the same options")
         trainer = Trainer.resume(run_dir, progress, {"epochs": cfg.train.epochs}, val_set=val_set)
@@ -135,7 +135,7 @@ def finished_without_checkpoint(cfg: Config, run_dir: Path) -> tuple[float, list
         untrained = float(json.loads(files[2].read_text())["val_cost"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ConfigError(f"{run_dir}: a run without checkpoints whose files cannot be read ({exc})") from None
-    if _without_epochs(saved) != _without_epochs(cfg):
+    if _without_epochs(saved, cfg) != _without_epochs(cfg, saved):
         raise ConfigError(f"{run_dir} was trained with another configuration than this study's "
                           "(--preset/--set/--batches/--batch-size differ); resume with the same options")
     if [int(r["epoch"]) for r in rows] != list(range(saved.train.epochs)) or cfg.train.epochs > saved.train.epochs:
@@ -152,9 +152,13 @@ def _number(text: str | None) -> float | int:
     return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
-def _without_epochs(cfg: Config) -> dict[str, Any]:
+def _without_epochs(cfg: Config, other: Config) -> dict[str, Any]:
+    """`cfg` as a study compares it with `other`: without the epochs, and without the precision
+    where either says `auto` (a saved run records what `auto` resolved to on its machine)."""
     d = cfg.to_dict()
     d["train"].pop("epochs")
+    if "auto" in (cfg.train.precision, other.train.precision):
+        d["train"].pop("precision")
     return d
 
 

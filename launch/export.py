@@ -96,6 +96,7 @@ def training_record(state: dict[str, Any], run_dir: Path) -> dict[str, Any]:
         "val_cost_best": min(vals) if vals else None,
         "val_cost_first": vals[0] if vals else None,
         "machines": machines or [f"{describe()} (the exporting machine; the run recorded none)"],
+        "precision": str(cfg.get("precision", "fp32")),  # what it trained in (`auto` is resolved at the start)
     }
 
 
@@ -143,7 +144,7 @@ def card_text(name: str, card: dict[str, Any]) -> str:
                      "budget is not counted here).")
     lines += [
         f"- Training time: {t['training_hours']:.2f} h (the sum of the epochs' times) on "
-        + "; ".join(t["machines"]) + ".",
+        + "; ".join(t["machines"]) + f", in {t.get('precision', 'fp32')}.",
     ]
     if t["val_cost_last"] is not None:
         lines.append(f"- Validation (greedy, the run's validation set, each epoch): {t['val_cost_first']:.4f} after "

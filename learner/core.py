@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from common.config import Config
-from common.device import resolve_device
+from common.device import resolve_device, resolve_precision
 from common.model.policy import AttentionModel, greedy_costs
 from common.vrp import stream_seed
 from common.vrp.env import Instances, Trajectory, as_sets
@@ -131,6 +131,7 @@ class LearnerCore:
         """`init`: a policy state dict the weights start from (`train.init`'s, read by the trainer)."""
         self.cfg = cfg
         self.device = resolve_device(cfg.train.device)
+        cfg.train.precision = resolve_precision(cfg.train.precision, self.device)  # `auto` decided once, recorded
         torch.manual_seed(stream_seed(cfg.train.seed, Stream.INIT))
         self.policy = AttentionModel(cfg)  # initialised on the CPU: the same weights anywhere
         if init is not None:

@@ -204,7 +204,8 @@ class Trainer:
         except (OSError, ValueError):
             parts = []
         parts.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "epoch": self.core.epoch,
-                      "machine": describe()})
+                      "machine": describe(),
+                      "precision": self.cfg.train.precision})
         try:
             write_json(path, parts)
         except OSError as exc:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
 import pytest
 import torch
 
+import common.device
 from common import data_path
 from tests.helpers import small_config
 
@@ -19,6 +21,11 @@ SHIPPED = {"CVRP/A": ["A-n32-k5", "A-n33-k5"], "CVRP/B": ["B-n50-k8"], "CVRP/P":
 # The test process's threads: 2 (the machine's cores), or QROUTE_TEST_THREADS to run the suite as a
 # machine with other thread counts would round (docs/testing.md: the settings the learning tests pass).
 torch.set_num_threads(int(os.environ.get("QROUTE_TEST_THREADS", "2")))
+
+# In this process `train.precision = auto` (the default) means fp32 on every CPU, so that the
+# in-process tests' tolerances and learning bounds (fp32 figures) hold on AMX machines too; the
+# probe's own test sets the gain back, and the tests' subprocesses probe the machine as a user's do.
+common.device.PROBE_GAIN = math.inf
 
 
 @pytest.fixture(scope="session")

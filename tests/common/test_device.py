@@ -51,6 +51,7 @@ def test_an_absent_device_is_one_line_and_exit_2(tmp_path: Path) -> None:
 def test_auto_precision_follows_the_probe(monkeypatch: pytest.MonkeyPatch) -> None:
     cpu = torch.device("cpu")
     assert dev.autocast_dtype("fp32", cpu) is None and dev.autocast_dtype("bf16", cpu) is torch.bfloat16
+    monkeypatch.setattr(dev, "PROBE_GAIN", 2.0)  # the suite's in-process runs stay fp32 (tests/conftest.py)
     for gain, want in ((3.0, torch.bfloat16), (1.2, None)):
         dev.bf16_pays.cache_clear()
         monkeypatch.setattr(dev, "bf16_gemm_gain", lambda g=gain: g)
@@ -114,3 +115,37 @@ def test_a_bf16_run_stores_fp32_weights_that_load_anywhere(tmp_path: Path) -> No
     with torch.no_grad():
         out = policy.decode(inst, "greedy")
     assert bool(replay(inst, out.actions).valid.all())
+
+
+@pytest.mark.parametrize(("gain", "want"), [(3.0, "bf16"), (1.2, "fp32")])
+def test_auto_is_resolved_once_and_recorded_where_a_run_says_what_it_used(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, gain: float, want: str) -> None:
+    """The default `auto` becomes fp32 or bf16 at the learner's start: config.toml, the checkpoint,
+    machines.json and the policy say the same; an actor takes the learner's choice from its weights."""
+    import json
+    import types
+
+    from actors.worker import Actor
+    from learner.checkpoint import load_checkpoint_with_path
+    from learner.trainer import Trainer
+
+    monkeypatch.setattr(dev, "PROBE_GAIN", 2.0)
+    monkeypatch.setattr(dev, "bf16_gemm_gain", lambda: gain)
+    dev.bf16_pays.cache_clear()
+    try:
+        cfg = small_config("kool-cvrp20", epochs=1, batches_per_epoch=1)
+        assert cfg.train.precision == "auto"
+        trainer = Trainer(cfg, tmp_path / "r", progress=False)
+        assert trainer.core.policy.precision == want
+        trainer.run()
+    finally:
+        dev.bf16_pays.cache_clear()
+    assert f'precision = "{want}"' in (tmp_path / "r" / "config.toml").read_text()
+    state, _ = load_checkpoint_with_path(tmp_path / "r")
+    assert state["config"]["train"]["precision"] == want
+    assert json.loads((tmp_path / "r" / "machines.json").read_text())[-1]["precision"] == want
+    # an actor started with its own preset (precision auto) samples in the learner's precision
+    own = small_config("kool-cvrp20")
+    stub = types.SimpleNamespace(cfg=own)
+    msg = types.SimpleNamespace(config=state["config"], config_hash=own.model_hash())
+    assert Actor._model(stub, msg).precision == want  # type: ignore[arg-type]
