@@ -16,11 +16,13 @@ every child stops, exit 0. `--resume RUN` continues a run in either mode.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -140,6 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         in_km = "" if last["val_cost_km"] is None else f" (= {last['val_cost_km']:.0f} km)"
         print(f"done: epoch {last['epoch']}, version {last['version']}, val cost {last['val_cost']:.4f}{in_km}")
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/)")
+    print_recording_hint(run_dir, mode)
     return 0
 
 
@@ -376,7 +379,18 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         for sig, old in previous.items():
             signal.signal(sig, old)
     print(f"results in {plan.run_dir} (config.toml, metrics.csv, checkpoints/, learner_stats.json, logs/)")
+    print_recording_hint(plan.run_dir, mode)
     return rc
+
+
+def print_recording_hint(run_dir: Path, mode: str) -> None:
+    """How to open the run's saved Rerun recording (one file per process, shown as one recording)."""
+    if mode == "save" and any(Path(run_dir).glob("recording*.rrd")):
+        bin_dir = Path(sys.executable).parent
+        with contextlib.suppress(ValueError):
+            bin_dir = bin_dir.relative_to(Path.cwd())
+        qroute = str(bin_dir / "qroute") if (bin_dir / "qroute").exists() else "qroute"
+        print(f"watch it: {qroute} view {run_dir}  (the same as: rerun {run_dir}/recording*.rrd)")
 
 
 def start_viewer(a: argparse.Namespace) -> tuple[Child | None, str, str | None]:
