@@ -252,6 +252,8 @@ class Actor:
                 def show(done: int, total: int, seconds: float) -> None:  # the batch in flight, in Rerun
                     self.recorder.scalars(path, {"answered_share": done / max(1, total), "jobs_answered": done,
                                                  "seconds": seconds}, None)
+                    if done >= total:  # one point per batch: its wait for the gateway (the live view plots it)
+                        self.recorder.scalars(path, {"batch_seconds": seconds}, None)
 
                 self.gateway.on_progress = show
         return self.gateway

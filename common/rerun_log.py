@@ -17,10 +17,11 @@ no-op); only entry points choose the sink with :func:`open_recording`:
 Entities: `train/<group>/*` and `train/step/<group>/*` scalars (grouped by scale: costs,
 throughput, signals, ...; `metric_path`) on the `policy_version` timeline (plus wall time),
 `routes/<instance>` (depot, customers sized by demand, each visit's delivery, one strip per trip,
-the cost as a label; split deliveries labelled, the rest on hover), `actors/<id>/route` and
-`actors/<id>/gateway/*` (the share of a batch's jobs the gateway has answered, while it is in
-flight), `attention/<layer>/<head>` images, `qpu/*` scalars and
-`qpu/chip` (qubits, couplers, current placements).
+the cost, trips and split customers as text; every amount on hover, so no label piles on
+another), `actors/<id>/route` and `actors/<id>/gateway/*` (each batch's wait for the gateway;
+the share answered while in flight), `attention/<layer>/<head>` images, `qpu/stats/<group>/*`
+(one quantity per plot: rates per second, latency, queue, utilisation; `GATEWAY_GROUPS`) and
+`qpu/chip` (qubits, couplers, every layout's placements coloured by the circuits each has run).
 """
 
 from __future__ import annotations
@@ -55,7 +56,13 @@ GROUPS = {"cost": "costs", "baseline_cost": "costs", "val_cost": "costs", "cost_
           "policy_lag": "shares"}  # the rest (loss, grad norms, advantage sd, baseline updates): signals
 
 
-SHOWN_SPLITS = 5  # split customers labelled on a route; more go to hover (labels would pile up)
+SHOWN_SPLITS = 5  # split customers listed in a route's text; every amount is on hover (labels would pile up)
+
+# The gateway's plots, one quantity (and scale) each: `qpu/stats/<group>/<name>`.
+GATEWAY_GROUPS = [("rates", "calls, busy replies, timeouts per s", ("calls_per_s", "busy_per_s", "timeouts_per_s")),
+                  ("circuits", "circuits per s", ("circuits_per_s",)), ("shots", "shots per s", ("shots_per_s",)),
+                  ("latency", "batch latency (ms)", ("latency_ms",)), ("queue", "queue depth (jobs)", ("queue_depth",)),
+                  ("utilisation", "utilisation (share of slots)", ("utilisation",))]
 
 
 def metric_path(prefix: str, name: str) -> str:
@@ -77,15 +84,17 @@ def blueprint(attention: list[str] | None = None, actors: list[str] | None = Non
                                ("shares", "win rate, importance, lag")])
     step = _curves("/train/step", [("costs", "costs (per update)"), ("signals", "optimisation (per update)"),
                                    ("shares", "importance, lag (per update)")])
+    wait = "actors' wait for the gateway per batch of jobs (s)"
     if actors:
         actor_views: list[Any] = [rrb.Spatial2DView(origin=f"/actors/{a}/route", name=f"actor {a}: latest route")
                                   for a in actors]
-        in_flight = rrb.TimeSeriesView(origin="/actors", name="actors' batches at the gateway (share answered)",
-                                       contents=[f"/actors/{a}/gateway/answered_share" for a in actors])
+        in_flight = rrb.TimeSeriesView(origin="/actors", name=wait,
+                                       contents=[f"/actors/{a}/gateway/batch_seconds" for a in actors])
     else:
         actor_views = [rrb.Spatial2DView(origin="/actors", name="actors' latest sampled routes")]
-        in_flight = rrb.TimeSeriesView(origin="/actors", name="actors' batches at the gateway (share answered)",
-                                       contents=["/actors/**/answered_share"])
+        in_flight = rrb.TimeSeriesView(origin="/actors", name=wait, contents=["/actors/**/batch_seconds"])
+    gateway = rrb.Tabs(*[rrb.TimeSeriesView(origin=f"/qpu/stats/{g}", name=name) for g, name, _ in GATEWAY_GROUPS],
+                       name="QPU gateway")
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Tabs(*epoch, name="per epoch"), rrb.Tabs(*step, name="per update")),
@@ -93,8 +102,8 @@ def blueprint(attention: list[str] | None = None, actors: list[str] | None = Non
                                     for i in range(4)], name="greedy routes (evaluation set)"),
                          rrb.Grid(*actor_views, name="actors"),
                          rrb.Spatial2DView(origin="/attention", name="attention (rows: layers, columns: heads)")),
-            rrb.Vertical(in_flight, rrb.TimeSeriesView(origin="/qpu/stats", name="QPU gateway"),
-                         rrb.Spatial2DView(origin="/qpu/chip", name="chip and placements")),
+            rrb.Vertical(in_flight, gateway,
+                         rrb.Spatial2DView(origin="/qpu/chip", name="chip: placements coloured by circuits run")),
             column_shares=[2, 3, 2],
         ),
         collapse_panels=True,
@@ -107,6 +116,7 @@ class Recorder:
         self.role = role
         self.t0 = time.time()
         self.seconds = 0.0  # time spent logging (for the overhead figure)
+        self._coords: dict[int, tuple[float, float]] = {}  # the chip's qubit positions, once logged
 
     @property
     def enabled(self) -> bool:
@@ -131,6 +141,13 @@ class Recorder:
             if np.isfinite(f):
                 self.rec.log(metric_path(prefix, k) if grouped else f"{prefix}/{k}", rr.Scalars(f))
         self.seconds += time.perf_counter() - t
+
+    def gateway_stats(self, values: dict[str, float]) -> None:
+        """The gateway's figures, each on its own plot (`GATEWAY_GROUPS`: `qpu/stats/<group>/<name>`)."""
+        for group, _, names in GATEWAY_GROUPS:
+            mine = {k: v for k, v in values.items() if k in names}
+            if mine:
+                self.scalars(f"qpu/stats/{group}", mine, None)
 
     def route(self, path: str, locs: torch.Tensor, demand: torch.Tensor, capacity: float, actions: torch.Tensor,
               cost: float, version: int | None, split: bool = True) -> None:
@@ -161,13 +178,16 @@ class Recorder:
                 parts.setdefault(v, []).append(f"{amount:.2f} (trip {k + 1})")
             split_at = [v for v, p in parts.items() if len(p) > 1]  # customers served by several trips: one label each
             self.rec.log(f"{path}/split_deliveries", rr.Points2D(
-                xy[split_at].reshape(-1, 2), radii=0.004, colors=[[0, 0, 0]],
-                labels=[" + ".join(parts[v]) for v in split_at], show_labels=len(split_at) <= SHOWN_SPLITS))
+                xy[split_at].reshape(-1, 2), radii=0.007, colors=[[0, 0, 0]],
+                labels=[" + ".join(parts[v]) for v in split_at], show_labels=False))  # on hover: never piled up
         else:
-            split_at = []
-        hover = " (hover for the amounts)" if len(split_at) > SHOWN_SPLITS else ""
-        note = f", {len(split_at)} split customers{hover}"
-        self.rec.log(f"{path}/cost", rr.TextDocument(f"cost {cost:.4f}, {len(trips)} trips{note if split else ''}"))
+            split_at, parts = [], {}
+        text = f"cost {cost:.4f}, {len(trips)} trips"
+        if split:
+            text += f", {len(split_at)} split customers"
+            text += "".join(f"\n- customer {v}: {' + '.join(parts[v])}" for v in split_at[:SHOWN_SPLITS])
+            text += f"\n- ... {len(split_at) - SHOWN_SPLITS} more on hover" if len(split_at) > SHOWN_SPLITS else ""
+        self.rec.log(f"{path}/cost", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
         self.seconds += time.perf_counter() - t
 
     def attention(self, layer: int, mats: torch.Tensor, kinds: list[str], version: int | None) -> None:
@@ -196,11 +216,26 @@ class Recorder:
                                                     colors=[[90, 90, 90]]), static=True)
         self.rec.log("qpu/chip/couplers", rr.LineStrips2D([[coords[a], coords[b]] for a, b in edges],
                                                           colors=[[200, 200, 200]]), static=True)
-        for layout, plcs in placements.items():
-            strips = [[coords[q] for q in (*p, p[0])] if layout == "4q" else [coords[q] for q in p] for p in plcs]
-            self.rec.log(f"qpu/chip/placements/{layout}",
-                         rr.LineStrips2D(strips, radii=0.05, colors=TRIP_COLORS[np.arange(len(strips)) % 10]),
-                         static=True)
+        self._coords = coords
+        self.placement_use({layout: [(p, 0) for p in plcs] for layout, plcs in placements.items()})
+
+    def placement_use(self, use: dict[str, list[tuple[tuple[int, ...], int]]]) -> None:
+        """Every layout's placements, each coloured by the circuits it has run (grey: none yet;
+        light to dark red: the layout's least- to most-used), its count on hover."""
+        if self.rec is None or not self._coords:
+            return
+        self._time(None)
+        coords = self._coords
+        for layout, rows in use.items():
+            if not rows:
+                continue
+            top = max(n for _, n in rows)
+            colors = [[200, 200, 200] if n == 0 else [255, int(200 * (1 - n / top)), int(160 * (1 - n / top))]
+                      for _, n in rows]
+            strips = [[coords[q] for q in (*p, p[0])] if layout == "4q" else [coords[q] for q in p] for p, _ in rows]
+            self.rec.log(f"qpu/chip/placements/{layout}", rr.LineStrips2D(
+                strips, radii=0.06, colors=colors, show_labels=False,
+                labels=[f"{layout} on {'-'.join(map(str, p))}: {n:,} circuits" for p, n in rows]))
 
     def text(self, path: str, body: str) -> None:
         if self.rec is not None:

@@ -70,6 +70,7 @@ program. 1,000 makes the circuits the larger part of a job's price without makin
 # shot-equivalents; 6e7 is about 11 paper jobs, a few minutes of the worker at most.
 MAX_JOB_WORK = 60_000_000
 CHUNK_CIRCUITS = 8192  # circuits a simulating backend runs at once (~25 MB), deadlines checked between chunks
+RATE_WINDOW_S = 1.0  # the live view's gateway rates: per second over at least this long
 REMEMBERED_PER_CLIENT = 65536  # job ids a client may have in its replay span at once (more: "busy")
 MAX_CLIENTS = 4096  # client ids with jobs in their replay span at once (without a secret ids are free)
 CLOCK_SKEW_S = 30.0  # how far a client's clock may be from the gateway's
@@ -164,20 +165,38 @@ class Gateway:
         self._lock = threading.Lock()
         self.stop = threading.Event()
         self.recorder = recorder or Recorder(None, "gateway")
+        self._rated: tuple[float, dict[str, Any]] = (time.monotonic(), {})  # the last rates' time and counters
+        self.placement_circuits: dict[str, dict[tuple[int, ...], int]] = {}  # circuits run per placement
 
     def log_chip(self) -> None:
         """Rerun: the chip's qubits and couplers with the placements of every layout."""
         if not self.recorder.enabled:
             return
         placements = {lay: self.packing(lay).placements for lay in LAYOUTS}
+        with self._lock:
+            for lay, plcs in placements.items():
+                self.placement_circuits.setdefault(lay, {p: 0 for p in plcs})
         self.recorder.chip(sorted(self.chip.qubits), self.chip.edges, chip_coords(self.chip), placements)
 
     def _log_stats(self, latency_ms: float) -> None:
+        """Rerun, after each batch: its latency, the queue and the utilisation; at most once per
+        `RATE_WINDOW_S`, the rates since the last time (calls, busy replies, timeouts, circuits,
+        shots per second) and the placements coloured by the circuits each has run."""
+        if not self.recorder.enabled:
+            return
         c = self.counters.to_dict()
-        self.recorder.scalars("qpu/stats", {"queue_depth": c["queue_depth"], "utilisation": c["utilisation"],
-                                            "calls": c["calls"], "shots": c["shots"], "circuits": c["circuits"],
-                                            "latency_ms": latency_ms, "busy_replies": c["busy"],
-                                            "timeouts": c["timeouts"]}, None)
+        values = {"latency_ms": latency_ms, "queue_depth": c["queue_depth"], "utilisation": c["utilisation"]}
+        now = time.monotonic()
+        then, before = self._rated
+        if now - then >= RATE_WINDOW_S:
+            for name, counter in (("calls", "calls"), ("busy", "busy"), ("timeouts", "timeouts"),
+                                  ("circuits", "circuits"), ("shots", "shots")):
+                values[f"{name}_per_s"] = (c[counter] - before.get(counter, 0)) / (now - then)
+            self._rated = (now, c)
+            with self._lock:
+                use = {lay: list(n.items()) for lay, n in self.placement_circuits.items()}
+            self.recorder.placement_use(use)
+        self.recorder.gateway_stats(values)
 
     def packing(self, layout: str) -> Packing:
         if layout not in self.packings:
@@ -420,6 +439,9 @@ class Gateway:
                 calls_of[t.job].add(n_calls)
             n_calls += 1
             with self._lock:
+                used = self.placement_circuits.setdefault(layout, {})
+                for n in range(len(chunk)):  # circuit n of a call runs on placement n mod K (round n div K)
+                    used[plcs[n % len(plcs)]] = used.get(plcs[n % len(plcs)], 0) + 1
                 self.counters.calls += 1
                 self.counters.circuits += len(chunk)
                 self.counters.shots += shots

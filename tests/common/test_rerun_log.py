@@ -60,7 +60,8 @@ def test_a_second_recording_never_overwrites_the_first(tmp_path: Path) -> None:
 
 
 def test_route_labels_split_deliveries_only(tmp_path: Path) -> None:
-    """Trip and delivery labels are on hover; a customer served by several trips gets one label."""
+    """Every label is on hover; a customer served by several trips gets one, and the route's text
+    lists the split customers."""
     r = open_recording("labels", "learner", "save", tmp_path)
     locs = torch.tensor([[0.5, 0.5], [0.1, 0.1], [0.9, 0.2], [0.4, 0.9]])
     demand = torch.tensor([0.0, 0.6, 0.7, 0.3])
@@ -69,7 +70,10 @@ def test_route_labels_split_deliveries_only(tmp_path: Path) -> None:
     rec = read_recording(tmp_path / "recording.rrd")
     split = rec["/routes/0/split_deliveries"]
     assert split["Points2D:labels"][-1] == ["0.40 (trip 1) + 0.30 (trip 2)"]
-    assert split["Points2D:show_labels"][-1] == [True]  # few split customers: labelled
+    assert split["Points2D:show_labels"][-1] == [False]  # on hover: labels never pile up on a route
+    text = rec["/routes/0/cost"]["TextDocument:text"][-1][0]
+    assert text.startswith("cost 3.0000, 2 trips, 1 split customers")
+    assert "customer 2: 0.40 (trip 1) + 0.30 (trip 2)" in text  # listed beside the route instead
     assert np.allclose(split["Points2D:positions"][-1], [[0.9, 0.2]])
     assert rec["/routes/0/deliveries"]["Points2D:labels"][-1] == ["0.60", "0.40", "0.30", "0.30"]
     for entity in ("/routes/0/deliveries", "/routes/0/trips"):
@@ -92,3 +96,30 @@ def test_curves_are_grouped_by_scale() -> None:
     actors = middle.contents[1]
     assert [(v.origin, v.name) for v in actors.contents] == [("/actors/a0/route", "actor a0: latest route"),
                                                               ("/actors/a1/route", "actor a1: latest route")]
+
+
+def test_the_gateways_panels_hold_one_quantity_each_and_colour_placements_by_use(tmp_path: Path) -> None:
+    """Rates per second, latency, queue and utilisation on plots of their own (shots no longer
+    flatten calls); each placement's colour follows the circuits it ran, its count on hover."""
+    from common.rerun_log import GATEWAY_GROUPS, blueprint
+
+    r = open_recording("gw", "gateway", "save", tmp_path)
+    coords = {q: (float(q), 0.0) for q in range(6)}
+    r.chip(list(range(6)), [(q, q + 1) for q in range(5)], coords, {"factorized": [(0, 1), (2, 3), (4, 5)]})
+    r.placement_use({"factorized": [((0, 1), 30), ((2, 3), 15), ((4, 5), 0)]})
+    r.gateway_stats({"calls_per_s": 4.0, "shots_per_s": 2e6, "latency_ms": 120.0, "utilisation": 0.5})
+    r.close()
+    rec = read_recording(tmp_path / "recording-gateway.rrd")
+    logged = {e: rec[e]["Scalars:scalars"][-1][0] for e in rec if e.startswith("/qpu/stats/")}
+    assert logged == {"/qpu/stats/rates/calls_per_s": 4.0, "/qpu/stats/shots/shots_per_s": 2e6,
+                      "/qpu/stats/latency/latency_ms": 120.0, "/qpu/stats/utilisation/utilisation": 0.5}
+    plc = rec["/qpu/chip/placements/factorized"]
+    rgb = [[(int(c) >> 24, (int(c) >> 16) & 255, (int(c) >> 8) & 255) for c in row]  # packed RGBA
+           for row in plc["LineStrips2D:colors"]]
+    assert rgb[0] == [(200, 200, 200)] * 3  # none used yet: all grey
+    assert rgb[-1] == [(255, 0, 0), (255, 100, 80), (200, 200, 200)]  # most used, half as much, unused
+    assert plc["LineStrips2D:labels"][-1][0] == "factorized on 0-1: 30 circuits"
+    right = blueprint(None, ["a0"]).root_container.contents[2]
+    tabs = right.contents[1]
+    assert [v.origin for v in tabs.contents] == [f"/qpu/stats/{g}" for g, _, _ in GATEWAY_GROUPS]
+    assert right.contents[0].contents == ["/actors/a0/gateway/batch_seconds"]
