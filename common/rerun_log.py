@@ -58,6 +58,8 @@ GROUPS = {"cost": "costs", "baseline_cost": "costs", "val_cost": "costs", "cost_
 
 SHOWN_SPLITS = 5  # split customers listed in a route's text; every amount is on hover (labels would pile up)
 
+USE_NONE, USE_LEAST, USE_MOST = [200, 200, 200], [255, 170, 0], [190, 0, 0]  # placements: unused, least, most
+
 # The gateway's plots, one quantity (and scale) each: `qpu/stats/<group>/<name>`.
 GATEWAY_GROUPS = [("rates", "calls, busy replies, timeouts per s", ("calls_per_s", "busy_per_s", "timeouts_per_s")),
                   ("circuits", "circuits per s", ("circuits_per_s",)), ("shots", "shots per s", ("shots_per_s",)),
@@ -221,20 +223,25 @@ class Recorder:
 
     def placement_use(self, use: dict[str, list[tuple[tuple[int, ...], int]]]) -> None:
         """Every layout's placements, each coloured by the circuits it has run (grey: none yet;
-        light to dark red: the layout's least- to most-used), its count on hover."""
+        orange to dark red: the layout's least- to most-used), its count on hover; once circuits
+        run, the layouts that ran none are cleared, so they do not hide the ones in use."""
         if self.rec is None or not self._coords:
             return
         self._time(None)
         coords = self._coords
+        running = any(n for rows in use.values() for _, n in rows)
         for layout, rows in use.items():
+            if running and not any(n for _, n in rows):  # a layout no job uses: off the chip, not drawn over the rest
+                self.rec.log(f"qpu/chip/placements/{layout}", rr.Clear(recursive=False))
+                continue
             if not rows:
                 continue
             top = max(n for _, n in rows)
-            colors = [[200, 200, 200] if n == 0 else [255, int(200 * (1 - n / top)), int(160 * (1 - n / top))]
+            colors = [USE_NONE if n == 0 else [int(a + (b - a) * n / top) for a, b in zip(USE_LEAST, USE_MOST)]
                       for _, n in rows]
             strips = [[coords[q] for q in (*p, p[0])] if layout == "4q" else [coords[q] for q in p] for p, _ in rows]
             self.rec.log(f"qpu/chip/placements/{layout}", rr.LineStrips2D(
-                strips, radii=0.06, colors=colors, show_labels=False,
+                strips, radii=0.1, colors=colors, show_labels=False,
                 labels=[f"{layout} on {'-'.join(map(str, p))}: {n:,} circuits" for p, n in rows]))
 
     def text(self, path: str, body: str) -> None:

@@ -105,8 +105,9 @@ def test_the_gateways_panels_hold_one_quantity_each_and_colour_placements_by_use
 
     r = open_recording("gw", "gateway", "save", tmp_path)
     coords = {q: (float(q), 0.0) for q in range(6)}
-    r.chip(list(range(6)), [(q, q + 1) for q in range(5)], coords, {"factorized": [(0, 1), (2, 3), (4, 5)]})
-    r.placement_use({"factorized": [((0, 1), 30), ((2, 3), 15), ((4, 5), 0)]})
+    r.chip(list(range(6)), [(q, q + 1) for q in range(5)], coords,
+           {"factorized": [(0, 1), (2, 3), (4, 5)], "line6": [(0, 1, 2, 3, 4, 5)]})
+    r.placement_use({"factorized": [((0, 1), 30), ((2, 3), 15), ((4, 5), 0)], "line6": [((0, 1, 2, 3, 4, 5), 0)]})
     r.gateway_stats({"calls_per_s": 4.0, "shots_per_s": 2e6, "latency_ms": 120.0, "utilisation": 0.5})
     r.close()
     rec = read_recording(tmp_path / "recording-gateway.rrd")
@@ -117,8 +118,10 @@ def test_the_gateways_panels_hold_one_quantity_each_and_colour_placements_by_use
     rgb = [[(int(c) >> 24, (int(c) >> 16) & 255, (int(c) >> 8) & 255) for c in row]  # packed RGBA
            for row in plc["LineStrips2D:colors"]]
     assert rgb[0] == [(200, 200, 200)] * 3  # none used yet: all grey
-    assert rgb[-1] == [(255, 0, 0), (255, 100, 80), (200, 200, 200)]  # most used, half as much, unused
+    assert rgb[-1] == [(190, 0, 0), (222, 85, 0), (200, 200, 200)]  # most used, half as much, unused
     assert plc["LineStrips2D:labels"][-1][0] == "factorized on 0-1: 30 circuits"
+    unused = rec["/qpu/chip/placements/line6"]
+    assert len(unused["LineStrips2D:strips"]) == 1 and unused["Clear:is_recursive"] == [[False]]  # then cleared
     right = blueprint(None, ["a0"]).root_container.contents[2]
     tabs = right.contents[1]
     assert [v.origin for v in tabs.contents] == [f"/qpu/stats/{g}" for g, _, _ in GATEWAY_GROUPS]
