@@ -5,7 +5,7 @@ fixed generic angles: the gate list does not depend on the angles but for rotati
 and rated gate by gate from the chip's characteristics (qpu_gateway/topology.py):
 
 - each two-qubit gate by its edge's fidelity (`fCZ`, or `fXY` for each of the two XY gates that
-  replace a CZ where the edge offers no CZ, or where XY x XY beats CZ: `two_qubit_choice`);
+  replace a CZ where the edge offers no CZ, or where XY x XY beats CZ: native.py `two_qubit_choice`);
 - each RX by the qubit's randomized-benchmarking fidelity (`fRB_simultaneous` when the ISA has it,
   since a call drives every placement at once, else `fRB`); RZ is a frame change (no error);
 - each qubit whose bit the estimate reads by its readout fidelity `fRO`.
@@ -27,6 +27,7 @@ import numpy as np
 
 from common.quantum.circuits import program_from, template
 from qpu_gateway.jobs import PAIR_COLUMNS
+from qpu_gateway.native import compile_native
 from qpu_gateway.topology import Chip
 
 GENERIC = {"key": (0.3, 0.7, 1.1), "query": (0.5, 0.9, 1.3), "state": (0.3, 0.7, 1.1)}
@@ -35,19 +36,6 @@ GENERIC = {"key": (0.3, 0.7, 1.1), "query": (0.5, 0.9, 1.3), "state": (0.3, 0.7,
 # qubits of a factorized state)
 READ = {**{lay: tuple(sorted({c for pair in cols for c in pair})) for lay, cols in PAIR_COLUMNS.items()},
         "factorized": (0, 1)}
-
-
-def two_qubit_choice(chip: Chip, a: int, b: int) -> str:
-    """How a CZ is made on edge (a, b): `CZ` where offered, unless the chip rates two XY gates
-    (the replacement) above one CZ; `XY` where only XY is offered."""
-    gates = chip.edge_gates(a, b)
-    if "CZ" not in gates:
-        return "XY"
-    if "XY" in gates:
-        fcz, fxy = chip.gate_fidelity(a, b, "CZ"), chip.gate_fidelity(a, b, "XY")
-        if fcz is not None and fxy is not None and fxy * fxy > fcz:
-            return "XY"
-    return "CZ"
 
 
 def _template_layout(layout: str) -> str:
@@ -89,7 +77,6 @@ def template_native_ops(tkey: tuple[str, str, str | tuple[str, str]], placement:
 @cache
 def _template_native(lay: str, orientation: str, setting: str | tuple[str, str], placement: tuple[int, ...],
                      key: _ChipKey) -> list[tuple[str, float, tuple[int, ...]]]:
-    from qpu_gateway.native import compile_native
 
     roles = ("state",) if lay == "state" else ("key", "query")
     prog = program_from(template(lay, orientation, setting), {r: GENERIC[r] for r in roles})

@@ -9,7 +9,7 @@ two-qubit gate the ISA offers there, CZ or XY(theta).
   (conjugating Z by RX(pi/2) gives -Y). Diagonal unitaries become one RZ.
 - CNOT(c, t) = H_t CZ(c, t) H_t.
 - On an XY-only edge (or where the chip's calibration rates two XY gates above one CZ:
-  qpu_gateway/fidelity.py `two_qubit_choice`), CZ is built from two XY(pi/2): with XY(theta) = exp(i theta/4 (XX + YY)),
+  `two_qubit_choice` below), CZ is built from two XY(pi/2): with XY(theta) = exp(i theta/4 (XX + YY)),
   X_b XY(theta) X_b = exp(i theta/4 (XX - YY)), so K = X_b XY(pi/2) X_b XY(pi/2) = exp(i pi/4 XX);
   (H x H) K (H x H) = exp(i pi/4 ZZ), and exp(i pi/4 ZZ) (RZ(pi/2) x RZ(pi/2)) = e^{-i pi/4} CZ.
   The tests check every identity numerically and the compiled programs' wavefunctions.
@@ -27,12 +27,25 @@ from pyquil.gates import CZ, MEASURE, RX, RZ, XY
 from pyquil.quilbase import Declare, Gate
 
 from common.errors import ConfigError
-from qpu_gateway.fidelity import two_qubit_choice
 from qpu_gateway.topology import Chip
 
 _I = np.eye(2, dtype=complex)
 _H = np.array([[1, 1], [1, -1]], dtype=complex) / math.sqrt(2)
 _X = np.array([[0, 1], [1, 0]], dtype=complex)
+
+
+def two_qubit_choice(chip: Chip, a: int, b: int) -> str:
+    """How a CZ is made on edge (a, b): `CZ` where offered, unless the chip rates two XY gates
+    (the replacement) above one CZ; `XY` where only XY is offered."""
+    gates = chip.edge_gates(a, b)
+    if "CZ" not in gates:
+        return "XY"
+    if "XY" in gates:
+        fcz, fxy = chip.gate_fidelity(a, b, "CZ"), chip.gate_fidelity(a, b, "XY")
+        if fcz is not None and fxy is not None and fxy * fxy > fcz:
+            return "XY"
+    return "CZ"
+
 
 
 def rx(t: float) -> np.ndarray:

@@ -16,8 +16,9 @@ from common.errors import ConfigError
 from common.wire.messages import QpuJob
 from qpu_gateway.backends import Noise, SampledBackend, make_backend
 from qpu_gateway.calibration import calibrate_readout
-from qpu_gateway.fidelity import READ, depolarising_keep, native_ops, placement_score, two_qubit_choice
+from qpu_gateway.fidelity import READ, depolarising_keep, native_ops, placement_score
 from qpu_gateway.jobs import exact_values
+from qpu_gateway.native import two_qubit_choice
 from qpu_gateway.packing import pack, pack_scored, placements
 from qpu_gateway.plan import main as plan_main
 from qpu_gateway.service import Gateway

@@ -20,9 +20,8 @@ from common.quantum.circuits import (
 from common.quantum.statevector import line6_circuit, pair_circuit_4q
 from common.wire.messages import QpuJob
 from qpu_gateway.backends import Noise, SampledBackend, Slot, build_call, slot_probabilities
-from qpu_gateway.fidelity import two_qubit_choice
 from qpu_gateway.jobs import PAIR_COLUMNS, exact_values, expand
-from qpu_gateway.native import compile_native
+from qpu_gateway.native import compile_native, two_qubit_choice
 from qpu_gateway.packing import pack
 from qpu_gateway.service import Gateway
 from qpu_gateway.topology import Chip, load_chip
