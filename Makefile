@@ -28,7 +28,7 @@ lint: $(STAMP)
 	$(BIN)/mypy common learner actors qpu_gateway launch
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/train_throughput.py
+	$(BIN)/python -m benchmarks.train_throughput
 
 clean:
 	rm -rf $(VENV) runs

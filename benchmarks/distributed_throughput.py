@@ -1,7 +1,7 @@
 """Training episodes/s of `launch.local --actors 1` and `--actors 2` against serial mode.
 
-    python benchmarks/distributed_throughput.py [--preset paper] [--epochs 3] [--batches 30] [--actors 0 1 2]
-    python benchmarks/distributed_throughput.py --epochs 3 --batches 100 --actors 0 2 --budget-epochs 600
+    python -m benchmarks.distributed_throughput [--preset paper] [--epochs 3] [--batches 30] [--actors 0 1 2]
+    python -m benchmarks.distributed_throughput --epochs 3 --batches 100 --actors 0 2 --budget-epochs 600
 
 Each mode trains the same configuration from scratch in its own run folder; the figure is the
 learner's accepted instances per second (metrics.csv), averaged over the epochs after the first
@@ -67,7 +67,7 @@ def run_mode(actors: int, a: argparse.Namespace, tmp: Path) -> float:
     return ips
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--epochs", type=int, default=3)
@@ -77,7 +77,7 @@ def main() -> None:
     ap.add_argument("--budget-epochs", type=int, default=0,
                     help="also extrapolate the wall time of this many epochs from the measured ones (600: the "
                          "paper's full budget with --batches 100)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
         res = {n: run_mode(n, a, Path(d)) for n in a.actors}
     if 0 in res:

@@ -6,7 +6,7 @@ QK) at several shot counts run through `Gateway.process` (expansion, packing, si
 estimates), timed, and the time per circuit fitted as a + b x shots by least squares. a / b is
 what one circuit costs in shots; the peak Python memory of a batch (tracemalloc) is printed too.
 
-    python benchmarks/gateway_pricing.py [--shots 1,100,500,2000] [--reps 3] [--threads 1]
+    python -m benchmarks.gateway_pricing [--shots 1,100,500,2000] [--reps 3] [--threads 1]
 
 Prints the machine, then JSON lines; the last starts with RESULT.
 """
@@ -16,23 +16,19 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
 import tracemalloc
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.wire.messages import QpuJob  # noqa: E402
-from qpu_gateway.backends import make_backend  # noqa: E402
-from qpu_gateway.jobs import circuit_count  # noqa: E402
-from qpu_gateway.service import CIRCUIT_SHOTS, Gateway  # noqa: E402
-from qpu_gateway.topology import load_chip  # noqa: E402
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from common.wire.messages import QpuJob
+from qpu_gateway.backends import make_backend
+from qpu_gateway.jobs import circuit_count
+from qpu_gateway.service import CIRCUIT_SHOTS, Gateway
+from qpu_gateway.topology import load_chip
 
 
 def job(shots: int, k: int) -> QpuJob:
@@ -41,12 +37,12 @@ def job(shots: int, k: int) -> QpuJob:
                   torch.rand(4, 21, 3, generator=g) * 6 - 3, f"c{k}")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shots", default="1,100,500,2000")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe())
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", seed=0), max_job_work=10 ** 12,

@@ -1,6 +1,6 @@
 """QPU gateway figures: packing utilisation, calls per episode, circuits/s per backend.
 
-    python benchmarks/gateway_throughput.py [--shots 500]
+    python -m benchmarks.gateway_throughput [--shots 500]
 
 - Packing on Aspen-8 (the shared ISA) and on an 84-qubit square lattice (7 x 12, Ankaa-like):
   placements per layout, qubits used, the bound, whether optimal, and the packer's time.
@@ -18,22 +18,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-from common.machine import describe  # noqa: E402
-from common.wire.messages import QpuJob  # noqa: E402
-from qpu_gateway.backends import Noise, make_backend  # noqa: E402
-from qpu_gateway.jobs import expand  # noqa: E402
-from qpu_gateway.packing import pack  # noqa: E402
-from qpu_gateway.service import Gateway  # noqa: E402
-from qpu_gateway.topology import Chip, load_chip  # noqa: E402
+from common.machine import describe
+from common.wire.messages import QpuJob
+from qpu_gateway.backends import Noise, make_backend
+from qpu_gateway.jobs import expand
+from qpu_gateway.packing import pack
+from qpu_gateway.service import Gateway
+from qpu_gateway.topology import Chip, load_chip
 
 
 def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tuple[str, str, bool], float]:
@@ -67,10 +63,10 @@ def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tupl
     return rates
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shots", type=int, default=500)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     torch.set_num_threads(1)
     print(describe(), flush=True)
     print("packing:")

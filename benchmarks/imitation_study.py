@@ -1,6 +1,6 @@
 """Does imitating polished routes improve a CVRP policy's greedy route? (a study of issue 18)
 
-    python benchmarks/imitation_study.py --checkpoint pretrained/general-cvrp
+    python -m benchmarks.imitation_study --checkpoint pretrained/general-cvrp
                                          [--instances 4096] [--batch 32] [--polish 0.2]
                                          [--lr 2e-5,4e-6] [--epochs 3] [--val 1000] [--workers 2]
 
@@ -27,22 +27,19 @@ import statistics
 import sys
 import time
 from multiprocessing import get_context
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
 
-import torch  # noqa: E402
-
-from common.machine import describe  # noqa: E402
-from common.model.policy import AttentionModel, best_augmented, greedy_costs  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.vrp import generate, stream_seed  # noqa: E402
-from common.vrp.env import Instances, VRPState  # noqa: E402
-from common.vrp.reference import polish  # noqa: E402
-from common.vrp.validate import actions_to_routes  # noqa: E402
-from common.wire.protocol import Stream  # noqa: E402
-from learner.core import calibration_set, validation_set  # noqa: E402
-from learner.trainer import policy_from_checkpoint  # noqa: E402
+from common.machine import describe
+from common.model.policy import AttentionModel, best_augmented, greedy_costs
+from common.threads import set_threads
+from common.vrp import generate, stream_seed
+from common.vrp.env import Instances, VRPState
+from common.vrp.reference import polish
+from common.vrp.validate import actions_to_routes
+from common.wire.protocol import Stream
+from learner.core import calibration_set, validation_set
+from learner.trainer import policy_from_checkpoint
 
 
 @torch.no_grad()

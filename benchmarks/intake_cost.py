@@ -13,7 +13,7 @@ decode of the batch, step by step), and the distributed source's recompute of a 
 behaviour log-likelihood under the weights it published as the batch's version
 (`PublishedPolicies`: one teacher-forced pass without gradients, instead of the actor's claim).
 
-    python benchmarks/intake_cost.py [--n 20] [--batch 512] [--reps 10] [--threads 2]
+    python -m benchmarks.intake_cost [--n 20] [--batch 512] [--reps 10] [--threads 2]
 
 Prints the machine, then JSON lines; the last starts with RESULT.
 """
@@ -23,26 +23,22 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.vrp import replay  # noqa: E402
-from common.vrp.generate import actor_data_seed, training_batch  # noqa: E402
-from common.wire import keys  # noqa: E402
-from common.wire.auth import RunAuth  # noqa: E402
-from common.wire.messages import RolloutBatch  # noqa: E402
-from learner.core import LearnerCore, Rollout, update  # noqa: E402
-from learner.distributed import PublishedPolicies  # noqa: E402
-from learner.intake import Intake  # noqa: E402
-from learner.sources import InProcessActor  # noqa: E402
+from common.config import load_config
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from common.vrp import replay
+from common.vrp.generate import actor_data_seed, training_batch
+from common.wire import keys
+from common.wire.auth import RunAuth
+from common.wire.messages import RolloutBatch
+from learner.core import LearnerCore, Rollout, update
+from learner.distributed import PublishedPolicies
+from learner.intake import Intake
+from learner.sources import InProcessActor
 
 
 def _median(f, reps: int) -> float:
@@ -54,13 +50,13 @@ def _median(f, reps: int) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe())
     cfg = load_config(f"kool-cvrp{a.n}", overrides=[f"train.batch_size={a.batch}", "train.val_size=64",

@@ -2,7 +2,7 @@
 one after another against `--jobs 2` worker processes, and the bound on what stacking the runs into
 one batched model could give.
 
-    python benchmarks/multi_seed.py [--seeds 4] [--batches 10] [--rounds 2]
+    python -m benchmarks.multi_seed [--seeds 4] [--batches 10] [--rounds 2]
 
 Three measurements, in interleaved rounds on one machine:
 - `sequential`: launch.compare_heads' runs one at a time on all (2) threads;
@@ -21,19 +21,16 @@ import argparse
 import csv
 import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from launch.compare_heads import run_comparison  # noqa: E402
+from common.config import load_config
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from launch.compare_heads import run_comparison
 
 
 def study(seeds: int, batches: int, jobs: int) -> dict:
@@ -75,12 +72,12 @@ def step_rate(batch: int, steps: int) -> float:
     return batch * steps / (time.perf_counter() - t0)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--batches", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=2)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     print(describe(), flush=True)
     res: dict[str, list[dict]] = {"sequential": [], "jobs2": []}
     bound: list[float] = []

@@ -7,7 +7,7 @@ are refused by Zenoh). The learner's resident memory (VmRSS, sampled every 50 ms
 before, at its peak during and after the flood, with the learner's version before and after
 (genuine batches keep arriving) and its rejection counters.
 
-    python benchmarks/preauth_flood.py [--payloads 48] [--mib 32] [--sessions 64] [--quiet 20]
+    python -m benchmarks.preauth_flood [--payloads 48] [--mib 32] [--sessions 64] [--quiet 20]
 
 Prints the machine, then JSON lines; the last starts with RESULT.
 """
@@ -27,15 +27,14 @@ from pathlib import Path
 
 import zenoh
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from common.machine import describe, machine_info
+from common.wire import keys
+from common.wire.auth import ENV as SECRET_ENV
+from common.wire.auth import RunAuth, new_secret
+from common.wire.messages import WeightsMessage
+from common.wire.session import free_port, open_session
 
-from common.machine import describe, machine_info  # noqa: E402
-from common.wire import keys  # noqa: E402
-from common.wire.auth import ENV as SECRET_ENV  # noqa: E402
-from common.wire.auth import RunAuth, new_secret  # noqa: E402
-from common.wire.messages import WeightsMessage  # noqa: E402
-from common.wire.session import free_port, open_session  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
          "--set", "model.encoder_layers=2", "--set", "train.val_size=64", "--set", "train.ttest_size=64"]
@@ -57,13 +56,13 @@ def version(s, auth: RunAuth) -> int:
     return -1
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--payloads", type=int, default=48)
     ap.add_argument("--mib", type=int, default=32)
     ap.add_argument("--sessions", type=int, default=64)
     ap.add_argument("--quiet", type=float, default=20.0, help="seconds of the control span before the flood")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     print(describe())
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # each session holds a few descriptors
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))

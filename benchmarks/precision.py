@@ -1,6 +1,6 @@
 """Does bf16 train as well as fp32? Seeds x short `kool-cvrp20` runs in each precision.
 
-    python benchmarks/precision.py [--seeds 3] [--epochs 3] [--batches 40] [--batch-size 256]
+    python -m benchmarks.precision [--seeds 3] [--epochs 3] [--batches 40] [--batch-size 256]
 
 Each seed trains the full kool-cvrp20 model (d 128, 3 layers, 8 heads) in fp32 and in bf16
 (`train.precision`), same seed, same data; the figure is the final greedy validation cost
@@ -13,17 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from common.config import load_config  # noqa: E402
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from learner.trainer import Trainer  # noqa: E402
+from common.config import load_config
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from learner.trainer import Trainer
 
 
 def run(seed: int, precision: str, a: argparse.Namespace, out: Path) -> dict:
@@ -41,14 +38,14 @@ def run(seed: int, precision: str, a: argparse.Namespace, out: Path) -> dict:
             "first_epoch_val": rows[0]["val_cost"], "wall_s": wall}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--batches", type=int, default=40)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe(), flush=True)
     out = Path(tempfile.mkdtemp(prefix="qroute-precision-"))

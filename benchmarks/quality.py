@@ -1,6 +1,6 @@
 """Route quality against Kool et al.'s published CVRP20 / SDVRP20 numbers and against PyVRP.
 
-    python benchmarks/quality.py [--cvrp RUN] [--sdvrp RUN] [--epochs 8 --batches 80]
+    python -m benchmarks.quality [--cvrp RUN] [--sdvrp RUN] [--epochs 8 --batches 80]
                                  [--test-size 10000] [--samples 1280 --sample-size 100]
                                  [--pyvrp 100 --pyvrp-time 1] [--compile]
 
@@ -27,19 +27,16 @@ import argparse
 import dataclasses
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.vrp import generate, stream_seed  # noqa: E402
-from common.vrp.reference import solve_pyvrp  # noqa: E402
-from common.wire.protocol import Stream  # noqa: E402
+from common.config import load_config
+from common.threads import set_threads
+from common.vrp import generate, stream_seed
+from common.vrp.reference import solve_pyvrp
+from common.wire.protocol import Stream
 
 # Kool, van Hoof & Welling (2019), Table 1: AM greedy and AM sampling (1280), n = 20.
 PUBLISHED = {"cvrp": {"greedy": 6.40, "sampling": 6.25}, "sdvrp": {"greedy": 6.39, "sampling": 6.25}}
@@ -122,7 +119,7 @@ def report(kind: str, r: dict) -> None:
               f"{p['sampling_instances']}: {p['sampling_same']:.3f} ({p['sampling_gap_pct']:+.1f} %)")
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cvrp", default=None, help="a kool-cvrp20 run folder or checkpoint (default: train one)")
     ap.add_argument("--sdvrp", default=None, help="a kool-sdvrp20 run folder or checkpoint (default: train one)")
@@ -139,7 +136,7 @@ def main() -> int:
     ap.add_argument("--out", default="runs/quality")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--compile", action="store_true", help="train.compile_decoder for training and decoding")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     if min(a.test_size, a.samples, a.sample_size) < 1 or a.pyvrp < 0:
         raise SystemExit("--test-size, --samples and --sample-size must be >= 1, --pyvrp >= 0")

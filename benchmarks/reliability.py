@@ -1,6 +1,6 @@
 """Reliability figures: real runs (launch.local, Zenoh on 127.0.0.1) under repeated faults.
 
-    python benchmarks/reliability.py [--kills 6] [--out runs/reliability]
+    python -m benchmarks.reliability [--kills 6] [--out runs/reliability]
 
 1. actor kill -9, repeatedly: 2 actors, one of them SIGKILLed every few seconds; afterwards every
    actor incarnation's sequence numbers must have arrived without a gap (nothing lost in transit)
@@ -30,11 +30,9 @@ import textwrap
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from common.machine import describe  # noqa: E402
-from launch.supervisor import pids_matching as pids  # noqa: E402
-from learner.checkpoint import checkpoint_files, load_checkpoint  # noqa: E402
+from common.machine import describe
+from launch.supervisor import pids_matching as pids
+from learner.checkpoint import checkpoint_files, load_checkpoint
 
 SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
          "--set", "model.encoder_layers=2", "--set", "model.classical_heads=4", "--set", "model.decoder_heads=4",
@@ -152,11 +150,11 @@ def disk_full(out: Path) -> dict:
             "earlier_checkpoints_intact": before == after and bool(before)}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--kills", type=int, default=6)
     ap.add_argument("--out", default="runs/reliability")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     out = Path(a.out).resolve()
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"{out} is not empty: pass another --out")

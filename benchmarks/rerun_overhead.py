@@ -1,6 +1,6 @@
 """Rerun logging overhead: the same serial training with and without the recording.
 
-    python benchmarks/rerun_overhead.py [--preset paper] [--epochs 3] [--batches 50]
+    python -m benchmarks.rerun_overhead [--preset paper] [--epochs 3] [--batches 50]
 
 Runs `launch.local --actors 0` twice from the same seed, with `--no-rerun` and with the default
 recording (per-update scalars, per-epoch curves, 4 routes, every head's attention image), and
@@ -30,12 +30,12 @@ def epoch_seconds(flag: list[str], a: argparse.Namespace, tmp: Path, name: str) 
     return sum(float(r["epoch_s"]) for r in rows) / len(rows)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--batches", type=int, default=50)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
         off = epoch_seconds(["--no-rerun"], a, Path(d), "off")
         on = epoch_seconds([], a, Path(d), "on")

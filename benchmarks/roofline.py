@@ -1,6 +1,6 @@
 """An upper bound on training throughput from this machine's matmul speed and the step's FLOPs.
 
-    python benchmarks/roofline.py [--n 20] [--batch 512] [--threads 2]
+    python -m benchmarks.roofline [--n 20] [--batch 512] [--threads 2]
 
 Counts the floating-point operations of one REINFORCE step of the Attention Model at the given
 size with `torch.utils.flop_counter.FlopCounterMode` (sampling decode, baseline greedy rollout,
@@ -12,18 +12,14 @@ implementation of the same model can train faster here.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.model.policy import AttentionModel  # noqa: E402
-from common.vrp import generate  # noqa: E402
+from common.config import load_config
+from common.model.policy import AttentionModel
+from common.vrp import generate
 
 
 def gemm_rate(m: int, k: int, n: int, reps: int = 20) -> float:
@@ -36,12 +32,12 @@ def gemm_rate(m: int, k: int, n: int, reps: int = 20) -> float:
     return 2 * m * k * n * reps / (time.perf_counter() - t)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = load_config(f"kool-cvrp{a.n}")
     policy, baseline = AttentionModel(cfg).train(), AttentionModel(cfg).eval()

@@ -1,7 +1,7 @@
 """Ablation of the quantum head's scoring: learned per-head weights on <S1.S3>, <S2.S4> (ours)
 against fixed equal weights, on the `paper` preset.
 
-    python benchmarks/scoring_ablation.py [--seeds 2] [--epochs 3] [--batches 30]
+    python -m benchmarks.scoring_ablation [--seeds 2] [--epochs 3] [--batches 30]
 
 Both variants train with the same seeds (the same instances, the same sampling streams) and are
 validated each epoch on one common greedy set; prints the machine, a row per (variant, seed,
@@ -14,28 +14,25 @@ import argparse
 import dataclasses
 import json
 import statistics
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from common.config import load_config  # noqa: E402
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.vrp import generate, stream_seed  # noqa: E402
-from common.wire.protocol import Stream  # noqa: E402
-from launch.compare_heads import run_variants  # noqa: E402
+from common.config import load_config
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from common.vrp import generate, stream_seed
+from common.wire.protocol import Stream
+from launch.compare_heads import run_variants
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--batches", type=int, default=30)
     ap.add_argument("--val-size", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe(), flush=True)
     learned = load_config("paper", overrides=[f"train.epochs={a.epochs}", f"train.batches_per_epoch={a.batches}"])

@@ -1,6 +1,6 @@
 """The cost of the learner's signature and the run tag on the largest message, the weights.
 
-    python benchmarks/signing_cost.py [--checkpoint pretrained/kool-cvrp20] [--reps 15]
+    python -m benchmarks.signing_cost [--checkpoint pretrained/kool-cvrp20] [--reps 15]
 
 Per publication the learner encodes the weights, signs them (Ed25519 over their SHA-256,
 common/wire/signing.py) and seals them with the run tag (HMAC-SHA256, common/wire/auth.py); each
@@ -11,27 +11,23 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import config_from_dict  # noqa: E402
-from common.machine import describe  # noqa: E402
-from common.wire.auth import RunAuth  # noqa: E402
-from common.wire.messages import WeightsMessage  # noqa: E402
-from common.wire.signing import LearnerSigner, LearnerVerifier  # noqa: E402
-from learner.checkpoint import load_checkpoint  # noqa: E402
+from common.config import config_from_dict
+from common.machine import describe
+from common.wire.auth import RunAuth
+from common.wire.messages import WeightsMessage
+from common.wire.signing import LearnerSigner, LearnerVerifier
+from learner.checkpoint import load_checkpoint
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default="pretrained/kool-cvrp20")
     ap.add_argument("--reps", type=int, default=15)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     torch.set_num_threads(1)
     ck = load_checkpoint(a.checkpoint)
     cfg = config_from_dict(ck["config"])

@@ -1,10 +1,10 @@
 """Issue 18's figures: a model on a standard suite, per set, with every decode the issue asks for.
 
-    python benchmarks/suite.py --checkpoint pretrained/general-cvrp --suite cvrplib
-    python benchmarks/suite.py --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
+    python -m benchmarks.suite --checkpoint pretrained/general-cvrp --suite cvrplib
+    python -m benchmarks.suite --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
                                [--multistart 8] [--rotations 8] [--fleet file|none]
-    python benchmarks/suite.py --from-csv docs/suite_cvrplib_general.csv   (the tables again, nothing run)
+    python -m benchmarks.suite --from-csv docs/suite_cvrplib_general.csv   (the tables again, nothing run)
 
 Runs `launch.eval` on the suite five times, one instance at a time: `greedy`, `greedy-aug:A`
 with `--polish pyvrp:S` (the polish starts from the augmented greedy routes and is reported apart
@@ -36,10 +36,8 @@ import statistics
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from common.machine import describe  # noqa: E402
-from common.vrp.env import MAX_ROTATIONS  # noqa: E402
+from common.machine import describe
+from common.vrp.env import MAX_ROTATIONS
 
 TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
 FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s",

@@ -6,10 +6,10 @@ per training batch, a greedy rollout of the frozen baseline policy (eval mode, n
 REINFORCE step (sampling + log-likelihood + backward + grad clip 1.0 + Adam); inference is greedy
 decoding of `--infer` instances in batches of `--infer-bs`. d_h 128, 3 layers, 8 heads, FF 512.
 
-    python benchmarks/train_throughput.py --env cvrp --n 20 [--heads classical|quantum|both]
-    python benchmarks/train_throughput.py --env cvrp --n 50 --memory   # peak RSS of training
-    python benchmarks/train_throughput.py --env cvrp --n 20 --compile  # torch.compile'd decoder step
-    python benchmarks/train_throughput.py --env cvrp --n 20 --encode both  # fused vs separate encode
+    python -m benchmarks.train_throughput --env cvrp --n 20 [--heads classical|quantum|both]
+    python -m benchmarks.train_throughput --env cvrp --n 50 --memory   # peak RSS of training
+    python -m benchmarks.train_throughput --env cvrp --n 20 --compile  # torch.compile'd decoder step
+    python -m benchmarks.train_throughput --env cvrp --n 20 --encode both  # fused vs separate encode
 
 Prints JSON lines; the last starts with RESULT.
 """
@@ -21,20 +21,16 @@ import copy
 import json
 import resource
 import statistics
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.machine import describe, machine_info  # noqa: E402
-from common.threads import set_threads  # noqa: E402
-from common.vrp import generate  # noqa: E402
-from learner.core import LearnerCore, update  # noqa: E402
-from learner.sources import InProcessActor  # noqa: E402
+from common.config import load_config
+from common.machine import describe, machine_info
+from common.threads import set_threads
+from common.vrp import generate
+from learner.core import LearnerCore, update
+from learner.sources import InProcessActor
 
 
 def sync(device: torch.device) -> None:
@@ -137,7 +133,7 @@ def compare_precision(a: argparse.Namespace) -> int:
     return 0
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="cvrp", choices=["cvrp", "sdvrp"])
     ap.add_argument("--n", type=int, default=20, choices=[20, 50, 100])
@@ -160,7 +156,7 @@ def main() -> int:
     ap.add_argument("--device", default="cpu", help="train.device: cpu, cuda, cuda:N, mps or auto")
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto", "both"],
                     help="train.precision; both: interleaved rounds of fp32 and bf16, compared")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe(), flush=True)
     if a.encode == "both":

@@ -1,6 +1,6 @@
 """Weight publication latency over loopback Zenoh, to 1 and 2 subscriber processes.
 
-    python benchmarks/weights_latency.py [--preset kool-cvrp20] [--versions 30] [--subscribers 1 2]
+    python -m benchmarks.weights_latency [--preset kool-cvrp20] [--versions 30] [--subscribers 1 2]
 
 The publisher (the learner's code path: `WeightsMessage.encode` + `session.put`) publishes
 `--versions` versions, one every 100 ms; each subscriber is its own process with its own Zenoh
@@ -19,14 +19,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-from common.config import load_config  # noqa: E402
-from common.model.policy import AttentionModel  # noqa: E402
-from common.wire.messages import WeightsMessage  # noqa: E402
-from common.wire.session import free_port, open_session  # noqa: E402
+from common.config import load_config
+from common.model.policy import AttentionModel
+from common.wire.messages import WeightsMessage
+from common.wire.session import free_port, open_session
 
 KEY = "qroute/bench/weights"
 
@@ -99,14 +97,14 @@ def run(preset: str, versions: int, n_subs: int, tmp: Path) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in stages.items() if v}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="kool-cvrp20")
     ap.add_argument("--versions", type=int, default=30)
     ap.add_argument("--subscribers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     if a.subscriber:
         subscriber(a.subscriber, a.preset, a.versions, a.out)
         return

@@ -29,12 +29,8 @@ ROOT = Path(__file__).resolve().parent.parent  # the repository
 
 
 def load_benchmark(name: str) -> types.ModuleType:
-    """benchmarks/NAME.py as a module (the scripts are not a package)."""
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "benchmarks" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """benchmarks/NAME.py, imported as the module `benchmarks.NAME` (the tests run from the root)."""
+    return importlib.import_module(f"benchmarks.{name}")
 
 
 def small_config(preset: str = "kool-cvrp20", **train: object) -> Config:

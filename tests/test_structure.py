@@ -73,3 +73,12 @@ def test_common_imports_no_role_and_roles_not_one_another() -> None:
             if top in ROLES and other in ROLES and other != top:
                 wrong.append(f"{mod} -> {dep}")
     assert not wrong, wrong
+
+
+def test_no_module_edits_sys_path() -> None:
+    """Everything imports as installed (`pip install -e .`) or from the repository's root
+    (`python -m benchmarks.NAME`, the tests): no file puts a folder on the path itself."""
+    files = [p for top in (*PACKAGES, "benchmarks", "tests", "scripts") for p in (ROOT / top).rglob("*.py")]
+    edits = [str(p.relative_to(ROOT)) for p in files
+             if "sys.path.insert" in p.read_text() or "sys.path.append" in p.read_text()]
+    assert edits == [p for p in edits if p == "tests/test_structure.py"], edits

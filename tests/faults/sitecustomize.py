@@ -19,14 +19,12 @@ tests/system/test_epoch_end_faults.py uses it; nothing else puts this folder on 
 import errno
 import os
 import signal
-import sys
 from pathlib import Path
 
 _AT = os.environ.get("QROUTE_KILL_AT_WRITE")
 _UNLINK = os.environ.get("QROUTE_KILL_AT_UNLINK")
 _FULL = set(filter(None, os.environ.get("QROUTE_FULL_AT_WRITE", "").split(",")))
 if _AT is not None or _FULL or _UNLINK is not None:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     import learner.checkpoint as _ck
     import learner.runfiles as _rf
     import learner.trainer as _tr
