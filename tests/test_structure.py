@@ -82,3 +82,15 @@ def test_no_module_edits_sys_path() -> None:
     edits = [str(p.relative_to(ROOT)) for p in files
              if "sys.path.insert" in p.read_text() or "sys.path.append" in p.read_text()]
     assert edits == [p for p in edits if p == "tests/test_structure.py"], edits
+
+
+def test_test_modules_share_only_the_helpers() -> None:
+    """A test module imports no other test module: what tests share is in tests/helpers.py (and the
+    learning tests' harness, tests/learning.py)."""
+    wrong = []
+    for path in (ROOT / "tests").rglob("test_*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("tests."):
+                if node.module not in ("tests.helpers", "tests.learning"):
+                    wrong.append(f"{path.relative_to(ROOT)} imports {node.module}")
+    assert not wrong, wrong

@@ -66,7 +66,9 @@ def test_finished_runs_carried_as_text_alone_report_the_same(tmp_path: Path) -> 
     straight = study(tmp_path, "straight", "--epochs", "2", "--threads", "1", "--seeds", "1")
     carried = tmp_path / "carried"
     shutil.copytree(tmp_path / "straight", carried)
-    for ckpts in carried.glob("*/checkpoints"):
+    removed = sorted(carried.glob("*/checkpoints"))
+    assert [c.parent.name for c in removed] == ["classical-s0", "quantum-s0"]  # the loop below has work
+    for ckpts in removed:
         shutil.rmtree(ckpts)
     (carried / "compare.csv").unlink()
     again = study(tmp_path, "carried", "--epochs", "2", "--threads", "1", "--seeds", "1", "--resume")
@@ -257,6 +259,7 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
     gone(workers)
     # what a worker saved on the way out is intact (under load a save can be cut short: seen once,
     # an empty checkpoints folder; never a damaged file, the writes are atomic)
-    for r in runs:
-        for f in checkpoint_files(r / "checkpoints"):
-            assert load_checkpoint(f)["version"] > 0
+    saved = [f for r in runs for f in checkpoint_files(r / "checkpoints")]
+    assert saved, "neither worker saved its run on the way out"  # so the check below runs at least once
+    for f in saved:
+        assert load_checkpoint(f)["version"] > 0

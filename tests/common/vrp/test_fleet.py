@@ -14,8 +14,7 @@ from common.model.policy import AttentionModel, best_augmented
 from common.vrp import Instances, VRPState, actions_to_routes, check_solution, feasible_mask, routes_to_actions
 from common.vrp.files import read_instance
 from common.vrp.reference import merge_routes, polish
-from tests.common.vrp.test_bruteforce import dist, partitions, tiny
-from tests.helpers import small_config
+from tests.helpers import dist, partitions, small_config, tiny
 
 
 def bounded_optimum(c: np.ndarray, demand: np.ndarray, cap: int, fleet: int) -> float:

@@ -12,7 +12,7 @@ import pyvrp
 from common.vrp.files import read_instance
 from common.vrp.reference import _model, _pieces, own_pieces, polish, to_actions, warm_start
 from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
-from tests.common.vrp.test_bruteforce import cvrp_optimum, sdvrp_optimum, tiny
+from tests.helpers import cvrp_optimum, sdvrp_optimum, tiny
 
 
 def lonely(demand: np.ndarray, capacity: int) -> list[int]:
