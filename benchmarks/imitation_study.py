@@ -38,8 +38,8 @@ from common.vrp.env import Instances, VRPState
 from common.vrp.reference import polish
 from common.vrp.validate import actions_to_routes
 from common.wire.protocol import Stream
+from learner.checkpoint import policy_from_checkpoint
 from learner.core import calibration_set, validation_set
-from learner.trainer import policy_from_checkpoint
 
 
 @torch.no_grad()

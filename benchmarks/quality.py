@@ -62,7 +62,7 @@ def train(kind: str, epochs: int, batches: int, lr: float, runs_dir: Path, compi
 @torch.no_grad()
 def measure(kind: str, run: Path, test_size: int, samples: int, sample_size: int, n_pyvrp: int,
             pyvrp_time: float, compile_decoder: bool = False) -> dict:
-    from learner.trainer import policy_from_checkpoint
+    from learner.checkpoint import policy_from_checkpoint
 
     policy, cfg, state = policy_from_checkpoint(run, compile_decoder=compile_decoder)
     if cfg.problem.num_customers != 20 or cfg.problem.kind != kind:

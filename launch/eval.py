@@ -482,7 +482,7 @@ def check_options(a: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from learner.trainer import policy_from_checkpoint
+    from learner.checkpoint import policy_from_checkpoint
 
     ap = argparse.ArgumentParser(prog="python -m launch.eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", required=True, help="checkpoint file or run folder")

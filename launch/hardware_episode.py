@@ -48,7 +48,8 @@ def episode_instance() -> Instances:
 
 def get_policy(a: argparse.Namespace, run_dir: Path) -> tuple[AttentionModel, str]:
     """(policy, where it came from): a checkpoint's, or a small `paper` model trained here."""
-    from learner.trainer import Trainer, policy_from_checkpoint
+    from learner.checkpoint import policy_from_checkpoint
+    from learner.trainer import Trainer
 
     if a.checkpoint:
         policy, cfg, _ = policy_from_checkpoint(a.checkpoint)

@@ -66,7 +66,7 @@ def stability(rows: list[dict[str, Any]], km: float) -> dict[str, float]:
 @torch.no_grad()
 def score_with_trips(run_dir: Path, val_full: Instances, limit: float) -> float:
     """Greedy cost of a trained `all` model when the long hauls get dedicated trips at test time."""
-    from learner.trainer import policy_from_checkpoint
+    from learner.checkpoint import policy_from_checkpoint
 
     policy, _, _ = policy_from_checkpoint(run_dir)
     return float(policy.decode(take_out_long_hauls(val_full, limit), "greedy").cost.mean())

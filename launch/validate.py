@@ -28,9 +28,8 @@ from common.config import config_from_dict
 from common.errors import ConfigError, run_main
 from common.model.policy import greedy_costs
 from common.threads import set_threads
-from learner.checkpoint import checkpoint_files, load_checkpoint
+from learner.checkpoint import checkpoint_files, load_checkpoint, policy_from_checkpoint
 from learner.core import calibration_set, validation_set
-from learner.trainer import policy_from_checkpoint
 
 
 def checkpoint_paths(specs: Sequence[Path]) -> list[Path]:

@@ -33,7 +33,10 @@ from typing import Any
 
 import torch
 
+from common.config import Config, config_from_dict
+from common.device import resolve_device
 from common.errors import CheckpointError
+from common.model.policy import AttentionModel
 from learner.runfiles import sync_dir, write_atomic
 
 log = logging.getLogger(__name__)
@@ -185,3 +188,22 @@ def load_checkpoint_with_path(path: str | Path) -> tuple[dict[str, Any], Path]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     return _read(path), path
+
+
+def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None, device: str = "cpu",
+                           precision: str | None = None) -> tuple[AttentionModel, Config, dict[str, Any]]:
+    """(policy in eval mode on `device`, config, state) of a checkpoint; `compile_decoder` and
+    `precision` override the training run's choices (compiling pays off only for many instances);
+    the run's `train.device` is not used (a CUDA-trained checkpoint loads on the CPU)."""
+    state = load_checkpoint(path)
+    cfg = config_from_dict(state["config"])
+    if compile_decoder is not None:
+        cfg.train.compile_decoder = compile_decoder
+    if precision is not None:
+        cfg.train.precision = precision
+    cfg.train.device = device
+    cfg.validate()
+    policy = AttentionModel(cfg)
+    policy.load_state_dict(state["model"])
+    policy.to(resolve_device(device)).eval()
+    return policy, cfg, state

@@ -31,13 +31,12 @@ from typing import Any
 import torch
 
 from common.config import Config, config_from_dict
-from common.device import resolve_device
 from common.errors import CheckpointError, ConfigError, QrouteError
 from common.machine import describe
 from common.model.policy import AttentionModel
 from common.rerun_log import Recorder
 from common.vrp.env import Instances, as_sets
-from learner.checkpoint import load_checkpoint, load_checkpoint_with_path, remove_stale_temps, save_checkpoint
+from learner.checkpoint import load_checkpoint_with_path, remove_stale_temps, save_checkpoint
 from learner.core import LearnerCore, validation_set
 from learner.epoch_log import EpochLog
 from learner.intake import finite_tree
@@ -344,25 +343,6 @@ def init_weights(cfg: Config) -> dict[str, Any] | None:
         raise ConfigError(f"train.init: {path} holds another model: {'; '.join(diff)}")
     log.info("initial weights from %s (version %d, preset %s)", path, int(state.get("version", 0)), other.preset)
     return dict(state["model"])
-
-
-def policy_from_checkpoint(path: str | Path, compile_decoder: bool | None = None, device: str = "cpu",
-                           precision: str | None = None) -> tuple[AttentionModel, Config, dict[str, Any]]:
-    """(policy in eval mode on `device`, config, state) of a checkpoint; `compile_decoder` and
-    `precision` override the training run's choices (compiling pays off only for many instances);
-    the run's `train.device` is not used (a CUDA-trained checkpoint loads on the CPU)."""
-    state = load_checkpoint(path)
-    cfg = config_from_dict(state["config"])
-    if compile_decoder is not None:
-        cfg.train.compile_decoder = compile_decoder
-    if precision is not None:
-        cfg.train.precision = precision
-    cfg.train.device = device
-    cfg.validate()
-    policy = AttentionModel(cfg)
-    policy.load_state_dict(state["model"])
-    policy.to(resolve_device(device)).eval()
-    return policy, cfg, state
 
 
 class Heartbeat:

@@ -90,7 +90,7 @@ def test_test_modules_share_only_the_helpers() -> None:
     wrong = []
     for path in (ROOT / "tests").rglob("test_*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("tests."):
-                if node.module not in ("tests.helpers", "tests.learning"):
-                    wrong.append(f"{path.relative_to(ROOT)} imports {node.module}")
+            if (isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("tests.")
+                    and node.module not in ("tests.helpers", "tests.learning")):
+                wrong.append(f"{path.relative_to(ROOT)} imports {node.module}")
     assert not wrong, wrong

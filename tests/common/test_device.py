@@ -14,8 +14,8 @@ from common.errors import ConfigError
 from common.model.attention import QuantumCompat, _quantum_attention
 from common.model.policy import AttentionModel
 from common.vrp import generate, replay
-from learner.checkpoint import latest_checkpoint, load_checkpoint
-from learner.trainer import Trainer, policy_from_checkpoint
+from learner.checkpoint import latest_checkpoint, load_checkpoint, policy_from_checkpoint
+from learner.trainer import Trainer
 from tests.helpers import call_module, small_config
 
 HAS_CUDA = torch.cuda.is_available()

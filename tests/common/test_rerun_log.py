@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from common.rerun_log import open_recording, read_recording, route_trips
-from learner.checkpoint import latest_checkpoint
-from learner.trainer import Trainer, attention_paths, policy_from_checkpoint
+from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
+from learner.trainer import Trainer, attention_paths
 from tests.helpers import check_curves, series, small_config
 
 

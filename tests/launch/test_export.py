@@ -12,8 +12,7 @@ import torch
 
 from launch import eval as evaluate
 from launch.export import main as export
-from learner.checkpoint import load_checkpoint
-from learner.trainer import policy_from_checkpoint
+from learner.checkpoint import load_checkpoint, policy_from_checkpoint
 from tests.helpers import call_module
 
 
