@@ -36,7 +36,7 @@ from common.threads import set_threads
 from common.vrp import generate, stream_seed
 from common.vrp.env import Instances, VRPState
 from common.vrp.reference import polish
-from common.vrp.validate import actions_to_routes
+from common.vrp.solution import actions_to_routes
 from common.wire.protocol import Stream
 from learner.checkpoint import policy_from_checkpoint
 from learner.core import calibration_set, validation_set

@@ -35,7 +35,7 @@ from common.vrp.generate import actor_data_seed, training_batch
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import RolloutBatch
-from learner.core import LearnerCore, Rollout, update
+from learner.core import AdmittedBatch, LearnerCore, update
 from learner.distributed import PublishedPolicies
 from learner.intake import Intake
 from learner.sources import InProcessActor
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
 
     def apply():
         core.version = 0
-        core.update(Rollout(v.admitted, 0.0))
+        core.update(AdmittedBatch(v.admitted, 0.0))
 
     apply()
     update_s = _median(apply, a.reps)

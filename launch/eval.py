@@ -50,7 +50,7 @@ from common.vrp.files import FileInstance, read_instance, read_solution, write_s
 from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
 from common.vrp.reference import polish, solve_pyvrp
-from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
+from common.vrp.solution import actions_to_routes, check_solution, routes_to_actions
 from common.wire.auth import QPU, RunAuth
 from common.wire.protocol import Stream
 from common.wire.session import add_zenoh_args, session_from_args

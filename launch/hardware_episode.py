@@ -31,7 +31,7 @@ from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayClient, attach_gateway
 from common.threads import set_threads
 from common.vrp.env import Instances
-from common.vrp.validate import actions_to_routes
+from common.vrp.solution import actions_to_routes
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 

@@ -74,7 +74,7 @@ class StepStats:
 
 
 @dataclass
-class Rollout:
+class AdmittedBatch:
     """One admitted batch, as a rollout source hands it to the core.
 
     `h`: the encoder output with its autograd graph when the source encoded the batch with the
@@ -150,7 +150,7 @@ class LearnerCore:
         self.numeric: dict[str, int] = {}  # skipped steps and refused weights, by reason
 
     # ------------------------------------------------------------------ one update
-    def update(self, r: Rollout) -> StepStats:
+    def update(self, r: AdmittedBatch) -> StepStats:
         """The update from one admitted batch. The batch's baseline costs are used when they come
         from the current baseline policy; otherwise (none sent, or the baseline was updated since)
         the core rolls the baseline out itself. A skipped step leaves the version as it was.

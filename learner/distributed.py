@@ -47,7 +47,7 @@ from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, WeightsMessage, WireError
 from common.wire.signing import LearnerSigner
-from learner.core import LearnerCore, Rollout, StepStats
+from learner.core import AdmittedBatch, LearnerCore, StepStats
 from learner.intake import Intake
 from learner.runfiles import write_json
 from learner.trainer import Trainer
@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class Counters:
+class IntakeCounters:
     received: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # per source, admitted batches
     accepted: int = 0
     skipped: int = 0  # admitted, but the update was skipped (non-finite loss or gradient)
@@ -150,7 +150,7 @@ class ZenohSource:
         self.intake = Intake(cfg, auth, max_lag=cfg.train.max_policy_lag)
         self.published = PublishedPolicies(cfg.train.max_policy_lag)
         self.publish_every = max(1, publish_every)
-        self.counters = Counters()
+        self.counters = IntakeCounters()
         self.acks: dict[str, int] = {}
         self.actors_alive: set[str] = set()
         self.stop = threading.Event()
@@ -201,7 +201,7 @@ class ZenohSource:
         self._subs, self._token = [], None
 
     # ------------------------------------------------------------------ one batch
-    def next(self) -> Rollout | None:
+    def next(self) -> AdmittedBatch | None:
         """The next payload judged by the intake; an admitted, fresh batch is returned."""
         item = self._take(0.2)
         if item is None:
@@ -230,7 +230,7 @@ class ZenohSource:
                 del self._queues[actor]
             return item
 
-    def admit(self, body: bytes, key: str, t0: float) -> Rollout | None:
+    def admit(self, body: bytes, key: str, t0: float) -> AdmittedBatch | None:
         """Judge one screened payload received on `key`: None unless it is admitted and fresh (a
         stale batch is acknowledged, so its actor moves on)."""
         verdict = self.intake.admit_body(body, key, self.core.version)
@@ -255,9 +255,9 @@ class ZenohSource:
         if verdict.outcome == "stale":
             self.publish_acks()
             return None
-        return Rollout(verdict.admitted, t0, behaviour_ll=behaviour)
+        return AdmittedBatch(verdict.admitted, t0, behaviour_ll=behaviour)
 
-    def after_step(self, r: Rollout, s: StepStats) -> None:
+    def after_step(self, r: AdmittedBatch, s: StepStats) -> None:
         """Counted; the weights (every `publish_every` versions), then the acknowledgements, out."""
         t1 = time.perf_counter()
         self.timing["update_s"] += t1 - r.started

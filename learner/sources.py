@@ -31,7 +31,7 @@ from common.vrp.env import Instances
 from common.vrp.generate import training_batch
 from common.wire.messages import RolloutBatch
 from common.wire.protocol import Stream
-from learner.core import LearnerCore, Rollout, StepStats
+from learner.core import AdmittedBatch, LearnerCore, StepStats
 from learner.intake import Intake, Rejected
 
 log = logging.getLogger(__name__)
@@ -41,13 +41,13 @@ class RolloutSource(Protocol):
     def open(self, core: LearnerCore) -> None:
         """Start producing for `core` (whose state, a resumed one included, is final by now)."""
 
-    def next(self) -> Rollout | None:
+    def next(self) -> AdmittedBatch | None:
         """The next admitted batch, or None when none is ready yet (the loop asks again)."""
 
     def stopped(self) -> bool:
         """Whether the run was asked to stop (a signal): the loop ends and checkpoints."""
 
-    def after_step(self, r: Rollout, s: StepStats) -> None:
+    def after_step(self, r: AdmittedBatch, s: StepStats) -> None:
         """The core updated (or skipped) on `r`."""
 
     def after_epoch(self) -> None:
@@ -89,7 +89,7 @@ class InProcessActor:
     def stopped(self) -> bool:
         return self.stop is not None and self.stop.is_set()
 
-    def next(self) -> Rollout | None:
+    def next(self) -> AdmittedBatch | None:
         core = self._core
         assert core is not None, "open() first"
         t = self.cfg.train
@@ -115,7 +115,7 @@ class InProcessActor:
         self._failures = 0
         return r
 
-    def sample(self, core: LearnerCore, inst: Instances, data_seed: int, started: float) -> Rollout:
+    def sample(self, core: LearnerCore, inst: Instances, data_seed: int, started: float) -> AdmittedBatch:
         """One batch sampled with the core's current weights and admitted by the intake (Rejected
         otherwise); fused: encoded once with gradients, the embeddings handed to the update."""
         policy = core.policy
@@ -126,9 +126,9 @@ class InProcessActor:
         batch = RolloutBatch(actor="serial", incarnation=0, seq=0, policy_version=core.version, baseline_version=None,
                              inst=inst, actions=roll.actions, cost=roll.cost, log_likelihood=roll.log_likelihood,
                              baseline_cost=None, data_seed=data_seed)
-        return Rollout(self.intake.check(batch), started, h=h)
+        return AdmittedBatch(self.intake.check(batch), started, h=h)
 
-    def after_step(self, r: Rollout, s: StepStats) -> None:
+    def after_step(self, r: AdmittedBatch, s: StepStats) -> None:
         if self._bar is not None:
             self._bar.update(1)
             self._bar.set_postfix(cost=f"{s.cost:.3f}", bl=f"{s.baseline_cost:.3f}")

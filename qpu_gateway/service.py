@@ -6,7 +6,7 @@ a worker thread waits for the first job, keeps collecting for `window_ms` (up to
 jobs), answers jobs past their deadline with a timeout error, expands the rest into circuits,
 packs the circuits of all jobs of one layout into shared calls (placements x rounds), runs the
 calls on the backend, and replies to each job once with its values, standard errors and the
-statistics of the calls that served it. Counters answer queries on `qroute/<run>/qpu/stats`.
+statistics of the calls that served it. GatewayCounters answer queries on `qroute/<run>/qpu/stats`.
 
 Budgets (the gateway is shared; one client must not hold it for long):
 - a job's work is priced per circuit and per shot, circuits x (CIRCUIT_SHOTS + shots) in
@@ -86,7 +86,7 @@ class Pending:
 
 
 @dataclass
-class Counters:
+class GatewayCounters:
     jobs: int = 0
     answered: int = 0
     errors: int = 0
@@ -160,7 +160,7 @@ class Gateway:
         self.correction = correction
         self.packings: dict[str, Packing] = {}
         self._best: dict[tuple[str, int], list[tuple[int, ...]]] = {}  # the best k placements per layout
-        self.counters = Counters()
+        self.counters = GatewayCounters()
         self._queue: queue.Queue[Pending] = queue.Queue(maxsize=max_queue)
         self._lock = threading.Lock()
         self.stop = threading.Event()

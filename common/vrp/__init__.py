@@ -2,7 +2,7 @@
 
 from common.vrp.env import Instances, Trajectory, VRPState, feasible_mask, replay, tour_length
 from common.vrp.generate import generate, stream_seed
-from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
+from common.vrp.solution import actions_to_routes, check_solution, routes_to_actions
 
 __all__ = [
     "Instances",

@@ -21,7 +21,7 @@ import vrplib
 from common.errors import InstanceError
 from common.process import file_mode
 from common.vrp.env import Instances
-from common.vrp.validate import actions_to_routes, check_solution
+from common.vrp.solution import actions_to_routes, check_solution
 
 # What an instance file may hold, checked before any cast (a hostile file gets a one-line
 # InstanceError, never a hang, an overflow or a `.sol` that leaves a customer out):

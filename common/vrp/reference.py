@@ -30,7 +30,7 @@ import numpy as np
 import pyvrp
 from pyvrp.stop import MaxRuntime
 
-from common.vrp.validate import actions_to_routes, check_solution, edge_length, routes_to_actions
+from common.vrp.solution import actions_to_routes, check_solution, edge_length, routes_to_actions
 
 
 @dataclass

@@ -13,7 +13,7 @@ import torch
 from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.vrp.env import VRPState
-from common.vrp.validate import actions_to_routes
+from common.vrp.solution import actions_to_routes
 from tests.helpers import load_benchmark, small_config
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from common.vrp.files import read_instance, read_solution
-from common.vrp.validate import routes_to_actions
+from common.vrp.solution import routes_to_actions
 from learner.trainer import Trainer
 from tests.helpers import call_module, small_config
 from tests.helpers import run_module as run
@@ -112,7 +112,7 @@ def test_eval_suite_runner_on_small_sets(tmp_path: Path, data_dir: Path) -> None
     import vrplib
 
     from common.vrp.files import read_instance
-    from common.vrp.validate import check_solution, routes_to_actions
+    from common.vrp.solution import check_solution, routes_to_actions
     from launch.eval import main as eval_main
 
     root = tmp_path / "instances"

@@ -28,7 +28,7 @@ from common.vrp.generate import actor_data_seed, baseline_uniforms
 from common.wire import keys
 from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, WireError, pack_tensor
-from learner.core import LearnerCore, Rollout
+from learner.core import AdmittedBatch, LearnerCore
 from learner.intake import BaselineRef, Intake, likelihood_floor
 from qpu_gateway.backends import make_backend
 from qpu_gateway.jobs import circuit_count
@@ -304,7 +304,7 @@ def test_fuzzed_rollouts_never_raise_and_never_spoil_the_weights(payload: bytes)
     v = intake.admit(A0.seal(KEY, payload), KEY, core.version)
     if v.outcome == "accepted":
         assert v.admitted is not None
-        core.update(Rollout(v.admitted, 0.0))
+        core.update(AdmittedBatch(v.admitted, 0.0))
         intake.seen.clear()  # let the next example reuse the sequence number
     assert core.state_finite()
 

@@ -16,7 +16,7 @@ from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.wire.messages import RolloutBatch
 from learner.checkpoint import latest_checkpoint, load_checkpoint
-from learner.core import LearnerCore, Rollout, StepStats
+from learner.core import AdmittedBatch, LearnerCore, StepStats
 from learner.intake import Admitted, Intake
 from learner.sources import InProcessActor
 from learner.trainer import Trainer
@@ -67,7 +67,7 @@ class _Interrupted(InProcessActor):
         super().__init__(cfg)
         self.at, self.calls = at, 0
 
-    def next(self) -> Rollout | None:
+    def next(self) -> AdmittedBatch | None:
         self.calls += 1
         if self.calls == self.at:
             raise KeyboardInterrupt
@@ -163,19 +163,19 @@ class _Scripted:
     def open(self, core: LearnerCore) -> None:
         self.opened = True
 
-    def next(self) -> Rollout | None:
+    def next(self) -> AdmittedBatch | None:
         if self.handed % 3 == 2:  # nothing ready now and then: the loop asks again
             self.handed += 1
             return None
         a = self.batches[self.handed % len(self.batches)]
-        r = Rollout(a, time.perf_counter(), behaviour_ll=a.batch.log_likelihood)  # claims believed: a test source
+        r = AdmittedBatch(a, time.perf_counter(), behaviour_ll=a.batch.log_likelihood)  # claims believed: a test source
         self.handed += 1
         return r
 
     def stopped(self) -> bool:
         return len(self.steps) >= self.stop_after
 
-    def after_step(self, r: Rollout, s: StepStats) -> None:
+    def after_step(self, r: AdmittedBatch, s: StepStats) -> None:
         self.steps.append(s.skipped or "taken")
 
     def after_epoch(self) -> None:

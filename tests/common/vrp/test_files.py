@@ -10,7 +10,7 @@ import vrplib
 
 from common.errors import InstanceError
 from common.vrp.files import read_instance, read_solution, write_solution
-from common.vrp.validate import routes_to_actions
+from common.vrp.solution import routes_to_actions
 from tests.helpers import BAD_INSTANCES, small_config
 
 

@@ -18,7 +18,7 @@ from common.vrp import generate
 from common.vrp.files import read_solution
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
-from common.vrp.validate import check_solution, routes_to_actions
+from common.vrp.solution import check_solution, routes_to_actions
 from common.wire.messages import RolloutBatch
 
 

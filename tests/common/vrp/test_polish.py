@@ -11,7 +11,7 @@ import pyvrp
 
 from common.vrp.files import read_instance
 from common.vrp.reference import _model, _pieces, own_pieces, polish, to_actions, warm_start
-from common.vrp.validate import actions_to_routes, check_solution, routes_to_actions
+from common.vrp.solution import actions_to_routes, check_solution, routes_to_actions
 from tests.helpers import cvrp_optimum, sdvrp_optimum, tiny
 
 
