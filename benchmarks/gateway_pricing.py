@@ -25,9 +25,10 @@ import torch
 from common.machine import describe, machine_info
 from common.threads import set_threads
 from common.wire.messages import QpuJob
+from qpu_gateway.admission import CIRCUIT_SHOTS
 from qpu_gateway.backends import make_backend
+from qpu_gateway.core import Gateway, GatewayOptions
 from qpu_gateway.jobs import circuit_count
-from qpu_gateway.service import CIRCUIT_SHOTS, Gateway
 from qpu_gateway.topology import load_chip
 
 
@@ -45,8 +46,8 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     set_threads(a.threads)
     print(describe())
-    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", seed=0), max_job_work=10 ** 12,
-                 max_pending_work=10 ** 13)
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", seed=0),
+                 GatewayOptions(max_job_work=10 ** 12, max_pending_work=10 ** 13))
     xs, ys, n = [], [], 0
     for shots in (int(s) for s in a.shots.split(",")):
         times, peak = [], 0
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> None:
             pend = [gw.submit(job(shots, n))]
             tracemalloc.start()
             t0 = time.perf_counter()
-            gw.process([gw._queue.get_nowait()])
+            gw.process_pending()
             times.append(time.perf_counter() - t0)
             peak = max(peak, tracemalloc.get_traced_memory()[1])
             tracemalloc.stop()

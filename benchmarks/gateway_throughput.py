@@ -26,9 +26,9 @@ import torch
 from common.machine import describe
 from common.wire.messages import QpuJob
 from qpu_gateway.backends import Noise, make_backend
+from qpu_gateway.core import Gateway
 from qpu_gateway.jobs import expand
 from qpu_gateway.packing import pack
-from qpu_gateway.service import Gateway
 from qpu_gateway.topology import Chip, load_chip
 
 
@@ -52,7 +52,7 @@ def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tupl
                 for rep in range(1 if name == "pyquil" else 5):
                     t0 = time.perf_counter()
                     p = gw.submit(replace(job, job_id=f"b{rep}"))  # a new id each time: the same one is a replay
-                    gw.process([gw._queue.get()])
+                    gw.process_pending()
                     times.append(time.perf_counter() - t0)
                     assert p.reply is not None and p.reply.ok, p.reply
                 dt = statistics.median(times)
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     for rep in range(20):
         gw.submit(replace(job, job_id=f"x{rep}"))
-        gw.process([gw._queue.get()])
+        gw.process_pending()
     dt = (time.perf_counter() - t0) / 20
     print(f"  exact    (closed form): one layer (6 heads x 25 pairs) in {1e3 * dt:.2f} ms")
 

@@ -90,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
-    from qpu_gateway.service import Gateway
+    from qpu_gateway.core import Gateway, GatewayOptions
+    from qpu_gateway.service import GatewayServer
     from qpu_gateway.topology import load_chip
 
     a = build_parser().parse_args(argv)
@@ -125,9 +126,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         backend = make_backend(a.backend, Noise(symmetrize=a.mitigate_readout, chip=a.noise == "chip"), seed=a.seed,
                                target=a.target)
         correction = calibrate_readout(backend, chip, 20000) if a.mitigate_readout else None
-        gw = Gateway(chip, backend, window_ms=2.0, rounds=rounds, correction=correction, objective=a.objective)
+        gw = Gateway(chip, backend, GatewayOptions(window_ms=2.0, rounds=rounds, objective=a.objective), correction)
         with open_session(listen=[endpoint]) as gs, open_session(connect=[endpoint]) as cs:
-            worker = threading.Thread(target=gw.serve, args=(gs, "hardware"), daemon=True)
+            worker = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hardware"), daemon=True)
             worker.start()
             time.sleep(0.3)
             client = GatewayClient(cs, "hardware", layout, orientation, shots)

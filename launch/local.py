@@ -303,8 +303,8 @@ def gateway_cost(cfg: Config, layout: str, shots: int) -> str:
 
     from common.wire.messages import QpuJob
     from qpu_gateway.backends import make_backend
+    from qpu_gateway.core import Gateway
     from qpu_gateway.jobs import circuit_count
-    from qpu_gateway.service import Gateway
     from qpu_gateway.topology import load_chip
 
     m, n = cfg.model, cfg.problem.num_customers + 1
@@ -325,7 +325,7 @@ def gateway_cost(cfg: Config, layout: str, shots: int) -> str:
         for r in range(2):  # 8 jobs in one batch, as an actor sends them; the second round is timed
             t0 = time.perf_counter()
             pending = [gw.submit(replace(probe, job_id=f"probe-{lay}-{r}-{i}")) for i in range(8)]  # ids: no replays
-            gw.process([gw._queue.get_nowait() for p in pending if p.reply is None])
+            gw.process_pending()
         rate[lay] = 8 * circuit_count(probe) / max(time.perf_counter() - t0, 1e-6)
         ok = ok and all(p.reply is not None and p.reply.ok for p in pending)
     text = (f"QPU gateway: {layout}, {shots} shots: {per_batch[layout]:,} circuits per batch of {cfg.train.batch_size} "

@@ -37,12 +37,13 @@ from common.wire.session import free_port, open_session
 
 def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, rounds: int,  # -> Rollout
                         correction=None, objective: str = "count"):
-    from qpu_gateway.service import Gateway
+    from qpu_gateway.core import Gateway, GatewayOptions
+    from qpu_gateway.service import GatewayServer
 
     port = free_port()
-    gw = Gateway(chip, backend, window_ms=5.0, rounds=rounds, correction=correction, objective=objective)
+    gw = Gateway(chip, backend, GatewayOptions(window_ms=5.0, rounds=rounds, objective=objective), correction)
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
-        t = threading.Thread(target=gw.serve, args=(gs, "study"), daemon=True)
+        t = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "study"), daemon=True)
         t.start()
         time.sleep(0.2)
         # the model's own orientation, as actors send it

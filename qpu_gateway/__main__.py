@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING
 from common.errors import ConfigError, require_positive, run_main
 from common.rerun_log import Recorder, actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
-from common.wire.auth import RunAuth, add_auth_args
+from common.wire.auth import add_auth_args
 from common.wire.session import add_zenoh_args, session_from_args
 
 if TYPE_CHECKING:
-    from qpu_gateway.service import Gateway
+    from qpu_gateway.core import Gateway
 
 log = logging.getLogger("qpu_gateway")
 
@@ -66,11 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def make_gateway(a: argparse.Namespace, auth: RunAuth | None = None, recorder: Recorder | None = None) -> Gateway:
-    """The gateway the options describe (every bad value a one-line ConfigError)."""
+def make_gateway(a: argparse.Namespace, recorder: Recorder | None = None) -> Gateway:
+    """The gateway's core the options describe (every bad value a one-line ConfigError)."""
+    from qpu_gateway.admission import MAX_JOB_WORK
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
-    from qpu_gateway.service import MAX_JOB_WORK, Gateway
+    from qpu_gateway.core import Gateway, GatewayOptions
     from qpu_gateway.topology import load_chip
 
     require_positive(a, "window_ms", "max_batch", "max_queue", "rounds", "calibration_shots")
@@ -96,23 +97,25 @@ def make_gateway(a: argparse.Namespace, auth: RunAuth | None = None, recorder: R
     backend = make_backend(a.backend, noise, a.seed, a.target)
     correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
     work = int(a.max_job_work) if a.max_job_work is not None else MAX_JOB_WORK
-    return Gateway(chip, backend, a.window_ms, a.max_batch, a.max_queue, a.rounds, correction, max_job_work=work,
-                   client_share=a.client_share, auth=auth, recorder=recorder, objective=a.objective,
-                   threshold=a.threshold)
+    options = GatewayOptions(a.window_ms, a.max_batch, a.max_queue, a.rounds, max_job_work=work,
+                             client_share=a.client_share, objective=a.objective, threshold=a.threshold)
+    return Gateway(chip, backend, options, correction, recorder)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     role = start_role(a, "gateway", 1)
     run_id = role.run_id
-    gw = make_gateway(a, role.auth, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url,
-                                                   actors=actor_ids(a.rerun_actors)))
+    from qpu_gateway.service import GatewayServer
+
+    gw = make_gateway(a, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url,
+                                        actors=actor_ids(a.rerun_actors)))
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
     gw.log_chip()
     with session_from_args(a) as session:
         stop_on_signals(gw.stop, "gateway")
         try:
-            gw.serve(session, run_id)
+            GatewayServer(gw, role.auth).serve(session, run_id)
         finally:
             gw.recorder.close()
     c = gw.counters.to_dict()

@@ -13,8 +13,8 @@ from pyquil import Program
 from pyquil.gates import RX
 
 from qpu_gateway.backends import Backend, build_call
+from qpu_gateway.execution import ReadoutCorrection
 from qpu_gateway.packing import pack
-from qpu_gateway.service import ReadoutCorrection
 from qpu_gateway.topology import Chip
 
 log = logging.getLogger(__name__)

@@ -30,9 +30,11 @@ from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, QpuJob, QpuReply, RolloutBatch, WeightsMessage, WireError, pack_tensor
 from learner.core import AdmittedBatch, LearnerCore
 from learner.intake import BaselineRef, Intake, likelihood_floor
+from qpu_gateway.admission import Admission, job_work
 from qpu_gateway.backends import make_backend
+from qpu_gateway.core import Gateway, GatewayOptions
 from qpu_gateway.jobs import circuit_count
-from qpu_gateway.service import Gateway, _claimed_client, job_work
+from qpu_gateway.service import GatewayServer, _claimed_client
 from qpu_gateway.topology import load_chip
 from tests.helpers import small_config
 
@@ -481,54 +483,53 @@ def mutated_job(draw) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-_GW = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), auth=AUTH)
+_GW = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0))
+_SERVER = GatewayServer(_GW, AUTH)
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(mutated_job(), st.booleans())
 def test_fuzzed_jobs_get_one_reply_each_and_the_gateway_goes_on(body: bytes, sealed: bool) -> None:
     q = _Query(JOBS, A0.seal(JOBS, body) if sealed else body)
-    _GW.on_query(q)  # never raises
-    queued = []
-    while not _GW._queue.empty():
-        queued.append(_GW._queue.get_nowait())
-    _GW.process(queued)
+    _SERVER.on_query(q)  # never raises
+    _GW.process_pending()
     assert len(q.replies) == 1
     rep = QpuReply.decode(AUTH.for_identity(_claimed_client(q.payload.to_bytes())).open(JOBS, q.replies[0]))
     assert rep.ok == (rep.values is not None)
     if not sealed:
         assert not rep.ok and rep.error.startswith("unauthenticated")
-    assert _GW.pending_work == 0 and not _GW.client_work  # every job's budget share was given back
+    assert _GW.admission.pending_work == 0 and not _GW.admission.client_work  # every job's budget share was given back
 
 
 def test_the_largest_legal_job_is_refused_within_its_budget() -> None:
     """64 heads x 64 nodes x 10^6 shots: 5e11 circuit-shots, answered 'over budget' before any
     circuit is built; a job within budget from the same client is still served."""
-    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), auth=AUTH)
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    srv = GatewayServer(gw, AUTH)
     big = _job(64, 64, 1_000_000, job_id="big")
     q = _Query(JOBS, A0.seal(JOBS, big.encode()))
-    gw.on_query(q)
+    srv.on_query(q)
     rep = QpuReply.decode(A0.open(JOBS, q.replies[0]))
-    assert not rep.ok and rep.error.startswith("over budget") and gw._queue.empty()
+    assert not rep.ok and rep.error.startswith("over budget") and gw.queued == 0
     assert gw.counters.over_budget == 1 and gw.counters.circuits == 0
     small = gw.submit(_job(1, 3, 100, job_id="small"))
-    gw.process([gw._queue.get_nowait()])
+    gw.process_pending()
     assert small.reply is not None and small.reply.ok
 
 
 def test_one_client_cannot_take_the_whole_gateway() -> None:
     job = _job(2, 5, 0, client="greedy")  # 2 x 25 x 2 settings = 100 circuits, no shots
     work = job_work(100, 0)
-    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), max_job_work=100 * work,
-                 max_pending_work=200 * work, client_share=0.5)
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), GatewayOptions(
+        max_job_work=100 * work, max_pending_work=200 * work, client_share=0.5))
     first = [gw.submit(replace(job, job_id=f"g{i}")) for i in range(100)]
     assert all(p.reply is None for p in first)
     over = gw.submit(replace(job, job_id="g-over"))
     assert over.reply is not None and over.reply.error.startswith("busy: client greedy")
     other = gw.submit(_job(2, 5, 0, client="polite", job_id="p0"))
     assert other.reply is None  # another client still gets in
-    gw.process([gw._queue.get_nowait() for _ in range(gw._queue.qsize())])
-    assert gw.pending_work == 0 and all(p.reply is not None and p.reply.ok for p in [*first, other])
+    gw.process_pending()
+    assert gw.admission.pending_work == 0 and all(p.reply is not None and p.reply.ok for p in [*first, other])
 
 
 def test_work_is_priced_per_circuit_and_per_shot_and_replays_are_refused() -> None:
@@ -536,22 +537,22 @@ def test_work_is_priced_per_circuit_and_per_shot_and_replays_are_refused() -> No
     circuits with many shots is; a job asked again (a captured payload) gets a replay error and
     costs its client's share nothing."""
     budget = job_work(1000, 500)
-    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), max_job_work=budget)
+    gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0), GatewayOptions(max_job_work=budget))
     many = _job(8, 12, 1, job_id="many")  # 8 heads x 144 pairs x 2 settings: 2,304 circuits of one shot
     assert circuit_count(many) == 2304 and job_work(2304, 1) > budget
     p = gw.submit(many)
     assert p.reply is not None and p.reply.error.startswith("over budget") and gw.counters.over_budget == 1
     ok = _job(1, 3, 100, job_id="once", client="c")
     q = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, ok.encode()))
-    gw.auth = AUTH
-    gw.on_query(q)
+    srv = GatewayServer(gw, AUTH)
+    srv.on_query(q)
     again = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, ok.encode()))  # the same sealed job, replayed
-    gw.on_query(again)
+    srv.on_query(again)
     rep = QpuReply.decode(AUTH.for_identity("c").open(JOBS, again.replies[0]))
     assert not rep.ok and rep.error.startswith("replay: job once of client c") and gw.counters.replays == 1
-    assert gw.client_work == {"c": job_work(circuit_count(ok), 100)}  # only the first holds a share
-    gw.process([gw._queue.get_nowait()])
-    assert QpuReply.decode(AUTH.for_identity("c").open(JOBS, q.replies[0])).ok and gw.pending_work == 0
+    assert gw.admission.client_work == {"c": job_work(circuit_count(ok), 100)}  # only the first holds a share
+    gw.process_pending()
+    assert QpuReply.decode(AUTH.for_identity("c").open(JOBS, q.replies[0])).ok and gw.admission.pending_work == 0
 
 
 def test_no_replay_outlives_the_gateways_memory(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -559,37 +560,41 @@ def test_no_replay_outlives_the_gateways_memory(monkeypatch: pytest.MonkeyPatch)
     skew (or from the future) is refused as stale, so a job id need only be remembered for that
     span; forgotten after it, a replay of the job is still refused (stale), however many jobs came
     between; a client holding REMEMBERED_PER_CLIENT ids in their span is refused as busy."""
-    import qpu_gateway.service as service
+    import qpu_gateway.admission as admission
 
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
+    adm = Admission()
+
+    def refusal(j: QpuJob, t: float) -> str | None:  # the replay check comes first in admission
+        return adm.admit(j, 1, t)[1]
+
     now = 1_000_000.0
     job = replace(_job(1, 3, 100, job_id="old", client="c"), deadline_ms=10_000.0, sent_at=now)
-    assert gw._replay_refusal(job, now + 1) is None
-    assert gw._replay_refusal(job, now + 2).startswith("replay: job old")  # type: ignore[union-attr]
-    span = 10.0 + service.CLOCK_SKEW_S
+    assert refusal(job, now + 1) is None
+    assert refusal(job, now + 2).startswith("replay: job old")  # type: ignore[union-attr]
+    span = 10.0 + admission.CLOCK_SKEW_S
     later = replace(job, job_id="new", sent_at=now + span + 1)
-    assert gw._replay_refusal(later, now + span + 1) is None  # forgets "old": no replay of it can pass now
-    assert list(gw._asked["c"]) == ["new"]
-    assert gw._replay_refusal(job, now + span + 1).startswith("stale: job old of client c")  # type: ignore[union-attr]
-    ahead = replace(job, job_id="ahead", sent_at=now + span + 1 + service.CLOCK_SKEW_S + 5)
-    assert gw._replay_refusal(ahead, now + span + 1).startswith("stale")  # type: ignore[union-attr]
-    monkeypatch.setattr(service, "REMEMBERED_PER_CLIENT", 3)
+    assert refusal(later, now + span + 1) is None  # forgets "old": no replay of it can pass now
+    assert adm.remembered("c") == 1  # "new" only
+    assert refusal(job, now + span + 1).startswith("stale: job old of client c")  # type: ignore[union-attr]
+    ahead = replace(job, job_id="ahead", sent_at=now + span + 1 + admission.CLOCK_SKEW_S + 5)
+    assert refusal(ahead, now + span + 1).startswith("stale")  # type: ignore[union-attr]
+    monkeypatch.setattr(admission, "REMEMBERED_PER_CLIENT", 3)
     t = now + span + 2
-    got = [gw._replay_refusal(replace(job, job_id=f"f{i}", sent_at=t), t) for i in range(3)]
+    got = [refusal(replace(job, job_id=f"f{i}", sent_at=t), t) for i in range(3)]
     assert got[:2] == [None, None] and got[2].startswith("busy: client c has 3 jobs")  # type: ignore[union-attr]
     sealed = _Query(JOBS, AUTH.for_identity("c").seal(JOBS, replace(job, job_id="w", sent_at=1.0).encode()))
-    gw.auth = AUTH
-    gw.on_query(sealed)  # the real intake: a job captured long ago
+    GatewayServer(gw, AUTH).on_query(sealed)  # the real intake: a job captured long ago
     rep = QpuReply.decode(AUTH.for_identity("c").open(JOBS, sealed.replies[0]))
-    assert not rep.ok and rep.error.startswith("stale: job w") and gw.pending_work == 0
+    assert not rep.ok and rep.error.startswith("stale: job w") and gw.admission.pending_work == 0
 
 
 def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: pytest.MonkeyPatch) -> None:
     """A simulating backend runs a batch in chunks of CHUNK_CIRCUITS: a job whose deadline passes
     during the first chunk is answered 'timeout' and none of its circuits are in a later chunk."""
-    import qpu_gateway.service as service
+    import qpu_gateway.execution as execution
 
-    monkeypatch.setattr(service, "CHUNK_CIRCUITS", 64)
+    monkeypatch.setattr(execution, "CHUNK_CIRCUITS", 64)
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", None, 0))
     chunks: list[set[int]] = []
     run = gw.backend.run_tasks
@@ -603,7 +608,7 @@ def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: py
     gw.backend.run_tasks = spy  # type: ignore[method-assign]
     late = gw.submit(_job(4, 6, 50, job_id="late"))
     fine = gw.submit(_job(4, 6, 50, job_id="fine"))
-    gw.process([gw._queue.get_nowait(), gw._queue.get_nowait()])
+    gw.process_pending()
     assert len(chunks) > 2 and 0 in chunks[0]
     assert all(0 not in c for c in chunks[1:])  # the late job left the later chunks
     assert late.reply is not None and late.reply.error.startswith("timeout")
@@ -628,7 +633,7 @@ def test_a_deadline_is_checked_between_calls() -> None:
     gw.backend.run = slow  # type: ignore[method-assign]
     short = gw.submit(_job(2, 6, 50, job_id="short"))
     long = gw.submit(_job(1, 6, 50, job_id="long", client="b"))
-    gw.process([gw._queue.get_nowait(), gw._queue.get_nowait()])
+    gw.process_pending()
     assert short.reply is not None and short.reply.error.startswith("timeout")
     assert long.reply is not None and long.reply.ok
     circuits_long = 1 * 36 * 2
@@ -744,16 +749,18 @@ def test_an_identity_key_speaks_for_its_identity_alone() -> None:
 def test_a_gateway_share_is_bound_to_the_key_that_sealed_the_job() -> None:
     """Rotating client ids buys no share: a job naming client "a0-2" but sealed with a0's key is
     refused as unauthenticated (only a holder of the run secret could derive a0-2's key)."""
-    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0), auth=AUTH)
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact", None, 0))
+    srv = GatewayServer(gw, AUTH)
     for i, client in enumerate(("a0", "a0-2", "a0-3")):
         q = _Query(JOBS, A0.seal(JOBS, _job(1, 3, 0, client=client, job_id=f"r{i}").encode()))
-        gw.on_query(q)
+        srv.on_query(q)
         rep = QpuReply.decode(AUTH.for_identity(client).open(JOBS, q.replies[0])) if q.replies else None
         if client == "a0":
-            assert not q.replies and gw._queue.qsize() == 1  # queued, answered once processed
+            assert not q.replies and gw.queued == 1  # queued, answered once processed
         else:
             assert rep is not None and not rep.ok and rep.error.startswith("unauthenticated")
-    assert gw.counters.unauthenticated == 2 and gw.client_work == {"a0": job_work(circuit_count(_job(1, 3, 0)), 0)}
+    assert gw.counters.unauthenticated == 2
+    assert gw.admission.client_work == {"a0": job_work(circuit_count(_job(1, 3, 0)), 0)}
 
 
 def test_an_actor_without_a_gateway_sends_the_paper_models_baseline_episodes_and_they_pass() -> None:

@@ -16,12 +16,12 @@ from common.errors import ConfigError
 from common.wire.messages import QpuJob
 from qpu_gateway.backends import Noise, SampledBackend, make_backend
 from qpu_gateway.calibration import calibrate_readout
+from qpu_gateway.core import Gateway, GatewayOptions
 from qpu_gateway.fidelity import READ, depolarising_keep, native_ops, placement_score
 from qpu_gateway.jobs import exact_values
 from qpu_gateway.native import two_qubit_choice
 from qpu_gateway.packing import pack, pack_scored, placements
 from qpu_gateway.plan import main as plan_main
-from qpu_gateway.service import Gateway
 from qpu_gateway.topology import ASPEN8, Chip, from_user, load_chip
 
 
@@ -171,9 +171,9 @@ def test_chip_noise_batched_equals_per_slot_and_rounds_add_reset_errors() -> Non
     for simulates, rounds in ((True, 1), (False, 1), (True, 2)):
         backend = SampledBackend(Noise(chip=True), seed=3)
         backend.simulates = simulates
-        gw = Gateway(chip, backend, rounds=rounds)
+        gw = Gateway(chip, backend, GatewayOptions(rounds=rounds))
         p = gw.submit(job)
-        gw.process([gw._queue.get()])
+        gw.process_pending()
         assert p.reply is not None and p.reply.ok
         got[simulates, rounds] = (p.reply.values, p.reply.stderr)
     (fast, se_f), (slow, se_s) = got[True, 1], got[False, 1]
@@ -187,7 +187,7 @@ def test_chip_noise_batched_equals_per_slot_and_rounds_add_reset_errors() -> Non
     used = {}
     for objective in ("count", "fidelity"):
         backend = SampledBackend(Noise(chip=True), seed=4)
-        gw = Gateway(chip, backend, objective=objective)
+        gw = Gateway(chip, backend, GatewayOptions(objective=objective))
         run_tasks = backend.run_tasks
         seen: list[tuple[int, ...]] = []
 
@@ -197,7 +197,7 @@ def test_chip_noise_batched_equals_per_slot_and_rounds_add_reset_errors() -> Non
 
         backend.run_tasks = spy  # type: ignore[method-assign]
         p = gw.submit(small)
-        gw.process([gw._queue.get()])
+        gw.process_pending()
         assert p.reply is not None and p.reply.ok and p.reply.stats["circuits"] == 8
         used[objective] = set(seen)
     best8 = pack_scored(chip, "factorized", "fidelity", count=8)
@@ -221,7 +221,7 @@ def test_readout_mitigation_calibrated_against_the_chip_noise() -> None:
             assert min(extra) > -0.01 and 0.0 < float(np.mean(extra)) < 0.05, extra
         gw = Gateway(chip, backend, correction=corr)
         p = gw.submit(job)
-        gw.process([gw._queue.get()])
+        gw.process_pending()
         assert p.reply is not None
         errs[mitigate] = float((p.reply.values - exact_values(job)).abs().mean())
     assert errs[True] < errs[False], errs

@@ -20,10 +20,10 @@ from common.quantum.circuits import (
 from common.quantum.statevector import line6_circuit, pair_circuit_4q
 from common.wire.messages import QpuJob
 from qpu_gateway.backends import Noise, SampledBackend, Slot, build_call, slot_probabilities
+from qpu_gateway.core import Gateway
 from qpu_gateway.jobs import PAIR_COLUMNS, exact_values, expand
 from qpu_gateway.native import compile_native, two_qubit_choice
 from qpu_gateway.packing import pack
-from qpu_gateway.service import Gateway
 from qpu_gateway.topology import Chip, load_chip
 
 ORIENTS = ("QK", "KK", "KQ", "QQ")
@@ -135,7 +135,7 @@ def test_gateway_values_unchanged_by_the_batched_path() -> None:
             backend.simulates = simulates
             gw = Gateway(chip, backend)
             p = gw.submit(job)
-            gw.process([gw._queue.get()])
+            gw.process_pending()
             r = p.reply
             assert r is not None and r.ok, r
             z = (r.values - exact_values(job)).abs() / r.stderr.clamp(min=1e-12)

@@ -172,8 +172,9 @@ from common.wire.messages import QpuJob, QpuReply  # noqa: E402
 from common.wire.session import free_port, open_session  # noqa: E402
 from qpu_gateway.backends import Noise, make_backend  # noqa: E402
 from qpu_gateway.calibration import calibrate_readout  # noqa: E402
+from qpu_gateway.core import Gateway, GatewayOptions  # noqa: E402
 from qpu_gateway.jobs import exact_values  # noqa: E402
-from qpu_gateway.service import Gateway  # noqa: E402
+from qpu_gateway.service import GatewayServer  # noqa: E402
 
 
 def _job(layout: str, orientation: str = "QK", heads: int = 2, nodes: int = 3, shots: int = 3000, seed: int = 0,
@@ -185,7 +186,7 @@ def _job(layout: str, orientation: str = "QK", heads: int = 2, nodes: int = 3, s
 
 def _run(gw: Gateway, *jobs: QpuJob) -> list[QpuReply]:
     pend = [gw.submit(j) for j in jobs]
-    gw.process([gw._queue.get() for _ in jobs])
+    gw.process_pending()
     return [p.reply for p in pend]
 
 
@@ -240,7 +241,7 @@ def test_deadline_passed_gets_a_timeout_error() -> None:
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled"))
     p = gw.submit(_job("factorized", deadline_ms=1.0))
     time.sleep(0.01)
-    gw.process([gw._queue.get()])
+    gw.process_pending()
     assert not p.reply.ok and p.reply.error.startswith("timeout")
 
 
@@ -375,10 +376,10 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
     with torch.no_grad():
         ref = policy.decode(inst, "greedy")
     port = free_port()
-    gw = Gateway(load_chip("aspen-8"), make_backend("exact"), window_ms=5.0)
+    gw = Gateway(load_chip("aspen-8"), make_backend("exact"), GatewayOptions(window_ms=5.0))
     with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, \
             open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
-        t = threading.Thread(target=gw.serve, args=(gs, "hil"), daemon=True)
+        t = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hil"), daemon=True)
         t.start()
         time.sleep(0.3)
         client = GatewayClient(cs, "hil", "4q", cfg.model.orientation, 0)
