@@ -125,7 +125,7 @@ def test_auto_is_resolved_once_and_recorded_where_a_run_says_what_it_used(
     import json
     import types
 
-    from actors.worker import Actor
+    from actors.core import ActorCore
     from learner.checkpoint import load_checkpoint_with_path
     from learner.trainer import Trainer
 
@@ -146,6 +146,5 @@ def test_auto_is_resolved_once_and_recorded_where_a_run_says_what_it_used(
     assert json.loads((tmp_path / "r" / "machines.json").read_text())[-1]["precision"] == want
     # an actor started with its own preset (precision auto) samples in the learner's precision
     own = small_config("kool-cvrp20")
-    stub = types.SimpleNamespace(cfg=own)
     msg = types.SimpleNamespace(config=state["config"], config_hash=own.model_hash())
-    assert Actor._model(stub, msg).precision == want  # type: ignore[arg-type]
+    assert ActorCore("a0", 0, own)._model(msg).precision == want  # type: ignore[arg-type]

@@ -332,7 +332,7 @@ def _actor() -> Actor:
     a = Actor(None, ActorOptions(RUN, "a0", 11), CFG, auth=AUTH)  # type: ignore[arg-type]
     msg = WeightsMessage("policy", 1, CFG.model_hash(), 0, POLICY.state_dict(), True, CFG.to_dict())
     assert a._offer(AUTH.seal(keys.weights(RUN), msg.encode()), keys.weights(RUN))
-    assert a.apply_pending() and a.version == 1
+    assert a.core.apply_pending() and a.core.version == 1
     return a
 
 
@@ -373,15 +373,15 @@ def mutated_weights(draw) -> tuple[str, bytes]:
 def test_fuzzed_weights_and_acks_never_reach_the_actors_model(item: tuple[str, bytes], junk: bytes) -> None:
     key, payload = item
     a = _ACTOR
-    before = a.version
+    before = a.core.version
     a._on_weights(_Sample(key, payload))
-    a.apply_pending()
-    params = a.policy.state_dict()
+    a.core.apply_pending()
+    params = a.core.policy.state_dict()
     assert all(bool(torch.isfinite(v).all()) for v in params.values() if v.is_floating_point())
     genuine_now = all(torch.equal(params[k], _GOOD[k]) for k in _GOOD)
     assert genuine_now  # every mutation changes the tensors' meaning, so none may be loaded ...
-    assert a.version >= before  # ... and versions only grow
-    a.version = 1
+    assert a.core.version >= before  # ... and versions only grow
+    a.core.versions["policy"] = 1
     for ack in (junk, AckMessage(3, {"a0:11": 2}).encode(), AUTH.seal(keys.acks(RUN), junk)):
         a._on_acks(_Sample(keys.acks(RUN), ack))  # never raises
     assert a.acked == -1  # an unsealed acknowledgement counts for nothing
@@ -392,11 +392,11 @@ def test_genuine_weights_load_and_a_sealed_acknowledgement_counts() -> None:
     other = AttentionModel(CFG)
     msg = WeightsMessage("policy", 2, CFG.model_hash(), 0, other.state_dict(), True, CFG.to_dict())
     a._on_weights(_Sample(keys.weights(RUN), AUTH.seal(keys.weights(RUN), msg.encode())))
-    assert a.apply_pending() and a.version == 2
-    assert all(torch.equal(a.policy.state_dict()[k], v) for k, v in other.state_dict().items())
+    assert a.core.apply_pending() and a.core.version == 2
+    assert all(torch.equal(a.core.policy.state_dict()[k], v) for k, v in other.state_dict().items())
     a._on_acks(_Sample(keys.acks(RUN), AUTH.seal(keys.acks(RUN), AckMessage(2, {"a0:11": 4}).encode())))
-    assert a.acked == 4 and a.acked_version == 2
-    assert a.rejected == {}
+    assert a.acked == 4 and a.core.acked_version == 2
+    assert a.core.rejected == {}
 
 
 def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_old_lives_are_refused() -> None:
@@ -418,9 +418,9 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
         return AUTH.seal(key, signer.sign(key, body))
 
     a._on_weights(_Sample(wkey, signed(first, wkey, weights(5, POLICY))))
-    assert a.apply_pending() and a.version == 5
+    assert a.core.apply_pending() and a.core.version == 5
     a._on_acks(_Sample(akey, signed(first, akey, AckMessage(5, {"a0:11": 1}).encode())))
-    assert (a.acked, a.acked_version) == (1, 5)
+    assert (a.acked, a.core.acked_version) == (1, 5)
     forged = AttentionModel(CFG)
     a._on_weights(_Sample(wkey, AUTH.seal(wkey, weights((1 << 63) - 1, forged))))  # the run tag alone
     impostor = LearnerSigner.new()  # another key pair: a valid signature, not the learner's
@@ -428,8 +428,8 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     moved = signed(first, akey, weights(9, forged))  # the learner's signature for another key
     a._on_weights(_Sample(wkey, moved))
     a._on_acks(_Sample(akey, AUTH.seal(akey, AckMessage(7, {"a0:11": 99}).encode())))
-    assert not a.apply_pending() and a.version == 5 and a.acked == 1
-    assert a.rejected == {"weights": 3, "acks": 1}
+    assert not a.core.apply_pending() and a.core.version == 5 and a.acked == 1
+    assert a.core.rejected == {"weights": 3, "acks": 1}
     assert strip_signature(AUTH.unverified_body(signed(first, wkey, b"body"))) == b"body"
     # the learner is restarted from version 3's checkpoint: a new life, same key pair (a new launch
     # would hand out a new pair); its version 3 is taken, the old life's version 6 is not
@@ -437,13 +437,13 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     old_ack = signed(first, akey, AckMessage(6, {"a0:11": 50}).encode())
     second = LearnerSigner(first.private_hex, "test", life=first.life + 1)
     a._on_weights(_Sample(wkey, signed(second, wkey, weights(3, POLICY))))
-    assert a.apply_pending() and a.version == 3
+    assert a.core.apply_pending() and a.core.version == 3
     a._on_acks(_Sample(akey, signed(second, akey, AckMessage(3, {"a0:11": 2}).encode())))
     a._on_weights(_Sample(wkey, old_life_6))
     a._on_acks(_Sample(akey, old_ack))
-    assert not a.apply_pending() and a.version == 3 and a.acked == 2
-    assert a.acked_version == 3  # the new life's, not the highest of all lives (which would hold batches back)
-    assert a.rejected == {"weights": 4, "acks": 2}
+    assert not a.core.apply_pending() and a.core.version == 3 and a.acked == 2
+    assert a.core.acked_version == 3  # the new life's, not the highest of all lives (which would hold batches back)
+    assert a.core.rejected == {"weights": 4, "acks": 2}
 
 
 # --------------------------------------------------------------------------- fuzzing: gateway jobs and replies
@@ -774,10 +774,10 @@ def test_an_actor_without_a_gateway_sends_the_paper_models_baseline_episodes_and
     for kind, key in (("policy", keys.weights(RUN)), ("baseline", keys.baseline(RUN))):
         msg = WeightsMessage(kind, 1, cfg.model_hash(), 1, policy.state_dict(), True, cfg.to_dict())
         assert a._offer(AUTH.seal(key, msg.encode()), key)
-    assert a.apply_pending() and a.baseline is not None and not a.baseline_on_gateway
-    batch = a.rollout(0, torch.Generator().manual_seed(0))
+    assert a.core.apply_pending() and a.core.baseline is not None and not a.core.baseline_on_gateway
+    batch = a.core.rollout(0, torch.Generator().manual_seed(0))
     assert batch.baseline_actions is not None and batch.baseline_version == 1
-    frozen = a.baseline
+    frozen = a.core.baseline
     intake = Intake(cfg, AUTH, max_lag=4, baseline=lambda: BaselineRef(frozen, 1, "sample"))
     assert intake.admit(A0.seal(KEY, batch.encode()), KEY, 1).outcome == "accepted"
     assert intake.verified_baselines == 1

@@ -97,12 +97,12 @@ def test_late_joiner_gets_current_weights_at_once_across_ports(tmp_path: Path) -
 
             def seen() -> bool:
                 late._fetch(keys.weights("late"))
-                versions.append(late._pending["policy"].version if "policy" in late._pending else -1)
+                versions.append(late.core.pending_version())
                 return versions[-1] == 6
 
             _wait(seen, 60)  # the first query already answers once the learner has handled the 6 batches
-            assert late.apply_pending() and late.version == 6 and late.cfg is not None
-            assert late.cfg.model.embed_dim == 32  # adopted the learner's configuration
+            assert late.core.apply_pending() and late.core.version == 6 and late.core.cfg is not None
+            assert late.core.cfg.model.embed_dim == 32  # adopted the learner's configuration
     finally:
         learner.send_signal(signal.SIGTERM)
         out, _ = learner.communicate(timeout=120)
