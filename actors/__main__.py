@@ -13,12 +13,13 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from common.config import PRESETS, load_config
 from common.errors import ConfigError, require_positive, run_main
-from common.quantum.remote import GatewayClient, add_qpu_args
+from common.quantum.remote import GatewayClient, JobOptions, add_qpu_args
 from common.rerun_log import actor_ids, add_rerun_args, open_recording
 from common.role import start_role, stop_on_signals
 from common.wire.auth import QPU, add_auth_args
@@ -85,12 +86,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.qpu_gateway:
             qpu_run = check_chunk(a.qpu_gateway, "run id")
 
-            def gateway_for(orientation: str) -> GatewayClient:
+            def gateway_for(orientation: str, cancel: threading.Event,
+                            on_progress: Callable[[int, int, float], None] | None) -> GatewayClient:
                 log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, a.qpu_layout,
                          orientation, a.qpu_shots)
-                return GatewayClient(session, qpu_run, a.qpu_layout, orientation, a.qpu_shots,
-                                     timeout_s=a.qpu_timeout, auth=auth.for_service(QPU).for_identity(a.actor_id),
-                                     client=a.actor_id)
+                return GatewayClient(session, qpu_run, JobOptions(a.qpu_layout, orientation, a.qpu_shots,
+                                                                  timeout_s=a.qpu_timeout),
+                                     auth.for_service(QPU).for_identity(a.actor_id), a.actor_id, cancel, on_progress)
         recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
                                   actors=actor_ids(a.rerun_actors))
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)

@@ -28,13 +28,15 @@ from common.wire.messages import RolloutBatch, WeightsMessage, WireError
 log = logging.getLogger(__name__)
 
 KINDS = ("policy", "baseline")
+# orientation, the stop event, the progress display -> the QPU gateway's client (actors/__main__.py)
+GatewayFor = Callable[[str, threading.Event, Callable[[int, int, float], None] | None], GatewayClient]
 
 
 class ActorCore:
     """The models, their versions and learner lives, the weights waiting, the batch a seed makes."""
 
     def __init__(self, actor_id: str, incarnation: int, cfg: Config | None = None,
-                 gateway_for: Callable[[str], GatewayClient] | None = None, recorder: Recorder | None = None,
+                 gateway_for: GatewayFor | None = None, recorder: Recorder | None = None,
                  stop: threading.Event | None = None) -> None:
         """`cfg` None: the learner's, from its first weights; `gateway_for`: orientation -> the QPU
         gateway's client, made once the configuration is known; `stop` ends a batch at the gateway."""
@@ -184,18 +186,17 @@ class ActorCore:
     def _gateway(self) -> GatewayClient | None:
         """The QPU gateway client for the model's orientation (made once the configuration is known)."""
         if self.gateway is None and self.gateway_for is not None and self.cfg is not None:
-            self.gateway = self.gateway_for(self.cfg.model.orientation)
-            self.gateway.cancel = self.stop  # a stop ends the batch in flight at the gateway
-            if self.recorder.enabled:
-                path = f"actors/{self.actor_id}/gateway"
+            path = f"actors/{self.actor_id}/gateway"
 
-                def show(done: int, total: int, seconds: float) -> None:  # the batch in flight, in Rerun
-                    self.recorder.scalars(path, {"answered_share": done / max(1, total), "jobs_answered": done,
-                                                 "seconds": seconds}, None)
-                    if done >= total:  # one point per batch: its wait for the gateway (the live view plots it)
-                        self.recorder.scalars(path, {"batch_seconds": seconds}, None)
+            def show(done: int, total: int, seconds: float) -> None:  # the batch in flight, in Rerun
+                self.recorder.scalars(path, {"answered_share": done / max(1, total), "jobs_answered": done,
+                                             "seconds": seconds}, None)
+                if done >= total:  # one point per batch: its wait for the gateway (the live view plots it)
+                    self.recorder.scalars(path, {"batch_seconds": seconds}, None)
 
-                self.gateway.on_progress = show
+            # a stop ends the batch in flight at the gateway
+            self.gateway = self.gateway_for(self.cfg.model.orientation, self.stop,
+                                            show if self.recorder.enabled else None)
         return self.gateway
 
     def _fits(self, msg: WeightsMessage, model: AttentionModel) -> str | None:

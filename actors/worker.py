@@ -25,7 +25,6 @@ import logging
 import threading
 import time
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,10 +32,10 @@ from typing import Any
 import torch
 import zenoh
 
-from actors.core import ActorCore
+from actors.core import ActorCore, GatewayFor
 from common.config import Config
 from common.errors import ConfigError
-from common.quantum.remote import GatewayCancelled, GatewayClient
+from common.quantum.remote import GatewayCancelled
 from common.rerun_log import Recorder
 from common.vrp import stream_seed
 from common.wire import keys
@@ -64,7 +63,7 @@ class ActorOptions:
 
 class Actor:
     def __init__(self, session: zenoh.Session, opts: ActorOptions, cfg: Config | None = None,
-                 gateway_for: Callable[[str], GatewayClient] | None = None, auth: RunAuth | None = None,
+                 gateway_for: GatewayFor | None = None, auth: RunAuth | None = None,
                  recorder: Recorder | None = None, learner_key: LearnerVerifier | None = None) -> None:
         """`learner_key`: the learner's public key; with it, weights and acks must carry the
         learner's signature (common/wire/signing.py), and an earlier learner life's are refused."""

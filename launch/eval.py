@@ -42,7 +42,7 @@ from common import data_path
 from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, InfeasibleSolution, InstanceError, run_main
 from common.model.policy import AttentionModel, DecodeTimeout, Rollout, best_augmented, best_multistart
-from common.quantum.remote import GatewayClient, add_qpu_args, attach_gateway
+from common.quantum.remote import GatewayClient, JobOptions, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
 from common.vrp.env import MAX_ROTATIONS, augment_views_ok
@@ -553,8 +553,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
             session = stack.enter_context(session_from_args(a))
             auth = RunAuth.from_env().for_service(QPU)  # the run secret, or an identity key: then eval asks as it
-            client = GatewayClient(session, a.qpu_gateway, a.qpu_layout, cfg.model.orientation, a.qpu_shots,
-                                   timeout_s=a.qpu_timeout, auth=auth, client=auth.identity or "eval")
+            client = GatewayClient(session, a.qpu_gateway, JobOptions(a.qpu_layout, cfg.model.orientation, a.qpu_shots,
+                                                                      timeout_s=a.qpu_timeout),
+                                   auth, auth.identity or "eval")
             attach_gateway(policy, client)
             print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
                   f"{a.qpu_shots} shots)")

@@ -28,7 +28,7 @@ import torch
 from common.config import load_config
 from common.errors import ConfigError, run_main
 from common.model.policy import AttentionModel
-from common.quantum.remote import GatewayClient, attach_gateway
+from common.quantum.remote import GatewayClient, JobOptions, attach_gateway
 from common.threads import set_threads
 from common.vrp.env import Instances
 from common.vrp.solution import actions_to_routes
@@ -131,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             worker = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hardware"), daemon=True)
             worker.start()
             time.sleep(0.3)
-            client = GatewayClient(cs, "hardware", layout, orientation, shots)
+            client = GatewayClient(cs, "hardware", JobOptions(layout, orientation, shots))
             attach_gateway(policy, client)
             t0 = time.perf_counter()
             with torch.no_grad():

@@ -28,7 +28,7 @@ import torch
 
 from common.config import load_config
 from common.errors import run_main
-from common.quantum.remote import GatewayClient, attach_gateway
+from common.quantum.remote import GatewayClient, JobOptions, attach_gateway
 from common.threads import set_threads
 from common.vrp import generate
 from common.wire.protocol import LAYOUTS
@@ -48,7 +48,7 @@ def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, ro
         time.sleep(0.2)
         # the model's own orientation, as actors send it
         orientation = next((m.orientation for m in policy.modules() if hasattr(m, "orientation")), "QK")
-        attach_gateway(policy, GatewayClient(cs, "study", layout, orientation, shots))
+        attach_gateway(policy, GatewayClient(cs, "study", JobOptions(layout, orientation, shots)))
         try:
             with torch.no_grad():
                 out = policy.decode(inst, "greedy")

@@ -1,6 +1,6 @@
 """A client for the QPU gateway: evaluate a layer's quantum heads on hardware (or a simulator).
 
-    client = GatewayClient(session, run_id, layout="line6", shots=500)
+    client = GatewayClient(session, run_id, JobOptions(layout="line6", shots=500))
     values, stderr, stats = client.evaluate(keys, queries)    # [H, n, 3] -> [H, n, n, 2]
 
 Used by actors and `launch.eval` with `--qpu-gateway`: the policy's quantum heads then take their
@@ -25,6 +25,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -84,27 +85,42 @@ class _Replies:
             return None if item is self._END else item
 
 
+@dataclass
+class JobOptions:
+    """What a client's jobs ask for and how it waits for them."""
+
+    layout: str = "line6"
+    orientation: str = "QK"
+    shots: int = 500
+    deadline_ms: float = 60_000.0  # the gateway answers "timeout" past it
+    timeout_s: float = 120.0  # per job, retries included
+    max_inflight: int = 32  # jobs outstanding at once
+    retries: int = 60
+    backoff_s: float = 0.05  # doubling to 2 s
+
+
 class GatewayClient:
     _ids = itertools.count()
 
-    def __init__(self, session: zenoh.Session, run_id: str, layout: str = "line6", orientation: str = "QK",
-                 shots: int = 500, deadline_ms: float = 60_000.0, timeout_s: float = 120.0,
-                 auth: RunAuth | None = None, client: str = "anon", max_inflight: int = 32, retries: int = 60,
-                 backoff_s: float = 0.05) -> None:
+    def __init__(self, session: zenoh.Session, run_id: str, options: JobOptions | None = None,
+                 auth: RunAuth | None = None, client: str = "anon", cancel: threading.Event | None = None,
+                 on_progress: Callable[[int, int, float], None] | None = None) -> None:
+        """`cancel`: set, the batch in flight ends with GatewayCancelled (an actor's stop);
+        `on_progress(answered, total, seconds)`: called about once a second during a batch of jobs
+        (the actors show it in Rerun) and at its end."""
+        o = options or JobOptions()
         self.session = session
         self.run_id = run_id
         self.key = wire_keys.qpu_jobs(run_id)
-        self.layout, self.orientation, self.shots = layout, orientation, shots
-        self.deadline_ms, self.timeout_s = deadline_ms, timeout_s
+        self.layout, self.orientation, self.shots = o.layout, o.orientation, o.shots
+        self.deadline_ms, self.timeout_s = o.deadline_ms, o.timeout_s
         self.auth = (auth or RunAuth(None)).for_identity(client)  # jobs and replies: the client's own key
         self.client = wire_keys.check_chunk(client, "client id")
-        self.max_inflight, self.retries, self.backoff_s = max(1, max_inflight), max(0, retries), backoff_s
+        self.max_inflight, self.retries, self.backoff_s = max(1, o.max_inflight), max(0, o.retries), o.backoff_s
         self.history: deque[dict[str, Any]] = deque(maxlen=1024)  # stats of the latest answered jobs
         self.retried = 0
-        # called about once a second during a batch of jobs: (answered, total, seconds so far); the
-        # actors show it in Rerun (a batch in flight at the gateway)
-        self.on_progress: Callable[[int, int, float], None] | None = None
-        self.cancel: threading.Event | None = None  # set: the batch in flight ends with GatewayCancelled
+        self.on_progress = on_progress
+        self.cancel = cancel
 
     def evaluate(self, key_angles: torch.Tensor, query_angles: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:

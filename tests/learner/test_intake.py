@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from actors.worker import Actor, ActorOptions
 from common.model.policy import AttentionModel, max_steps
-from common.quantum.remote import GatewayClient, GatewayError, _Replies
+from common.quantum.remote import GatewayClient, GatewayError, JobOptions, _Replies
 from common.vrp import generate
 from common.vrp.generate import actor_data_seed, baseline_uniforms
 from common.wire import keys
@@ -648,7 +648,7 @@ class _Reply:
 @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.sampled_from(["values_nan", "values_shape", "stats_list", "error_int", "job_id", "busy", "bad", "ok"]))
 def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> None:
-    client = GatewayClient(None, RUN, "line6", auth=AUTH, client="a0")  # type: ignore[arg-type]
+    client = GatewayClient(None, RUN, JobOptions("line6"), AUTH, "a0")  # type: ignore[arg-type]
     v = torch.zeros(2, 5, 5, 2, dtype=torch.float64)
     rep: dict[str, Any] = {"job_id": "j", "ok": True, "values": v, "stderr": v}
     if how == "values_nan":

@@ -366,7 +366,7 @@ def test_fuzzed_jobs_get_errors_while_valid_jobs_are_served(tmp_path) -> None:
 def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
     """Exact backend: the gateway path gives the analytic compatibilities, so the same routes."""
     from common.model.policy import AttentionModel
-    from common.quantum.remote import GatewayClient, attach_gateway
+    from common.quantum.remote import GatewayClient, JobOptions, attach_gateway
     from common.vrp import generate
     from tests.helpers import small_config
 
@@ -382,9 +382,9 @@ def test_policy_through_the_gateway_matches_the_analytic_heads() -> None:
         t = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hil"), daemon=True)
         t.start()
         time.sleep(0.3)
-        client = GatewayClient(cs, "hil", "4q", cfg.model.orientation, 0)
         shown: list[tuple[int, int]] = []
-        client.on_progress = lambda done, total, s: shown.append((done, total))
+        client = GatewayClient(cs, "hil", JobOptions("4q", cfg.model.orientation, 0),
+                               on_progress=lambda done, total, s: shown.append((done, total)))
         assert attach_gateway(policy, client) == cfg.model.encoder_layers
         with torch.no_grad():
             out = policy.decode(inst, "greedy")
@@ -419,7 +419,7 @@ def test_hardware_episode_call_counts(tmp_path) -> None:
 def test_a_stopping_client_abandons_its_batch_in_flight() -> None:
     """An actor stopped while the gateway holds its jobs ends its batch at once with
     GatewayCancelled, not after the job timeout (nor, as before, a SIGKILL from its supervisor)."""
-    from common.quantum.remote import GatewayCancelled, GatewayClient
+    from common.quantum.remote import GatewayCancelled, GatewayClient, JobOptions
 
     port = free_port()
     held: list[object] = []  # the gateway that never answers: queries kept open, unanswered
@@ -428,9 +428,9 @@ def test_a_stopping_client_abandons_its_batch_in_flight() -> None:
             open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
         q = gs.declare_queryable(keys.qpu_jobs("slow"), lambda query: (held.append(query), got.set()))
         time.sleep(0.3)
-        client = GatewayClient(cs, "slow", "4q", "QK", 100, timeout_s=30.0)
-        client.cancel = threading.Event()
-        threading.Thread(target=lambda: got.wait(60) and client.cancel.set(), daemon=True).start()
+        cancel = threading.Event()
+        client = GatewayClient(cs, "slow", JobOptions("4q", "QK", 100, timeout_s=30.0), cancel=cancel)
+        threading.Thread(target=lambda: got.wait(60) and cancel.set(), daemon=True).start()
         job = _job("4q", heads=1, nodes=2)
         with pytest.raises(GatewayCancelled, match="stopping"):
             client.evaluate(job.keys, job.queries)
