@@ -41,11 +41,11 @@ from tqdm import tqdm
 from common import data_path
 from common.config import PRESETS, Config, load_config
 from common.errors import ConfigError, InfeasibleSolution, InstanceError, run_main
-from common.model.policy import AttentionModel, DecodeTimeout, Rollout, best_augmented, best_multistart
+from common.model.decoding import Decoding, get_decoding
+from common.model.policy import AttentionModel, DecodeTimeout
 from common.quantum.remote import GatewayClient, JobOptions, add_qpu_args, attach_gateway
 from common.threads import set_threads
 from common.vrp import stream_seed
-from common.vrp.env import MAX_ROTATIONS, augment_views_ok
 from common.vrp.files import FileInstance, read_instance, read_solution, write_solution
 from common.vrp.generate import generate_sets, km_per_unit
 from common.vrp.haul import dedicated_trip_actions, far_customers, take_out_long_hauls
@@ -78,29 +78,9 @@ class EvalRow:
 
 
 def parse_decode(text: str) -> tuple[str, int]:
-    """`greedy`, `sample:K` (best of K samples), `greedy-aug:A` (best greedy route over A of the 8
-    symmetries of the unit square, or, A = 16, 24, ..., 256, over A / 8 rotations of the 8:
-    `Instances.augment`), `sample-aug:K` (best of K samples, K/8 on each symmetry) or
-    `multistart-aug:A` (POMO's inference: on each of A symmetries a greedy route from every
-    customer as the first stop, the best of A x n)."""
-    if text == "greedy":
-        return "greedy", 1
-    name, _, num = text.partition(":")
-    try:
-        k = int(num)
-    except ValueError:
-        k = 0
-    if name == "sample" and k >= 1:
-        return "sample", k
-    if name == "greedy-aug" and augment_views_ok(k):
-        return "greedy-aug", k
-    if name == "sample-aug" and k >= 8 and k % 8 == 0:
-        return "sample-aug", k
-    if name == "multistart-aug" and 1 <= k <= 8:
-        return "multistart-aug", k
-    raise ConfigError(f"--decode must be greedy, sample:K (K >= 1), greedy-aug:A (A in 1..8, or a multiple of 8 "
-                      f"up to {8 * MAX_ROTATIONS}: rotations), sample-aug:K "
-                      f"(K a multiple of 8) or multistart-aug:A (A in 1..8), got {text!r}")
+    """(name, count) of a `--decode` value (common/model/decoding.py holds the strategies)."""
+    d = get_decoding(text)
+    return d.name, d.k
 
 
 def parse_polish(text: str | None) -> float:
@@ -280,17 +260,7 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
             return trips
     device = policy.embed_depot.weight.device
     inst = inst.to(device)
-    if mode == "greedy":
-        roll: Rollout = policy.decode(inst, "greedy")
-    elif mode == "greedy-aug":
-        roll = best_augmented(policy, inst, k)
-    elif mode == "multistart-aug":
-        roll = best_multistart(policy, inst, k)
-    elif mode == "sample-aug":
-        roll = best_augmented(policy, inst, 8, k // 8, torch.Generator(device).manual_seed(seed))
-    else:
-        # Ranked by the normalised (unrounded) length, proportional to the file's unrounded length.
-        roll = policy.best_of(inst, k, torch.Generator(device).manual_seed(seed))
+    roll = Decoding(mode, k).run(policy, inst, seed)
     return trips + [int(a) for a in roll.actions[0].tolist()]
 
 
