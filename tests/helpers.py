@@ -147,6 +147,16 @@ def call_module(module: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess([module, *args], code, out.getvalue(), err.getvalue())
 
 
+class Clock:
+    """A monotonic clock a test moves by hand (`clock.t += 11`)."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
 # ------------------------------------------------------------------ brute-force references (tiny instances)
 def partitions(items: list[int]):
     if not items:

@@ -12,6 +12,7 @@ import pytest
 
 from common.vrp.files import read_instance, read_solution
 from common.vrp.solution import routes_to_actions
+from launch.eval import sol_path
 from learner.trainer import Trainer
 from tests.helpers import call_module, small_config
 from tests.helpers import run_module as run
@@ -282,3 +283,13 @@ def test_a_folder_of_hostile_files_beside_good_ones(tmp_path: Path, checkpoint: 
         fi = read_instance(inst / f"{name}.vrp")
         routes, cost = read_solution(out / f"{name}.sol")
         assert fi.cost(routes_to_actions(routes)) == pytest.approx(cost)
+
+
+def test_sol_names_never_leave_the_output_folder(tmp_path: Path) -> None:
+    used: set[str] = set()
+    out = tmp_path / "out"
+    out.mkdir()
+    names = [sol_path(out, name, used).name
+             for name in ("../../x", "/etc/passwd", ".hidden", "a b\nc", "X-n101-k25", "X-n101-k25", "", "..", "é")]
+    assert names == ["_.._x.sol", "_etc_passwd.sol", "hidden.sol", "a_b_c.sol", "X-n101-k25.sol", "X-n101-k25-1.sol",
+                     "instance.sol", "instance-1.sol", "_.sol"]

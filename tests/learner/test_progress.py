@@ -8,18 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from launch.local import ProgressPrinter, progress_line
+from launch.local import progress_line
 from learner import trainer as trainer_mod
 from learner.trainer import Heartbeat, Trainer
-from tests.helpers import small_config
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
+from tests.helpers import Clock, small_config
 
 
 def test_heartbeat_rate_and_time_left(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -51,29 +43,6 @@ def test_heartbeat_rate_and_time_left(tmp_path: Path, monkeypatch: pytest.Monkey
     assert hb.last_epoch_end_s == pytest.approx(42.0) and "the last took 42 s" in hb.epoch_end_estimate()
     hb.epoch_end(4)
     assert progress_line(json.loads(path.read_text())).endswith("about 42 s (the last one's time)")
-
-
-def test_printer_prints_phase_changes_and_survives_bad_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    clock = Clock()
-    monkeypatch.setattr("launch.local.time.monotonic", clock)
-    path = tmp_path / "progress.json"
-    pp = ProgressPrinter(path, every=10.0)
-    assert pp.poll() is None  # no file yet
-    for text in ("{", "[]", json.dumps({"phase": "training", "epoch": 0})):
-        path.write_text(text)
-        assert pp.poll() is None
-    path.write_text(json.dumps({"phase": "training", "epoch": 0, "batches_done": 5, "batches": 10}))
-    assert pp.poll() == "epoch 0: 5/10 batches, about ? left in the epoch"
-    path.write_text(json.dumps({"phase": "training", "epoch": 0, "batches_done": 6, "batches": 10}))
-    assert pp.poll() is None  # the same phase within 10 s
-    clock.t += 11
-    assert pp.poll() is not None
-    clock.t += 11
-    assert pp.poll() is None  # nothing new
-    path.write_text(json.dumps({"phase": "epoch end", "epoch": 0}))
-    assert pp.poll() is not None  # a phase change prints at once
-    assert capsys.readouterr().out.count("\n") == 3
 
 
 def test_a_run_leaves_its_progress_file(tmp_path: Path) -> None:

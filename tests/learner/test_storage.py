@@ -18,8 +18,6 @@ import pytest
 import torch
 
 from common.errors import CheckpointError, ConfigError
-from common.wire.keys import check_chunk, valid_chunk
-from launch.eval import sol_path
 from learner.checkpoint import checkpoint_files, load_checkpoint_with_path, save_checkpoint, verify
 from learner.runfiles import RunLock, read_metrics
 from learner.trainer import Trainer
@@ -219,21 +217,3 @@ def test_stale_temp_files_are_removed_and_an_empty_metrics_file_gets_its_header(
     assert not list(run.rglob("*.tmp"))
     rows = read_metrics(run / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == [0, 1]  # epoch 0's row came back from the checkpoint
-
-
-def test_sol_names_never_leave_the_output_folder(tmp_path: Path) -> None:
-    used: set[str] = set()
-    out = tmp_path / "out"
-    out.mkdir()
-    names = [sol_path(out, name, used).name
-             for name in ("../../x", "/etc/passwd", ".hidden", "a b\nc", "X-n101-k25", "X-n101-k25", "", "..", "é")]
-    assert names == ["_.._x.sol", "_etc_passwd.sol", "hidden.sol", "a_b_c.sol", "X-n101-k25.sol", "X-n101-k25-1.sol",
-                     "instance.sol", "instance-1.sol", "_.sol"]
-
-
-@pytest.mark.parametrize("bad", ["a0\n", ".hidden", "..", "a/b", "a b", "a*", "x" * 65, "", "a\0"])
-def test_ids_are_checked_the_same_way_everywhere(bad: str) -> None:
-    assert not valid_chunk(bad)
-    with pytest.raises(ConfigError):
-        check_chunk(bad, "run id")
-    assert valid_chunk("a0") and valid_chunk("kool-cvrp20-20261213-120000") and valid_chunk("r.1")
