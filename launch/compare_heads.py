@@ -197,14 +197,11 @@ def _worker_init() -> None:
 
 def _term_with_parent() -> None:
     """Linux: SIGTERM to this worker when the study's process dies (even by SIGKILL), so an orphan
-    checkpoints its run and stops instead of training on unwatched."""
-    try:
-        import ctypes
+    checkpoints its run and stops instead of training on unwatched (not Linux: Ctrl-C and SIGTERM
+    to the study still stop the workers)."""
+    from common.process import pdeathsig_preexec
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: Ctrl-C and SIGTERM to the study still stop the workers
-        pass
+    pdeathsig_preexec()  # PR_SET_PDEATHSIG for this process, as for the launcher's children
 
 
 def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],

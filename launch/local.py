@@ -25,7 +25,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -365,12 +365,12 @@ def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
         with open_session(connect=[plan.endpoint]) as session:
             alive: set[str] = set()
             sub = session.liveliness().declare_subscriber(
-                f"{keys.ROOT}/{plan.run_id}/alive/**",
+                keys.alive_all(plan.run_id),
                 lambda s: (alive.add if s.kind == zenoh.SampleKind.PUT else alive.discard)(str(s.key_expr)),
                 history=True)
             _start_roles(plan, alive, a.startup_timeout)
             learner_key = keys.alive(plan.run_id, "learner", "0")
-            rc = Watch(plan.learner, plan.actors, plan.gateway, a.max_restarts, a.watchdog, stop, plan.run_dir,
+            rc = Watch(plan, a.max_restarts, a.watchdog, stop,
                        lambda: sum(1 for k in list(alive) if "/alive/actor/" in k), lambda: learner_key in alive).run()
             sub.undeclare()
     finally:
@@ -443,17 +443,15 @@ class Watch:
     lives (failed exits bounded by `max_restarts`), and a watchdog that ends the run with an error
     when no actor has been alive for `watchdog` seconds."""
 
-    def __init__(self, learner: object, actors: list, gateway: object | None, max_restarts: int, watchdog: float,
-                 stop: threading.Event, run_dir: Path, actors_alive: object, learner_alive: object) -> None:
-        from launch.supervisor import Child
-
-        assert isinstance(learner, Child) and callable(actors_alive) and callable(learner_alive)
-        self.learner, self.actors, self.gateway = learner, actors, gateway
+    def __init__(self, plan: Plan, max_restarts: int, watchdog: float, stop: threading.Event,
+                 actors_alive: Callable[[], int], learner_alive: Callable[[], bool]) -> None:
+        """`actors_alive`: how many actors' liveliness tokens are seen; `learner_alive`: whether the learner's is."""
+        self.learner, self.actors, self.gateway = plan.learner, plan.actors, plan.gateway
         self.max_restarts, self.watchdog, self.stop = max_restarts, watchdog, stop
-        self.run_dir, self.actors_alive, self.learner_alive = run_dir, actors_alive, learner_alive
+        self.run_dir, self.actors_alive, self.learner_alive = plan.run_dir, actors_alive, learner_alive
         self.printed = 0
         self.last_actor = time.monotonic()
-        self.progress = ProgressPrinter(run_dir / "progress.json")
+        self.progress = ProgressPrinter(plan.run_dir / "progress.json")
 
     def run(self) -> int:
         while True:
@@ -479,10 +477,7 @@ class Watch:
             self._watchdog()
             time.sleep(0.2)
 
-    def _tend(self, c: object) -> None:
-        from launch.supervisor import Child
-
-        assert isinstance(c, Child)
+    def _tend(self, c: Child) -> None:
         code = c.exited()
         if code is not None and not c.gave_up:
             if c.failures > self.max_restarts:

@@ -94,3 +94,26 @@ def test_test_modules_share_only_the_helpers() -> None:
                     and node.module not in ("tests.helpers", "tests.learning")):
                 wrong.append(f"{path.relative_to(ROOT)} imports {node.module}")
     assert not wrong, wrong
+
+
+def test_the_services_classes_stay_small() -> None:
+    """No class in qpu_gateway/ or actors/ above 250 lines or 10 public methods, and no constructor
+    in the project above 7 parameters but the ones listed (each with a reason to be looked at)."""
+    big, wide = [], []
+    for path in [p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            where = f"{path.relative_to(ROOT)}:{getattr(node, 'name', '')}"
+            if isinstance(node, ast.ClassDef) and path.relative_to(ROOT).parts[0] in ("qpu_gateway", "actors"):
+                public = [f for f in node.body if isinstance(f, ast.FunctionDef) and not f.name.startswith("_")]
+                if (node.end_lineno or 0) - node.lineno + 1 > 250 or len(public) > 10:
+                    big.append(where)
+            if (isinstance(node, ast.FunctionDef) and node.name == "__init__"
+                    and len(node.args.args) - 1 + len(node.args.kwonlyargs) > 7):
+                wide.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not big, big
+    assert sorted({w.split(":")[0] for w in wide}) == sorted(WIDE_CONSTRUCTORS), wide  # none new, none fixed unsaid
+
+
+# constructors still above 7 parameters (issue 39 names the target; these are left): the encoder
+# layer, the distributed learner's source, the launcher's supervisor
+WIDE_CONSTRUCTORS = ("common/model/attention.py", "learner/distributed.py", "launch/local.py")

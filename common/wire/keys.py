@@ -68,5 +68,10 @@ def alive(run: str, role: str, ident: str | None = None) -> str:
     return f"{ROOT}/{check_chunk(run, 'run id')}/alive/{role}/{tail}"
 
 
+def alive_all(run: str) -> str:
+    """The expression matching every role's liveliness token of a run."""
+    return f"{ROOT}/{check_chunk(run, 'run id')}/alive/**"
+
+
 def last_chunk(key: str) -> str:
     return str(key).rsplit("/", 1)[-1]
