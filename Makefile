@@ -25,7 +25,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy common learner actors qpu_gateway launch
+	$(BIN)/mypy common learner actors qpu_gateway launch evaluation supervision
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.train_throughput

@@ -31,8 +31,8 @@ import time
 from pathlib import Path
 
 from common.machine import describe
-from launch.supervisor import pids_matching as pids
 from learner.checkpoint import checkpoint_files, load_checkpoint
+from supervision.children import pids_matching as pids
 
 SMALL = ["--preset", "kool-cvrp20", "--batch-size", "64", "--set", "model.embed_dim=32", "--set", "model.ff_hidden=64",
          "--set", "model.encoder_layers=2", "--set", "model.classical_heads=4", "--set", "model.decoder_heads=4",

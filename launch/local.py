@@ -17,24 +17,20 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
-import json
 import logging
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
 from common.config import Config, add_config_args, load_config, overrides_from_args
 from common.device import resolve_device
-from common.errors import CheckpointError, ConfigError, QrouteError, run_main
+from common.errors import CheckpointError, ConfigError, run_main
 from common.process import survive_full_disk
 from common.rerun_log import Recorder, open_recording
 from common.role import stop_on_signals, stopping_handler
@@ -45,14 +41,11 @@ from common.wire.auth import IDENTITY_ENV, QPU, RunAuth, new_secret
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 from common.wire.signing import KEY_ENV, PUB_ENV, LearnerSigner
-from launch.supervisor import Child, python_module, stop_all, wait_port
-from learner.checkpoint import checkpoint_files
+from supervision.children import Child, python_module, stop_all, wait_port
+from supervision.gateway_cost import gateway_cost
+from supervision.watch import Plan, RunFailed, Watch
 
 log = logging.getLogger("launch.local")
-
-
-class RunFailed(QrouteError):
-    """A role of a distributed run died or never appeared."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -144,24 +137,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"results in {run_dir} (config.toml, metrics.csv, checkpoints/)")
     print_recording_hint(run_dir, mode)
     return 0
-
-
-@dataclass
-class Plan:
-    """A distributed run as data: which children, with which arguments, where (one function builds
-    it, `plan_run`; `Watch` supervises it)."""
-
-    run_id: str
-    run_dir: Path
-    port: int
-    threads: int
-    learner: Child
-    actors: list[Child]
-    gateway: Child | None = None
-
-    @property
-    def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.port}"
 
 
 def _run_folder(a: argparse.Namespace, overrides: list[str]) -> tuple[str, Path, Config | None]:
@@ -295,49 +270,6 @@ def _keep_serving(viewer: Child | None, serve: bool) -> None:
             viewer.stop()
 
 
-def gateway_cost(cfg: Config, layout: str, shots: int) -> str:
-    """What the gateway's work per batch will be: its circuits (each instance's encoder, one job per
-    layer, for the sampled routes and again for the baseline's), and the time the sampled backend
-    takes for them here, from one such job run now on Aspen-8."""
-    import torch
-
-    from common.wire.messages import QpuJob
-    from qpu_gateway.backends import make_backend
-    from qpu_gateway.core import Gateway
-    from qpu_gateway.jobs import circuit_count
-    from qpu_gateway.topology import load_chip
-
-    m, n = cfg.model, cfg.problem.num_customers + 1
-    if m.quantum_heads == 0:
-        return "QPU gateway: this model has no quantum encoder heads; the gateway will get no jobs"
-    g = torch.Generator().manual_seed(0)
-
-    def job(lay: str) -> QpuJob:
-        return QpuJob("probe", lay, m.orientation, shots, 1e9, torch.rand(m.quantum_heads, n, 3, generator=g) * 6 - 3,
-                      torch.rand(m.quantum_heads, n, 3, generator=g) * 6 - 3)
-
-    jobs_per_batch = 2 * cfg.train.batch_size * m.encoder_layers
-    per_batch = {lay: jobs_per_batch * circuit_count(job(lay)) for lay in (layout, "line6")}
-    gw = Gateway(load_chip("aspen-8"), make_backend("sampled"))
-    rate, ok = {}, True
-    for lay in dict.fromkeys((layout, "line6")):
-        probe = job(lay)
-        for r in range(2):  # 8 jobs in one batch, as an actor sends them; the second round is timed
-            t0 = time.perf_counter()
-            pending = [gw.submit(replace(probe, job_id=f"probe-{lay}-{r}-{i}")) for i in range(8)]  # ids: no replays
-            gw.process_pending()
-        rate[lay] = 8 * circuit_count(probe) / max(time.perf_counter() - t0, 1e-6)
-        ok = ok and all(p.reply is not None and p.reply.ok for p in pending)
-    text = (f"QPU gateway: {layout}, {shots} shots: {per_batch[layout]:,} circuits per batch of {cfg.train.batch_size} "
-            f"(sampled routes and baseline, {m.encoder_layers} layers x {m.quantum_heads} heads, {n} nodes), about "
-            f"{per_batch[layout] / rate[layout]:.0f} s per batch with the sampled backend here "
-            f"({rate[layout]:,.0f} circuits/s measured now{'' if ok else ', probe failed'})")
-    if layout != "line6":
-        text += (f"; the paper's line6 layout (--qpu-layout line6): {per_batch['line6']:,} circuits, about "
-                 f"{per_batch['line6'] / rate['line6']:.0f} s")
-    return text
-
-
 def run_distributed(a: argparse.Namespace, overrides: list[str]) -> int:
     """The learner and `a.actors` actors as child processes on loopback; see the module doc."""
     if a.max_restarts < 0:
@@ -395,7 +327,7 @@ def print_recording_hint(run_dir: Path, mode: str) -> None:
 
 def start_viewer(a: argparse.Namespace) -> tuple[Child | None, str, str | None]:
     """(viewer process or None, rerun mode for the roles, gRPC URL) for the launcher's flags."""
-    from launch.supervisor import Child, wait_port
+    from supervision.children import Child, wait_port
 
     if a.no_rerun:
         return None, "none", None
@@ -424,7 +356,7 @@ def start_viewer(a: argparse.Namespace) -> tuple[Child | None, str, str | None]:
 
 
 def _wait_role(present: object, child: object, timeout: float, what: str) -> None:
-    from launch.supervisor import Child
+    from supervision.children import Child
 
     assert isinstance(child, Child) and callable(present)
     end = time.monotonic() + timeout
@@ -435,136 +367,6 @@ def _wait_role(present: object, child: object, timeout: float, what: str) -> Non
             raise RunFailed(f"{what} exited with code {child.poll()} before joining: {child.last_line()}")
         time.sleep(0.05)
     raise RunFailed(f"{what} did not appear on Zenoh within {timeout:.0f} s (log: {child.log_path})")
-
-
-class Watch:
-    """The supervision loop of a distributed run: epochs printed as they land, the learner's exit
-    ends the run, actors and the gateway restarted with backoff when they exit while the learner
-    lives (failed exits bounded by `max_restarts`), and a watchdog that ends the run with an error
-    when no actor has been alive for `watchdog` seconds."""
-
-    def __init__(self, plan: Plan, max_restarts: int, watchdog: float, stop: threading.Event,
-                 actors_alive: Callable[[], int], learner_alive: Callable[[], bool]) -> None:
-        """`actors_alive`: how many actors' liveliness tokens are seen; `learner_alive`: whether the learner's is."""
-        self.learner, self.actors, self.gateway = plan.learner, plan.actors, plan.gateway
-        self.max_restarts, self.watchdog, self.stop = max_restarts, watchdog, stop
-        self.run_dir, self.actors_alive, self.learner_alive = plan.run_dir, actors_alive, learner_alive
-        self.printed = 0
-        self.last_actor = time.monotonic()
-        self.progress = ProgressPrinter(plan.run_dir / "progress.json")
-
-    def run(self) -> int:
-        while True:
-            self.printed = _print_epochs(self.run_dir / "metrics.csv", self.printed)
-            self.progress.poll()
-            if self.stop.is_set():
-                log.info("interrupted: stopping the run")
-                self.learner.stop(timeout=120.0)
-                _print_epochs(self.run_dir / "metrics.csv", self.printed)
-                return 0
-            rc = self.learner.poll()
-            if rc is not None:
-                _print_epochs(self.run_dir / "metrics.csv", self.printed)
-                if rc == 0:
-                    return 0
-                raise RunFailed(f"the learner died (exit code {rc}); {_resume_hint(self.run_dir)} "
-                                f"Last log line: {self.learner.last_line()}")
-            for c in [*self.actors, *([self.gateway] if self.gateway is not None else [])]:
-                self._tend(c)
-            if self.actors and all(c.gave_up for c in self.actors):
-                self.learner.stop(timeout=120.0)
-                raise RunFailed("every actor failed repeatedly; the learner was stopped (see the actors' logs)")
-            self._watchdog()
-            time.sleep(0.2)
-
-    def _tend(self, c: Child) -> None:
-        code = c.exited()
-        if code is not None and not c.gave_up:
-            if c.failures > self.max_restarts:
-                log.error("%s exited with code %s %d times in a row: giving up on it", c.name, code, c.failures)
-                c.gave_up = True
-            else:
-                delay = c.schedule_restart()
-                if code or self.learner_alive():  # a clean stop because the learner is finishing is no news
-                    (log.warning if code else log.info)("%s exited with code %s%s; a restart is due in %.0f s",
-                                                        c.name, code, f" (failure {c.failures}/{self.max_restarts})"
-                                                        if c.failures else "", delay)
-        if c.due() and self.learner_alive():  # a learner that is finishing gets no new actors
-            log.warning("%s exited while the learner runs: restarting it (start %d)", c.name, c.starts + 1)
-            c.start()
-
-    def _watchdog(self) -> None:
-        now = time.monotonic()
-        if self.actors_alive() > 0:
-            self.last_actor = now
-        elif now - self.last_actor > self.watchdog:
-            self.learner.stop(timeout=120.0)
-            raise RunFailed(f"no actor has been alive for {self.watchdog:.0f} s; the learner was stopped "
-                            f"({_resume_hint(self.run_dir)})")
-
-
-def _resume_hint(run_dir: Path) -> str:
-    """Where to continue from, naming a checkpoint only if one exists."""
-    ckpts = checkpoint_files(run_dir / "checkpoints")
-    if not ckpts:
-        return "no checkpoint was written yet: start the run again."
-    return f"its newest checkpoint is {ckpts[-1]}: continue with --resume {run_dir.name}."
-
-
-class ProgressPrinter:
-    """The learner's progress.json (learner.trainer.Heartbeat) as a line every `every` seconds and
-    at each phase change: the epoch's batches, the rate and the time left, or the epoch end."""
-
-    def __init__(self, path: Path, every: float = 10.0) -> None:
-        self.path, self.every = path, every
-        self._last = 0.0
-        self._seen: tuple[Any, ...] = ()
-
-    def poll(self) -> str | None:
-        now = time.monotonic()
-        try:
-            p = json.loads(self.path.read_text())
-            key = (p["phase"], int(p["epoch"]))
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
-        if key == self._seen[:2] and now - self._last < self.every:
-            return None
-        if key + (p.get("batches_done"),) == self._seen:
-            return None  # nothing new since the last line
-        try:
-            line = progress_line(p)
-        except (KeyError, TypeError, ValueError):  # a file from another version: no line, no crash
-            return None
-        self._last, self._seen = now, key + (p.get("batches_done"),)
-        print(line, flush=True)
-        return line
-
-
-def progress_line(p: dict[str, Any]) -> str:
-    def secs(x: Any) -> str:
-        return f"{float(x):.0f} s" if isinstance(x, (int, float)) else "?"
-
-    if p["phase"] == "epoch end":
-        last = p.get("epoch_end_s")
-        return (f"epoch {p['epoch']}: epoch end (baseline test, validation, checkpoint)"
-                + (f", about {secs(last)} (the last one's time)" if last is not None else ""))
-    rate = p.get("instances_per_s")
-    return (f"epoch {p['epoch']}: {p['batches_done']}/{p['batches']} batches"
-            + (f", {float(rate):.0f} inst/s" if isinstance(rate, (int, float)) else "")
-            + f", about {secs(p.get('epoch_left_s'))} left in the epoch")
-
-
-def _print_epochs(path: Path, printed: int) -> int:
-    if not path.exists():
-        return printed
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    for r in rows[printed:]:
-        in_km = f" (= {float(r['val_cost_km']):.0f} km)" if r.get("val_cost_km") else ""
-        print(f"epoch {r['epoch']}: version {r['version']}, cost {float(r['cost']):.4f}, "
-              f"val cost {float(r['val_cost']):.4f}{in_km}, {float(r['instances_per_s']):.0f} inst/s, "
-              f"dropped {r.get('dropped_batches', 0)}", flush=True)
-    return max(printed, len(rows))
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from common.model.policy import AttentionModel
 from common.rerun_log import metric_path
 from common.vrp import generate
 from common.wire.messages import RolloutBatch
-from launch.supervisor import pids_matching
+from supervision.children import pids_matching
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 

@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("common", "learner", "actors", "qpu_gateway", "launch")
+PACKAGES = ("common", "learner", "actors", "qpu_gateway", "launch", "evaluation", "supervision")
 ROLES = ("learner", "actors", "qpu_gateway")
 
 
@@ -115,5 +115,5 @@ def test_the_services_classes_stay_small() -> None:
 
 
 # constructors still above 7 parameters (issue 39 names the target; these are left): the encoder
-# layer, the distributed learner's source, the launcher's supervisor
-WIDE_CONSTRUCTORS = ("common/model/attention.py", "learner/distributed.py", "launch/local.py")
+# layer and the distributed learner's source
+WIDE_CONSTRUCTORS = ("common/model/attention.py", "learner/distributed.py")

@@ -12,7 +12,7 @@ import pytest
 
 from common.vrp.files import read_instance, read_solution
 from common.vrp.solution import routes_to_actions
-from launch.eval import sol_path
+from evaluation.routes import sol_path
 from learner.trainer import Trainer
 from tests.helpers import call_module, small_config
 from tests.helpers import run_module as run
@@ -227,7 +227,7 @@ def test_a_preset_across_sizes_is_drawn_at_every_size_alike() -> None:
     from common.config import load_config
     from common.vrp import generate
     from common.vrp.generate import generate_sets
-    from launch.eval import load_instances
+    from evaluation.instances import load_instances
 
     got = load_instances("general-cvrp", None, 18, 0)[0]
     assert [len(f.demand) - 1 for f in got] == [n for n in range(20, 101, 10) for _ in range(2)]

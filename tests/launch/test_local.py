@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from launch.local import ProgressPrinter
 from learner.checkpoint import latest_checkpoint, load_checkpoint
+from supervision.watch import ProgressPrinter
 from tests.helpers import ENV, ROOT, SMALL, Clock, metrics, wait_for
 
 
@@ -44,7 +44,7 @@ def test_a_signal_stops_a_serial_run_with_a_checkpoint_and_resume_finishes_it(tm
 def test_printer_prints_phase_changes_and_survives_bad_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     clock = Clock()
-    monkeypatch.setattr("launch.local.time.monotonic", clock)
+    monkeypatch.setattr("supervision.watch.time.monotonic", clock)
     path = tmp_path / "progress.json"
     pp = ProgressPrinter(path, every=10.0)
     assert pp.poll() is None  # no file yet

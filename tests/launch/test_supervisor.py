@@ -1,11 +1,11 @@
-"""launch.supervisor: stopping children that do not stop when asked."""
+"""supervision.children: stopping children that do not stop when asked."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-from launch.supervisor import Child, stop_all
+from supervision.children import Child, stop_all
 from tests.helpers import wait_for
 
 # A child that ignores SIGTERM but appends, each time it gets one, whether its sibling (pid on argv;

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from launch.local import progress_line
 from learner import trainer as trainer_mod
 from learner.trainer import Heartbeat, Trainer
+from supervision.watch import progress_line
 from tests.helpers import Clock, small_config
 
 

@@ -194,7 +194,7 @@ def test_files_state_their_fleet(tmp_path: Path, data_dir: Path) -> None:
 def test_fleet_option_values(data_dir: Path) -> None:
     """--fleet file takes the file's count, none nothing, K every instance K; anything else one line."""
     from common.errors import ConfigError
-    from launch.eval import fleet_for, parse_fleet
+    from evaluation.instances import fleet_for, parse_fleet
 
     fi = read_instance(data_dir / "A-n32-k5.vrp")
     assert [fleet_for(fi, parse_fleet(t)) for t in ("file", "none", "3")] == [5, None, 3]

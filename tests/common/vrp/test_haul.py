@@ -106,7 +106,8 @@ def test_fixed_cost_crosses_the_wire() -> None:
 
 
 def test_eval_with_dedicated_trips_writes_valid_solutions(tmp_path: Path) -> None:
-    from launch.eval import load_instances, main
+    from evaluation.instances import load_instances
+    from launch.eval import main
     from learner.trainer import Trainer
 
     cfg = _japan(250.0)

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from common.errors import InstanceError
 from common.model.policy import AttentionModel
 from common.vrp.files import MAX_NODES, read_instance
-from launch.eval import evaluate
+from evaluation.routes import evaluate
 from tests.helpers import call_module, small_config
 
 

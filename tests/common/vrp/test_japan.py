@@ -71,7 +71,7 @@ def test_preset_samples_twelve_suppliers_of_the_file() -> None:
 
 def test_eval_keeps_the_preset_frame_and_reports_km() -> None:
     from common.vrp import stream_seed
-    from launch.eval import load_instances
+    from evaluation.instances import load_instances
 
     cfg = load_config("japan-proxy")
     fis = load_instances("japan-proxy", None, 4, 0)[0]
