@@ -247,8 +247,10 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
 
     args = [*TINY, "--batches", "400", "--epochs", "3", "--runs-dir", str(tmp_path), "--run-id", "kill",
             "--jobs", "2", "--threads", "2"]
-    p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, env=ENV)
+    err = tmp_path / "study.err"
+    with err.open("w") as f:
+        p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.DEVNULL,
+                             stderr=f, env=ENV)
     runs = [tmp_path / "kill" / f"{kind}-s0" for kind in ("quantum", "classical")]
     deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
     while not all((r / "progress.json").exists() for r in runs) and time.monotonic() < deadline:
@@ -261,6 +263,7 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
     # an empty checkpoints folder; never a damaged file, the writes are atomic)
     saved = [f for r in runs for f in checkpoint_files(r / "checkpoints")]
     if not saved:  # both saves cut short (seen on a loaded machine): the workers are gone, asserted above
-        pytest.skip("neither worker's save finished before it stopped: no file to check for integrity")
+        pytest.skip("neither worker's save finished before it stopped: no file to check for integrity; the "
+                    f"study's last words: {err.read_text()[-1500:]}")
     for f in saved:
         assert load_checkpoint(f)["version"] > 0
