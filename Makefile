@@ -25,7 +25,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy common learner actors qpu_gateway launch evaluation supervision
+	$(BIN)/mypy common learner actors qpu_gateway launch evaluation supervision experiments
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.train_throughput

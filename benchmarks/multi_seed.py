@@ -30,7 +30,7 @@ import torch
 from common.config import load_config
 from common.machine import describe, machine_info
 from common.threads import set_threads
-from launch.compare_heads import run_comparison
+from experiments.harness import run_comparison
 
 
 def study(seeds: int, batches: int, jobs: int) -> dict:

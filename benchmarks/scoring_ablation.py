@@ -22,7 +22,7 @@ from common.machine import describe, machine_info
 from common.threads import set_threads
 from common.vrp import generate, stream_seed
 from common.wire.protocol import Stream
-from launch.compare_heads import run_variants
+from experiments.harness import run_variants
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,7 +31,9 @@ from common.errors import ConfigError, run_main
 from common.vrp import Instances, generate, stream_seed
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import far_customers, take_out_long_hauls
-from launch.compare_heads import VAL_TAG, build_parser, plot, run_variants, study_args, study_folder
+from experiments.harness import VAL_TAG, run_variants
+from experiments.report import plot
+from launch.compare_heads import build_parser, study_args, study_folder
 
 SUMMARY = ["kind", "seed", "val_km_untrained", "val_km_final", "val_km_best", "val_rise_total_km",
            "val_rise_max_km", "advantage_std_km", "grad_norm_mean", "grad_norm_max", "val_km_with_trips_at_test"]

@@ -43,7 +43,7 @@ def test_code_paths_named_on_a_page_exist(page: Path) -> None:
     """`path/to/file.py` (and .toml, .json, .csv, .md, ...) in backticks, from the repository's root:
     each exists."""
     named = set(re.findall(r"`((?:common|learner|actors|qpu_gateway|launch|benchmarks|tests|docs|scripts|"
-                           r"pretrained|studies|evaluation|supervision)/[\w./-]+\.(?:py|toml|json|json5|csv|md|png|sh|vrp|sol))`",
+                           r"pretrained|studies|evaluation|supervision|experiments)/[\w./-]+\.(?:py|toml|json|json5|csv|md|png|sh|vrp|sol))`",
                            page.read_text()))
     missing = sorted(p for p in named if not (ROOT / p).exists())
     assert not missing, f"{page.relative_to(ROOT)} names missing files {missing}"

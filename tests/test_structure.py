@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("common", "learner", "actors", "qpu_gateway", "launch", "evaluation", "supervision")
+PACKAGES = ("common", "learner", "actors", "qpu_gateway", "launch", "evaluation", "supervision", "experiments")
 ROLES = ("learner", "actors", "qpu_gateway")
 
 

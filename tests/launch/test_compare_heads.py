@@ -12,7 +12,8 @@ import pytest
 from scipy import stats
 
 from common.errors import ConfigError
-from launch.compare_heads import main, report, two_samples, verdict, write_docs
+from experiments.report import report, two_samples, verdict, write_docs
+from launch.compare_heads import main
 
 TINY = ["--seeds", "2", "--batches", "2", "--batch-size", "8", "--val-size", "16",
         "--set", "train.ttest_size=16", "--set", "model.embed_dim=16", "--set", "model.ff_hidden=16",
