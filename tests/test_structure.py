@@ -114,6 +114,6 @@ def test_the_services_classes_stay_small() -> None:
     assert sorted({w.split(":")[0] for w in wide}) == sorted(WIDE_CONSTRUCTORS), wide  # none new, none fixed unsaid
 
 
-# constructors still above 7 parameters (issue 39 names the target; these are left): the encoder
-# layer and the distributed learner's source
-WIDE_CONSTRUCTORS = ("common/model/attention.py", "learner/distributed.py")
+# constructors still above 7 parameters (issue 39 names the target; this one is left): the
+# distributed learner's source
+WIDE_CONSTRUCTORS = ("learner/distributed.py",)

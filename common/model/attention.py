@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from common.config import ModelConfig
 from common.quantum.analytic import compatibility_factors
 
 
@@ -173,15 +174,16 @@ class Normalization(nn.Module):
 class EncoderLayer(nn.Module):
     """h <- norm(h + MHA(h)); h <- norm(h + FF(h)), FF = Linear, ReLU, dropout, Linear."""
 
-    def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, ff_hidden: int,
-                 normalization: str, orientation: str, ff_dropout: float = 0.0,
-                 quantum_weights: str = "learned") -> None:
+    def __init__(self, m: ModelConfig) -> None:
+        """One layer of the model `m` describes (embed_dim, its classical and quantum heads, ff_hidden,
+        ff_dropout, normalization, the quantum heads' orientation and weights)."""
         super().__init__()
-        self.mha = MultiHeadAttention(embed_dim, num_classical, num_quantum, orientation, quantum_weights)
-        self.norm1 = Normalization(embed_dim, normalization)
-        self.ff = nn.Sequential(nn.Linear(embed_dim, ff_hidden), nn.ReLU(), nn.Linear(ff_hidden, embed_dim))
-        self.ff_dropout = ff_dropout  # applied between ReLU and the second Linear (keeps the ff.* keys)
-        self.norm2 = Normalization(embed_dim, normalization)
+        d = m.embed_dim
+        self.mha = MultiHeadAttention(d, m.classical_heads, m.quantum_heads, m.orientation, m.quantum_weights)
+        self.norm1 = Normalization(d, m.normalization)
+        self.ff = nn.Sequential(nn.Linear(d, m.ff_hidden), nn.ReLU(), nn.Linear(m.ff_hidden, d))
+        self.ff_dropout = m.ff_dropout  # applied between ReLU and the second Linear (keeps the ff.* keys)
+        self.norm2 = Normalization(d, m.normalization)
 
     def forward(self, h: Tensor) -> Tensor:
         h = self.norm1(h + self.mha(h))

@@ -89,9 +89,7 @@ class AttentionModel(nn.Module):
         self.embed_depot = nn.Linear(2, d)
         self.embed_node = nn.Linear(3, d)
         self.layers = nn.ModuleList(
-            EncoderLayer(d, m.classical_heads, m.quantum_heads, m.ff_hidden, m.normalization, m.orientation,
-                         m.ff_dropout, m.quantum_weights)
-            for _ in range(m.encoder_layers)
+            EncoderLayer(m) for _ in range(m.encoder_layers)
         )
         hk = self.decoder_heads * self.key_dim
         # The glimpse query has H * dk dims (= d unless d is not a multiple of H).
