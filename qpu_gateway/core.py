@@ -11,6 +11,7 @@ qpu_gateway/service.py.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -229,8 +230,8 @@ class Gateway:
         live = [p for p in batch if not self._expired(p, now)]
         answers, tally = self.executor.run(live, self._expired, time.monotonic)
         with self._lock:
-            for name in ("calls", "circuits", "shots", "slots_used", "slots_offered"):
-                setattr(self.counters, name, getattr(self.counters, name) + getattr(tally, name))
+            for f in dataclasses.fields(tally):  # the tally's counters are the gateway's of the same names
+                setattr(self.counters, f.name, getattr(self.counters, f.name) + getattr(tally, f.name))
         for a in answers:
             a.stats["wall_ms"] = 1e3 * (time.monotonic() - a.pending.received)
             with self._lock:

@@ -64,7 +64,8 @@ class Answer:
 
 @dataclass
 class Tally:
-    """What a batch cost: calls, circuits, shots, slots filled and offered."""
+    """What a batch cost: calls, circuits, shots, slots filled and offered (each field the name of
+    the `GatewayCounters` field it adds to: qpu_gateway/core.py)."""
 
     calls: int = 0
     circuits: int = 0
