@@ -58,51 +58,55 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from actors.worker import Actor, ActorOptions
 
-    a = build_parser().parse_args(argv)
-    a.actor_id_given = a.actor_id is not None
-    a.actor_id = a.actor_id or f"a{os.getpid()}"
-    check_chunk(a.actor_id, "actor id")
-    require_positive(a, "max_inflight", "weights_every", "join_timeout", "route_every")
-    auth = start_role(a, "actor", a.threads).auth
-    if auth.identity is not None and a.actor_id != auth.identity:
-        if a.actor_id_given:
-            raise ConfigError(f"--actor-id {a.actor_id} but the identity key is {auth.identity!r}'s")
-        a.actor_id = auth.identity  # an actor given its own key speaks as that identity
-    learner_key = verifier_from(a.learner_pubkey)
+    args = build_parser().parse_args(argv)
+    args.actor_id_given = args.actor_id is not None
+    args.actor_id = args.actor_id or f"a{os.getpid()}"
+    check_chunk(args.actor_id, "actor id")
+    require_positive(args, "max_inflight", "weights_every", "join_timeout", "route_every")
+    auth = start_role(args, "actor", args.threads).auth
+    if auth.identity is not None and args.actor_id != auth.identity:
+        if args.actor_id_given:
+            raise ConfigError(f"--actor-id {args.actor_id} but the identity key is {auth.identity!r}'s")
+        args.actor_id = auth.identity  # an actor given its own key speaks as that identity
+    learner_key = verifier_from(args.learner_pubkey)
     if learner_key is None and auth.identity is not None:
-        raise ConfigError(f"actor {a.actor_id}: with its own identity key an actor checks the learner's weights and "
+        raise ConfigError(f"actor {args.actor_id}: with its own identity key an actor checks the learner's weights and "
                           "acks by the learner's signature: give --learner-pubkey (or $QROUTE_LEARNER_PUBKEY)")
     if learner_key is None and auth.enabled:
         log.warning("actor %s: no learner public key: weights and acks are believed on the run tag alone",
-                    a.actor_id)
-    cfg = load_config(a.preset, a.config, a.overrides) if (a.preset or a.config or a.overrides) else None
-    if not a.connect:
-        a.connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
-    incarnation = a.incarnation if a.incarnation is not None else (os.getpid() << 20) ^ int.from_bytes(os.urandom(3))
-    opts = ActorOptions(a.run_id, a.actor_id, incarnation, a.max_inflight, join_timeout=a.join_timeout,
-                        max_batches=a.max_batches, weights_every=a.weights_every, route_every=a.route_every)
-    with session_from_args(a) as session:
+                    args.actor_id)
+    cfg = load_config(args.preset, args.config,
+                      args.overrides) if (args.preset or args.config or args.overrides) else None
+    if not args.connect:
+        args.connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    incarnation = args.incarnation if args.incarnation is not None \
+        else (os.getpid() << 20) ^ int.from_bytes(os.urandom(3))
+    opts = ActorOptions(args.run_id, args.actor_id, incarnation, args.max_inflight, join_timeout=args.join_timeout,
+                        max_batches=args.max_batches, weights_every=args.weights_every, route_every=args.route_every)
+    with session_from_args(args) as session:
         gateway_for = None
-        if a.qpu_gateway:
-            qpu_run = check_chunk(a.qpu_gateway, "run id")
+        if args.qpu_gateway:
+            qpu_run = check_chunk(args.qpu_gateway, "run id")
 
             def gateway_for(orientation: str, cancel: threading.Event,
                             on_progress: Callable[[int, int, float], None] | None) -> GatewayClient:
-                log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, a.qpu_layout,
-                         orientation, a.qpu_shots)
-                return GatewayClient(session, qpu_run, JobOptions(a.qpu_layout, orientation, a.qpu_shots,
-                                                                  timeout_s=a.qpu_timeout),
-                                     auth.for_service(QPU).for_identity(a.actor_id), a.actor_id, cancel, on_progress)
-        recorder = open_recording(a.run_id, f"actor-{a.actor_id}", a.rerun, Path(a.runs_dir) / a.run_id, a.rerun_url,
-                                  actors=actor_ids(a.rerun_actors))
+                log.info("quantum heads through the QPU gateway of run %s (%s, %s, %d shots)", qpu_run, args.qpu_layout,
+                         orientation, args.qpu_shots)
+                return GatewayClient(session, qpu_run, JobOptions(args.qpu_layout, orientation, args.qpu_shots,
+                                                                  timeout_s=args.qpu_timeout),
+                                     auth.for_service(QPU).for_identity(args.actor_id), args.actor_id, cancel,
+                                     on_progress)
+        recorder = open_recording(args.run_id, f"actor-{args.actor_id}", args.rerun,
+                                  Path(args.runs_dir) / args.run_id, args.rerun_url,
+                                  actors=actor_ids(args.rerun_actors))
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)
-        stop_on_signals(actor.stop, f"actor {a.actor_id}")
+        stop_on_signals(actor.stop, f"actor {args.actor_id}")
         try:
             rc = actor.run()
         finally:
             actor.recorder.close()
-            if a.stats:
-                actor.write_stats(Path(a.stats))
+            if args.stats:
+                actor.write_stats(Path(args.stats))
     return rc
 
 

@@ -24,11 +24,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_mode(actors: int, a: argparse.Namespace, tmp: Path) -> float:
+def run_mode(actors: int, args: argparse.Namespace, tmp: Path) -> float:
     run_id = f"bench-a{actors}"
-    cmd = [sys.executable, "-m", "launch.local", "--actors", str(actors), "--preset", a.preset, "--epochs",
-           str(a.epochs), "--batches", str(a.batches), "--runs-dir", str(tmp), "--run-id", run_id, "--no-progress",
-           *sum((["--set", s] for s in a.set), [])]
+    cmd = [sys.executable, "-m", "launch.local", "--actors", str(actors), "--preset", args.preset, "--epochs",
+           str(args.epochs), "--batches", str(args.batches), "--runs-dir", str(tmp), "--run-id", run_id,
+           "--no-progress",
+           *sum((["--set", s] for s in args.set), [])]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -41,13 +42,13 @@ def run_mode(actors: int, a: argparse.Namespace, tmp: Path) -> float:
     ips = sum(steady) / len(steady)
     label = "serial" if actors == 0 else f"{actors} actor(s)"
     print(f"{label:12s}: {ips:7.0f} inst/s (epochs 1..{len(rows) - 1}), run wall {wall:.0f} s")
-    if a.budget_epochs:
+    if args.budget_epochs:
         # an epoch's wall time, its end included (baseline rule, validation, checkpoint), from epoch 1 on
         # (epoch 0 has the warm-up baseline, no greedy rollouts)
         epoch_s = [float(r["epoch_s"]) for r in rows[1:]] or [float(rows[0]["epoch_s"])]
         mean_s = sum(epoch_s) / len(epoch_s)
-        print(f"    epoch wall {mean_s:.1f} s ({a.batches} batches) -> {a.budget_epochs} epochs: "
-              f"{a.budget_epochs * mean_s / 3600:.1f} h")
+        print(f"    epoch wall {mean_s:.1f} s ({args.batches} batches) -> {args.budget_epochs} epochs: "
+              f"{args.budget_epochs * mean_s / 3600:.1f} h")
     if actors:
         ls = json.loads((run / "learner_stats.json").read_text())
         tm = ls["timing"]
@@ -77,9 +78,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--budget-epochs", type=int, default=0,
                     help="also extrapolate the wall time of this many epochs from the measured ones (600: the "
                          "paper's full budget with --batches 100)")
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
-        res = {n: run_mode(n, a, Path(d)) for n in a.actors}
+        res = {n: run_mode(n, args, Path(d)) for n in args.actors}
     if 0 in res:
         for n, v in res.items():
             if n:

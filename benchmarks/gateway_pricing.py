@@ -43,15 +43,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shots", default="1,100,500,2000")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
     print(describe())
     gw = Gateway(load_chip("aspen-8"), make_backend("sampled", seed=0),
                  GatewayOptions(max_job_work=10 ** 12, max_pending_work=10 ** 13))
     xs, ys, n = [], [], 0
-    for shots in (int(s) for s in a.shots.split(",")):
+    for shots in (int(s) for s in args.shots.split(",")):
         times, peak = [], 0
-        for _ in range(a.reps):
+        for _ in range(args.reps):
             n += 1
             pend = [gw.submit(job(shots, n))]
             tracemalloc.start()

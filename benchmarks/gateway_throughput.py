@@ -66,7 +66,7 @@ def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tupl
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shots", type=int, default=500)
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
     print(describe(), flush=True)
     print("packing:")
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     print("calls for the paper's episode (3 layers x 6 heads, 5 nodes):")
     chip = load_chip("aspen-8")
     g = torch.Generator().manual_seed(0)
-    layer = {lay: QpuJob("b", lay, "QK", a.shots, 1e9, torch.rand(6, 5, 3, generator=g) * 6 - 3,
+    layer = {lay: QpuJob("b", lay, "QK", args.shots, 1e9, torch.rand(6, 5, 3, generator=g) * 6 - 3,
                          torch.rand(6, 5, 3, generator=g) * 6 - 3) for lay in ("line6", "4q", "factorized")}
     for lay, job in layer.items():
         runs = len(expand(0, job))
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
         for rounds in (1, 2):
             calls = 3 * -(-runs // (per * rounds))
             print(f"  {lay:10s}: {3 * runs} circuit runs, {per} placements x {rounds} round(s) per call: {calls} calls")
-    rates = backend_rates(chip, layer, a.shots)
+    rates = backend_rates(chip, layer, args.shots)
     for lay in ("line6", "factorized"):
         for noise in (False, True):
             print(f"  batched over per slot, {lay}, {'noisy' if noise else 'noiseless'}: "

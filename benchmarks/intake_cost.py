@@ -56,10 +56,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
     print(describe())
-    cfg = load_config(f"kool-cvrp{a.n}", overrides=[f"train.batch_size={a.batch}", "train.val_size=64",
+    cfg = load_config(f"kool-cvrp{args.n}", overrides=[f"train.batch_size={args.batch}", "train.val_size=64",
                                                      "train.ttest_size=64", "train.warmup_epochs=0"])
     core = LearnerCore(cfg)
     auth = RunAuth(bytes(range(32)))
@@ -89,10 +89,10 @@ def main(argv: list[str] | None = None) -> None:
 
     admit()
     intake.verify_s, intake.verified_baselines = 0.0, 0
-    intake_s = _median(admit, a.reps)
+    intake_s = _median(admit, args.reps)
     verify_s = intake.verify_s / intake.verified_baselines
-    rollout_s = _median(lambda: core.baseline.episode_costs(inst, seed), a.reps)
-    replay_s = _median(lambda: replay(inst, roll.actions), a.reps)
+    rollout_s = _median(lambda: core.baseline.episode_costs(inst, seed), args.reps)
+    replay_s = _median(lambda: replay(inst, roll.actions), args.reps)
     v = admit()
 
     def apply():
@@ -100,15 +100,15 @@ def main(argv: list[str] | None = None) -> None:
         core.update(AdmittedBatch(v.admitted, 0.0))
 
     apply()
-    update_s = _median(apply, a.reps)
+    update_s = _median(apply, args.reps)
     published = PublishedPolicies(cfg.train.max_policy_lag)
     published.record(0, policy)
-    behaviour_s = _median(lambda: published.log_likelihood(0, inst, batch.actions, v.admitted.traj), a.reps)
+    behaviour_s = _median(lambda: published.log_likelihood(0, inst, batch.actions, v.admitted.traj), args.reps)
     # the serial step (the in-process actor's fused encode and sample, then the update), with and
     # without the intake
     actor = InProcessActor(cfg)
     opt, gen = core.optimizer, torch.Generator().manual_seed(0)
-    bl = torch.zeros(a.batch)
+    bl = torch.zeros(args.batch)
 
     def with_intake() -> None:
         r = actor.sample(core, inst, seed, 0.0)
@@ -122,11 +122,11 @@ def main(argv: list[str] | None = None) -> None:
         update(policy, opt, inst, out.actions, out.cost, bl, 1.0, h=h)
 
     with_t, without_t = [], []
-    for _ in range(a.reps):  # interleaved, so that drift in the machine's speed hits both alike
+    for _ in range(args.reps):  # interleaved, so that drift in the machine's speed hits both alike
         with_t.append(_median(with_intake, 1))
         without_t.append(_median(without_intake, 1))
     serial_with, serial_without = statistics.median(with_t), statistics.median(without_t)
-    res = {"n": a.n, "batch": a.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
+    res = {"n": args.n, "batch": args.batch, "payload_bytes": len(payload), "intake_ms": 1e3 * intake_s,
            "replay_ms": 1e3 * replay_s, "update_ms": 1e3 * update_s,
            "baseline_verify_ms": 1e3 * verify_s, "baseline_rollout_ms": 1e3 * rollout_s,
            "verify_vs_rollout": verify_s / rollout_s, "behaviour_ll_ms": 1e3 * behaviour_s,

@@ -5,8 +5,8 @@ one batched model could give.
     python -m benchmarks.multi_seed [--seeds 4] [--batches 10] [--rounds 2]
 
 Three measurements, in interleaved rounds on one machine:
-- `sequential`: launch.compare_heads' runs one at a time on all (2) threads;
-- `jobs2`: two runs at once, one thread each (`launch.compare_heads --jobs 2`);
+- `sequential`: experiments.compare_heads' runs one at a time on all (2) threads;
+- `jobs2`: two runs at once, one thread each (`experiments.compare_heads --jobs 2`);
 - `stack bound`: one `paper` run's training step at batch 8 x 128 against batch 128, instances/s.
   Eight runs stacked into one model (stacked weights, batched matmuls) do the work of the batch of
   1024 with more, smaller matmuls, so this ratio bounds what stacking could gain over sequential runs.
@@ -77,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--batches", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=2)
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     print(describe(), flush=True)
     res: dict[str, list[dict]] = {"sequential": [], "jobs2": []}
     bound: list[float] = []
-    for _ in range(a.rounds):
+    for _ in range(args.rounds):
         for jobs in (1, 2):
-            r = study(a.seeds, a.batches, jobs)
+            r = study(args.seeds, args.batches, jobs)
             print(json.dumps(r), flush=True)
             res[r["mode"]].append(r)
         small, big = step_rate(128, 8), step_rate(1024, 2)
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         return statistics.median(r[key] for r in res[mode])
 
     print("RESULT " + json.dumps({
-        "runs": 2 * a.seeds, "batches": a.batches, "rounds": a.rounds, "torch": torch.__version__,
+        "runs": 2 * args.seeds, "batches": args.batches, "rounds": args.rounds, "torch": torch.__version__,
         "sequential_wall_s": med("sequential", "wall_s"), "jobs2_wall_s": med("jobs2", "wall_s"),
         "jobs2_over_sequential_wall": med("sequential", "wall_s") / med("jobs2", "wall_s"),
         "jobs2_over_sequential_train": med("jobs2", "train_inst_s") / med("sequential", "train_inst_s"),

@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--mib", type=int, default=32)
     ap.add_argument("--sessions", type=int, default=64)
     ap.add_argument("--quiet", type=float, default=20.0, help="seconds of the control span before the flood")
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     print(describe())
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # each session holds a few descriptors
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
@@ -89,18 +89,18 @@ def main(argv: list[str] | None = None) -> None:
             while version(s, auth) < 20:  # warmed up: batches flowing
                 time.sleep(0.5)
             quiet0, vq = rss_mb(learner.pid), version(s, auth)
-            time.sleep(a.quiet)  # the control: the learner's own drift over a span without a flood
+            time.sleep(args.quiet)  # the control: the learner's own drift over a span without a flood
             before_rss, v0 = rss_mb(learner.pid), version(s, auth)
             threading.Thread(target=sample, daemon=True).start()
             t0 = time.perf_counter()
-            garbage = os.urandom(a.mib << 20)
+            garbage = os.urandom(args.mib << 20)
             sessions, refused = [], 0
-            for _ in range(a.sessions):
+            for _ in range(args.sessions):
                 try:
                     sessions.append(open_session(connect=[endpoint]).__enter__())
                 except Exception:
                     refused += 1
-            for i in range(a.payloads):
+            for i in range(args.payloads):
                 peer = sessions[i % len(sessions)] if sessions else s
                 peer.put(keys.rollouts(RUN, f"x{i % 8}"), garbage,
                          congestion_control=zenoh.CongestionControl.BLOCK)  # delivered, not dropped on the way
@@ -124,9 +124,9 @@ def main(argv: list[str] | None = None) -> None:
                 p.kill()
     stats = json.loads((tmp / RUN / "learner_stats.json").read_text()) if (tmp / RUN / "learner_stats.json").exists() \
         else {}
-    res = {"quiet_s": a.quiet, "rss_drift_without_flood_mb": before_rss - quiet0, "versions_without_flood": v0 - vq,
-           "payloads": a.payloads, "mib": a.mib, "flood_mb": a.payloads * a.mib * 1.048576,
-           "sessions_asked": a.sessions,
+    res = {"quiet_s": args.quiet, "rss_drift_without_flood_mb": before_rss - quiet0, "versions_without_flood": v0 - vq,
+           "payloads": args.payloads, "mib": args.mib, "flood_mb": args.payloads * args.mib * 1.048576,
+           "sessions_asked": args.sessions,
            "sessions_opened": len(sessions), "sessions_refused_at_open": refused, "flood_s": flood_s,
            "rss_before_mb": before_rss, "rss_peak_mb": max(samples, default=float("nan")), "rss_after_mb": after_rss,
            "version_before": v0, "version_after": v1, "rejected": stats.get("rejected"), "machine": machine_info()}

@@ -19,9 +19,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def epoch_seconds(flag: list[str], a: argparse.Namespace, tmp: Path, name: str) -> float:
-    cmd = [sys.executable, "-m", "launch.local", "--actors", "0", "--preset", a.preset, "--epochs", str(a.epochs),
-           "--batches", str(a.batches), "--runs-dir", str(tmp), "--run-id", name, "--no-progress", *flag]
+def epoch_seconds(flag: list[str], args: argparse.Namespace, tmp: Path, name: str) -> float:
+    cmd = [sys.executable, "-m", "launch.local", "--actors", "0", "--preset", args.preset, "--epochs", str(args.epochs),
+           "--batches", str(args.batches), "--runs-dir", str(tmp), "--run-id", name, "--no-progress", *flag]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if p.returncode:
         raise SystemExit(p.stdout + p.stderr)
@@ -35,14 +35,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--batches", type=int, default=50)
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
-        off = epoch_seconds(["--no-rerun"], a, Path(d), "off")
-        on = epoch_seconds([], a, Path(d), "on")
-        off2 = epoch_seconds(["--no-rerun"], a, Path(d), "off2")
+        off = epoch_seconds(["--no-rerun"], args, Path(d), "off")
+        on = epoch_seconds([], args, Path(d), "on")
+        off2 = epoch_seconds(["--no-rerun"], args, Path(d), "off2")
         size = (Path(d) / "on" / "recording.rrd").stat().st_size
     base = (off + off2) / 2
-    print(f"{a.preset}, {a.epochs} epochs x {a.batches} batches: epoch {base:.2f} s without Rerun "
+    print(f"{args.preset}, {args.epochs} epochs x {args.batches} batches: epoch {base:.2f} s without Rerun "
           f"({off:.2f}, {off2:.2f}), {on:.2f} s with the recording: overhead {100 * (on / base - 1):+.1f} % "
           f"(recording {size / 1e6:.1f} MB)")
 

@@ -37,11 +37,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    cfg = load_config(f"kool-cvrp{a.n}")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = load_config(f"kool-cvrp{args.n}")
     policy, baseline = AttentionModel(cfg).train(), AttentionModel(cfg).eval()
-    inst = generate(cfg.problem, a.batch, 0)
+    inst = generate(cfg.problem, args.batch, 0)
     g = torch.Generator().manual_seed(0)
     counts = {}
     with FlopCounterMode(display=False) as fc:
@@ -58,18 +58,19 @@ def main(argv: list[str] | None = None) -> None:
         ll.mean().backward()
     counts["teacher-forced evaluation + backward (incl. encoder backward)"] = fc.get_total_flops()
     total = sum(counts.values())
-    rows, d, ff = a.batch * (a.n + 1), cfg.model.embed_dim, cfg.model.ff_hidden
+    rows, d, ff = args.batch * (args.n + 1), cfg.model.embed_dim, cfg.model.ff_hidden
     rates = {f"[{rows}x{d}]@[{d}x{ff}]": gemm_rate(rows, d, ff), f"[{rows}x{ff}]@[{ff}x{d}]": gemm_rate(rows, ff, d),
              f"[{rows}x{d}]@[{d}x{d}]": gemm_rate(rows, d, d),
              "[2048x2048]@[2048x2048]": gemm_rate(2048, 2048, 2048, 5)}
-    print(f"CVRP{a.n}, batch {a.batch}, d_h {d}, FF {ff}, {cfg.model.encoder_layers} layers, {a.threads} threads")
+    print(f"CVRP{args.n}, batch {args.batch}, d_h {d}, FF {ff}, {cfg.model.encoder_layers} layers, "
+          f"{args.threads} threads")
     for k, v in counts.items():
         print(f"  {k:62s} {v / 1e9:7.2f} GFLOP")
-    print(f"  {'total per step':62s} {total / 1e9:7.2f} GFLOP = {total / a.batch / 1e6:.1f} MFLOP per instance")
+    print(f"  {'total per step':62s} {total / 1e9:7.2f} GFLOP = {total / args.batch / 1e6:.1f} MFLOP per instance")
     for k, v in rates.items():
         print(f"  fp32 GEMM {k:30s} {v / 1e9:6.1f} GFLOP/s")
     peak = max(rates.values())
-    print(f"bound: {a.batch * peak / total:.0f} training instances/s if every FLOP ran at the best GEMM rate "
+    print(f"bound: {args.batch * peak / total:.0f} training instances/s if every FLOP ran at the best GEMM rate "
           f"({peak / 1e9:.0f} GFLOP/s)")
 
 

@@ -27,9 +27,9 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default="pretrained/kool-cvrp20")
     ap.add_argument("--reps", type=int, default=15)
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    ck = load_checkpoint(a.checkpoint)
+    ck = load_checkpoint(args.checkpoint)
     cfg = config_from_dict(ck["config"])
     key = "qroute/run/weights"
     signer = LearnerSigner.new()
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> None:
         times[name].append(time.perf_counter() - t)
         return out
 
-    for _ in range(a.reps):
+    for _ in range(args.reps):
         body = timed("encode", lambda: WeightsMessage("policy", 1, cfg.model_hash(), 0, ck["model"], True,
                                                       cfg.to_dict()).encode())
         signed = timed("sign", lambda: signer.sign(key, body))  # noqa: B023
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
         opened = timed("open", lambda: auth.open(key, sealed))  # noqa: B023
         timed("verify", lambda: verifier.open(key, opened))  # noqa: B023
     print(describe())
-    print(f"{a.checkpoint}: weights message of {len(body):,} bytes, medians of {a.reps}:")
+    print(f"{args.checkpoint}: weights message of {len(body):,} bytes, medians of {args.reps}:")
     for name, xs in times.items():
         print(f"  {name:7s} {statistics.median(xs) * 1e3:7.2f} ms")
 

@@ -95,38 +95,40 @@ def bench(env: str, n: int, heads: str, bs: int, steps: int, warmup: int, infer:
     return res
 
 
-def compare_encode(a: argparse.Namespace) -> int:
+def compare_encode(args: argparse.Namespace) -> int:
     """Fused vs separate encode of the serial step, in interleaved rounds on one machine."""
     times: dict[str, list[float]] = {"fused": [], "separate": []}
-    for _ in range(a.rounds):
+    for _ in range(args.rounds):
         for enc in ("fused", "separate"):
-            r = bench(a.env, a.n, "classical", a.bs, a.steps, a.warmup, 0, a.infer_bs, 0, True, a.compile, enc,
-                      "fp32", a.device)
+            r = bench(args.env, args.n, "classical", args.bs, args.steps, args.warmup, 0, args.infer_bs, 0, True,
+                      args.compile, enc,
+                      "fp32", args.device)
             print(json.dumps(r), flush=True)
             times[enc].append(r["train_step_s_median"])
     f, s = statistics.median(times["fused"]), statistics.median(times["separate"])
-    print("RESULT " + json.dumps({"env": a.env, "n": a.n, "bs": a.bs, "fused_step_s": f, "separate_step_s": s,
+    print("RESULT " + json.dumps({"env": args.env, "n": args.n, "bs": args.bs, "fused_step_s": f, "separate_step_s": s,
                                   "separate_over_fused": s / f, "machine": machine_info()}), flush=True)
     return 0
 
 
-def compare_precision(a: argparse.Namespace) -> int:
+def compare_precision(args: argparse.Namespace) -> int:
     """fp32 vs bf16 autocast, training and inference, in interleaved rounds on one machine."""
     runs: dict[str, list[dict]] = {"fp32": [], "bf16": []}
-    for _ in range(a.rounds):
+    for _ in range(args.rounds):
         for prec in ("fp32", "bf16"):
-            r = bench(a.env, a.n, a.heads if a.heads != "both" else "classical", a.bs, a.steps, a.warmup, a.infer,
-                      a.infer_bs, a.reps, a.memory, a.compile, "fused", prec, a.device)
+            r = bench(args.env, args.n, args.heads if args.heads != "both" else "classical", args.bs, args.steps,
+                      args.warmup, args.infer,
+                      args.infer_bs, args.reps, args.memory, args.compile, "fused", prec, args.device)
             print(json.dumps(r), flush=True)
             runs[prec].append(r)
 
     def med(prec: str, key: str) -> float:
         return statistics.median(r[key] for r in runs[prec])
 
-    out = {"env": a.env, "n": a.n, "bs": a.bs, "heads": a.heads, "machine": machine_info(),
+    out = {"env": args.env, "n": args.n, "bs": args.bs, "heads": args.heads, "machine": machine_info(),
            **{f"{p}_train_inst_s": med(p, "train_incl_bl_inst_s") for p in runs},
            "bf16_over_fp32_train": med("bf16", "train_incl_bl_inst_s") / med("fp32", "train_incl_bl_inst_s")}
-    if not a.memory:
+    if not args.memory:
         out.update({f"{p}_infer_inst_s": med(p, "infer_inst_s") for p in runs})
         out["bf16_over_fp32_infer"] = med("bf16", "infer_inst_s") / med("fp32", "infer_inst_s")
     print("RESULT " + json.dumps(out), flush=True)
@@ -156,25 +158,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="train.device: cpu, cuda, cuda:N, mps or auto")
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto", "both"],
                     help="train.precision; both: interleaved rounds of fp32 and bf16, compared")
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
     print(describe(), flush=True)
-    if a.encode == "both":
-        return compare_encode(a)
-    if a.precision == "both":
-        return compare_precision(a)
-    kinds = ["classical", "quantum"] if a.heads == "both" else [a.heads]
+    if args.encode == "both":
+        return compare_encode(args)
+    if args.precision == "both":
+        return compare_precision(args)
+    kinds = ["classical", "quantum"] if args.heads == "both" else [args.heads]
     results = []
     for k in kinds:
-        r = bench(a.env, a.n, k, a.bs, a.steps, a.warmup, a.infer, a.infer_bs, a.reps, a.memory, a.compile, a.encode,
-                  a.precision, a.device)
+        r = bench(args.env, args.n, k, args.bs, args.steps, args.warmup, args.infer, args.infer_bs, args.reps,
+                  args.memory, args.compile, args.encode,
+                  args.precision, args.device)
         print(json.dumps(r), flush=True)
         results.append(r)
     out = results[-1] if len(results) == 1 else {
         "classical": results[0], "quantum": results[1],
         "quantum_over_classical_train_time": results[0]["train_incl_bl_inst_s"] / results[1]["train_incl_bl_inst_s"],
         "quantum_over_classical_infer_time": (results[0]["infer_inst_s"] / results[1]["infer_inst_s"]
-                                              if not a.memory else None),
+                                              if not args.memory else None),
     }
     print("RESULT " + json.dumps(out), flush=True)
     return 0

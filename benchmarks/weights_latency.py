@@ -104,16 +104,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--subscribers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--subscriber", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
-    if a.subscriber:
-        subscriber(a.subscriber, a.preset, a.versions, a.out)
+    args = ap.parse_args(argv)
+    if args.subscriber:
+        subscriber(args.subscriber, args.preset, args.versions, args.out)
         return
     torch.set_num_threads(1)
     import tempfile
 
     with tempfile.TemporaryDirectory() as d:
-        for n in a.subscribers:
-            run(a.preset, a.versions, n, Path(d))
+        for n in args.subscribers:
+            run(args.preset, args.versions, n, Path(d))
 
 
 if __name__ == "__main__":

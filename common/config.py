@@ -415,15 +415,15 @@ def add_config_args(ap: Any) -> None:
     ap.add_argument("--seed", type=int, default=None)
 
 
-def overrides_from_args(a: Any) -> list[str]:
+def overrides_from_args(args: Any) -> list[str]:
     """`--set` values plus the shortcut flags (--epochs, --batches, --batch-size, --seed)."""
-    out = list(a.overrides)
+    out = list(args.overrides)
     for name in ("epochs", "batches", "batch_size"):
-        value = getattr(a, name)
+        value = getattr(args, name)
         if value is not None and value < 1:
             raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
-                      (a.batch_size, "train.batch_size"), (a.seed, "train.seed")):
+    for flag, key in ((args.epochs, "train.epochs"), (args.batches, "train.batches_per_epoch"),
+                      (args.batch_size, "train.batch_size"), (args.seed, "train.seed")):
         if flag is not None:
             out.append(f"{key}={flag}")
     return out

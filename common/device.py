@@ -9,7 +9,7 @@
 logits' softmax, log-likelihood sums, the encoder's CPU attention kernel and the optimizer stay
 fp32. `auto` decides once per process with a probe: on a GPU, bf16 when the GPU supports it; on a
 CPU, bf16 when a bf16 GEMM of the encoder's shape runs at least `PROBE_GAIN` times faster than an
-fp32 one (CPUs with AMX or AVX512-BF16; benchmarks/precision.py measures what it gives).
+fp32 one (CPUs with AMX or AVX512-BF16; experiments/precision.py measures what it gives).
 """
 
 from __future__ import annotations

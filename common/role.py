@@ -28,11 +28,11 @@ class RoleStart:
     auth: RunAuth
 
 
-def start_role(a: argparse.Namespace, role: str, threads: int) -> RoleStart:
+def start_role(args: argparse.Namespace, role: str, threads: int) -> RoleStart:
     die_with_parent()
     survive_full_disk()
-    run_id = check_chunk(a.run_id, "run id")
-    auth = auth_from_args(a, role)
+    run_id = check_chunk(args.run_id, "run id")
+    auth = auth_from_args(args, role)
     set_threads(threads)
     return RoleStart(run_id, auth)
 

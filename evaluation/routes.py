@@ -10,11 +10,13 @@ import re
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.config import Config
 from common.errors import ConfigError, InfeasibleSolution, InstanceError
 from common.model.decoding import Decoding
 from common.model.policy import AttentionModel, DecodeTimeout
@@ -84,7 +86,7 @@ def print_suite(results: dict[str, list[EvalRow]], trained_n: str) -> None:
 
 
 @torch.no_grad()
-def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int, max_haul: float = 0.0,
+def solve(policy: AttentionModel, fi: FileInstance, decoding: Decoding, seed: int, max_haul: float = 0.0,
           fleet: int | None = None) -> list[int]:
     """The policy's actions for one instance, `fleet` vehicles at most where the env's mask can
     keep them (None: unbounded); with `max_haul` > 0 (the file's units) customers farther than
@@ -102,7 +104,7 @@ def solve(policy: AttentionModel, fi: FileInstance, mode: str, k: int, seed: int
             return trips
     device = policy.embed_depot.weight.device
     inst = inst.to(device)
-    roll = Decoding(mode, k).run(policy, inst, seed)
+    roll = decoding.run(policy, inst, seed)
     return trips + [int(a) for a in roll.actions[0].tolist()]
 
 
@@ -122,13 +124,30 @@ def sol_path(out: Path, name: str, used: set[str]) -> Path:
     return path
 
 
-def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k: int, out: Path,
-             reference: str, pyvrp_time: float, seed: int = 0, max_haul: float = 0.0,
-             meta: dict | None = None, polish_s: float = 0.0, fleet: str | int | None = "file",
-             time_limit: float | None = None, refused: list[str] | None = None) -> list[EvalRow]:
-    """Solve, validate, write and compare each instance; `fleet` as `parse_fleet` gives it. An
-    instance whose decoding runs past `time_limit` seconds, or whose routes the validator refuses,
-    gets no `.sol` and no row: one line in `refused` (and the log), and the next instance goes on."""
+@dataclass(frozen=True)
+class EvalOptions:
+    """How `evaluate` routes and compares: the decode, the reference (auto: the shipped `.sol` or
+    bks.csv; pyvrp: PyVRP for `pyvrp_time` seconds; none), the seed, long hauls beyond `max_haul`
+    (file units; 0: off) on dedicated trips, PyVRP's polish for `polish_s` seconds (0: none), the
+    fleet as `parse_fleet` gives it, and the decoding time per instance (None: unbounded)."""
+
+    decoding: Decoding = Decoding("greedy")
+    reference: str = "auto"
+    pyvrp_time: float = 2.0
+    seed: int = 0
+    max_haul: float = 0.0
+    polish_s: float = 0.0
+    fleet: str | int | None = "file"
+    time_limit: float | None = None
+
+
+def evaluate(policy: AttentionModel, instances: list[FileInstance], out: Path, opts: EvalOptions,
+             meta: dict | None = None, refused: list[str] | None = None) -> list[EvalRow]:
+    """Solve, validate, write and compare each instance. An instance whose decoding runs past
+    `opts.time_limit` seconds, or whose routes the validator refuses, gets no `.sol` and no row:
+    one line in `refused` (and the log), and the next instance goes on."""
+    decoding, reference, seed, max_haul = opts.decoding, opts.reference, opts.seed, opts.max_haul
+    fleet, time_limit, polish_s = opts.fleet, opts.time_limit, opts.polish_s
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     used: set[str] = set()
@@ -141,7 +160,7 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         t0 = time.perf_counter()
         policy.deadline = None if time_limit is None else time.monotonic() + time_limit
         try:
-            actions = solve(policy, fi, mode, k, seed, max_haul, vehicles)
+            actions = solve(policy, fi, decoding, seed, max_haul, vehicles)
             cost = fi.cost(actions)  # the validator: every customer served, every load within capacity
         except (DecodeTimeout, InfeasibleSolution, InstanceError) as exc:
             why = f"over the time limit of {time_limit:g} s" if isinstance(exc, DecodeTimeout) else str(exc)
@@ -154,12 +173,12 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
         dt = time.perf_counter() - t0
         ref, src, ref_routes = None, "", None
         if reference == "pyvrp":
-            r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, pyvrp_time, seed,
+            r = solve_pyvrp(fi.coords, fi.demand, fi.capacity, fi.split, fi.round_distances, opts.pyvrp_time, seed,
                             vehicles)
             ref, src, ref_routes = r.cost, r.source, len(actions_to_routes(r.actions))
         elif reference == "auto":
             ref, src, ref_routes = file_reference(fi)
-        decode = mode if mode == "greedy" else f"{mode}:{k}"
+        decode = str(decoding)
         path = sol_path(out, fi.name, used)
         write_solution(path, actions, cost, {"Source": f"the policy ({decode})"})
         row = EvalRow(fi.name, fi.num_customers, cost, ref, src, gap_pct(cost, ref), dt, fi.unmodelled,
@@ -174,11 +193,41 @@ def evaluate(policy: AttentionModel, instances: list[FileInstance], mode: str, k
             write_solution(path.with_suffix(".polished.sol"), pol.actions, pol.cost,
                            {"Source": f"{pol.source} ({decode})"})
         rows.append(row)
-    write_summary(out, rows, {"decode": mode if mode == "greedy" else f"{mode}:{k}", "reference": reference,
+    write_summary(out, rows, {"decode": str(decoding), "reference": reference,
                               "max_haul": max_haul, "polish": f"pyvrp:{polish_s:g}" if polish_s else None,
                               "fleet": "none" if fleet is None else fleet,
                               **(meta or {})})
     return rows
+
+
+def evaluate_suite(policy: AttentionModel, suite: dict[str, list[FileInstance]], out: Path, opts: EvalOptions,
+                   meta: dict | None = None, refused: list[str] | None = None) -> dict[str, list[EvalRow]]:
+    """`evaluate` on each set of a suite (name -> instances; the name "" for one set of files),
+    each set in its own folder under `out`, its table printed."""
+    results = {}
+    for name, instances in suite.items():
+        if name:
+            print(f"\n== {name}: {len(instances)} instances")
+        rows = evaluate(policy, instances, out / name, opts, meta, refused)
+        print_table(rows)
+        results[name] = rows
+    return results
+
+
+def run_record(checkpoint: str, cfg: Config, suite: dict[str, list[FileInstance]], qpu: dict[str, Any] | None = None
+               ) -> dict[str, Any]:
+    """What summary.json records of the evaluation (the checkpoint, its problem, the QPU gateway's
+    settings: `qpu` holds `qpu_gateway`, `qpu_layout`, `qpu_shots` when there is one); warns when
+    the instances are not of the problem the model was trained on."""
+    kinds = {fi.split for insts in suite.values() for fi in insts}
+    if kinds - {cfg.problem.split}:
+        model, other = ("SDVRP", "CVRP") if cfg.problem.split else ("CVRP", "SDVRP")
+        log.warning("the model was trained on %s and some instances are %s: it routes them as the instances state, "
+                    "outside its training", model, other)
+    qpu = qpu or {}
+    return {"checkpoint": checkpoint, "model_problem": "sdvrp" if cfg.problem.split else "cvrp",
+            "qpu_gateway": qpu.get("qpu_gateway"), "qpu_layout": qpu.get("qpu_layout"),
+            "qpu_shots": qpu.get("qpu_shots")}
 
 
 def gap_pct(cost: float, ref: float | None) -> float | None:

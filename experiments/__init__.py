@@ -1,3 +1,4 @@
-"""Experiments over seeds: variants of a configuration trained in worker processes on one common
-validation set, resumable and in parallel, and the report that decides between them (the
-command lines are launch/compare_heads.py and launch/haul_study.py)."""
+"""Studies: experiments whose outcome is a result (a verdict, a cost, a gap), each a module with its
+`main` (`python -m experiments.NAME`), on one shared harness (`harness.py`: variants over seeds in
+worker processes, resumable; `report.py`: intervals, tests, verdict, plots). Timings live in
+`benchmarks/` instead (docs/design.md, Code map)."""

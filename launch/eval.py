@@ -30,12 +30,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import Config
 from common.errors import ConfigError, run_main
 from common.model.decoding import get_decoding
 from common.quantum.remote import GatewayClient, JobOptions, add_qpu_args, attach_gateway
 from common.threads import set_threads
-from common.vrp.files import FileInstance
 from common.wire.auth import QPU, RunAuth
 from common.wire.session import add_zenoh_args, session_from_args
 from evaluation.instances import (
@@ -44,46 +42,19 @@ from evaluation.instances import (
     load_suite,
     parse_fleet,
 )
-from evaluation.routes import (
-    evaluate,
-    parse_polish,
-    print_suite,
-    print_table,
-)
+from evaluation.routes import EvalOptions, evaluate_suite, parse_polish, print_suite, run_record
 
 log = logging.getLogger(__name__)
 
 
-def parse_decode(text: str) -> tuple[str, int]:
-    """(name, count) of a `--decode` value (common/model/decoding.py holds the strategies)."""
-    d = get_decoding(text)
-    return d.name, d.k
-
-
-
-
-def run_meta(a: argparse.Namespace, cfg: Config, suite: dict[str, list[FileInstance]]) -> dict:
-    """What summary.json records of the run (the checkpoint, its problem, the gateway's settings);
-    warns when the instances are not of the problem the model was trained on."""
-    kinds = {fi.split for insts in suite.values() for fi in insts}
-    if kinds - {cfg.problem.split}:
-        model, other = ("SDVRP", "CVRP") if cfg.problem.split else ("CVRP", "SDVRP")
-        log.warning("the model was trained on %s and some instances are %s: it routes them as the instances state, "
-                    "outside its training", model, other)
-    gw = a.qpu_gateway is not None
-    return {"checkpoint": str(a.checkpoint), "model_problem": "sdvrp" if cfg.problem.split else "cvrp",
-            "qpu_gateway": a.qpu_gateway, "qpu_layout": a.qpu_layout if gw else None,
-            "qpu_shots": a.qpu_shots if gw else None}
-
-
-def check_options(a: argparse.Namespace) -> None:
+def check_options(args: argparse.Namespace) -> None:
     """ConfigError naming the first bad combination or value of the options."""
-    if (a.instances is None) == (a.suite is None):
+    if (args.instances is None) == (args.suite is None):
         raise ConfigError("give exactly one of --instances and --suite")
-    if a.limit is not None and a.limit < 1:
+    if args.limit is not None and args.limit < 1:
         raise ConfigError("--limit must be >= 1")
-    if a.time_limit is not None and not a.time_limit > 0:
-        raise ConfigError(f"--time-limit must be > 0, got {a.time_limit!r}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise ConfigError(f"--time-limit must be > 0, got {args.time_limit!r}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -132,54 +103,53 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "AMX CPU)")
     add_qpu_args(ap)
     add_zenoh_args(ap)
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
-    mode, k = parse_decode(a.decode)
-    polish_s = parse_polish(a.polish)
-    fleet = parse_fleet(a.fleet)
-    check_options(a)
-    policy, cfg, _ = policy_from_checkpoint(a.checkpoint, compile_decoder=a.compile, device=a.device,
-                                            precision=a.precision)  # the decoder's compilation: not the run's choice
-    a.out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
-    max_haul = cfg.problem.max_haul_km if a.max_haul_km is None else a.max_haul_km
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
+    decoding = get_decoding(args.decode)
+    polish_s = parse_polish(args.polish)
+    fleet = parse_fleet(args.fleet)
+    check_options(args)
+    policy, cfg, _ = policy_from_checkpoint(args.checkpoint, compile_decoder=args.compile, device=args.device,
+                                            precision=args.precision)  # the decoder's compilation: not the run's choice
+    args.out = args.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
+    max_haul = cfg.problem.max_haul_km if args.max_haul_km is None else args.max_haul_km
     if max_haul < 0 or max_haul != max_haul:
         raise ConfigError(f"--max-haul-km must be >= 0, got {max_haul}")
     if max_haul:
         print(f"customers farther than {max_haul:g} from the depot get dedicated trips; the policy routes the rest")
-    if a.suite:
-        suite, skipped = load_suite(a.suite, Path(a.data_dir), a.sets.split(",") if a.sets else None, a.limit, a.num,
-                                    a.seed)
+    if args.suite:
+        suite, skipped = load_suite(args.suite, Path(args.data_dir), args.sets.split(",") if args.sets else None,
+                                    args.limit, args.num,
+                                    args.seed)
     else:
-        instances, skipped = load_instances(a.instances, None, a.num, a.seed, a.ignore_unmodelled)
+        instances, skipped = load_instances(args.instances, None, args.num, args.seed, args.ignore_unmodelled)
         suite = {"": instances}
     with contextlib.ExitStack() as stack:
-        if a.qpu_gateway:
+        if args.qpu_gateway:
             if not cfg.model.quantum_heads:
                 raise ConfigError("--qpu-gateway: this checkpoint has no quantum encoder heads")
-            session = stack.enter_context(session_from_args(a))
+            session = stack.enter_context(session_from_args(args))
             auth = RunAuth.from_env().for_service(QPU)  # the run secret, or an identity key: then eval asks as it
-            client = GatewayClient(session, a.qpu_gateway, JobOptions(a.qpu_layout, cfg.model.orientation, a.qpu_shots,
-                                                                      timeout_s=a.qpu_timeout),
+            client = GatewayClient(session, args.qpu_gateway, JobOptions(args.qpu_layout, cfg.model.orientation,
+                                                                         args.qpu_shots,
+                                                                      timeout_s=args.qpu_timeout),
                                    auth, auth.identity or "eval")
             attach_gateway(policy, client)
-            print(f"quantum heads evaluated by the QPU gateway of run {a.qpu_gateway} ({a.qpu_layout}, "
-                  f"{a.qpu_shots} shots)")
-        meta = run_meta(a, cfg, suite)
-        results = {}
-        for name, instances in suite.items():
-            if name:
-                print(f"\n== {name}: {len(instances)} instances")
-            rows = evaluate(policy, instances, mode, k, Path(a.out) / name, a.reference, a.pyvrp_time, a.seed,
-                            max_haul, meta, polish_s, fleet, a.time_limit, skipped)
-            print_table(rows)
-            results[name] = rows
+            print(f"quantum heads evaluated by the QPU gateway of run {args.qpu_gateway} ({args.qpu_layout}, "
+                  f"{args.qpu_shots} shots)")
+        qpu = {"qpu_gateway": args.qpu_gateway, "qpu_layout": args.qpu_layout, "qpu_shots": args.qpu_shots} \
+            if args.qpu_gateway else None
+        opts = EvalOptions(decoding, args.reference, args.pyvrp_time, args.seed, max_haul, polish_s, fleet,
+                           args.time_limit)
+        results = evaluate_suite(policy, suite, Path(args.out), opts, run_record(str(args.checkpoint), cfg, suite, qpu),
+                                 skipped)
     for line in skipped:
         print(f"skipped {line}")
-    if a.suite:
+    if args.suite:
         p = cfg.problem
         print_suite(results, f"{p.num_customers}..{p.num_customers_max}" if p.num_customers_max > p.num_customers
                     else str(p.num_customers))
-    print(f"results in {a.out}")
+    print(f"results in {args.out}")
     return 0
 
 

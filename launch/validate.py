@@ -20,32 +20,13 @@ import csv
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
-
-import torch
 
 from common.config import config_from_dict
 from common.errors import ConfigError, run_main
-from common.model.policy import greedy_costs
 from common.threads import set_threads
-from learner.checkpoint import checkpoint_files, load_checkpoint, policy_from_checkpoint
+from evaluation.checkpoints import checkpoint_paths, judge_checkpoints
+from learner.checkpoint import load_checkpoint
 from learner.core import calibration_set, validation_set
-
-
-def checkpoint_paths(specs: Sequence[Path]) -> list[Path]:
-    """The files of `specs`: a checkpoint file itself, a folder's (or its checkpoints/') kept checkpoints."""
-    out: list[Path] = []
-    for p in specs:
-        if p.is_dir():
-            files = checkpoint_files(p / "checkpoints") or checkpoint_files(p)
-            if not files:
-                raise ConfigError(f"{p}: no checkpoint files")
-            out += files
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise ConfigError(f"{p}: no such checkpoint or run")
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -60,43 +41,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "files of other sizes and shapes of the same problem kind are then accepted")
     ap.add_argument("--csv", type=Path, default=None, help="also write the table here")
     ap.add_argument("--threads", type=int, default=0)
-    a = ap.parse_args(argv)
-    if a.num is not None and a.num < 1:
+    args = ap.parse_args(argv)
+    if args.num is not None and args.num < 1:
         raise ConfigError("--num must be >= 1")
-    set_threads(a.threads)
-    paths = checkpoint_paths(a.checkpoints)
-    source = a.set_of or paths[0]  # whose validation set (a run's kept checkpoints share its configuration)
+    set_threads(args.threads)
+    paths = checkpoint_paths(args.checkpoints)
+    source = args.set_of or paths[0]  # whose validation set (a run's kept checkpoints share its configuration)
     first = config_from_dict(load_checkpoint(checkpoint_paths([source])[-1])["config"])
-    seed = first.train.seed if a.seed is None else a.seed
-    sets = validation_set(first, a.num, seed)  # the learner's own sets (learner/core.py)
+    seed = first.train.seed if args.seed is None else args.seed
+    sets = validation_set(first, args.num, seed)  # the learner's own sets (learner/core.py)
     calib = calibration_set(first)
     sizes = [b.num_nodes - 1 for b in sets]
     print(f"{sum(b.batch_size for b in sets):,} instances of {first.preset or 'the run'}'s validation set "
           f"(seed {seed}), n = {', '.join(map(str, sizes))}; greedy; norms "
-          + ("recalibrated on the run's calibration set" if a.recalibrate else "as saved"))
+          + ("recalibrated on the run's calibration set" if args.recalibrate else "as saved"))
     header = ["checkpoint", "version", "mean", *(f"n{n}" for n in sizes)]
-    rows: list[list[Any]] = []
-    means: list[float] = []
-    for p in paths:
-        policy, cfg, state = policy_from_checkpoint(p)
-        if a.set_of is None and cfg.problem != first.problem:
-            raise ConfigError(f"{p}: another problem than {source}'s ({cfg.problem} != {first.problem}; "
-                              "--set-of compares across sizes and shapes)")
-        if cfg.problem.kind != first.problem.kind:
-            raise ConfigError(f"{p}: a {cfg.problem.kind} model, {source}'s set is {first.problem.kind}")
-        if a.recalibrate:
-            policy.calibrate_norms(calib)
-        costs = [greedy_costs(policy, b, 512).double() for b in sets]
-        mean = float(torch.cat(costs).mean())
-        per_size = [float(c.mean()) for c in costs]
-        means.append(mean)
-        rows.append([str(p), int(state.get("version", -1)), mean, *per_size])
-        print(f"{p}  version {rows[-1][1]:>6}  mean {mean:.4f}  "
-              + " ".join(f"{n}:{m:.3f}" for n, m in zip(sizes, per_size)), flush=True)
+    rows = judge_checkpoints(paths, source, first, sets, calib if args.recalibrate else None, args.set_of is not None)
+    means = [float(r[2]) for r in rows]
     best = min(range(len(rows)), key=means.__getitem__)
     print(f"lowest mean: {rows[best][0]} ({means[best]:.4f})")
-    if a.csv:
-        with a.csv.open("w", newline="") as fh:
+    if args.csv:
+        with args.csv.open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(header)
             w.writerows(rows)

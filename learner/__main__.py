@@ -44,43 +44,43 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from learner.distributed import ZenohSource, write_stats
+    from learner.distributed import SourceOptions, ZenohSource, write_stats
     from learner.trainer import Trainer, attention_paths
 
-    a = build_parser().parse_args(argv)
-    require_positive(a, "publish_every", "checkpoint_every")
-    role = start_role(a, "learner", a.threads)
+    args = build_parser().parse_args(argv)
+    require_positive(args, "publish_every", "checkpoint_every")
+    role = start_role(args, "learner", args.threads)
     run_id = role.run_id
-    run_dir = Path(a.runs_dir) / run_id
+    run_dir = Path(args.runs_dir) / run_id
 
     def recorder_for(cfg: Config) -> Recorder:
-        return open_recording(run_id, "learner", a.rerun, run_dir, a.rerun_url, send_blueprint=True,
-                              attention=attention_paths(cfg), actors=actor_ids(a.rerun_actors))
+        return open_recording(run_id, "learner", args.rerun, run_dir, args.rerun_url, send_blueprint=True,
+                              attention=attention_paths(cfg), actors=actor_ids(args.rerun_actors))
 
-    if a.resume:
-        extra = {"epochs": a.epochs} if a.epochs is not None else None
+    if args.resume:
+        extra = {"epochs": args.epochs} if args.epochs is not None else None
         trainer = Trainer.resume(run_dir, False, extra, recorder_for)
         log.info("resumed %s at epoch %d (+%d steps), version %d from %s", run_dir, trainer.core.epoch,
                  trainer.core.epoch_steps, trainer.core.version, trainer.resumed_from)
     else:
         if (run_dir / "checkpoints").exists():
             raise ConfigError(f"run {run_dir} exists; use --resume or another --run-id")
-        cfg = load_config(a.preset, a.config, overrides_from_args(a))
-        trainer = Trainer(cfg, run_dir, a.progress, recorder=recorder_for(cfg))
-    if not a.listen:
-        a.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+        cfg = load_config(args.preset, args.config, overrides_from_args(args))
+        trainer = Trainer(cfg, run_dir, args.progress, recorder=recorder_for(cfg))
+    if not args.listen:
+        args.listen = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
     core = trainer.core
-    with session_from_args(a) as session:
-        signer = signer_from(a.learner_key)
+    with session_from_args(args) as session:
+        signer = signer_from(args.learner_key)
         if signer is None and role.auth.enabled:
             log.warning("learner: no signing key: weights and acks carry the run tag only, which every holder of "
                         "the run secret can forge (launch.local hands a key out; set --learner-key)")
-        source = ZenohSource(trainer.cfg, session, run_id, role.auth, trainer.refuse_nonfinite, a.publish_every,
-                             signer=signer)
+        source = ZenohSource(trainer.cfg, session, run_id, role.auth, trainer.refuse_nonfinite,
+                             SourceOptions(args.publish_every, signer=signer))
         stop_on_signals(source.stop, "learner")
-        log.info("learner of run %s: version %d, listening on %s", run_id, core.version, a.listen)
+        log.info("learner of run %s: version %d, listening on %s", run_id, core.version, args.listen)
         try:
-            rows = trainer.run(source=source, checkpoint_every=a.checkpoint_every)
+            rows = trainer.run(source=source, checkpoint_every=args.checkpoint_every)
         finally:  # the counters are written however the run ended
             trainer.log.recorder.close()
             try:

@@ -129,6 +129,18 @@ class PublishedPolicies:
         return ll
 
 
+@dataclass(frozen=True)
+class SourceOptions:
+    """`publish_every`: the weights go out every this many versions; `credit`: the batches each
+    actor id may have waiting (more are refused, `over_credit`); `signer`: the learner's private
+    key, with which weights and acks carry its signature (common/wire/signing.py), which actors
+    holding the public key require."""
+
+    publish_every: int = 1
+    credit: int = CREDIT
+    signer: LearnerSigner | None = None
+
+
 class ZenohSource:
     """Rollout batches from the actors of run `run_id` on `session`; weights and acks published.
 
@@ -136,26 +148,22 @@ class ZenohSource:
     it restores the newest intact checkpoint's, which are published instead)."""
 
     def __init__(self, cfg: Config, session: zenoh.Session, run_id: str, auth: RunAuth,
-                 refuse_nonfinite: Callable[[str], None], publish_every: int = 1, credit: int = CREDIT,
-                 signer: LearnerSigner | None = None) -> None:
-        """`signer`: the learner's private key; with it weights and acks carry its signature
-        (common/wire/signing.py), which actors holding the public key require. `credit`: the
-        batches each actor id may have waiting (more are refused, `over_credit`)."""
+                 refuse_nonfinite: Callable[[str], None], opts: SourceOptions = SourceOptions()) -> None:
         self.cfg = cfg
-        self.signer = signer
+        self.signer = opts.signer
         self.session = session
         self.run_id = run_id
         self.auth = auth
         self.refuse_nonfinite = refuse_nonfinite
         self.intake = Intake(cfg, auth, max_lag=cfg.train.max_policy_lag)
         self.published = PublishedPolicies(cfg.train.max_policy_lag)
-        self.publish_every = max(1, publish_every)
+        self.publish_every = max(1, opts.publish_every)
         self.counters = IntakeCounters()
         self.acks: dict[str, int] = {}
         self.actors_alive: set[str] = set()
         self.stop = threading.Event()
         self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
-        self.credit = max(1, credit)
+        self.credit = max(1, opts.credit)
         self._lock = threading.Lock()
         self._waiting = threading.Condition(threading.Lock())  # guards _queues and _turns
         self._queues: dict[str, deque[tuple[str, bytes]]] = {}  # per actor id: (key, body), oldest first

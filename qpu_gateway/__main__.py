@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def make_gateway(a: argparse.Namespace, recorder: Recorder | None = None) -> Gateway:
+def make_gateway(args: argparse.Namespace, recorder: Recorder | None = None) -> Gateway:
     """The gateway's core the options describe (every bad value a one-line ConfigError)."""
     from qpu_gateway.admission import MAX_JOB_WORK
     from qpu_gateway.backends import Noise, make_backend
@@ -74,45 +74,46 @@ def make_gateway(a: argparse.Namespace, recorder: Recorder | None = None) -> Gat
     from qpu_gateway.core import Gateway, GatewayOptions
     from qpu_gateway.topology import load_chip
 
-    require_positive(a, "window_ms", "max_batch", "max_queue", "rounds", "calibration_shots")
-    if a.max_job_work is not None and not a.max_job_work >= 1:
-        raise ConfigError(f"--max-job-work must be >= 1, got {a.max_job_work!r}")
-    if not 0 < a.client_share <= 1:
-        raise ConfigError(f"--client-share must be in (0, 1], got {a.client_share!r}")
-    if not 0.0 <= a.threshold <= 1.0:
-        raise ConfigError(f"--threshold must be in [0, 1], got {a.threshold!r}")
-    chip = load_chip(a.chip)
-    if a.noise == "chip":
-        if a.backend != "sampled":
+    require_positive(args, "window_ms", "max_batch", "max_queue", "rounds", "calibration_shots")
+    if args.max_job_work is not None and not args.max_job_work >= 1:
+        raise ConfigError(f"--max-job-work must be >= 1, got {args.max_job_work!r}")
+    if not 0 < args.client_share <= 1:
+        raise ConfigError(f"--client-share must be in (0, 1], got {args.client_share!r}")
+    if not 0.0 <= args.threshold <= 1.0:
+        raise ConfigError(f"--threshold must be in [0, 1], got {args.threshold!r}")
+    chip = load_chip(args.chip)
+    if args.noise == "chip":
+        if args.backend != "sampled":
             raise ConfigError("--noise chip is for the sampled backend")
         if not chip.calibrated:
             raise ConfigError(f"--noise chip: {chip.name} carries no calibration (an ISA, or a chip file with "
                               "fidelities)")
-        if a.readout_p01 or a.readout_p10 or a.depolarizing:
+        if args.readout_p01 or args.readout_p10 or args.depolarizing:
             raise ConfigError("--noise chip takes the noise from the calibration: drop --readout-*/--depolarizing")
-    if a.objective != "count" and not chip.calibrated:
-        log.warning("--objective %s on %s, which carries no calibration: every placement scores 1", a.objective,
+    if args.objective != "count" and not chip.calibrated:
+        log.warning("--objective %s on %s, which carries no calibration: every placement scores 1", args.objective,
                     chip.name)
-    noise = Noise(a.readout_p01, a.readout_p10, a.depolarizing, symmetrize=a.mitigate_readout, chip=a.noise == "chip")
-    backend = make_backend(a.backend, noise, a.seed, a.target)
-    correction = calibrate_readout(backend, chip, a.calibration_shots) if a.mitigate_readout else None
-    work = int(a.max_job_work) if a.max_job_work is not None else MAX_JOB_WORK
-    options = GatewayOptions(a.window_ms, a.max_batch, a.max_queue, a.rounds, max_job_work=work,
-                             client_share=a.client_share, objective=a.objective, threshold=a.threshold)
+    noise = Noise(args.readout_p01, args.readout_p10, args.depolarizing, symmetrize=args.mitigate_readout,
+                  chip=args.noise == "chip")
+    backend = make_backend(args.backend, noise, args.seed, args.target)
+    correction = calibrate_readout(backend, chip, args.calibration_shots) if args.mitigate_readout else None
+    work = int(args.max_job_work) if args.max_job_work is not None else MAX_JOB_WORK
+    options = GatewayOptions(args.window_ms, args.max_batch, args.max_queue, args.rounds, max_job_work=work,
+                             client_share=args.client_share, objective=args.objective, threshold=args.threshold)
     return Gateway(chip, backend, options, correction, recorder)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
-    role = start_role(a, "gateway", 1)
+    args = build_parser().parse_args(argv)
+    role = start_role(args, "gateway", 1)
     run_id = role.run_id
     from qpu_gateway.service import GatewayServer
 
-    gw = make_gateway(a, open_recording(run_id, "gateway", a.rerun, Path(a.runs_dir) / run_id, a.rerun_url,
-                                        actors=actor_ids(a.rerun_actors)))
+    gw = make_gateway(args, open_recording(run_id, "gateway", args.rerun, Path(args.runs_dir) / run_id, args.rerun_url,
+                                        actors=actor_ids(args.rerun_actors)))
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
     gw.log_chip()
-    with session_from_args(a) as session:
+    with session_from_args(args) as session:
         stop_on_signals(gw.stop, "gateway")
         try:
             GatewayServer(gw, role.auth).serve(session, run_id)

@@ -28,15 +28,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--objective", default="fidelity", choices=OBJECTIVES)
     ap.add_argument("--threshold", type=float, default=None, help="with --objective threshold: the least score")
     ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
-    if a.objective == "threshold" and a.threshold is None:
+    args = ap.parse_args(argv)
+    if args.objective == "threshold" and args.threshold is None:
         raise ConfigError("--objective threshold needs --threshold F")
-    if a.threshold is not None and not 0.0 <= a.threshold <= 1.0:
-        raise ConfigError(f"--threshold must be in [0, 1], got {a.threshold}")
-    chip = load_chip(a.chip)
-    pk = pack_scored(chip, a.layout, a.objective, a.threshold or 0.0, a.count)
-    if a.json:
-        print(json.dumps({"chip": chip.name, "layout": a.layout, "objective": pk.objective,
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
+        raise ConfigError(f"--threshold must be in [0, 1], got {args.threshold}")
+    chip = load_chip(args.chip)
+    pk = pack_scored(chip, args.layout, args.objective, args.threshold or 0.0, args.count)
+    if args.json:
+        print(json.dumps({"chip": chip.name, "layout": args.layout, "objective": pk.objective,
                           "placements": [list(p) for p in pk.placements], "scores": pk.scores, "score": pk.score,
                           "optimal": pk.optimal, "calibrated": chip.calibrated}))
     else:

@@ -24,31 +24,31 @@ def main() -> None:
     ap.add_argument("out")
     ap.add_argument("--wait", type=float, default=35.0)
     ap.add_argument("--port", type=int, default=9333)
-    a = ap.parse_args()
+    args = ap.parse_args()
     with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:  # Chromium may still write it
         proc = subprocess.Popen(["chromium", "--headless=new", "--no-sandbox", "--use-gl=angle",
                                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--window-size=1600,1000",
-                                 f"--remote-debugging-port={a.port}", "--remote-debugging-address=127.0.0.1",
-                                 f"--remote-allow-origins=http://127.0.0.1:{a.port}",
-                                 f"--user-data-dir={profile}", a.url],
+                                 f"--remote-debugging-port={args.port}", "--remote-debugging-address=127.0.0.1",
+                                 f"--remote-allow-origins=http://127.0.0.1:{args.port}",
+                                 f"--user-data-dir={profile}", args.url],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             for _ in range(100):
                 try:
-                    tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{a.port}/json"))
+                    tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{args.port}/json"))
                     page = next(t for t in tabs if t["type"] == "page")
                     break
                 except Exception:
                     time.sleep(0.2)
-            time.sleep(a.wait)
+            time.sleep(args.wait)
             ws = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=60,
-                                             origin=f"http://127.0.0.1:{a.port}")
+                                             origin=f"http://127.0.0.1:{args.port}")
             ws.send(json.dumps({"id": 1, "method": "Page.captureScreenshot", "params": {"format": "png"}}))
             while True:
                 msg = json.loads(ws.recv())
                 if msg.get("id") == 1:
                     break
-            with open(a.out, "wb") as f:
+            with open(args.out, "wb") as f:
                 f.write(base64.b64decode(msg["result"]["data"]))
             ws.close()
         finally:

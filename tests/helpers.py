@@ -14,7 +14,6 @@ import os
 import subprocess
 import sys
 import time
-import types
 from functools import cache
 from pathlib import Path
 
@@ -30,11 +29,6 @@ from common.wire.messages import RolloutBatch
 from supervision.children import pids_matching
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
-
-
-def load_benchmark(name: str) -> types.ModuleType:
-    """benchmarks/NAME.py, imported as the module `benchmarks.NAME` (the tests run from the root)."""
-    return importlib.import_module(f"benchmarks.{name}")
 
 
 def small_config(preset: str = "kool-cvrp20", **train: object) -> Config:

@@ -66,29 +66,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--from-log", nargs="+", type=Path, metavar="LOG",
                     help="print the tables from the rows of earlier runs' output instead of running")
     ap.add_argument("--one", nargs=4, metavar=("CASE", "SEED", "UPDATE", "THREADS"), help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
-    if a.one:
-        print(json.dumps(one(a.one[0], int(a.one[1]), a.one[2], int(a.one[3]))))
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(one(args.one[0], int(args.one[1]), args.one[2], int(args.one[3]))))
         return 0
     from common.machine import describe
     from tests.learning import CASES
 
     rows: list[dict] = []
-    if a.from_log:
-        for log in a.from_log:
+    if args.from_log:
+        for log in args.from_log:
             rows += [json.loads(line) for line in log.read_text().splitlines() if line.startswith("{")]
-        a.cases = [c for c in a.cases if any(r["case"] == c for r in rows)]
-        a.settings = []
+        args.cases = [c for c in args.cases if any(r["case"] == c for r in rows)]
+        args.settings = []
     else:
         print("# machine:", describe(), flush=True)
-    for setting in a.settings:
+    for setting in args.settings:
         jobs = 2 // SETTINGS[setting][1]
-        todo = [(c, s, u, setting) for c in a.cases for u in a.updates for s in a.seeds]
+        todo = [(c, s, u, setting) for c in args.cases for u in args.updates for s in args.seeds]
         with ThreadPoolExecutor(jobs) as pool:
             rows += list(pool.map(lambda t: spawn(*t), todo))
-    for c in a.cases:
+    for c in args.cases:
         print(f"\n{c} (bound {CASES[c].bound}): greedy validation cost after training (before; after / before)")
-        for u in a.updates:
+        for u in args.updates:
             got = [r for r in rows if r["case"] == c and r["update"] == u]
             after = [r["after"] for r in got]
             print(f"  {u:9s} n={len(got):2d} after min {min(after):.3f} max {max(after):.3f}")

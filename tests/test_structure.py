@@ -96,6 +96,28 @@ def test_test_modules_share_only_the_helpers() -> None:
     assert not wrong, wrong
 
 
+def test_launch_holds_command_lines_only() -> None:
+    """launch/ is parsers and `main`s: no class, and every function a `main`, a parser (or the help
+    text it prints), or a reading of the parsed arguments (first parameter `args` or `argv`); no
+    code outside launch/ and the tests imports it (what a command line does lives in a library)."""
+    wrong = []
+    for path in (ROOT / "launch").glob("*.py"):
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.ClassDef):
+                wrong.append(f"{path.name}: class {node.name}")
+            if isinstance(node, ast.FunctionDef):
+                first = node.args.args[0].arg if node.args.args else None
+                if node.name not in ("main", "build_parser", "usage", "_shown") and first not in ("args", "argv"):
+                    wrong.append(f"{path.name}: {node.name}")
+    outside = [top for top in (*PACKAGES, "benchmarks", "scripts") if top != "launch"]
+    for path in [p for top in outside for p in (ROOT / top).rglob("*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else \
+                [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            wrong += [f"{path.relative_to(ROOT)} imports {n}" for n in names if n.split(".")[0] == "launch"]
+    assert not wrong, wrong
+
+
 def test_the_services_classes_stay_small() -> None:
     """No class in qpu_gateway/ or actors/ above 250 lines or 10 public methods, and no constructor
     in the project above 7 parameters but the ones listed (each with a reason to be looked at)."""
@@ -114,6 +136,5 @@ def test_the_services_classes_stay_small() -> None:
     assert sorted({w.split(":")[0] for w in wide}) == sorted(WIDE_CONSTRUCTORS), wide  # none new, none fixed unsaid
 
 
-# constructors still above 7 parameters (issue 39 names the target; this one is left): the
-# distributed learner's source
-WIDE_CONSTRUCTORS = ("learner/distributed.py",)
+# constructors still above 7 parameters (issue 39's target: none)
+WIDE_CONSTRUCTORS: tuple[str, ...] = ()

@@ -1,5 +1,5 @@
 """Decode strategies by name, in one registry (name -> strategy, as rl4co's `get_decoding_strategy`):
-`launch.eval --decode`, the suites (benchmarks/suite.py, through launch.eval) and the studies take
+`launch.eval --decode`, the suites (experiments/suite.py, through launch.eval) and the studies take
 their decodes from here.
 
     greedy            the greedy route

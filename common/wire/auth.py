@@ -279,12 +279,12 @@ def is_loopback(endpoint: str) -> bool:
     return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
-def auth_from_args(a: argparse.Namespace, role: str) -> RunAuth:
+def auth_from_args(args: argparse.Namespace, role: str) -> RunAuth:
     """The role's run secret; without one, a role that listens beyond loopback refuses to start
     unless `--insecure` says it means it (docs/security.md, fail closed)."""
-    auth = RunAuth.from_env(a.secret_file, getattr(a, "identity_file", None))
-    beyond = [e for e in getattr(a, "listen", None) or [] if not is_loopback(e)]
-    if beyond and not auth.enabled and not a.insecure:
+    auth = RunAuth.from_env(args.secret_file, getattr(args, "identity_file", None))
+    beyond = [e for e in getattr(args, "listen", None) or [] if not is_loopback(e)]
+    if beyond and not auth.enabled and not args.insecure:
         raise ConfigError(f"{role}: listening on {', '.join(beyond)} without a run secret would let any peer that "
                           f"reaches it forge messages: set ${ENV} or --secret-file (or --insecure if you mean it)")
     if not auth.enabled:
@@ -306,18 +306,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--ids", nargs="+", required=True, help="actor ids (and gateway client ids)")
     ap.add_argument("--gateway", action="store_true",
                     help="also DIR/qpu.secret: the QPU gateway's own secret, to give it instead of the run secret")
-    a = ap.parse_args(argv)
-    auth = RunAuth.from_env(a.secret_file)
-    out = Path(a.out)
+    args = ap.parse_args(argv)
+    auth = RunAuth.from_env(args.secret_file)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for ident in a.ids:
+    for ident in args.ids:
         if not ident or "/" in ident or ident.startswith("."):
             raise ConfigError(f"bad identity {ident!r}")
         write_private(out / f"{ident}.identity", (auth.identity_text(ident) + "\n").encode())
-    if a.gateway:
+    if args.gateway:
         write_private(out / "qpu.secret", (auth.service_text(QPU) + "\n").encode())
-    print(f"wrote {len(a.ids)} identity files in {out} (each for its role alone)"
-          + (" and qpu.secret (the gateway's, as its --secret-file)" if a.gateway else ""))
+    print(f"wrote {len(args.ids)} identity files in {out} (each for its role alone)"
+          + (" and qpu.secret (the gateway's, as its --secret-file)" if args.gateway else ""))
     return 0
 
 

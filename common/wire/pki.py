@@ -118,10 +118,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--hosts", nargs="*", default=[], help="hosts added to every certificate (broader)")
     ap.add_argument("--ca-dir", help="folder for the CA's key, apart from --out (default: <out>-ca)")
     ap.add_argument("--days", type=int, default=365)
-    a = ap.parse_args(argv)
-    paths = make_pki(a.out, a.names, a.hosts, a.days, a.ca_dir)
+    args = ap.parse_args(argv)
+    paths = make_pki(args.out, args.names, args.hosts, args.days, args.ca_dir)
     print(f"CA {paths['ca']} (its key {paths['ca_key']}: keep it apart); certificates for "
-          f"{', '.join(parse_names(a.names))} in {a.out}")
+          f"{', '.join(parse_names(args.names))} in {args.out}")
     return 0
 
 

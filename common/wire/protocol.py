@@ -37,10 +37,10 @@ class Stream(IntEnum):
     ACTOR_DATA = 10  # an actor's batches: (actor, incarnation, seq)
     ACTOR_SAMPLE = 11  # an actor's sampling generator
     ACTOR_BASELINE_SAMPLE = 12  # retired: actors draw baseline episodes from BASELINE_SAMPLE (checkable)
-    TEST = 77  # benchmarks/quality.py's test instances
-    IMITATION = 78  # benchmarks/imitation_study.py's teacher instances
+    TEST = 77  # experiments/quality.py's test instances
+    IMITATION = 78  # experiments/imitation_study.py's teacher instances
     EVAL = 99  # launch.eval's random instances of a preset
-    COMPARE_VAL = 101  # launch.compare_heads' and launch.haul_study's common validation set
+    COMPARE_VAL = 101  # experiments.compare_heads' and experiments.haul_study's common validation set
 
 
 def ack_key(actor: str, incarnation: int) -> str:

@@ -141,14 +141,14 @@ def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--acl", default=None, metavar="JSON5", help="Zenoh access control (docs/zenoh/acl.json5)")
 
 
-def tls_from_args(a: argparse.Namespace) -> Tls | None:
-    given = [a.tls_ca, a.tls_cert, a.tls_key]
+def tls_from_args(args: argparse.Namespace) -> Tls | None:
+    given = [args.tls_ca, args.tls_cert, args.tls_key]
     if not any(given):
         return None
     if not all(given):
         raise ConfigError("mutual TLS needs all three of --tls-ca, --tls-cert and --tls-key")
-    return Tls(a.tls_ca, a.tls_cert, a.tls_key).check()
+    return Tls(args.tls_ca, args.tls_cert, args.tls_key).check()
 
 
-def session_from_args(a: argparse.Namespace) -> zenoh.Session:
-    return open_session(a.listen, a.connect, a.mode, a.zenoh_config, tls_from_args(a), a.acl)
+def session_from_args(args: argparse.Namespace) -> zenoh.Session:
+    return open_session(args.listen, args.connect, args.mode, args.zenoh_config, tls_from_args(args), args.acl)

@@ -178,8 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Write a learner key pair: DIR/learner.key (0600) and DIR/learner.pub."""
     ap = argparse.ArgumentParser(prog="python -m common.wire.signing", description=main.__doc__)
     ap.add_argument("out", help="folder for learner.key and learner.pub")
-    a = ap.parse_args(argv)
-    out = Path(a.out)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     signer = LearnerSigner.new()
     write_private(out / "learner.key", (signer.private_hex + "\n").encode())

@@ -12,7 +12,6 @@ import pytest
 
 from common.vrp.files import read_instance, read_solution
 from common.vrp.solution import routes_to_actions
-from evaluation.routes import sol_path
 from learner.trainer import Trainer
 from tests.helpers import call_module, small_config
 from tests.helpers import run_module as run
@@ -221,32 +220,6 @@ def test_augmented_decoding_writes_valid_and_no_worse_routes(tmp_path: Path, che
     assert r.returncode == 2 and "greedy-aug:A (A in 1..8, or a multiple of 8 up to 256" in r.stderr
 
 
-def test_a_preset_across_sizes_is_drawn_at_every_size_alike() -> None:
-    """`--instances general-cvrp --num N`: the learner's validation mixture (generate_sets), each
-    instance a file-like instance of its own size; a one-size preset keeps its single draw."""
-    from common.config import load_config
-    from common.vrp import generate
-    from common.vrp.generate import generate_sets
-    from evaluation.instances import load_instances
-
-    got = load_instances("general-cvrp", None, 18, 0)[0]
-    assert [len(f.demand) - 1 for f in got] == [n for n in range(20, 101, 10) for _ in range(2)]
-    assert len({f.name for f in got}) == 18
-    sets = generate_sets(load_config("general-cvrp").problem, 18, _eval_seed(0))
-    assert all((f.coords == s.locs[i].double().numpy()).all()
-               for f, (s, i) in zip(got, [(s, i) for s in sets for i in range(s.batch_size)]))
-    fixed = load_instances("kool-cvrp20", None, 3, 0)[0]
-    ref = generate(load_config("kool-cvrp20").problem, 3, _eval_seed(0))
-    assert all((f.coords == ref.locs[i].double().numpy()).all() for i, f in enumerate(fixed))
-
-
-def _eval_seed(seed: int) -> int:
-    from common.vrp import stream_seed
-    from common.wire.protocol import Stream
-
-    return stream_seed(seed, Stream.EVAL)
-
-
 def _vrp(name: str, coords: list[tuple[float, float]], demand: list[int], capacity: int) -> str:
     nodes = "\n".join(f"{i + 1} {x} {y}" for i, (x, y) in enumerate(coords))
     dem = "\n".join(f"{i + 1} {d}" for i, d in enumerate(demand))
@@ -283,13 +256,3 @@ def test_a_folder_of_hostile_files_beside_good_ones(tmp_path: Path, checkpoint: 
         fi = read_instance(inst / f"{name}.vrp")
         routes, cost = read_solution(out / f"{name}.sol")
         assert fi.cost(routes_to_actions(routes)) == pytest.approx(cost)
-
-
-def test_sol_names_never_leave_the_output_folder(tmp_path: Path) -> None:
-    used: set[str] = set()
-    out = tmp_path / "out"
-    out.mkdir()
-    names = [sol_path(out, name, used).name
-             for name in ("../../x", "/etc/passwd", ".hidden", "a b\nc", "X-n101-k25", "X-n101-k25", "", "..", "é")]
-    assert names == ["_.._x.sol", "_etc_passwd.sol", "hidden.sol", "a_b_c.sol", "X-n101-k25.sol", "X-n101-k25-1.sol",
-                     "instance.sol", "instance-1.sol", "_.sol"]

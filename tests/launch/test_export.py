@@ -63,7 +63,7 @@ def test_export_refuses_bad_input(tmp_path: Path, checkpoint: Path) -> None:
 def test_the_cards_example_names_instances_of_the_models_problem(preset: str) -> None:
     from common.config import load_config
     from common.vrp.files import read_instance
-    from launch.export import example_instances
+    from evaluation.model_card import example_instances
 
     cfg = load_config(preset)
     example = example_instances(cfg)

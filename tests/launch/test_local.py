@@ -3,7 +3,6 @@ finishes the same budget with every epoch counted once."""
 
 from __future__ import annotations
 
-import json
 import re
 import signal
 import subprocess
@@ -13,8 +12,7 @@ from pathlib import Path
 import pytest
 
 from learner.checkpoint import latest_checkpoint, load_checkpoint
-from supervision.watch import ProgressPrinter
-from tests.helpers import ENV, ROOT, SMALL, Clock, metrics, wait_for
+from tests.helpers import ENV, ROOT, SMALL, metrics, wait_for
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -39,26 +37,3 @@ def test_a_signal_stops_a_serial_run_with_a_checkpoint_and_resume_finishes_it(tm
     final = load_checkpoint(latest_checkpoint(run / "checkpoints"))
     assert final["version"] == 80 and final["epoch"] == 2
     assert [int(row["epoch"]) for row in metrics(run)] == [0, 1]
-
-
-def test_printer_prints_phase_changes_and_survives_bad_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    clock = Clock()
-    monkeypatch.setattr("supervision.watch.time.monotonic", clock)
-    path = tmp_path / "progress.json"
-    pp = ProgressPrinter(path, every=10.0)
-    assert pp.poll() is None  # no file yet
-    for text in ("{", "[]", json.dumps({"phase": "training", "epoch": 0})):
-        path.write_text(text)
-        assert pp.poll() is None
-    path.write_text(json.dumps({"phase": "training", "epoch": 0, "batches_done": 5, "batches": 10}))
-    assert pp.poll() == "epoch 0: 5/10 batches, about ? left in the epoch"
-    path.write_text(json.dumps({"phase": "training", "epoch": 0, "batches_done": 6, "batches": 10}))
-    assert pp.poll() is None  # the same phase within 10 s
-    clock.t += 11
-    assert pp.poll() is not None
-    clock.t += 11
-    assert pp.poll() is None  # nothing new
-    path.write_text(json.dumps({"phase": "epoch end", "epoch": 0}))
-    assert pp.poll() is not None  # a phase change prints at once
-    assert capsys.readouterr().out.count("\n") == 3

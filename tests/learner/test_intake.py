@@ -700,9 +700,9 @@ def test_acks_stay_bounded_over_5000_actor_incarnations() -> None:
 def test_each_actor_id_gets_its_credit_and_its_turn() -> None:
     """The Zenoh callback screens (size, tag, replays) and queues per actor id at most `credit`
     deep; the loop serves the ids in turn, so a flood from a0 takes a0's credit and nothing more."""
-    from learner.distributed import ZenohSource
+    from learner.distributed import SourceOptions, ZenohSource
 
-    src = ZenohSource(CFG, None, RUN, AUTH, lambda what: None, credit=2)  # type: ignore[arg-type]
+    src = ZenohSource(CFG, None, RUN, AUTH, lambda what: None, SourceOptions(credit=2))  # type: ignore[arg-type]
     k0, k1 = keys.rollouts(RUN, "a0"), keys.rollouts(RUN, "a1")
     flood = [A0.seal(k0, replace(_GENUINE, seq=i).encode()) for i in range(6)]
     for p in flood:

@@ -402,7 +402,7 @@ def test_hardware_episode_call_counts(tmp_path) -> None:
     Y setting skipped), factorized 24 calls (two rounds per call)."""
     import json
 
-    from launch.hardware_episode import main
+    from experiments.hardware_episode import main
 
     assert main(["--train-epochs", "1", "--runs-dir", str(tmp_path), "--shots", "200", "--json",
                  str(tmp_path / "ep.json")]) == 0

@@ -128,7 +128,7 @@ def test_eval_with_dedicated_trips_writes_valid_solutions(tmp_path: Path) -> Non
 def test_haul_study_runs_both_variants_on_one_stream(tmp_path: Path) -> None:
     import csv
 
-    from launch.haul_study import main
+    from experiments.haul_study import main
 
     args = ["--seeds", "1", "--epochs", "2", "--batches", "2", "--batch-size", "8", "--val-size", "24",
             "--max-haul-km", "250", "--runs-dir", str(tmp_path), "--run-id", "h", "--threads", "1",

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from common.errors import InstanceError
 from common.model.policy import AttentionModel
 from common.vrp.files import MAX_NODES, read_instance
-from evaluation.routes import evaluate
+from evaluation.routes import EvalOptions, evaluate
 from tests.helpers import call_module, small_config
 
 
@@ -115,7 +115,7 @@ def test_fuzzed_files_are_refused_or_solved_with_a_valid_sol(tmp_path: Path, pol
         return
     event(f"solved {kind}")
     out = tmp_path / "out"
-    rows = evaluate(policy, [fi], "greedy", 1, out, "none", 0.0)
+    rows = evaluate(policy, [fi], out, EvalOptions(reference="none"))
     assert math.isfinite(rows[0].cost)
     # the independent check: every customer with demand in the text is served, loads within capacity
     demand, cap = raw_numbers(text, "DEMAND_SECTION"), float(capacity)

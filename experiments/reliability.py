@@ -1,6 +1,6 @@
 """Reliability figures: real runs (launch.local, Zenoh on 127.0.0.1) under repeated faults.
 
-    python -m benchmarks.reliability [--kills 6] [--out runs/reliability]
+    python -m experiments.reliability [--kills 6] [--out runs/reliability]
 
 1. actor kill -9, repeatedly: 2 actors, one of them SIGKILLed every few seconds; afterwards every
    actor incarnation's sequence numbers must have arrived without a gap (nothing lost in transit)
@@ -154,14 +154,14 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--kills", type=int, default=6)
     ap.add_argument("--out", default="runs/reliability")
-    a = ap.parse_args(argv)
-    out = Path(a.out).resolve()
+    args = ap.parse_args(argv)
+    out = Path(args.out).resolve()
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"{out} is not empty: pass another --out")
     out.mkdir(parents=True, exist_ok=True)
     print(describe())
     res = {}
-    for name, f in (("actor_kills", lambda: actor_kills(out, a.kills)), ("learner_kill", lambda: learner_kill(out)),
+    for name, f in (("actor_kills", lambda: actor_kills(out, args.kills)), ("learner_kill", lambda: learner_kill(out)),
                     ("gateway_kill", lambda: gateway_kill(out)), ("disk_full", lambda: disk_full(out))):
         t0 = time.perf_counter()
         res[name] = f()

@@ -1,4 +1,4 @@
-"""launch.compare_heads: a study in parts (--resume), runs in parallel (--jobs), and its report."""
+"""experiments.compare_heads: a study in parts (--resume), runs in parallel (--jobs), and its report."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from scipy import stats
 
 from common.errors import ConfigError
+from experiments.compare_heads import main
 from experiments.report import report, two_samples, verdict, write_docs
-from launch.compare_heads import main
 
 TINY = ["--seeds", "2", "--batches", "2", "--batch-size", "8", "--val-size", "16",
         "--set", "train.ttest_size=16", "--set", "model.embed_dim=16", "--set", "model.ff_hidden=16",
@@ -194,7 +194,7 @@ def test_sigterm_checkpoints_every_run_in_progress_and_leaves_no_worker(tmp_path
 
     args = [*TINY, "--batches", "400", "--epochs", "3", "--runs-dir", str(tmp_path), "--run-id", "term",
             "--jobs", "2", "--threads", "2"]
-    p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, "-m", "experiments.compare_heads", *args], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True, env=ENV)
     runs = [tmp_path / "term" / f"{kind}-s0" for kind in ("quantum", "classical")]
     deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion
@@ -250,7 +250,7 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
             "--jobs", "2", "--threads", "2"]
     err = tmp_path / "study.err"
     with err.open("w") as f:
-        p = subprocess.Popen([sys.executable, "-m", "launch.compare_heads", *args], stdout=subprocess.DEVNULL,
+        p = subprocess.Popen([sys.executable, "-m", "experiments.compare_heads", *args], stdout=subprocess.DEVNULL,
                              stderr=f, env=ENV)
     runs = [tmp_path / "kill" / f"{kind}-s0" for kind in ("quantum", "classical")]
     deadline = time.monotonic() + 300  # a bound against hangs, not a timing assertion

@@ -1,11 +1,11 @@
 """Route cost against shots and against noise, with the encoder's quantum heads on the QPU gateway.
 
-    python -m launch.qpu_study [--instances 6] [--shots 50 100 200 500 1000 2000 5000]
+    python -m experiments.qpu_study [--instances 6] [--shots 50 100 200 500 1000 2000 5000]
                                [--noise 0 0.005 0.01 0.02 0.05] [--layout factorized] [--out runs/qpu-study]
-    python -m launch.qpu_study --chip-study [--instances 6] [--noise-shots 500]
+    python -m experiments.qpu_study --chip-study [--instances 6] [--noise-shots 500]
 
 A fixed set of 5-node SDVRP instances (the paper distribution with 4 suppliers) and one
-`paper`-style model (from --checkpoint, or trained here briefly as in launch.hardware_episode).
+`paper`-style model (from --checkpoint, or trained here briefly as in experiments.hardware_episode).
 Each configuration decodes every instance greedily with its heads evaluated by an in-process
 gateway on Aspen-8 (sampled backend): first with noiseless sampling at each shot count, then at
 `--noise-shots` shots with depolarising error p per two-qubit gate and readout error p (both
@@ -60,11 +60,11 @@ def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, ro
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from launch.hardware_episode import get_policy
+    from experiments.hardware_episode import get_policy
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.topology import load_chip
 
-    ap = argparse.ArgumentParser(prog="python -m launch.qpu_study", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.qpu_study", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--train-epochs", type=int, default=3)
     ap.add_argument("--instances", type=int, default=6)
@@ -78,40 +78,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--chip-study", action="store_true",
                     help="instead: Aspen-8's calibrated noise, line6 against factorized, with and without readout "
                          "mitigation, packing by count against by fidelity (chip_study.csv)")
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     set_threads(2)
-    torch.manual_seed(a.seed)
-    out = Path(a.out)
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    policy, origin = get_policy(a, out / "model")
+    policy, origin = get_policy(args, out / "model")
     policy.eval()
-    inst = generate(load_config("paper", overrides=["problem.num_customers=4"]).problem, a.instances, 777)
+    inst = generate(load_config("paper", overrides=["problem.num_customers=4"]).problem, args.instances, 777)
     with torch.no_grad():
         exact = policy.decode(inst, "greedy")
     chip = load_chip("aspen-8")
-    if a.chip_study:
-        return chip_study(policy, inst, exact, chip, a, out, origin)
-    rounds = 2 if a.layout == "factorized" else 1
+    if args.chip_study:
+        return chip_study(policy, inst, exact, chip, args, out, origin)
+    rounds = 2 if args.layout == "factorized" else 1
     rows = []
-    configs = [("shots", s, 0.0) for s in a.shots] + [("noise", a.noise_shots, p) for p in a.noise]
-    print(f"model: {origin}; {a.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}")
+    configs = [("shots", s, 0.0) for s in args.shots] + [("noise", args.noise_shots, p) for p in args.noise]
+    print(f"model: {origin}; {args.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}")
     for study, shots, p in configs:
-        backend = make_backend("sampled", Noise(p01=p, p10=p, depolarizing=p), seed=a.seed)
+        backend = make_backend("sampled", Noise(p01=p, p10=p, depolarizing=p), seed=args.seed)
         t0 = time.perf_counter()
-        hw, calls = decode_with_gateway(policy, inst, chip, backend, a.layout, shots, rounds)
+        hw, calls = decode_with_gateway(policy, inst, chip, backend, args.layout, shots, rounds)
         same = same_routes(hw, exact)
         row = {"study": study, "shots": shots, "noise": p, "mean_cost": float(hw.cost.mean()),
                "exact_cost": float(exact.cost.mean()),
-               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / a.instances,
+               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / args.instances,
                "calls": calls, "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(f"{study:5s} shots {shots:5d} noise {p:.3f}: cost {row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), "
-              f"{same}/{a.instances} routes as exact, {calls} calls, {row['wall_s']:.0f} s", flush=True)
+              f"{same}/{args.instances} routes as exact, {calls} calls, {row['wall_s']:.0f} s", flush=True)
     with (out / "study.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    plot(rows, out / "study.png", a)
+    plot(rows, out / "study.png", args)
     print(f"wrote {out / 'study.csv'} and {out / 'study.png'}")
     return 0
 
@@ -128,32 +128,32 @@ def same_routes(hw, exact) -> int:  # Rollouts
     return sum(route(hw.actions[i]) == route(exact.actions[i]) for i in range(exact.actions.shape[0]))
 
 
-def chip_study(policy, inst, exact, chip, a: argparse.Namespace, out: Path, origin: str) -> int:
+def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, origin: str) -> int:
     """Route agreement and cost gap under the chip's calibrated noise (qpu_gateway/fidelity.py)."""
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
 
     rows = []
-    print(f"model: {origin}; {a.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}; "
-          f"{chip.describe()}; {a.noise_shots} shots")
+    print(f"model: {origin}; {args.instances} instances; exact heads' mean cost {float(exact.cost.mean()):.4f}; "
+          f"{chip.describe()}; {args.noise_shots} shots")
     configs = [(layout, noise, mitigate, objective) for layout in ("line6", "factorized")
                for noise, mitigate, objective in (("none", False, "count"), *(("chip", m, o) for m in (False, True)
                                                                              for o in ("count", "fidelity")))]
     for layout, noise, mitigate, objective in configs:
-        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip"), seed=a.seed)
+        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip"), seed=args.seed)
         correction = calibrate_readout(backend, chip, 20000) if mitigate else None
         t0 = time.perf_counter()
-        hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, a.noise_shots,
+        hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, args.noise_shots,
                                         2 if layout == "factorized" else 1, correction, objective)
         same = same_routes(hw, exact)
         row = {"layout": layout, "noise": noise, "mitigated": mitigate, "objective": objective,
-               "shots": a.noise_shots,
+               "shots": args.noise_shots,
                "mean_cost": float(hw.cost.mean()), "exact_cost": float(exact.cost.mean()),
-               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / a.instances,
+               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / args.instances,
                "calls": calls, "wall_s": time.perf_counter() - t0}
         rows.append(row)
         print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: cost "
-              f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{a.instances} routes as exact, "
+              f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} routes as exact, "
               f"{calls} calls, {row['wall_s']:.1f} s", flush=True)
     with (out / "chip_study.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -163,7 +163,7 @@ def chip_study(policy, inst, exact, chip, a: argparse.Namespace, out: Path, orig
     return 0
 
 
-def plot(rows: list[dict], path: Path, a: argparse.Namespace) -> None:
+def plot(rows: list[dict], path: Path, args: argparse.Namespace) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -178,13 +178,13 @@ def plot(rows: list[dict], path: Path, a: argparse.Namespace) -> None:
                  label="routes equal to exact (%)")
         ax2.set_ylim(0, 105)
         ax.set_xlabel("shots per circuit" if study == "shots" else
-                      f"depolarising and readout error p ({a.noise_shots} shots)")
+                      f"depolarising and readout error p ({args.noise_shots} shots)")
         if study == "shots":
             ax.set_xscale("log")
         ax.set_ylabel("mean cost gap (%)")
         ax2.set_ylabel("routes equal to the exact heads' (%)")
         ax.grid(alpha=0.3)
-    axes[0].set_title(f"{a.layout} heads on Aspen-8, noiseless sampling")
+    axes[0].set_title(f"{args.layout} heads on Aspen-8, noiseless sampling")
     axes[1].set_title("noise")
     fig.tight_layout()
     fig.savefig(path)

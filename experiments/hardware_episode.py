@@ -1,6 +1,6 @@
 """The paper's hardware experiment: one 5-node SDVRP episode with the encoder's quantum heads on a chip.
 
-    python -m launch.hardware_episode [--checkpoint RUN_OR_CKPT] [--layout line6 factorized]
+    python -m experiments.hardware_episode [--checkpoint RUN_OR_CKPT] [--layout line6 factorized]
                                       [--backend sampled|pyquil|exact] [--shots 500] [--chip aspen-8]
                                       [--noise chip] [--mitigate-readout] [--objective count|fidelity]
 
@@ -35,7 +35,7 @@ from common.vrp.solution import actions_to_routes
 from common.wire.protocol import LAYOUTS
 from common.wire.session import free_port, open_session
 
-log = logging.getLogger("launch.hardware_episode")
+log = logging.getLogger("experiments.hardware_episode")
 
 LOCS = [[0.5, 0.5], [0.1, 0.2], [0.9, 0.3], [0.8, 0.85], [0.2, 0.8]]
 DEMAND = [0, 6, 5, 4, 3]  # tenths of the capacity (10 units): 1.8 trucks in total
@@ -46,27 +46,28 @@ def episode_instance() -> Instances:
     return Instances(torch.tensor([LOCS]), torch.tensor([DEMAND], dtype=torch.float32), torch.tensor([10.0]), True)
 
 
-def get_policy(a: argparse.Namespace, run_dir: Path) -> tuple[AttentionModel, str]:
+def get_policy(args: argparse.Namespace, run_dir: Path) -> tuple[AttentionModel, str]:
     """(policy, where it came from): a checkpoint's, or a small `paper` model trained here."""
     from learner.checkpoint import policy_from_checkpoint
     from learner.trainer import Trainer
 
-    if a.checkpoint:
-        policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+    if args.checkpoint:
+        policy, cfg, _ = policy_from_checkpoint(args.checkpoint)
         if cfg.model.quantum_heads == 0:
-            raise ConfigError(f"{a.checkpoint} has no quantum encoder heads")
-        return policy, f"checkpoint {a.checkpoint}"
-    cfg = load_config("paper", overrides=["problem.num_customers=4", f"train.epochs={a.train_epochs}",
+            raise ConfigError(f"{args.checkpoint} has no quantum encoder heads")
+        return policy, f"checkpoint {args.checkpoint}"
+    cfg = load_config("paper", overrides=["problem.num_customers=4", f"train.epochs={args.train_epochs}",
                                           "train.batches_per_epoch=25", "train.val_size=256", "train.ttest_size=512"])
     t = Trainer(cfg, run_dir, progress=False)
     rows = t.run()
     t.core.policy.eval()
-    return t.core.policy, (f"a `paper` model trained here for {a.train_epochs} epochs x 25 batches x 128 on 4-supplier "
+    return t.core.policy, (f"a `paper` model trained here for {args.train_epochs} epochs x 25 batches x 128 on "
+                           f"4-supplier "
                       f"instances (val cost {rows[-1]['val_cost']:.3f})")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m launch.hardware_episode", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.hardware_episode", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--layout", nargs="+", default=["line6", "factorized"], choices=LAYOUTS)
     ap.add_argument("--backend", default="sampled", choices=("exact", "sampled", "pyquil"))
@@ -94,17 +95,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     from qpu_gateway.service import GatewayServer
     from qpu_gateway.topology import load_chip
 
-    a = build_parser().parse_args(argv)
-    if a.shots < 1 and a.backend != "exact":
+    args = build_parser().parse_args(argv)
+    if args.shots < 1 and args.backend != "exact":
         raise ConfigError("--shots must be >= 1")
-    if (a.noise == "chip" or a.mitigate_readout) and a.backend != "sampled":
+    if (args.noise == "chip" or args.mitigate_readout) and args.backend != "sampled":
         raise ConfigError("--noise chip and --mitigate-readout are for the sampled backend")
     set_threads(2)
-    torch.manual_seed(a.seed)
-    chip = load_chip(a.chip)
-    if a.noise == "chip" and not chip.calibrated:
+    torch.manual_seed(args.seed)
+    chip = load_chip(args.chip)
+    if args.noise == "chip" and not chip.calibrated:
         raise ConfigError(f"--noise chip: {chip.name} carries no calibration")
-    policy, origin = get_policy(a, Path(a.runs_dir) / f"hardware-{time.strftime('%Y%m%d-%H%M%S')}")
+    policy, origin = get_policy(args, Path(args.runs_dir) / f"hardware-{time.strftime('%Y%m%d-%H%M%S')}")
     policy.eval()
     inst = episode_instance()
     with torch.no_grad():
@@ -119,14 +120,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     layers, heads, orientation = len(qheads), qheads[0].num_heads, qheads[0].orientation
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    shots = 0 if a.backend == "exact" else a.shots
+    shots = 0 if args.backend == "exact" else args.shots
     figures: dict[str, dict] = {}
-    for layout in a.layout:
-        rounds = a.rounds or ROUNDS[layout]
-        backend = make_backend(a.backend, Noise(symmetrize=a.mitigate_readout, chip=a.noise == "chip"), seed=a.seed,
-                               target=a.target)
-        correction = calibrate_readout(backend, chip, 20000) if a.mitigate_readout else None
-        gw = Gateway(chip, backend, GatewayOptions(window_ms=2.0, rounds=rounds, objective=a.objective), correction)
+    for layout in args.layout:
+        rounds = args.rounds or ROUNDS[layout]
+        backend = make_backend(args.backend, Noise(symmetrize=args.mitigate_readout, chip=args.noise == "chip"),
+                               seed=args.seed,
+                               target=args.target)
+        correction = calibrate_readout(backend, chip, 20000) if args.mitigate_readout else None
+        gw = Gateway(chip, backend, GatewayOptions(window_ms=2.0, rounds=rounds, objective=args.objective), correction)
         with open_session(listen=[endpoint]) as gs, open_session(connect=[endpoint]) as cs:
             worker = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hardware"), daemon=True)
             worker.start()
@@ -162,11 +164,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         figures[layout] = {"pair_circuits": pair_circuits, "state_circuits": layers * heads * n * 2,
                            "settings": settings, "circuit_runs": runs, "calls": calls, "rounds": rounds,
                            "placements_per_call": gw.packing(layout).count, "route": route,
-                           "cost": float(hw.cost[0]), "exact_cost": float(exact.cost[0]), "noise": a.noise,
-                           "mitigated": a.mitigate_readout, "objective": a.objective,
+                           "cost": float(hw.cost[0]), "exact_cost": float(exact.cost[0]), "noise": args.noise,
+                           "mitigated": args.mitigate_readout, "objective": args.objective,
                            "equals_exact_route": route == exact_route, "wall_s": wall}
-    if a.json:
-        Path(a.json).write_text(json.dumps(figures, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=1))
     return 0
 
 

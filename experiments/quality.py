@@ -1,6 +1,6 @@
 """Route quality against Kool et al.'s published CVRP20 / SDVRP20 numbers and against PyVRP.
 
-    python -m benchmarks.quality [--cvrp RUN] [--sdvrp RUN] [--epochs 8 --batches 80]
+    python -m experiments.quality [--cvrp RUN] [--sdvrp RUN] [--epochs 8 --batches 80]
                                  [--test-size 10000] [--samples 1280 --sample-size 100]
                                  [--pyvrp 100 --pyvrp-time 1] [--compile]
 
@@ -136,20 +136,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/quality")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--compile", action="store_true", help="train.compile_decoder for training and decoding")
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
-    if min(a.test_size, a.samples, a.sample_size) < 1 or a.pyvrp < 0:
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
+    if min(args.test_size, args.samples, args.sample_size) < 1 or args.pyvrp < 0:
         raise SystemExit("--test-size, --samples and --sample-size must be >= 1, --pyvrp >= 0")
     results = {}
-    for kind in a.problems.split(","):
+    for kind in args.problems.split(","):
         if kind not in PUBLISHED:
             raise SystemExit(f"--problems: unknown {kind!r} (cvrp, sdvrp)")
-        given = getattr(a, kind)
-        lr = DEFAULT_LR[kind] if a.lr is None else a.lr
-        run = Path(given) if given else train(kind, a.epochs, a.batches, lr, Path(a.runs_dir), a.compile)
-        results[kind] = measure(kind, run, a.test_size, a.samples, a.sample_size, a.pyvrp, a.pyvrp_time, a.compile)
+        given = getattr(args, kind)
+        lr = DEFAULT_LR[kind] if args.lr is None else args.lr
+        run = Path(given) if given else train(kind, args.epochs, args.batches, lr, Path(args.runs_dir), args.compile)
+        results[kind] = measure(kind, run, args.test_size, args.samples, args.sample_size, args.pyvrp,
+                                args.pyvrp_time, args.compile)
         report(kind, results[kind])
-    out = Path(a.out)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"torch": torch.__version__, "threads": torch.get_num_threads(), **dataclasses.asdict(
         load_config("kool-cvrp20").problem)}

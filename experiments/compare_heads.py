@@ -1,6 +1,6 @@
 """The paper's comparison: quantum-head against classical-head encoders on the same data and budget.
 
-    python -m launch.compare_heads --preset paper --seeds 4 --epochs E [--batches B] [--set ...]
+    python -m experiments.compare_heads --preset paper --seeds 4 --epochs E [--batches B] [--set ...]
         [--jobs J] [--run-id ID [--resume]]
 
 Trains `--seeds` runs with the preset's quantum encoder heads and as many with its classical
@@ -47,9 +47,9 @@ from experiments.report import (
 log = logging.getLogger(__name__)
 
 
-def build_parser(prog: str = "python -m launch.compare_heads", description: str = __doc__.split("\n\n")[0],
+def build_parser(prog: str = "python -m experiments.compare_heads", description: str = __doc__.split("\n\n")[0],
                  preset: str = "paper", seeds: int = 4) -> argparse.ArgumentParser:
-    """The options every multi-run study shares (this one and launch.haul_study)."""
+    """The options every multi-run study shares (this one and experiments.haul_study)."""
     ap = argparse.ArgumentParser(prog=prog, description=description)
     ap.add_argument("--preset", default=preset)
     ap.add_argument("--seeds", type=int, default=seeds)
@@ -71,28 +71,28 @@ def build_parser(prog: str = "python -m launch.compare_heads", description: str 
 
 def study_args(ap: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
     """Parsed options (checked, threads set) and the config overrides they amount to."""
-    a = ap.parse_args(argv)
-    if a.seeds < 1:
+    args = ap.parse_args(argv)
+    if args.seeds < 1:
         raise ConfigError("--seeds must be >= 1")
-    if a.val_size < 1:
+    if args.val_size < 1:
         raise ConfigError("--val-size must be >= 1")
-    if a.jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {a.jobs}")
-    if a.resume and not a.run_id:
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.resume and not args.run_id:
         raise ConfigError("--resume needs the --run-id of the study to continue")
-    set_threads(a.threads)
-    overrides = list(a.overrides)
-    for flag, key in ((a.epochs, "train.epochs"), (a.batches, "train.batches_per_epoch"),
-                      (a.batch_size, "train.batch_size")):
+    set_threads(args.threads)
+    overrides = list(args.overrides)
+    for flag, key in ((args.epochs, "train.epochs"), (args.batches, "train.batches_per_epoch"),
+                      (args.batch_size, "train.batch_size")):
         if flag is not None:
             overrides.append(f"{key}={flag}")
-    return a, overrides
+    return args, overrides
 
 
-def study_folder(a: argparse.Namespace, prefix: str, csv_name: str) -> Path:
+def study_folder(args: argparse.Namespace, prefix: str, csv_name: str) -> Path:
     """The study's folder: a new one, or with --resume the existing one."""
-    out = Path(a.runs_dir) / (a.run_id or f"{prefix}-{a.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if a.resume:
+    out = Path(args.runs_dir) / (args.run_id or f"{prefix}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if args.resume:
         if not out.is_dir():
             raise ConfigError(f"no study to resume at {out}")
     elif (out / csv_name).exists() or any(out.glob("*/checkpoints")):
@@ -107,30 +107,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--docs", type=Path, default=None,
                     help="also write compare_heads.csv (kind, seed, epoch, val_cost, baseline_updates) "
                          "and compare_heads.png into this folder")
-    a, overrides = study_args(ap, argv)
-    if not 0 < a.margin < 100:
-        raise ConfigError(f"--margin must be a percentage in (0, 100), got {a.margin}")
-    out = study_folder(a, "compare", "compare.csv")
-    print(f"comparison folder: {out}" + (" (resumed)" if a.resume else ""), flush=True)
+    args, overrides = study_args(ap, argv)
+    if not 0 < args.margin < 100:
+        raise ConfigError(f"--margin must be a percentage in (0, 100), got {args.margin}")
+    out = study_folder(args, "compare", "compare.csv")
+    print(f"comparison folder: {out}" + (" (resumed)" if args.resume else ""), flush=True)
     t0 = time.perf_counter()
     interrupt_on_sigterm()
     try:
-        rows = run_comparison(a.preset, a.seeds, overrides, out, a.val_size, a.progress, a.jobs, a.threads)
+        rows = run_comparison(args.preset, args.seeds, overrides, out, args.val_size, args.progress, args.jobs,
+                              args.threads)
     except KeyboardInterrupt:
-        print(f"stopped; every run checkpointed. Continue with: python -m launch.compare_heads --resume "
-              f"--run-id {out.name} --runs-dir {a.runs_dir} (and the same options)")
+        print(f"stopped; every run checkpointed. Continue with: python -m experiments.compare_heads --resume "
+              f"--run-id {out.name} --runs-dir {args.runs_dir} (and the same options)")
         return 0
-    title = f"{a.preset}: quantum vs classical encoder heads, {a.seeds} seeds"
+    title = f"{args.preset}: quantum vs classical encoder heads, {args.seeds} seeds"
     plot(rows, out / "compare.png", title)
-    if a.docs is not None:
-        write_docs(rows, a.docs, title)
+    if args.docs is not None:
+        write_docs(rows, args.docs, title)
     summary = summarize(rows)
     last = max(summary["quantum"])
     for kind in KINDS:
         m, s = summary[kind][last]
         m0, _ = summary[kind][-1]
         print(f"{kind:9s}: val cost {m0:.4f} untrained -> {m:.4f} ± {s:.4f} after {last + 1} epochs")
-    rep = report(rows, margin_pct=a.margin)
+    rep = report(rows, margin_pct=args.margin)
     (out / "summary.json").write_text(json.dumps(rep, indent=1))
     for kind in KINDS:
         print(f"{kind:9s}: final {', '.join(f'{v:.4f}' for v in rep[kind]['final_val_cost'])}; "
@@ -140,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"quantum - classical: {rep['difference']:+.4f} (95 % CI {lo:+.4f} .. {hi:+.4f}); "
               f"Welch p = {rep['welch_p']:.3f}, Mann-Whitney p = {rep['mann_whitney_p']:.3f}")
     claim = rep["claim"]
-    print(f"claim \"{claim['statement']}\" at a {a.margin:g} % margin ({claim['margin']:.4f}): final cost "
+    print(f"claim \"{claim['statement']}\" at a {args.margin:g} % margin ({claim['margin']:.4f}): final cost "
           f"{claim['final']}, curve mean {claim['speed']}; overall {claim['overall']}")
     print(f"wrote {out / 'compare.csv'}, {out / 'compare.png'} and {out / 'summary.json'} "
           f"in {time.perf_counter() - t0:.0f} s")

@@ -1,12 +1,8 @@
-"""benchmarks/suite.py's table: which target each decode is held to, and the vehicle counts."""
+"""experiments/suite.py's table: which target each decode is held to, and the vehicle counts."""
 
 from __future__ import annotations
 
-from tests.helpers import load_benchmark
-
-
-def load_suite():
-    return load_benchmark("suite")
+from experiments import suite
 
 
 def row(s: str, decode: str, gap: float, routes: int, ref: str = "", fleet: str = "") -> dict[str, str]:
@@ -16,7 +12,6 @@ def row(s: str, decode: str, gap: float, routes: int, ref: str = "", fleet: str 
 
 def test_polished_figures_meet_the_polish_target_not_the_augmented_one() -> None:
     """X's polished figure is held to 3 % (not the augmented greedy's 12 %); A's polished has no target."""
-    suite = load_suite()
     pol = "greedy-aug:8 + pyvrp:1 polish"
     assert [suite.target_kind(d) for d in ("greedy", "greedy-aug:8", pol, "sample:128", "greedy-aug:64",
                                            "multistart-aug:8")] == \
@@ -35,7 +30,6 @@ def test_polished_figures_meet_the_polish_target_not_the_augmented_one() -> None
 
 def test_bad_decode_counts_are_refused_in_one_line(capsys) -> None:
     """A rotation count outside 2..32 (or 0) is refused before anything runs."""
-    suite = load_suite()
     for bad in ("1", "33", "-2"):
         assert suite.main(["--checkpoint", "none", "--suite", "cvrplib", "--rotations", bad]) == 2
         err = capsys.readouterr().err
@@ -45,7 +39,6 @@ def test_bad_decode_counts_are_refused_in_one_line(capsys) -> None:
 def test_gaps_by_route_length_bin_by_the_reference_customers_per_route(tmp_path, capsys) -> None:
     """Instances fall in the bin of n / reference routes ([low, high)); each cell is the mean gap of
     its decode there; rows without reference routes are left out; --from-csv prints the same."""
-    suite = load_suite()
 
     def r(inst: str, n: int, ref: int | str, decode: str, gap: float) -> dict[str, str]:
         return {**row("X", decode, gap, 1, ref=str(ref)), "instance": inst, "n": str(n)}

@@ -1,28 +1,28 @@
 """Issue 18's figures: a model on a standard suite, per set, with every decode the issue asks for.
 
-    python -m benchmarks.suite --checkpoint pretrained/general-cvrp --suite cvrplib
-    python -m benchmarks.suite --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
+    python -m experiments.suite --checkpoint pretrained/general-cvrp --suite cvrplib
+    python -m experiments.suite --checkpoint pretrained/kool-sdvrp20 --suite dimacs-sdvrp --csv docs/F.csv
                                [--sets A,X] [--limit 5] [--samples 128] [--aug 8] [--polish 1]
                                [--multistart 8] [--rotations 8] [--fleet file|none]
-    python -m benchmarks.suite --from-csv docs/suite_cvrplib_general.csv   (the tables again, nothing run)
+    python -m experiments.suite --from-csv docs/suite_cvrplib_general.csv   (the tables again, nothing run)
 
-Runs `launch.eval` on the suite five times, one instance at a time: `greedy`, `greedy-aug:A`
-with `--polish pyvrp:S` (the polish starts from the augmented greedy routes and is reported apart
-from them), `sample:K` (best of K), `multistart-aug:M` (POMO's inference: on each of M
-symmetries a greedy route from every customer as the first stop) and `greedy-aug:8R` (the 8
-symmetries under each of R rotations, `Instances.augment`; `--rotations R`, 8 by default:
-greedy-aug:64). The last two are not the best-of-8 augmented greedy that issue 18's targets
-name, so they are held to none of them. Gaps are to the suite's reference values (CVRPLIB: the
-shipped `.sol` files re-costed by the validator; DIMACS SDVRP: `bks.csv`'s best DIMACS-2022 values,
-upper bounds). Prints, per set, the mean gap and the mean time per instance of each decode, checks
-issue 18's targets where they apply (X: augmented greedy <= 12 %, polished <= 3 %; A, B, E, P:
-augmented greedy <= 8 %) and writes every instance's rows to `--csv`
-(suite, set, decode, instance, n, cost, reference, reference_source, gap_pct, time_s, routes,
-reference_routes, fleet). A second table splits the gaps by the reference solution's customers
-per route (n / its routes; CVRPLIB only, DIMACS's references state no routes): where a model's
-gap comes from.
+Evaluates the model on the suite five times (evaluation/routes.py, as `launch.eval` does), one
+instance at a time: `greedy`, `greedy-aug:A` with `--polish pyvrp:S` (the polish starts from the
+augmented greedy routes and is reported apart from them), `sample:K` (best of K),
+`multistart-aug:M` (POMO's inference: on each of M symmetries a greedy route from every customer as
+the first stop) and `greedy-aug:8R` (the 8 symmetries under each of R rotations,
+`Instances.augment`; `--rotations R`, 8 by default: greedy-aug:64). The last two are not the
+best-of-8 augmented greedy that issue 18's targets name, so they are held to none of them. Gaps are
+to the suite's reference values (CVRPLIB: the shipped `.sol` files re-costed by the validator;
+DIMACS SDVRP: `bks.csv`'s best DIMACS-2022 values, upper bounds). Prints, per set, the mean gap and
+the mean time per instance of each decode, checks issue 18's targets where they apply (X: augmented
+greedy <= 12 %, polished <= 3 %; A, B, E, P: augmented greedy <= 8 %) and writes every instance's
+rows to `--csv` (suite, set, decode, instance, n, cost, reference, reference_source, gap_pct,
+time_s, routes, reference_routes, fleet). A second table splits the gaps by the reference
+solution's customers per route (n / its routes; CVRPLIB only, DIMACS's references state no routes):
+where a model's gap comes from.
 
-`--fleet` goes to `launch.eval`: `file` (the default) bounds the vehicles by what each file states
+`--fleet` is `launch.eval`'s: `file` (the default) bounds the vehicles by what each file states
 (A, B, E, P: the k of the name, as their reference solutions use; X, XML100 and DIMACS state none),
 `none` leaves the fleet unbounded, the convention of the learned-routing literature's CVRPLIB
 figures (Kool et al., POMO), which issue 18's targets were set against.
@@ -37,20 +37,36 @@ import sys
 from pathlib import Path
 
 from common.machine import describe
+from common.model.decoding import get_decoding
+from common.threads import set_threads
 from common.vrp.env import MAX_ROTATIONS
+from evaluation.instances import DATA, load_suite, parse_fleet
+from evaluation.routes import EvalOptions, evaluate_suite, run_record
 
 TARGETS = {"X": {"greedy-aug": 12.0, "polished": 3.0}, **{s: {"greedy-aug": 8.0} for s in "ABEP"}}
 FIELDS = ["suite", "set", "decode", "instance", "n", "cost", "reference", "reference_source", "gap_pct", "time_s",
           "routes", "reference_routes", "fleet"]
 
 
-def run_eval(args: list[str]) -> None:
-    from launch.eval import main
+def evaluate_decodes(checkpoint: str, suite: str, sets: str | None, limit: int, fleet: str, decodes: list[str],
+                     polish_decode: str | None, polish_s: float, out: Path) -> None:
+    """Each decode of `decodes` on the suite's instances into `out/<decode>/` (as `launch.eval`
+    writes them, with its defaults: the shipped references, seed 0, the checkpoint's long-haul
+    limit), the polish after `polish_decode` alone; the model and the instances loaded once."""
+    from learner.checkpoint import policy_from_checkpoint
 
-    print("python -m launch.eval " + " ".join(args), flush=True)
-    rc = main(args)
-    if rc:
-        raise SystemExit(f"launch.eval failed (exit {rc})")
+    policy, cfg, _ = policy_from_checkpoint(checkpoint)
+    instances, skipped = load_suite(suite, DATA, sets.split(",") if sets else None, limit or None, 100, 0)
+    meta = run_record(checkpoint, cfg, instances)
+    for decode in decodes:
+        polish_now = polish_s if decode == polish_decode else 0.0
+        print(f"{decode}{f' + pyvrp:{polish_now:g} polish' if polish_now else ''}: {checkpoint} on {suite}",
+              flush=True)
+        opts = EvalOptions(get_decoding(decode), max_haul=cfg.problem.max_haul_km, polish_s=polish_now,
+                           fleet=parse_fleet(fleet))
+        evaluate_suite(policy, instances, out / decode.replace(":", ""), opts, meta, skipped)
+    for line in dict.fromkeys(skipped):
+        print(f"skipped {line}")
 
 
 def read_rows(out: Path, suite: str, decode: str, polished: str | None) -> list[dict[str, str]]:
@@ -96,7 +112,8 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
                 cells.append("")
                 continue
             gap, t = statistics.mean(gaps), statistics.mean(float(r["time_s"]) for r in got)
-            target = TARGETS.get(s, {}).get(target_kind(d))
+            kind = target_kind(d)
+            target = TARGETS.get(s, {}).get(kind) if kind else None
             mark = "" if target is None else (" ✓" if gap <= target else f" (target ≤ {target:g} %)")
             if target is not None and gap > target:
                 failed.append(f"{s} {d}: {gap:.2f} % > {target:g} %")
@@ -172,40 +189,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="runs/suite", help="folder for the evaluations")
     ap.add_argument("--csv", default=None, help="every instance's rows (default: OUT/suite.csv)")
-    a = ap.parse_args(argv)
-    if a.from_csv:
-        return print_csv(Path(a.from_csv))
-    if not a.checkpoint or not a.suite:
+    args = ap.parse_args(argv)
+    if args.from_csv:
+        return print_csv(Path(args.from_csv))
+    if not args.checkpoint or not args.suite:
         print("suite.py: --checkpoint and --suite are required (or --from-csv)", file=sys.stderr)
         return 2
-    if (a.samples < 0 or not 1 <= a.aug <= 8 or a.polish < 0 or not 0 <= a.multistart <= 8
-            or not (a.rotations == 0 or 2 <= a.rotations <= MAX_ROTATIONS)):
+    if (args.samples < 0 or not 1 <= args.aug <= 8 or args.polish < 0 or not 0 <= args.multistart <= 8
+            or not (args.rotations == 0 or 2 <= args.rotations <= MAX_ROTATIONS)):
         print("suite.py: --samples must be >= 0, --aug in 1..8, --polish >= 0, --multistart in 0..8 and "
               f"--rotations 0 or in 2..{MAX_ROTATIONS}", file=sys.stderr)
         return 2
-    out = Path(a.out)
-    common = ["--checkpoint", a.checkpoint, "--suite", a.suite, "--threads", str(a.threads), "--fleet", a.fleet]
-    common += (["--sets", a.sets] if a.sets else []) + (["--limit", str(a.limit)] if a.limit else [])
-    aug, sample = f"greedy-aug:{a.aug}", f"sample:{a.samples}"
-    polished = f"{aug} + pyvrp:{a.polish:g} polish" if a.polish > 0 else None
+    out = Path(args.out)
+    aug, sample = f"greedy-aug:{args.aug}", f"sample:{args.samples}"
+    polished = f"{aug} + pyvrp:{args.polish:g} polish" if args.polish > 0 else None
     rows: list[dict[str, str]] = []
-    decodes = (["greedy", aug] + ([sample] if a.samples else [])
-               + ([f"multistart-aug:{a.multistart}"] if a.multistart else [])
-               + ([f"greedy-aug:{8 * a.rotations}"] if a.rotations else []))
+    decodes = (["greedy", aug] + ([sample] if args.samples else [])
+               + ([f"multistart-aug:{args.multistart}"] if args.multistart else [])
+               + ([f"greedy-aug:{8 * args.rotations}"] if args.rotations else []))
+    set_threads(args.threads)
+    evaluate_decodes(args.checkpoint, args.suite, args.sets, args.limit, args.fleet, decodes,
+                     aug if polished else None, args.polish,
+                     out)
     for decode in decodes:
-        folder = out / decode.replace(":", "")
-        extra = ["--polish", f"pyvrp:{a.polish:g}"] if decode == aug and polished else []
-        run_eval(common + ["--decode", decode, "--out", str(folder)] + extra)
-        rows += read_rows(folder, a.suite, decode, polished if extra else None)
-    path = Path(a.csv) if a.csv else out / "suite.csv"
+        rows += read_rows(out / decode.replace(":", ""), args.suite, decode, polished if decode == aug else None)
+    path = Path(args.csv) if args.csv else out / "suite.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)
         w.writeheader()
         w.writerows(rows)
     decodes += [polished] if polished else []
-    print(f"\n{a.checkpoint} on {a.suite}: mean gap to the reference and mean time per instance "
-          f"(one instance at a time, {a.threads} threads, fleet: {a.fleet})")
+    print(f"\n{args.checkpoint} on {args.suite}: mean gap to the reference and mean time per instance "
+          f"(one instance at a time, {args.threads} threads, fleet: {args.fleet})")
     print(describe())
     for line in tables(rows, decodes):
         print(line)

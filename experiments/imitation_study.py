@@ -1,6 +1,6 @@
 """Does imitating polished routes improve a CVRP policy's greedy route? (a study of issue 18)
 
-    python -m benchmarks.imitation_study --checkpoint pretrained/general-cvrp
+    python -m experiments.imitation_study --checkpoint pretrained/general-cvrp
                                          [--instances 4096] [--batch 32] [--polish 0.2]
                                          [--lr 2e-5,4e-6] [--epochs 3] [--val 1000] [--workers 2]
 
@@ -129,34 +129,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--workers", type=int, default=2, help="processes polishing the teacher instances")
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
+    args = ap.parse_args(argv)
     try:
-        rates = [float(x) for x in a.lr.split(",")]
+        rates = [float(x) for x in args.lr.split(",")]
     except ValueError:
         rates = []
     bad_rates = not rates or min(rates) <= 0 or not all(map(math.isfinite, rates))
-    if a.instances < 1 or a.batch < 1 or a.polish <= 0 or bad_rates or a.epochs < 1 or a.val < 0 or a.workers < 1:
+    if (args.instances < 1 or args.batch < 1 or args.polish <= 0 or bad_rates or args.epochs < 1 or args.val < 0
+            or args.workers < 1):
         print("imitation_study.py: --instances, --batch, --epochs and --workers must be >= 1, --polish > 0, "
               "--lr one or more rates > 0 (comma-separated), --val >= 0", file=sys.stderr)
         return 2
-    set_threads(a.threads)
-    policy, cfg, _ = policy_from_checkpoint(a.checkpoint)
+    set_threads(args.threads)
+    policy, cfg, _ = policy_from_checkpoint(args.checkpoint)
     if cfg.problem.split:
         print("imitation_study.py: CVRP models only (the polish of split deliveries is not one route set)",
               file=sys.stderr)
         return 2
-    val = validation_set(cfg, a.val or None)
+    val = validation_set(cfg, args.val or None)
     calib = calibration_set(cfg)
 
     def val_cost() -> float:
         return float(greedy_costs(policy, val).mean())
 
-    print(f"imitation of polished routes: {a.checkpoint}; {describe()}")
+    print(f"imitation of polished routes: {args.checkpoint}; {describe()}")
     t0 = time.perf_counter()
-    data, start_cost, polished_cost = teacher_data(policy, cfg, a.instances, a.batch, a.polish, a.seed, a.workers)
+    data, start_cost, polished_cost = teacher_data(policy, cfg, args.instances, args.batch, args.polish, args.seed,
+                                                   args.workers)
     teach_s = time.perf_counter() - t0
     count = sum(inst.batch_size for inst, _ in data)
-    print(f"teacher: {count} instances, augmented greedy {start_cost:.4f}, polished {a.polish:g} s {polished_cost:.4f} "
+    print(f"teacher: {count} instances, augmented greedy {start_cost:.4f}, polished {args.polish:g} s "
+          f"{polished_cost:.4f} "
           f"({100 * (polished_cost / start_cost - 1):+.2f} %), {teach_s:.0f} s")
     start = {k: v.clone() for k, v in policy.state_dict().items()}
     before = val_cost()
@@ -166,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     for lr in rates:
         policy.load_state_dict(start)
         opt = torch.optim.Adam(policy.parameters(), lr=lr)
-        rng = random.Random(a.seed)
-        for epoch in range(a.epochs):
+        rng = random.Random(args.seed)
+        for epoch in range(args.epochs):
             t1 = time.perf_counter()
             nll = fine_tune_epoch(policy, opt, data, rng)
             policy.calibrate_norms(calib)

@@ -1,6 +1,6 @@
 """Does bf16 train as well as fp32? Seeds x short `kool-cvrp20` runs in each precision.
 
-    python -m benchmarks.precision [--seeds 3] [--epochs 3] [--batches 40] [--batch-size 256]
+    python -m experiments.precision [--seeds 3] [--epochs 3] [--batches 40] [--batch-size 256]
 
 Each seed trains the full kool-cvrp20 model (d 128, 3 layers, 8 heads) in fp32 and in bf16
 (`train.precision`), same seed, same data; the figure is the final greedy validation cost
@@ -23,10 +23,10 @@ from common.threads import set_threads
 from learner.trainer import Trainer
 
 
-def run(seed: int, precision: str, a: argparse.Namespace, out: Path) -> dict:
+def run(seed: int, precision: str, args: argparse.Namespace, out: Path) -> dict:
     cfg = load_config("kool-cvrp20", overrides=[
-        f"train.seed={seed}", f"train.precision={precision}", f"train.epochs={a.epochs}",
-        f"train.batches_per_epoch={a.batches}", f"train.batch_size={a.batch_size}", "train.lr=1e-3",
+        f"train.seed={seed}", f"train.precision={precision}", f"train.epochs={args.epochs}",
+        f"train.batches_per_epoch={args.batches}", f"train.batch_size={args.batch_size}", "train.lr=1e-3",
         "train.val_size=1000", "train.ttest_size=2000"])
     t = Trainer(cfg, out / f"{precision}-s{seed}", progress=False)
     t0 = time.perf_counter()
@@ -45,19 +45,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batches", type=int, default=40)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
-    set_threads(a.threads)
+    args = ap.parse_args(argv)
+    set_threads(args.threads)
     print(describe(), flush=True)
     out = Path(tempfile.mkdtemp(prefix="qroute-precision-"))
     res: dict[str, list[dict]] = {"fp32": [], "bf16": []}
-    for seed in range(1, a.seeds + 1):
+    for seed in range(1, args.seeds + 1):
         for precision in ("fp32", "bf16"):
-            r = run(seed, precision, a, out)
+            r = run(seed, precision, args, out)
             print(json.dumps(r), flush=True)
             res[precision].append(r)
     mean = {p: statistics.mean(r["val_cost"] for r in rs) for p, rs in res.items()}
     print("RESULT " + json.dumps({
-        "seeds": a.seeds, "epochs": a.epochs, "batches": a.batches, "batch_size": a.batch_size,
+        "seeds": args.seeds, "epochs": args.epochs, "batches": args.batches, "batch_size": args.batch_size,
         "fp32_mean_val": mean["fp32"], "bf16_mean_val": mean["bf16"],
         "bf16_gap_pct": 100 * (mean["bf16"] / mean["fp32"] - 1),
         "bf16_mean_val_in_fp32": statistics.mean(r["val_cost_in_fp32"] for r in res["bf16"]),

@@ -1,4 +1,4 @@
-"""benchmarks/imitation_study.py: the policy-guided order of given routes, checked against the
+"""experiments/imitation_study.py: the policy-guided order of given routes, checked against the
 policy's own greedy decode, an independent route cost and the first step's logits; a short run
 end to end from a checkpoint; bad arguments refused in one line."""
 
@@ -14,11 +14,8 @@ from common.model.policy import AttentionModel
 from common.vrp import generate
 from common.vrp.env import VRPState
 from common.vrp.solution import actions_to_routes
-from tests.helpers import load_benchmark, small_config
-
-
-def load_study():
-    return load_benchmark("imitation_study")
+from experiments import imitation_study as study
+from tests.helpers import small_config
 
 
 def policy_and_instances(batch: int = 6):
@@ -47,7 +44,6 @@ def route_length(locs: torch.Tensor, route: list[int]) -> float:
 
 
 def test_guided_order_of_the_greedy_routes_is_the_greedy_sequence() -> None:
-    study = load_study()
     policy, inst = policy_and_instances()
     with torch.no_grad():
         greedy = policy.decode(inst, "greedy")
@@ -59,7 +55,6 @@ def test_guided_order_of_the_greedy_routes_is_the_greedy_sequence() -> None:
 
 
 def test_guided_order_serves_exactly_the_given_routes_entered_where_the_policy_prefers() -> None:
-    study = load_study()
     policy, inst = policy_and_instances()
     routes = [sweep_routes(inst.locs[b], inst.demand[b], float(inst.capacity[b])) for b in range(inst.batch_size)]
     acts, cost = study.guided_actions(policy, inst, routes)
@@ -79,7 +74,6 @@ def test_guided_order_serves_exactly_the_given_routes_entered_where_the_policy_p
 
 
 def test_routes_beyond_the_capacity_are_refused() -> None:
-    study = load_study()
     policy, inst = policy_and_instances(2)
     everyone = [[list(range(1, inst.num_nodes))] for _ in range(2)]  # one route of every customer
     with pytest.raises(ValueError, match="not a feasible solution"):
@@ -89,7 +83,6 @@ def test_routes_beyond_the_capacity_are_refused() -> None:
 def test_a_short_study_runs_from_a_checkpoint(checkpoint: Path, capsys) -> None:
     """Teacher costs: the polish keeps the better, so never above the augmented greedy's; every
     epoch's row is finite."""
-    study = load_study()
     assert study.main(["--checkpoint", str(checkpoint), "--instances", "4", "--batch", "2", "--polish", "0.05",
                        "--epochs", "1", "--val", "8", "--lr", "1e-5", "--workers", "1"]) == 0
     out = capsys.readouterr().out
@@ -103,7 +96,6 @@ def test_a_short_study_runs_from_a_checkpoint(checkpoint: Path, capsys) -> None:
 
 @pytest.mark.parametrize("bad", [["--lr", "x"], ["--lr", "0"], ["--lr", "nan"], ["--polish", "0"], ["--epochs", "0"]])
 def test_bad_arguments_are_refused_in_one_line(bad: list[str], capsys) -> None:
-    study = load_study()
     assert study.main(["--checkpoint", "none", *bad]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "imitation_study.py:" in err

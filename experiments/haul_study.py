@@ -1,6 +1,6 @@
 """Long hauls on the japan-proxy: does serving far suppliers by dedicated trips stabilise training?
 
-    python -m launch.haul_study --max-haul-km 300 --seeds 2 --epochs E [--batches B] [--set ...]
+    python -m experiments.haul_study --max-haul-km 300 --seeds 2 --epochs E [--batches B] [--set ...]
 
 The paper reports that long hauls (Hiroshima-Anjo) make training on the real supply chain
 unstable. This trains the `japan-proxy` preset twice per seed on the same instance stream:
@@ -31,9 +31,9 @@ from common.errors import ConfigError, run_main
 from common.vrp import Instances, generate, stream_seed
 from common.vrp.generate import km_per_unit
 from common.vrp.haul import far_customers, take_out_long_hauls
+from experiments.compare_heads import build_parser, study_args, study_folder
 from experiments.harness import VAL_TAG, run_variants
 from experiments.report import plot
-from launch.compare_heads import build_parser, study_args, study_folder
 
 SUMMARY = ["kind", "seed", "val_km_untrained", "val_km_final", "val_km_best", "val_rise_total_km",
            "val_rise_max_km", "advantage_std_km", "grad_norm_mean", "grad_norm_max", "val_km_with_trips_at_test"]
@@ -75,32 +75,33 @@ def score_with_trips(run_dir: Path, val_full: Instances, limit: float) -> float:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = build_parser("python -m launch.haul_study", __doc__.split("\n\n")[0], "japan-proxy", 2)
+    ap = build_parser("python -m experiments.haul_study", __doc__.split("\n\n")[0], "japan-proxy", 2)
     ap.add_argument("--max-haul-km", type=float, default=300.0)
-    a, overrides = study_args(ap, argv)
-    if not a.max_haul_km > 0:
-        raise ConfigError(f"--max-haul-km must be > 0, got {a.max_haul_km}")
-    configs = variant_configs(a.preset, a.max_haul_km, overrides)
+    args, overrides = study_args(ap, argv)
+    if not args.max_haul_km > 0:
+        raise ConfigError(f"--max-haul-km must be > 0, got {args.max_haul_km}")
+    configs = variant_configs(args.preset, args.max_haul_km, overrides)
     plain = configs["all"]
     km = km_per_unit(plain.problem)
-    limit = a.max_haul_km / km
-    val_full = generate(plain.problem, a.val_size, stream_seed(plain.train.seed, VAL_TAG))
+    limit = args.max_haul_km / km
+    val_full = generate(plain.problem, args.val_size, stream_seed(plain.train.seed, VAL_TAG))
     val_sets = {k: (val_full if k == "all" else take_out_long_hauls(val_full, limit)) for k in configs}
     far = far_customers(val_full, limit)
-    out = study_folder(a, "haul", "haul.csv")
+    out = study_folder(args, "haul", "haul.csv")
     print(f"haul study folder: {out}")
-    print(f"validation: {a.val_size} instances, {int(far.any(1).sum())} with a supplier beyond {a.max_haul_km:g} km "
+    print(f"validation: {args.val_size} instances, {int(far.any(1).sum())} with a supplier beyond "
+          f"{args.max_haul_km:g} km "
           f"({int(far.sum())} such suppliers)")
     t0 = time.perf_counter()
-    rows = run_variants(configs, a.seeds, out, val_sets, a.progress, csv_name="haul.csv", jobs=a.jobs,
-                        threads=a.threads)
+    rows = run_variants(configs, args.seeds, out, val_sets, args.progress, csv_name="haul.csv", jobs=args.jobs,
+                        threads=args.threads)
     kinds = list(configs)
     plot([{**r, "val_cost": float(r["val_cost"]) * km} for r in rows], out / "haul.png",
-         f"{a.preset}: long hauls routed vs on dedicated trips (> {a.max_haul_km:g} km), {a.seeds} seeds",
+         f"{args.preset}: long hauls routed vs on dedicated trips (> {args.max_haul_km:g} km), {args.seeds} seeds",
          ylabel="greedy validation cost, km (whole solution)",
-         labels={"all": "policy routes every supplier", kinds[1]: f"dedicated trips beyond {a.max_haul_km:g} km"})
+         labels={"all": "policy routes every supplier", kinds[1]: f"dedicated trips beyond {args.max_haul_km:g} km"})
     summary: list[dict[str, Any]] = []
-    for k in range(a.seeds):
+    for k in range(args.seeds):
         for kind in kinds:
             s: dict[str, Any] = {"kind": kind, "seed": k, **stability(run_rows(rows, kind, k), km)}
             s["val_km_with_trips_at_test"] = (score_with_trips(out / f"all-s{k}", val_full, limit) * km
