@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "learner": ("learner.__main__", "the distributed learner alone (for runs across machines)"),
     "actor": ("actors.__main__", "one actor: sample episodes under the learner's newest weights"),
     "gateway": ("qpu_gateway.__main__", "the QPU gateway: pack quantum-head circuits onto a chip and run them"),
+    "router": ("common.wire.router", "a Zenoh router the roles join in client mode (runs across machines)"),
     "plan": ("qpu_gateway.plan", "the gateway's placements of a layout on a chip, with their scores"),
     "study": ("experiments.compare_heads", "the paper's comparison: quantum against classical heads over seeds"),
     "haul-study": ("experiments.haul_study", "long hauls on dedicated trips (japan-proxy): with against without"),

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "fast default; line6: the paper's pair circuits, O(n^2))")
     g.add_argument("--qpu-shots", type=int, default=500, help="with --gateway: shots per circuit")
     g.add_argument("--learner-arg", action="append", default=[], metavar="ARG", help="extra argument for the learner")
+    g.add_argument("--router", action="store_true",
+                   help="start a Zenoh router on --port and have every role join it in client mode (the topology "
+                        "of a run across machines, on loopback)")
     return ap
 
 
@@ -94,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.actors > 0 and not args.serial:
         fleet = FleetOptions(args.actors, args.threads, args.port, args.max_restarts, args.watchdog,
                              args.startup_timeout, args.gateway, args.qpu_layout, args.qpu_shots,
-                             tuple(args.learner_arg), tuple(args.actor_arg), tuple(args.gateway_arg))
+                             tuple(args.learner_arg), tuple(args.actor_arg), tuple(args.gateway_arg), args.router)
         return run_distributed(req, fleet, viewer)
     set_threads(args.threads)
     return run_serial(req, viewer, progress=not args.no_progress)

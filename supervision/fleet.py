@@ -41,7 +41,9 @@ class FleetOptions:
     `port` (0: a free one); a child that fails is restarted up to `max_restarts` times; the run
     ends with an error after `watchdog_s` without an actor, or when a role does not appear within
     `startup_timeout_s`; `gateway`: a QPU gateway too, the actors' quantum heads evaluated through
-    it in `qpu_layout` with `qpu_shots` shots; extra arguments per role."""
+    it in `qpu_layout` with `qpu_shots` shots; `router`: a Zenoh router (common/wire/router.py) on
+    the port, every role joining it in client mode instead of meeting the learner as peers; extra
+    arguments per role."""
 
     actors: int
     threads: int = 0
@@ -55,6 +57,7 @@ class FleetOptions:
     learner_args: tuple[str, ...] = ()
     actor_args: tuple[str, ...] = ()
     gateway_args: tuple[str, ...] = ()
+    router: bool = False
 
     def check(self) -> None:
         """ConfigError naming the first bad value."""
@@ -94,29 +97,36 @@ def plan_run(req: RunRequest, fleet: FleetOptions, rerun_args: list[str], run_id
         config = (["--preset", req.preset] if req.preset else []) + (["--config", req.config_file]
                                                                      if req.config_file else [])
         config += [x for o in req.overrides for x in ("--set", o)]
-    learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir), "--listen",
-                                             endpoint, "--threads", str(threads), *config, *rerun_args,
-                                             *fleet.learner_args), logs / "learner.log",
+    router = Child("router", python_module("common.wire.router", "--listen", endpoint), logs / "router.log") \
+        if fleet.router else None
+    joins = ["--mode", "client", "--connect", endpoint] if router else ["--connect", endpoint]  # the others'
+    learner = Child("learner", python_module("learner", "--run-id", run_id, "--runs-dir", str(runs_dir),
+                                             *(joins if router else ["--listen", endpoint]), "--threads", str(threads),
+                                             *config, *rerun_args, *fleet.learner_args), logs / "learner.log",
                     env={**secret, KEY_ENV: signer.private_hex})
-    gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, "--connect", endpoint, "--runs-dir",
+    gateway = Child("gateway", python_module("qpu_gateway", "--run-id", run_id, *joins, "--runs-dir",
                                              str(runs_dir), *rerun_args, *fleet.gateway_args),
                     logs / "gateway.log", env={**secret, SECRET_ENV: run_auth.service_text(QPU)}) \
         if fleet.gateway else None
     qpu_args = ["--qpu-gateway", run_id, "--qpu-layout", fleet.qpu_layout, "--qpu-shots", str(fleet.qpu_shots)] \
         if fleet.gateway else []
-    actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", "--connect", endpoint,
+    actors = [Child(f"a{i}", python_module("actors", "--run-id", run_id, "--actor-id", f"a{i}", *joins,
                                            "--threads", str(threads), "--join-timeout", str(fleet.startup_timeout_s),
                                            "--stats", str(run_dir / "actors" / f"a{i}.json"),
                                            "--runs-dir", str(runs_dir), *rerun_args, *qpu_args, *fleet.actor_args),
                     logs / f"a{i}.log", env=own(f"a{i}")) for i in range(fleet.actors)]
-    return Plan(run_id, run_dir, port, threads, learner, actors, gateway)
+    return Plan(run_id, run_dir, port, threads, learner, actors, gateway, router)
 
 
 def _start_learner(plan: Plan, timeout: float) -> None:
-    plan.learner.start()
-    if not wait_port(plan.port, timeout, plan.learner):
-        raise RunFailed(f"the learner did not start listening on {plan.endpoint} "
-                        f"(exit code {plan.learner.poll()}): {plan.learner.last_line()}")
+    """The router first when there is one (the learner then joins it), else the learner listening."""
+    first = plan.router or plan.learner
+    first.start()
+    if not wait_port(plan.port, timeout, first):
+        raise RunFailed(f"the {first.name} did not start listening on {plan.endpoint} "
+                        f"(exit code {first.poll()}): {first.last_line()}")
+    if plan.router is not None:
+        plan.learner.start()
 
 
 def _start_roles(plan: Plan, alive: set[str], timeout: float) -> None:
@@ -140,6 +150,8 @@ def _stop_roles(plan: Plan) -> None:
         log.info("stopping the learner (it writes a final checkpoint)")
         plan.learner.stop(timeout=120.0)
     stop_all([*plan.actors, *([plan.gateway] if plan.gateway is not None else [])], timeout=10.0)
+    if plan.router is not None:  # last: the others' final words pass through it
+        stop_all([plan.router], timeout=10.0)
 
 
 def _wait_role(present: Callable[[], bool], child: Child, timeout: float, what: str) -> None:
@@ -169,7 +181,8 @@ def run_distributed(req: RunRequest, fleet: FleetOptions, viewer_opts: ViewerOpt
     handler = stopping_handler(stop)
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"run folder: {plan.run_dir} (logs in {plan.run_dir / 'logs'})")
-    print(f"learner on {plan.endpoint}, {fleet.actors} actor(s){' + QPU gateway' if fleet.gateway else ''}, "
+    where = f"router on {plan.endpoint}, the roles its clients" if plan.router else f"learner on {plan.endpoint}"
+    print(f"{where}, {fleet.actors} actor(s){' + QPU gateway' if fleet.gateway else ''}, "
           f"{plan.threads} torch thread(s) per process")
     try:
         _start_learner(plan, fleet.startup_timeout_s)

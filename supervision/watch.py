@@ -36,6 +36,12 @@ class Plan:
     learner: Child
     actors: list[Child]
     gateway: Child | None = None
+    router: Child | None = None  # with one, every role joins it in client mode on `endpoint`
+
+    @property
+    def services(self) -> list[Child]:
+        """The children beside the learner and the actors: the gateway, the router."""
+        return [c for c in (self.gateway, self.router) if c is not None]
 
     @property
     def endpoint(self) -> str:
@@ -51,7 +57,7 @@ class Watch:
     def __init__(self, plan: Plan, max_restarts: int, watchdog: float, stop: threading.Event,
                  actors_alive: Callable[[], int], learner_alive: Callable[[], bool]) -> None:
         """`actors_alive`: how many actors' liveliness tokens are seen; `learner_alive`: whether the learner's is."""
-        self.learner, self.actors, self.gateway = plan.learner, plan.actors, plan.gateway
+        self.learner, self.actors, self.services = plan.learner, plan.actors, plan.services
         self.max_restarts, self.watchdog, self.stop = max_restarts, watchdog, stop
         self.run_dir, self.actors_alive, self.learner_alive = plan.run_dir, actors_alive, learner_alive
         self.printed = 0
@@ -74,7 +80,7 @@ class Watch:
                     return 0
                 raise RunFailed(f"the learner died (exit code {rc}); {_resume_hint(self.run_dir)} "
                                 f"Last log line: {self.learner.last_line()}")
-            for c in [*self.actors, *([self.gateway] if self.gateway is not None else [])]:
+            for c in [*self.actors, *self.services]:
                 self._tend(c)
             if self.actors and all(c.gave_up for c in self.actors):
                 self.learner.stop(timeout=120.0)
