@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-batches", type=int, default=None, help="stop after this many batches")
     ap.add_argument("--weights-every", type=int, default=1, help="load new weights at most every K batches")
     ap.add_argument("--join-timeout", type=float, default=60.0, help="seconds to wait for the learner's weights")
+    ap.add_argument("--learner-timeout", type=float, default=120.0,
+                    help="seconds the learner may be out of reach (a partition, a restart) before the actor stops; "
+                         "meanwhile it keeps its weights and sends nothing (default 120)")
     ap.add_argument("--stats", default=None, help="write the actor's counters as JSON here on exit")
     ap.add_argument("--runs-dir", default="runs", help="where the run's folder is (for the Rerun recording)")
     ap.add_argument("--route-every", type=int, default=10, help="log the latest sampled route every K batches")
@@ -56,13 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from actors.worker import Actor, ActorOptions
+    from actors.worker import Actor, ActorOptions, write_stats
 
     args = build_parser().parse_args(argv)
     args.actor_id_given = args.actor_id is not None
     args.actor_id = args.actor_id or f"a{os.getpid()}"
     check_chunk(args.actor_id, "actor id")
-    require_positive(args, "max_inflight", "weights_every", "join_timeout", "route_every")
+    require_positive(args, "max_inflight", "weights_every", "join_timeout", "route_every", "learner_timeout")
     auth = start_role(args, "actor", args.threads).auth
     if auth.identity is not None and args.actor_id != auth.identity:
         if args.actor_id_given:
@@ -82,7 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     incarnation = args.incarnation if args.incarnation is not None \
         else (os.getpid() << 20) ^ int.from_bytes(os.urandom(3))
     opts = ActorOptions(args.run_id, args.actor_id, incarnation, args.max_inflight, join_timeout=args.join_timeout,
-                        max_batches=args.max_batches, weights_every=args.weights_every, route_every=args.route_every)
+                        max_batches=args.max_batches, weights_every=args.weights_every, route_every=args.route_every,
+                        learner_timeout=args.learner_timeout)
     with session_from_args(args) as session:
         gateway_for = None
         if args.qpu_gateway:
@@ -106,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             actor.recorder.close()
             if args.stats:
-                actor.write_stats(Path(args.stats))
+                write_stats(Path(args.stats), actor.stats())
     return rc
 
 

@@ -237,3 +237,37 @@ class ActorCore:
         return RolloutBatch(self.actor_id, self.incarnation, seq, self.version, bl_version, inst, roll.actions,
                             roll.cost, roll.log_likelihood, None if bl is None else bl.cost, seed,
                             None if bl is None else bl.actions)
+
+
+UNACKED_SLACK = 8  # batches kept for a resend beyond max_inflight (sent "anyway" after an ack timeout)
+
+
+class Unacked:
+    """The batches sent and not yet acknowledged: the credit a new batch waits for, and the sealed
+    payloads resent when a learner out of reach is back (at most `max_inflight` + UNACKED_SLACK
+    kept; older ones are past resending)."""
+
+    def __init__(self, max_inflight: int) -> None:
+        self.max_inflight = max_inflight
+        self.acked = -1  # the highest sequence number the learner acknowledged
+        self.resent = 0
+        self._payloads: dict[int, bytes] = {}
+
+    def ack(self, seq: int) -> None:
+        self.acked = max(self.acked, seq)
+
+    def sent(self, seq: int, payload: bytes) -> None:
+        self._payloads[seq] = payload
+        for old in [q for q in self._payloads if q <= self.acked or q < seq - self.max_inflight - UNACKED_SLACK]:
+            del self._payloads[old]
+
+    def waiting(self, seq: int) -> bool:
+        """Whether batch `seq` must wait for credit (`max_inflight` batches unacknowledged)."""
+        return seq - self.acked - 1 >= self.max_inflight
+
+    def to_resend(self) -> list[bytes]:
+        """The kept payloads the learner has not acknowledged, oldest first (counted as resent)."""
+        out = [self._payloads[q] for q in sorted(self._payloads) if q > self.acked]
+        self.resent += len(out)
+        return out
+

@@ -12,10 +12,16 @@ dtypes and are finite (checked on every message, not only the first). It sends o
 :class:`RolloutBatch` per `batch_size` instances, numbered 0, 1, 2, ... within its incarnation,
 and keeps at most `max_inflight` batches that the learner has not acknowledged yet
 (acknowledgements come on the run's acks key), so actors never run far ahead of the learner on a
-small machine. It stops on SIGTERM, after `max_batches`, or when the learner is gone: its own
-liveliness token (`alive/learner/0`) went away *and* neither a liveliness query nor an
-authenticated weights query finds it within a few seconds (a peer that declares and withdraws a
-token of that name stops nobody).
+small machine. It stops on SIGTERM, after `max_batches`, or on the learner's final word (acks
+marked final, sent when the learner finishes or is stopped; authenticated as every ack).
+
+A learner out of reach is not a learner gone: when its liveliness token (`alive/learner/0`)
+goes away and neither a liveliness query nor an authenticated weights query finds it, the actor
+keeps its weights, sends nothing (a batch sent into a partition is lost) and asks again every
+`learner_grace` seconds; when the learner is back it resends the batches the learner has not
+acknowledged (at most `max_inflight`; one the learner had is refused as a duplicate, counted
+once) and carries on. It stops after `learner_timeout` seconds without the learner. A peer that
+declares and withdraws a token of the learner's name stops nobody.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from typing import Any
 import torch
 import zenoh
 
-from actors.core import ActorCore, GatewayFor
+from actors.core import ActorCore, GatewayFor, Unacked
 from common.config import Config
 from common.errors import ConfigError
 from common.quantum.remote import GatewayCancelled
@@ -46,6 +52,8 @@ from common.wire.signing import LearnerVerifier, strip_signature
 
 log = logging.getLogger(__name__)
 
+ACK_ASK_S = 2.0  # waiting this long for an acknowledgement, the actor asks the learner for its latest acks
+
 
 @dataclass
 class ActorOptions:
@@ -57,7 +65,8 @@ class ActorOptions:
     join_timeout: float = 60.0
     max_batches: int | None = None
     weights_every: int = 1  # load new weights at most every this many batches (forces lag when > 1)
-    learner_grace: float = 3.0  # seconds to confirm that a learner whose token went away is gone
+    learner_grace: float = 3.0  # seconds each ask for a learner whose token went away may take
+    learner_timeout: float = 120.0  # seconds without a reachable learner before the actor stops
     route_every: int = 10  # log the latest sampled route to Rerun every this many batches
 
 
@@ -76,7 +85,8 @@ class Actor:
         self.recorder = recorder or Recorder(None, f"actor-{opts.actor_id}")
         self.core = ActorCore(opts.actor_id, opts.incarnation, cfg, gateway_for, self.recorder, self.stop)
         self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
-        self.acked = -1
+        self._learner_done = False  # the learner's final word came
+        self.unacked = Unacked(opts.max_inflight)  # what the learner has not acknowledged: credit and resends
         self.sent = 0
         self.timing = {"wait_s": 0.0, "load_s": 0.0, "rollout_s": 0.0, "send_s": 0.0}
         self.learner_seen = False
@@ -112,8 +122,12 @@ class Actor:
         return self.learner_key.open(key, body)
 
     def _on_acks(self, sample: zenoh.Sample) -> None:
+        self._take_acks(sample.payload.to_bytes())
+
+    def _take_acks(self, payload: bytes) -> None:
+        """An acks payload, from the subscription or an answer to `_ask_acks`."""
         try:
-            body, life = self._open_learners(keys.acks(self.opts.run_id), sample.payload.to_bytes())
+            body, life = self._open_learners(keys.acks(self.opts.run_id), payload)
             msg = AckMessage.decode(body)
         except WireError as exc:
             self.core.reject("acks", exc)
@@ -122,8 +136,13 @@ class Actor:
             self.core.reject("acks", f"{type(exc).__name__}: {exc}")
             return
         seq = msg.acks.get(self._source)  # None: it acknowledges others (its life still counts)
-        if self.core.note_ack(life, None if seq is None else msg.version) and seq is not None:
-            self.acked = max(self.acked, seq)
+        current = self.core.note_ack(life, None if seq is None else msg.version)
+        if current and seq is not None:
+            self.unacked.ack(seq)
+        if current and msg.final:
+            log.info("the learner's final word: the run is over")
+            self._learner_done = True
+            self.stop.set()
 
     def _on_learner(self, sample: zenoh.Sample) -> None:
         if str(sample.key_expr) != keys.alive(self.opts.run_id, "learner", "0"):
@@ -135,24 +154,62 @@ class Actor:
             log.info("the learner's token went away: checking that it is gone")
             self._learner_gone = time.monotonic()
 
-    def _confirm_learner_gone(self) -> None:
-        """Called from the main loop after the learner's token went away: stop only if no token of
-        that name remains and no authenticated weights answer comes within `learner_grace` s."""
-        if self._learner_gone is None:
-            return
+    def _learner_reachable(self) -> bool:
+        """Whether a learner whose token went away answers: a token of its name, or an
+        authenticated weights answer within `learner_grace` s."""
         key = keys.alive(self.opts.run_id, "learner", "0")
         try:
-            alive = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0))
-        except Exception:
-            alive = False
-        if not alive:
-            alive = self._fetch(keys.weights(self.opts.run_id), timeout=self.opts.learner_grace)
-        if alive:
-            log.info("the learner is still there: carrying on")
-            self._learner_gone = None
-        else:
-            log.info("the learner left: stopping")
-            self.stop.set()
+            if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
+                return True
+        except Exception:  # a session without a route to anyone: not reachable
+            pass
+        return self._fetch(keys.weights(self.opts.run_id), timeout=self.opts.learner_grace)
+
+    def _await_learner(self) -> bool:
+        """Called from the main loop: True at once while the learner's token is there; after it went
+        away, block (sending nothing) until the learner answers again (True, the unacknowledged
+        batches resent), its final word or SIGTERM comes, or `learner_timeout` s pass (False)."""
+        if self._learner_gone is None:
+            return not self.stop.is_set()
+        said = False
+        self.stop.wait(1.0)  # a learner that finishes withdraws its token as its final word comes
+        while not self.stop.is_set():
+            since = self._learner_gone
+            if since is None or self._learner_reachable():
+                self._learner_gone = None
+                log.info("the learner is there%s", " again: carrying on" if said else "")
+                self._resend()
+                return not self.stop.is_set()
+            if self.stop.is_set():
+                break
+            waited = time.monotonic() - since
+            if waited > self.opts.learner_timeout:
+                log.warning("no learner for %.0f s: stopping", waited)
+                self.stop.set()
+                break
+            if not said:
+                log.warning("the learner is out of reach: keeping version %d, sending nothing, asking again every "
+                            "%.0f s (giving up after %.0f s)", self.core.version, self.opts.learner_grace,
+                            self.opts.learner_timeout)
+                said = True
+            self.stop.wait(self.opts.learner_grace)
+        return False
+
+    def _ask_acks(self) -> None:
+        """The learner's latest acks, asked for (the one that would free this actor may have been
+        published before the learner knew its subscription again, after a partition)."""
+        key = keys.acks(self.opts.run_id)
+        try:
+            for reply in self.session.get(key, payload=self.own.query_token(key), timeout=1.0):
+                if reply.ok is not None:
+                    self._take_acks(reply.ok.payload.to_bytes())
+        except Exception as exc:  # no route yet: the next ask, or the ack timeout
+            log.debug("asking for the acks failed: %s", exc)
+
+    def _resend(self) -> None:
+        """The batches sent but not acknowledged, again (the learner refuses one it had: a duplicate)."""
+        for payload in self.unacked.to_resend():
+            self.session.put(keys.rollouts(self.opts.run_id, self.opts.actor_id), payload)
 
     def _fetch(self, key: str, timeout: float = 2.0) -> bool:
         """Query `key`; True when an authentic weights payload came back."""
@@ -183,8 +240,7 @@ class Actor:
             sampler = torch.Generator().manual_seed(sample_seed)
             seq = 0
             while not self.stop.is_set() and (o.max_batches is None or seq < o.max_batches):
-                self._confirm_learner_gone()
-                if self.stop.is_set():
+                if not self._await_learner():
                     break
                 t0 = time.perf_counter()
                 if not self._wait_credit(seq):  # first: the acknowledgement follows the newer weights
@@ -199,7 +255,9 @@ class Actor:
                     log.info("stopping: batch %d abandoned at the gateway", seq)
                     break
                 t3 = time.perf_counter()
-                pub.put(self.own.seal(rollout_key, batch.encode()))
+                payload = self.own.seal(rollout_key, batch.encode())
+                self.unacked.sent(seq, payload)
+                pub.put(payload)
                 t4 = time.perf_counter()
                 for k, dt in (("wait_s", t1 - t0), ("load_s", t2 - t1), ("rollout_s", t3 - t2), ("send_s", t4 - t3)):
                     self.timing[k] += dt
@@ -231,9 +289,15 @@ class Actor:
     def _wait_credit(self, seq: int) -> bool:
         """Block while `max_inflight` batches are unacknowledged (at most `ack_timeout` s)."""
         end = time.monotonic() + self.opts.ack_timeout
-        while seq - self.acked - 1 >= self.opts.max_inflight:
+        ask = time.monotonic() + ACK_ASK_S
+        while self.unacked.waiting(seq):
             if self._learner_gone is not None:
-                self._confirm_learner_gone()
+                if not self._await_learner():
+                    return False
+                end = time.monotonic() + self.opts.ack_timeout  # the acks of the resent batches
+            if time.monotonic() > ask:
+                self._ask_acks()
+                ask = time.monotonic() + ACK_ASK_S
             if self.stop.is_set():
                 return False
             if time.monotonic() > end:
@@ -252,10 +316,13 @@ class Actor:
     def stats(self) -> dict[str, Any]:
         c = self.core
         return {"actor": self.opts.actor_id, "incarnation": self.opts.incarnation, "sent": self.sent,
+                "resent": self.unacked.resent,
                 "loads": c.loads, "version": c.version, "timing": self.timing, "rejected": dict(c.rejected)}
 
-    def write_stats(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.stats()))
-        tmp.replace(path)
+
+def write_stats(path: Path, stats: dict[str, Any]) -> None:
+    """An actor's counters as JSON, written whole or not at all (atomic rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(stats))
+    tmp.replace(path)

@@ -191,6 +191,7 @@ class ZenohSource:
         self._subs = [s.declare_subscriber(keys.rollouts(self.run_id), self._on_rollout),
                       s.declare_queryable(keys.weights(self.run_id), self._on_query),
                       s.declare_queryable(keys.baseline(self.run_id), self._on_query),
+                      s.declare_queryable(keys.acks(self.run_id), self._on_query),
                       s.liveliness().declare_subscriber(keys.alive(self.run_id, "actor"), self._on_actor_liveliness,
                                                         history=True)]
         self.publish("policy")
@@ -200,8 +201,15 @@ class ZenohSource:
         return self.stop.is_set()
 
     def close(self) -> None:
+        """The learner's last word to its actors (acks marked final: they stop, where a learner
+        out of reach leaves them waiting for it), then its subscriptions and token withdrawn."""
         if self._start is not None:
             self.timing["wall_s"] = time.perf_counter() - self._start
+        if self._subs and self._core is not None:
+            try:
+                self.publish_acks(final=True)
+            except Exception as exc:  # a closing session: the actors time out instead
+                log.warning("the final acknowledgement was not sent: %s", exc)
         for sub in self._subs:
             sub.undeclare()
         if self._token is not None:
@@ -351,18 +359,19 @@ class ZenohSource:
             log.exception("rollout callback failed")
 
     def _on_query(self, query: zenoh.Query) -> None:
-        """The latest weights (and with them the run's configuration), to authenticated queries
-        only (`RunAuth.query_token`); others get no reply and are counted."""
+        """The latest weights (and with them the run's configuration), or the latest acks (an
+        actor whose ack was lost in a partition asks), to authenticated queries only
+        (`RunAuth.query_token`); others get no reply and are counted."""
         try:
             key = str(query.key_expr)
-            kind = "baseline" if key.endswith("/baseline") else "policy"
-            asked = keys.weights(self.run_id) if kind == "policy" else keys.baseline(self.run_id)
+            kind = "baseline" if key.endswith("/baseline") else "acks" if key.endswith("/acks") else "policy"
+            asked = {"policy": keys.weights, "baseline": keys.baseline, "acks": keys.acks}[kind](self.run_id)
             try:
                 self.auth.check_query(asked, None if query.payload is None else query.payload.to_bytes())
             except WireError as exc:
                 with self._lock:
                     self.counters.unauthenticated_queries += 1
-                log.warning("ignored a weights query on %s: %s", key, exc)
+                log.warning("ignored a %s query on %s: %s", kind, key, exc)
                 return
             with self._lock:
                 payload = self._latest.get(kind)
@@ -407,9 +416,12 @@ class ZenohSource:
             self._latest[kind] = payload
         self.session.put(key, payload)
 
-    def publish_acks(self) -> None:
+    def publish_acks(self, final: bool = False) -> None:
         key = keys.acks(self.run_id)
-        self.session.put(key, self._seal(key, AckMessage(self.core.version, dict(self.acks)).encode()))
+        payload = self._seal(key, AckMessage(self.core.version, dict(self.acks), final).encode())
+        with self._lock:
+            self._latest["acks"] = payload  # for an actor that asks (its ack lost in a partition)
+        self.session.put(key, payload)
 
     def _seal(self, key: str, body: bytes) -> bytes:
         """What only the learner says: signed by its key when it has one, then sealed with the run tag."""

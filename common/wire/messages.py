@@ -181,12 +181,19 @@ class WeightsMessage:
 
 @dataclass
 class AckMessage:
+    """The learner's acknowledgements: per actor source its highest sequence number trained on, at
+    policy `version`; `final`: the learner has finished (or was stopped) and sends nothing more,
+    so its actors stop (a learner that merely went out of reach sends no final word)."""
+
     version: int
     acks: dict[str, int]
+    final: bool = False
 
     def encode(self) -> bytes:
-        return msgpack.packb({"schema": SCHEMA, "type": "acks", "version": self.version, "acks": self.acks},
-                             use_bin_type=True)
+        body: dict[str, Any] = {"schema": SCHEMA, "type": "acks", "version": self.version, "acks": self.acks}
+        if self.final:
+            body["final"] = True
+        return msgpack.packb(body, use_bin_type=True)
 
     @classmethod
     def decode(cls, payload: bytes) -> AckMessage:
@@ -197,7 +204,10 @@ class AckMessage:
         if not all(isinstance(a, str) and len(a) <= 96 and isinstance(s, int) and not isinstance(s, bool)
                    and -1 <= s <= MAX_U63 for a, s in acks.items()):
             raise WireError("acks: must map actor keys to sequence numbers")
-        return cls(_count(obj, "version", "acks"), acks)
+        final = obj.get("final", False)
+        if not isinstance(final, bool):
+            raise WireError("acks: final must be a boolean")
+        return cls(_count(obj, "version", "acks"), acks, final)
 
 
 # ---------------------------------------------------------------------------- rollouts

@@ -50,3 +50,23 @@ def test_a_batch_is_the_instances_of_its_data_seed_with_the_baseline_when_asked(
     assert batch.data_seed == seed and batch.policy_version == 5 and batch.baseline_version == 4
     assert torch.equal(batch.inst.locs, training_batch(CFG, seed).locs)
     assert batch.baseline_cost is not None and batch.baseline_actions is not None
+
+
+def test_unacked_batches_give_the_credit_and_the_resends_within_their_bound() -> None:
+    """Credit: batch `seq` waits while `max_inflight` are unacknowledged. Resends: the kept payloads
+    above the newest ack, oldest first; acknowledged ones and those far past the window dropped."""
+    from actors.core import UNACKED_SLACK, Unacked
+
+    u = Unacked(max_inflight=2)
+    assert not u.waiting(0) and not u.waiting(1) and u.waiting(2)
+    for seq in range(3):
+        u.sent(seq, f"b{seq}".encode())
+    u.ack(0)
+    assert not u.waiting(2) and u.waiting(3)
+    assert u.to_resend() == [b"b1", b"b2"] and u.resent == 2
+    u.ack(1)
+    u.ack(0)  # an older ack changes nothing
+    assert u.acked == 1 and u.to_resend() == [b"b2"]
+    for seq in range(3, 100):  # sent "anyway" without acks: the memory stays bounded
+        u.sent(seq, b"x")
+    assert len(u.to_resend()) == 2 + UNACKED_SLACK + 1

@@ -384,7 +384,7 @@ def test_fuzzed_weights_and_acks_never_reach_the_actors_model(item: tuple[str, b
     a.core.versions["policy"] = 1
     for ack in (junk, AckMessage(3, {"a0:11": 2}).encode(), AUTH.seal(keys.acks(RUN), junk)):
         a._on_acks(_Sample(keys.acks(RUN), ack))  # never raises
-    assert a.acked == -1  # an unsealed acknowledgement counts for nothing
+    assert a.unacked.acked == -1  # an unsealed acknowledgement counts for nothing
 
 
 def test_genuine_weights_load_and_a_sealed_acknowledgement_counts() -> None:
@@ -395,7 +395,7 @@ def test_genuine_weights_load_and_a_sealed_acknowledgement_counts() -> None:
     assert a.core.apply_pending() and a.core.version == 2
     assert all(torch.equal(a.core.policy.state_dict()[k], v) for k, v in other.state_dict().items())
     a._on_acks(_Sample(keys.acks(RUN), AUTH.seal(keys.acks(RUN), AckMessage(2, {"a0:11": 4}).encode())))
-    assert a.acked == 4 and a.core.acked_version == 2
+    assert a.unacked.acked == 4 and a.core.acked_version == 2
     assert a.core.rejected == {}
 
 
@@ -420,7 +420,7 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     a._on_weights(_Sample(wkey, signed(first, wkey, weights(5, POLICY))))
     assert a.core.apply_pending() and a.core.version == 5
     a._on_acks(_Sample(akey, signed(first, akey, AckMessage(5, {"a0:11": 1}).encode())))
-    assert (a.acked, a.core.acked_version) == (1, 5)
+    assert (a.unacked.acked, a.core.acked_version) == (1, 5)
     forged = AttentionModel(CFG)
     a._on_weights(_Sample(wkey, AUTH.seal(wkey, weights((1 << 63) - 1, forged))))  # the run tag alone
     impostor = LearnerSigner.new()  # another key pair: a valid signature, not the learner's
@@ -428,7 +428,7 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     moved = signed(first, akey, weights(9, forged))  # the learner's signature for another key
     a._on_weights(_Sample(wkey, moved))
     a._on_acks(_Sample(akey, AUTH.seal(akey, AckMessage(7, {"a0:11": 99}).encode())))
-    assert not a.core.apply_pending() and a.core.version == 5 and a.acked == 1
+    assert not a.core.apply_pending() and a.core.version == 5 and a.unacked.acked == 1
     assert a.core.rejected == {"weights": 3, "acks": 1}
     assert strip_signature(AUTH.unverified_body(signed(first, wkey, b"body"))) == b"body"
     # the learner is restarted from version 3's checkpoint: a new life, same key pair (a new launch
@@ -441,7 +441,7 @@ def test_with_a_learner_key_only_the_learners_signed_weights_and_acks_count_and_
     a._on_acks(_Sample(akey, signed(second, akey, AckMessage(3, {"a0:11": 2}).encode())))
     a._on_weights(_Sample(wkey, old_life_6))
     a._on_acks(_Sample(akey, old_ack))
-    assert not a.core.apply_pending() and a.core.version == 3 and a.acked == 2
+    assert not a.core.apply_pending() and a.core.version == 3 and a.unacked.acked == 2
     assert a.core.acked_version == 3  # the new life's, not the highest of all lives (which would hold batches back)
     assert a.core.rejected == {"weights": 4, "acks": 2}
 

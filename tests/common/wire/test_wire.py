@@ -125,3 +125,16 @@ def test_seed_streams_are_fixed_whatever_type_names_the_tag() -> None:
     assert stream_seed(1234, Stream.ACTOR_DATA, 77, 3, 5) == 1263130189995896834
     assert stream_seed(0, Stream.EVAL) == 4628808287137726864
     assert len({int(s) for s in Stream}) == len(Stream)  # no two streams share a tag
+
+
+def test_the_learners_final_word_round_trips_and_is_a_boolean_or_refused() -> None:
+    """`final` is sent only when true (an older reader's message is unchanged) and read as a bool only."""
+    import msgpack
+
+    assert AckMessage.decode(AckMessage(7, {"a0:1": 3}, final=True).encode()) == AckMessage(7, {"a0:1": 3}, True)
+    assert "final" not in msgpack.unpackb(AckMessage(7, {}).encode())
+    assert AckMessage.decode(AckMessage(7, {}).encode()).final is False
+    for bad in (1, "yes", None, [True]):
+        raw = msgpack.packb({"schema": SCHEMA, "type": "acks", "version": 7, "acks": {}, "final": bad})
+        with pytest.raises(WireError, match="final must be a boolean"):
+            AckMessage.decode(raw)
