@@ -310,7 +310,7 @@ class ZenohSource:
         return {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted, "skipped": c.skipped,
                 "overflow": c.overflow, "stale": i.stale, "duplicates": i.duplicates,
                 "rejected": i.to_dict()["rejected"],
-                "epoch_base": dict(self._epoch_base)}
+                "epoch_base": dict(self._epoch_base), "seen": i.seen.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.acks = {}
@@ -320,6 +320,7 @@ class ZenohSource:
             self.counters.received[str(k)] = int(v)
         for name in ("accepted", "skipped", "overflow"):
             setattr(self.counters, name, int(state.get(name, 0)))
+        self.intake.seen.load_state_dict(state.get("seen", []))  # checkpoints before it: none remembered
         base = state.get("epoch_base", {})
         # checkpoints from before rejections were counted by reason kept a number here
         self._epoch_base = {str(k): int(v) for k, v in base.items()} if isinstance(base, dict) else {}
@@ -433,4 +434,4 @@ def write_stats(path: Path, trainer: Trainer, source: ZenohSource) -> None:
     core = trainer.core
     write_json(path, {**source.counts(), "numeric": dict(core.numeric), "write_failures": trainer.log.write_failures,
                       "version": core.version, "epoch": core.epoch, "recomputed_baselines": core.recomputed_baselines,
-                      "timing": dict(source.timing), "seen": {k: sorted(v) for k, v in source.intake.seen.items()}})
+                      "timing": dict(source.timing), "seen": source.intake.seen.sources()})

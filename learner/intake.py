@@ -119,6 +119,65 @@ class BaselineRef:
     decode: str
 
 
+SEEN_WINDOW = 4096  # sequence numbers remembered per source; an older one counts as seen
+MAX_SEEN_SOURCES = 65536  # sources remembered at once; the least recently admitted forgotten first
+
+
+class SeenBatches:
+    """Which batches the intake has admitted, by source (actor:incarnation) and sequence number,
+    in bounded memory, persisted in the checkpoint so that a resumed learner refuses a replay of a
+    batch it trained on before its crash.
+
+    Per source: the newest SEEN_WINDOW sequence numbers, and a floor at or below which every number
+    counts as seen (an actor sends 0, 1, 2, ...: a number that far behind is a replay). A source
+    whose newest admitted batch was sampled more than `max_lag` versions ago is forgotten: a replay
+    of any of its batches is stale by the policy version sealed in it, and the intake refuses it
+    as stale after this check. At most MAX_SEEN_SOURCES sources, the least recently admitted
+    forgotten first (a flood of incarnations)."""
+
+    def __init__(self) -> None:
+        self._sources: dict[str, tuple[int, set[int], int]] = {}  # source -> (floor, seqs, newest policy version)
+        self._adds = 0
+
+    def has(self, source: str, seq: int) -> bool:
+        entry = self._sources.get(source)
+        return entry is not None and (seq <= entry[0] or seq in entry[1])
+
+    def add(self, source: str, seq: int, policy_version: int, version: int, max_lag: int) -> None:
+        floor, seqs, newest = self._sources.pop(source, (-1, set(), policy_version))
+        seqs.add(seq)
+        if len(seqs) > 2 * SEEN_WINDOW:  # amortised: cut back to the window
+            kept = sorted(seqs)[-SEEN_WINDOW:]
+            floor, seqs = max(floor, kept[0] - 1), set(kept)
+        self._sources[source] = (floor, seqs, max(newest, policy_version))  # last: the most recent
+        self._adds += 1
+        if self._adds % 1024 == 0 or len(self._sources) > MAX_SEEN_SOURCES:
+            self.forget(version, max_lag)
+
+    def forget(self, version: int, max_lag: int) -> None:
+        """The sources past the policy lag, then the least recent beyond MAX_SEEN_SOURCES."""
+        for source in [s for s, (_, _, newest) in self._sources.items() if version - newest > max_lag]:
+            del self._sources[source]
+        while len(self._sources) > MAX_SEEN_SOURCES:
+            del self._sources[next(iter(self._sources))]
+
+    def __len__(self) -> int:
+        return len(self._sources)
+
+    def sources(self) -> dict[str, list[int]]:
+        """Per source its remembered sequence numbers, sorted (learner_stats.json)."""
+        return {s: sorted(seqs) for s, (_, seqs, _) in self._sources.items()}
+
+    def clear(self) -> None:
+        self._sources.clear()
+
+    def state_dict(self) -> list[list[Any]]:
+        return [[s, floor, newest, sorted(seqs)] for s, (floor, seqs, newest) in self._sources.items()]
+
+    def load_state_dict(self, state: list[list[Any]]) -> None:
+        self._sources = {str(s): (int(floor), {int(q) for q in seqs}, int(newest)) for s, floor, newest, seqs in state}
+
+
 @dataclass
 class Intake:
     cfg: Config
@@ -127,7 +186,7 @@ class Intake:
     rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     duplicates: int = 0
     stale: int = 0
-    seen: dict[str, set[int]] = field(default_factory=lambda: defaultdict(set))
+    seen: SeenBatches = field(default_factory=SeenBatches)
     time_s: float = 0.0
     calls: int = 0
     baseline: Callable[[], BaselineRef | None] = lambda: None
@@ -215,12 +274,12 @@ class Intake:
         except WireError as exc:
             raise Rejected("garbled", str(exc)) from None
         src = ack_key(*batch.source)
-        if batch.seq in self.seen.get(src, ()):  # looked up first (adding no entry): a replay costs no replay
+        if self.seen.has(src, batch.seq):  # looked up first (adding no entry): a replay costs no replay
             with self._lock:  # the screen counts duplicates from the Zenoh callback's thread
                 self.duplicates += 1
             return Verdict("duplicate", source=src)
         admitted = self._check(batch, keys.last_chunk(key))
-        self.seen[src].add(batch.seq)  # marked only once every check passed
+        self.seen.add(src, batch.seq, batch.policy_version, version, self.max_lag)  # once every check passed
         lag = version - batch.policy_version
         if lag > self.max_lag or lag < 0:
             self.stale += 1

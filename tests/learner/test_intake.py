@@ -186,7 +186,7 @@ def test_each_hostile_batch_is_rejected_by_name(intake: Intake, case: str) -> No
     reason, make, key, seal = HOSTILE[case]
     assert admit(intake, make(b), key, seal=seal) == reason
     assert intake.rejected == {reason: 1}
-    assert not intake.seen[f"a0:{b.incarnation}"]  # a rejected batch burns no sequence number
+    assert not intake.seen.has(f"a0:{b.incarnation}", b.seq)  # a rejected batch burns no sequence number
     assert admit(intake, b) == "accepted"  # the genuine batch with the same number is still taken
 
 
@@ -840,6 +840,14 @@ def test_a_lagged_batch_is_weighted_by_the_learners_own_likelihood_never_the_cla
     assert fresh.admit(genuine(4, cfg, v0).encode(), KEY, 0.0) is None  # refused, never raised
     assert fresh.intake.rejected["internal"] == 1 and puts.keys == [keys.acks(RUN)] * 2
 
+    # a learner resumed from src's checkpoint refuses a replay of a batch src trained on (seq 2)
+    resumed = ZenohSource(cfg, puts, RUN, AUTH, lambda what: None)  # type: ignore[arg-type]
+    resumed._core = core
+    resumed.intake.baseline = core.baseline_ref
+    resumed.published.record(1, core.policy)
+    resumed.load_state_dict(src.state_dict())
+    assert resumed.admit(genuine(2, cfg, v0).encode(), KEY, 0.0) is None and resumed.intake.duplicates == 1
+
 
 def test_the_gateways_secret_checks_its_clients_and_speaks_for_no_actor() -> None:
     """The QPU gateway holds its service's secret, not the run secret: an actor's identity (both
@@ -869,3 +877,36 @@ def test_the_gateways_secret_checks_its_clients_and_speaks_for_no_actor() -> Non
     for bad in (f"a0:{'11' * 32},x:{'22' * 32}", f"a0:{'11' * 32},qpu:12", "a0"):
         with pytest.raises(ConfigError, match="not an identity key"):
             Auth.from_identity(bad, "a file")
+
+
+def test_seen_batches_stay_bounded_and_still_refuse_every_replay_they_must() -> None:
+    """100,000 batches of one source: at most 2 x SEEN_WINDOW numbers kept, and every number up to the
+    newest still counts as seen (below the window by the floor); 20,000 sources at advancing
+    versions: those past the lag forgotten (a replay of theirs is stale by its own version), the rest
+    capped at MAX_SEEN_SOURCES, least recent first; the state survives a checkpoint round trip."""
+    from learner import intake as intake_mod
+    from learner.intake import SEEN_WINDOW, SeenBatches
+
+    seen = SeenBatches()
+    for q in range(100_000):
+        seen.add("a0:1", q, policy_version=q // 10, version=q // 10, max_lag=4)
+    (kept,) = seen.sources().values()
+    assert len(kept) <= 2 * SEEN_WINDOW and kept[-1] == 99_999
+    assert all(seen.has("a0:1", q) for q in (0, 1, 50_000, 99_999)) and not seen.has("a0:1", 100_000)
+    assert not seen.has("a0:2", 0)
+    for i in range(20_000):  # one batch per incarnation, the learner's version advancing
+        seen.add(f"b:{i}", 0, policy_version=i // 100, version=i // 100, max_lag=4)
+    assert len(seen) <= 5 * 100 + 1024  # the recent ones (and those since the last sweep)
+    assert seen.has("b:19999", 0) and not seen.has("b:0", 0)  # b:0's batch is 195 versions stale
+    again = SeenBatches()
+    again.load_state_dict(seen.state_dict())
+    assert again.sources() == seen.sources() and again.has("a0:1", 0)
+    capped = SeenBatches()
+    old = intake_mod.MAX_SEEN_SOURCES
+    intake_mod.MAX_SEEN_SOURCES = 100
+    try:
+        for i in range(1000):  # all at one version: only the cap bounds them
+            capped.add(f"c:{i}", 0, policy_version=0, version=0, max_lag=4)
+    finally:
+        intake_mod.MAX_SEEN_SOURCES = old
+    assert len(capped) == 100 and capped.has("c:999", 0) and not capped.has("c:0", 0)
