@@ -55,24 +55,27 @@ def two_samples(va: list[float], vb: list[float]) -> dict[str, Any]:
 
 def verdict(test: dict[str, Any], margin: float) -> str:
     """Non-inferiority of `a` against `b` (lower is better) from the 95 % interval of
-    mean(a) - mean(b): "supported" when its upper end is below +margin (a is at worst `margin`
-    worse), "contradicted" when its lower end is above 0 (a is worse, with 95 % confidence) and
-    the interval reaches past the margin, "undecided" otherwise (too few runs, or too wide)."""
+    mean(a) - mean(b), read against +margin from both sides: "supported" when the interval lies
+    below it (a is at worst `margin` worse, with 95 % confidence), "contradicted" when it lies
+    above it (a is worse by more than `margin`, with 95 % confidence), "undecided" when it
+    straddles it (too few runs, or too wide). An interval above 0 but reaching below the margin
+    is not a contradiction: a may be worse, but not surely by more than the margin allows."""
     if "difference_ci95" not in test:
         return "undecided"
     lo, hi = test["difference_ci95"]
     if hi < margin:
         return "supported"
-    return "contradicted" if lo > 0 else "undecided"
+    return "contradicted" if lo > margin else "undecided"
 
 
 def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical",
            margin_pct: float = 1.0) -> dict[str, Any]:
     """Kinds `a` and `b` compared: per-run final validation costs, curve means and baseline
     updates, mean and sd; both tested (`two_samples`), and the claim "`a` converges as well as or
-    faster than `b`" judged (`verdict`) at a margin of `margin_pct` % of `b`'s mean final cost:
-    on the final costs ("as well as") and on the curve means ("as fast as"). The claim as a whole
-    is supported when both are, contradicted when either is, undecided otherwise."""
+    faster than `b`" judged (`verdict`) on the final costs ("as well as", at a margin of
+    `margin_pct` % of `b`'s mean final cost) and on the curve means ("as fast as", at `margin_pct`
+    % of `b`'s mean curve mean: each measure's margin on its own scale). The claim as a whole is
+    supported when both are, contradicted when either is, undecided otherwise."""
     out: dict[str, Any] = {}
     for kind in (a, b):
         v = final_costs(rows, kind)
@@ -86,13 +89,17 @@ def report(rows: list[dict[str, Any]], a: str = "quantum", b: str = "classical",
     final = two_samples(out[a]["final_val_cost"], out[b]["final_val_cost"])
     out.update(final)
     margin = margin_pct / 100 * out[b]["mean"]
+    margin_speed = margin_pct / 100 * statistics.fmean(out[b]["curve_mean"])
     speed = two_samples(out[a]["curve_mean"], out[b]["curve_mean"])
-    judged = {"final": verdict(final, margin), "speed": verdict(speed, margin)}
+    judged = {"final": verdict(final, margin), "speed": verdict(speed, margin_speed)}
     overall = ("contradicted" if "contradicted" in judged.values()
                else "supported" if set(judged.values()) == {"supported"} else "undecided")
     out["curve_mean_test"] = speed
     out["claim"] = {"statement": f"{a} heads converge as well as or faster than {b} heads",
-                    "margin_pct": margin_pct, "margin": margin, **judged, "overall": overall}
+                    "rule": "supported: the 95 % interval of the difference below +margin; contradicted: above "
+                            "+margin; undecided: across it",
+                    "margin_pct": margin_pct, "margin": margin, "margin_speed": margin_speed, **judged,
+                    "overall": overall}
     return out
 
 

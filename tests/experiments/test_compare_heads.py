@@ -143,8 +143,10 @@ def test_two_samples_interval_is_welchs_by_hand() -> None:
     (-0.3, -0.1, "supported"),     # better, surely
     (-0.1, 0.15, "supported"),     # at worst 0.15 worse, inside the margin of 0.2
     (0.05, 0.15, "supported"),     # worse, but surely within the margin
-    (0.05, 0.4, "contradicted"),   # surely worse, and possibly by more than the margin
+    (0.05, 0.4, "undecided"),      # surely worse, but not surely by more than the margin
+    (0.25, 0.4, "contradicted"),   # surely worse by more than the margin
     (-0.1, 0.4, "undecided"),      # too wide to say
+    (0.2, 0.3, "undecided"),       # the lower end at the margin: not past it
 ])
 def test_verdict_reads_the_interval_against_the_margin(lo: float, hi: float, expected: str) -> None:
     assert verdict({"difference_ci95": [lo, hi]}, margin=0.2) == expected
@@ -158,6 +160,8 @@ def test_the_claim_is_judged_on_final_costs_and_on_curve_means() -> None:
     rep = report(rows_of({"quantum": slow, "classical": classical}), margin_pct=1.0)
     assert rep["quantum"]["curve_mean"] == pytest.approx([sum(c) / 3 for c in slow])
     assert rep["claim"]["margin"] == pytest.approx(0.01 * statistics.fmean(c[-1] for c in classical))
+    curve_mean = statistics.fmean(statistics.fmean(c) for c in classical)
+    assert rep["claim"]["margin_speed"] == pytest.approx(0.01 * curve_mean)
     assert (rep["claim"]["final"], rep["claim"]["speed"], rep["claim"]["overall"]) == \
         ("supported", "contradicted", "contradicted")
     # the same curves a side: supported; one noisy run a side: undecided

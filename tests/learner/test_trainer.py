@@ -344,3 +344,51 @@ def test_a_cvrp_model_starts_an_sdvrp_run_as_the_same_policy(tmp_path: Path) -> 
     tuned = Trainer(cfg, tmp_path / "tuned", progress=False)
     tuned.run()
     assert bool(tuned.core.policy.project_dynamic.weight.detach().abs().sum() > 0)
+
+
+def test_a_resume_inside_an_epoch_end_makes_the_straight_runs_baseline_decisions(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The paper rule's streak across a stop in the epoch end (after the baseline's epoch end has
+    counted the epoch, in the validation that follows): the checkpoint taken before the epoch end
+    holds the streak, the win counts and the held set's state once, so the resumed run's
+    decisions -- streak, update or not -- equal the straight run's epoch for epoch. (A study run
+    resumed this way before that checkpoint existed counted an epoch twice: japan30 quantum seed 3
+    updated at epoch 11 with its streak at 10 only at epoch 12.)"""
+    from learner.baselines import RolloutBaseline
+
+    decisions: list[tuple[int, int, bool]] = []
+    epoch_end = RolloutBaseline.epoch_end
+
+    def spy(self: RolloutBaseline, policy: Any, epoch: int) -> bool:
+        update = epoch_end(self, policy, epoch)
+        decisions.append((epoch, self.consecutive, update))
+        return update
+
+    monkeypatch.setattr(RolloutBaseline, "epoch_end", spy)
+
+    def cfg() -> Any:
+        c = small_config("kool-cvrp20", epochs=8, batches_per_epoch=3)
+        c.train.baseline, c.train.lr, c.train.warmup_epochs = "paper", 1e-4, 0
+        return c
+
+    straight_rows = Trainer(cfg(), tmp_path / "straight", progress=False).run()
+    straight = list(decisions)
+    mid = next(e for e, streak, _ in straight if streak >= 2)  # a stop in the middle of a streak
+    decisions.clear()
+    run = tmp_path / "stopped"
+    stopped = Trainer(cfg(), run, progress=False)
+    validate = stopped.core.validate
+
+    def interrupted(inst: Any) -> float:
+        if stopped.core.epoch == mid and stopped.ending:
+            raise KeyboardInterrupt
+        return validate(inst)
+
+    stopped.core.validate = interrupted  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        stopped.run()
+    assert decisions[-1][0] == mid  # the baseline had counted epoch `mid` when the stop came
+    decisions.clear()
+    rows = Trainer.resume(run, progress=False).run()
+    assert decisions == [d for d in straight if d[0] >= mid]  # epoch `mid` counted once, then the same
+    assert [r["baseline_updates"] for r in rows] == [r["baseline_updates"] for r in straight_rows[mid:]]
