@@ -55,13 +55,24 @@ from learner.trainer import Trainer
 log = logging.getLogger(__name__)
 
 
+MAX_RECEIVED_SOURCES = 65536
+"""Sources (actor:incarnation) whose admitted batches are counted one by one; beyond, the least
+recently counted are folded into `IntakeCounters.received_earlier` (a flood of incarnations)."""
+
+
 @dataclass
 class IntakeCounters:
-    received: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # per source, admitted batches
+    received: dict[str, int] = field(default_factory=dict)  # per source, admitted batches (most recent last)
+    received_earlier: int = 0  # admitted batches of the sources folded out of `received`
     accepted: int = 0
     skipped: int = 0  # admitted, but the update was skipped (non-finite loss or gradient)
     overflow: int = 0
     unauthenticated_queries: int = 0
+
+    def count_received(self, source: str) -> None:
+        self.received[source] = self.received.pop(source, 0) + 1  # to the end: the most recent
+        while len(self.received) > MAX_RECEIVED_SOURCES:
+            self.received_earlier += self.received.pop(next(iter(self.received)))
 
 
 CREDIT = 4
@@ -253,7 +264,7 @@ class ZenohSource:
         if verdict.admitted is None or verdict.outcome == "duplicate":
             return None
         batch = verdict.admitted.batch
-        self.counters.received[verdict.source] += 1
+        self.counters.count_received(verdict.source)
         note_ack(self.acks, verdict.source, batch.seq)
         behaviour = None
         if verdict.outcome == "accepted" and batch.policy_version != self.core.version:
@@ -307,7 +318,8 @@ class ZenohSource:
     # ------------------------------------------------------------------ state in checkpoints
     def state_dict(self) -> dict[str, Any]:
         c, i = self.counters, self.intake
-        return {"acks": dict(self.acks), "received": dict(c.received), "accepted": c.accepted, "skipped": c.skipped,
+        return {"acks": dict(self.acks), "received": dict(c.received), "received_earlier": c.received_earlier,
+                "accepted": c.accepted, "skipped": c.skipped,
                 "overflow": c.overflow, "stale": i.stale, "duplicates": i.duplicates,
                 "rejected": i.to_dict()["rejected"],
                 "epoch_base": dict(self._epoch_base), "seen": i.seen.state_dict()}
@@ -318,6 +330,7 @@ class ZenohSource:
             note_ack(self.acks, str(k), int(v))
         for k, v in state.get("received", {}).items():
             self.counters.received[str(k)] = int(v)
+        self.counters.received_earlier = int(state.get("received_earlier", 0))
         for name in ("accepted", "skipped", "overflow"):
             setattr(self.counters, name, int(state.get(name, 0)))
         self.intake.seen.load_state_dict(state.get("seen", []))  # checkpoints before it: none remembered
@@ -328,7 +341,8 @@ class ZenohSource:
 
     def counts(self) -> dict[str, Any]:
         c = self.counters
-        return {"received": dict(c.received), "accepted": c.accepted, "skipped_steps": c.skipped,
+        return {"received": dict(c.received), "received_earlier": c.received_earlier, "accepted": c.accepted,
+                "skipped_steps": c.skipped,
                 "overflow": c.overflow, "unauthenticated_queries": c.unauthenticated_queries,
                 "recomputed_likelihoods": self.published.recomputed, "likelihood_s": self.published.time_s,
                 **self.intake.to_dict()}

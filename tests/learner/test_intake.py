@@ -910,3 +910,19 @@ def test_seen_batches_stay_bounded_and_still_refuse_every_replay_they_must() -> 
     finally:
         intake_mod.MAX_SEEN_SOURCES = old
     assert len(capped) == 100 and capped.has("c:999", 0) and not capped.has("c:0", 0)
+
+
+def test_the_per_source_counts_stay_bounded_under_a_flood_of_incarnations(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Beyond MAX_RECEIVED_SOURCES sources the least recently counted are folded into one number:
+    the total is kept, the memory is not unbounded, the recent sources stay counted one by one."""
+    from learner import distributed
+    from learner.distributed import IntakeCounters
+
+    monkeypatch.setattr(distributed, "MAX_RECEIVED_SOURCES", 100)
+    c = IntakeCounters()
+    for i in range(5000):
+        c.count_received(f"a0:{i}")
+        if i % 7 == 0:
+            c.count_received("a1:1")  # a long-lived source, counted often, stays
+    assert len(c.received) == 100 and c.received["a1:1"] == 715 and "a0:0" not in c.received
+    assert sum(c.received.values()) + c.received_earlier == 5000 + 715
