@@ -1,0 +1,307 @@
+"""Chaos: a distributed run with a router, 2 actors and the QPU gateway under a fault at random
+intervals, then what was counted, lost, left behind and learned, against an undisturbed run.
+
+    python -m benchmarks.chaos [--minutes 3] [--every 30] [--seed 0] [--epochs 8] [--batches 40]
+
+The roles are the launcher's own plan (supervision/fleet.py `plan_run`: the run secret to the
+learner alone, each actor its own key, the gateway its service's secret; a router that every role
+joins in client mode), but each role reaches the router through its own fault relay
+(supervision/link_faults.py), so a partition or a delay hits one role. The harness tends the
+children as launch.local does (a child that exits is started again; an actor as a new
+incarnation) and resumes a killed learner from its newest checkpoint (`--resume`).
+
+Faults, one every `--every` seconds (drawn with `--seed`): kill -9 of a role (the learner, an
+actor, the gateway, the router), SIGSTOP of a role for 20 s, a partition of one role's link for
+20 s, or the learner's link delayed by 2 s for 30 s. The run is a small `paper` model (quantum
+heads on the gateway's exact backend).
+
+Faults come for `--minutes`; then the run goes on undisturbed to its end (at most 15 minutes more),
+so that its final validation cost compares with the undisturbed run's at the same budget. It prints
+the faults, the learner's lives and resumes, the last life's counters (accepted, rejected by
+reason, duplicates refused, stale), the batches in the metrics rows against the checkpoint's
+version (one batch per update, across the learner's lives), the processes and temp files left
+behind, each role's memory over time (first, peak, last RSS; "after 1/4 of the run" as the settled
+figure), and the final validation cost against the same run undisturbed (same seed and budget,
+through the same harness without faults). A batch lost in a partition and resent is counted once (a
+replay the learner had is refused as a duplicate); the updates a learner killed after its last
+checkpoint had made are lost with it and made again from newer batches after the resume (the
+learner's history is its checkpoint's). Whether a batch was trained on twice across two learner
+lives is not in the learner's records beyond its seen-set (persisted in the checkpoint since
+2026-12-22), so it is not counted here. """
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from common.machine import describe
+from common.wire.session import free_port
+from supervision.children import Child, pids_matching, wait_port
+from supervision.fleet import FleetOptions, plan_run
+from supervision.link_faults import FaultyLink
+from supervision.training_run import RunRequest
+from supervision.watch import Plan
+
+QUANTUM = ["model.embed_dim=16", "model.ff_hidden=32", "model.encoder_layers=1", "model.classical_heads=0",
+           "model.quantum_heads=2", "model.decoder_heads=2", "train.val_size=128", "train.ttest_size=128",
+           "train.batch_size=16"]
+FAULTS = ("kill", "stop", "partition", "delay")
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+class Chaos:
+    def __init__(self, runs: Path, run_id: str, epochs: int, batches: int) -> None:
+        self.run_id, self.run_dir = run_id, runs / run_id
+        overrides = (*QUANTUM, f"train.epochs={epochs}", f"train.batches_per_epoch={batches}")
+        self.req = RunRequest(runs, run_id, preset="paper", overrides=overrides)
+        port = free_port()
+        self.fleet = FleetOptions(2, threads=1, port=port, gateway=True, router=True,
+                                  gateway_args=("--backend", "exact"), actor_args=("--learner-timeout", "600"))
+        self.plan: Plan = plan_run(self.req, self.fleet, ["--rerun", "none"], run_id, self.run_dir)
+        self.links: dict[str, FaultyLink] = {}
+        for c in self.roles():
+            if c is self.plan.router:
+                continue
+            link = self.links[c.name] = FaultyLink(port).start()
+            c.argv = [link.endpoint if a == self.plan.endpoint else a for a in c.argv]
+        self.lives = 1
+        self.fresh_argv = list(self.plan.learner.argv)
+        self.deck: list[str] = []
+        self.script: list[str] = []  # KIND:ROLE faults to apply first, in order
+        self.finished = False
+        self.memory: dict[str, list[tuple[float, float]]] = {}
+        self.events: list[str] = []
+        self.t0 = time.monotonic()
+
+    def roles(self) -> list[Child]:
+        return [c for c in (self.plan.router, self.plan.learner, self.plan.gateway, *self.plan.actors) if c]
+
+    def start(self) -> None:
+        assert self.plan.router is not None
+        self.plan.router.start()
+        if not wait_port(self.plan.port, 60.0, self.plan.router):
+            raise SystemExit("chaos: the router did not start")
+        for c in self.roles()[1:]:
+            c.start()
+
+    def say(self, what: str) -> None:
+        line = f"{time.monotonic() - self.t0:6.0f} s  {what}"
+        self.events.append(line)
+        print(line, flush=True)
+
+    def tend(self) -> bool:
+        """Restart what exited; the learner's clean exit (its epochs done) ends the run: False."""
+        learner = self.plan.learner
+        code = learner.poll()
+        if code == 0:
+            return False
+        if code is not None:
+            from learner.checkpoint import checkpoint_files
+
+            self.lives += 1
+            if checkpoint_files(self.run_dir / "checkpoints"):
+                self.say(f"the learner exited with {code}: resumed from its checkpoint (life {self.lives})")
+                learner.argv = self._resume_argv(self.fresh_argv)
+            else:  # killed before its first checkpoint: nothing to resume, a fresh start
+                self.say(f"the learner exited with {code} before its first checkpoint: started afresh "
+                         f"(life {self.lives})")
+                learner.argv = list(self.fresh_argv)
+            learner.start()
+        for c in self.roles():
+            code = c.poll() if c is not learner else None
+            if code is not None and (code != 0 or c is self.plan.router):  # an actor's 0: the learner's final word
+                self.say(f"{c.name} exited with {code}: started again")
+                c.start()
+        return True
+
+    def _resume_argv(self, argv: list[str]) -> list[str]:
+        if "--resume" in argv:
+            return argv
+        out, skip = [], False
+        for a in argv:
+            if skip:
+                skip = False
+                continue
+            if a in ("--preset", "--set", "--config"):
+                skip = True
+                continue
+            out.append(a)
+        return [*out, "--resume"]
+
+    def sample_memory(self) -> None:
+        now = time.monotonic() - self.t0
+        for c in self.roles():
+            if c.running:
+                mb = rss_mb(c.pid)
+                if mb is not None:
+                    self.memory.setdefault(c.name, []).append((now, mb))
+
+    def fault(self, rng: random.Random) -> None:
+        target = None
+        if self.script:
+            kind, _, target = self.script.pop(0).partition(":")
+        else:
+            if not self.deck:  # every kind once per round, in a shuffled order
+                self.deck = rng.sample(FAULTS, len(FAULTS))
+            kind = self.deck.pop()
+        if kind == "delay":
+            self.links["learner"].delay(2.0)
+            self.say("the learner's link delayed by 2 s for 30 s")
+            self.later.append((time.monotonic() + 30, lambda: self.links["learner"].heal()))
+            return
+        fit = [c for c in self.roles() if c.running and (kind != "partition" or c.name in self.links)]
+        victim = next((c for c in fit if c.name == target), None) if target else rng.choice(fit)
+        if victim is None:
+            self.say(f"{kind}: {target} is not running, skipped")
+            return
+        if kind == "kill":
+            os.kill(victim.pid, signal.SIGKILL)
+            self.say(f"kill -9 {victim.name}")
+        elif kind == "stop":
+            os.kill(victim.pid, signal.SIGSTOP)
+            self.say(f"SIGSTOP {victim.name} for 20 s")
+            pid = victim.pid
+            self.later.append((time.monotonic() + 20, lambda: os.kill(pid, signal.SIGCONT)))
+        else:
+            link = self.links[victim.name]
+            link.cut()
+            self.say(f"{victim.name}'s link cut for 20 s")
+            self.later.append((time.monotonic() + 20, link.heal))
+
+    def run(self, minutes: float, every: float, seed: int, faults: bool, cap_minutes: float) -> None:
+        """Faults for `minutes` (none when not `faults`), then the run to its end undisturbed, at
+        most `cap_minutes` in all."""
+        rng = random.Random(seed)
+        self.later: list[tuple[float, Any]] = []
+        self.start()
+        chaos_end, end = self.t0 + 60 * minutes, self.t0 + 60 * cap_minutes
+        next_fault = self.t0 + every
+        next_sample = self.t0
+        while time.monotonic() < end:
+            now = time.monotonic()
+            for due, act in [x for x in self.later if x[0] <= now]:
+                self.later.remove((due, act))
+                try:
+                    act()
+                except OSError:
+                    pass
+            if not self.tend():
+                self.say("the learner finished its epochs")
+                self.finished = True
+                break
+            if faults and now >= next_fault and now < chaos_end:
+                self.fault(rng)
+                next_fault = now + every
+            if now >= next_sample:
+                self.sample_memory()
+                next_sample = now + 5.0
+            time.sleep(0.2)
+        else:
+            self.say("time is up: stopping the run")
+        for _, act in self.later:  # every fault undone before the stop
+            try:
+                act()
+            except OSError:
+                pass
+        self.stop()
+
+    def stop(self) -> None:
+        from supervision.children import stop_all
+
+        if self.plan.learner.running:
+            self.plan.learner.stop(timeout=120.0)
+        stop_all([c for c in self.roles() if c is not self.plan.learner and c is not self.plan.router], timeout=10.0)
+        if self.plan.router is not None:
+            stop_all([self.plan.router], timeout=10.0)
+        for link in self.links.values():
+            link.close()
+
+    def report(self) -> dict[str, Any]:
+        from learner.checkpoint import load_checkpoint
+        from learner.runfiles import read_metrics
+
+        stats = json.loads((self.run_dir / "learner_stats.json").read_text())
+        state = load_checkpoint(self.run_dir)
+        rows = read_metrics(self.run_dir / "metrics.csv")
+        accepted_rows = sum(int(float(r["accepted_batches"])) for r in rows)
+        time.sleep(1.0)
+        left = [p for p in pids_matching(f"--run-id {self.run_id}") if p != os.getpid()]
+        temps = [str(p) for p in self.run_dir.rglob("*.tmp")]
+        memory = {}
+        for name, series in self.memory.items():
+            settled = [mb for t, mb in series if t >= series[-1][0] / 4]
+            memory[name] = {"first_mb": series[0][1], "settled_mb": settled[0] if settled else None,
+                            "peak_mb": max(mb for _, mb in series), "last_mb": series[-1][1]}
+        return {"finished": self.finished, "faults": self.events, "epochs": len(rows),
+                "version": int(state["version"]), "accepted_in_rows": accepted_rows,
+                "last_life": {k: stats.get(k) for k in ("accepted", "duplicates", "dropped_stale", "rejected",
+                                                        "skipped_steps", "overflow")},
+                "lives": self.lives, "val_cost": float(rows[-1]["val_cost"]) if rows else None,
+                "processes_left": left, "temp_files_left": temps, "memory": memory}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--every", type=float, default=30.0, help="seconds between faults")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--batches", type=int, default=40)
+    ap.add_argument("--no-baseline", action="store_true", help="skip the undisturbed run")
+    ap.add_argument("--script", default="", metavar="KIND:ROLE,...",
+                    help="faults to apply first, in order (e.g. kill:learner,partition:a0,stop:gateway)")
+    args = ap.parse_args(argv)
+    bad_script = [f for f in args.script.split(",") if f and f.partition(":")[0] not in FAULTS]
+    if not (args.minutes > 0 and args.every > 0 and args.epochs >= 1 and args.batches >= 1) or bad_script:
+        print(f"chaos.py: --minutes and --every must be > 0, --epochs and --batches >= 1, --script faults one of "
+              f"{', '.join(FAULTS)}{f' (got {bad_script[0]!r})' if bad_script else ''}", file=sys.stderr)
+        return 2
+    print(describe(), flush=True)
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, faults in (("chaos", True), *((("undisturbed", False),) if not args.no_baseline else ())):
+            print(f"== {name}", flush=True)
+            c = Chaos(Path(d), name, args.epochs, args.batches)
+            c.script = [f for f in args.script.split(",") if f] if faults else []
+            c.run(args.minutes, args.every, args.seed, faults, cap_minutes=args.minutes + 15)
+            out[name] = c.report()
+            print(json.dumps(out[name], indent=1), flush=True)
+    ch = out["chaos"]
+    print(f"chaos: {ch['epochs']} epochs, version {ch['version']}, {ch['lives']} learner lives; batches in the "
+          f"metrics rows {ch['accepted_in_rows']} (one per update: the version); replays refused as duplicates in "
+          f"the last life {ch['last_life']['duplicates']}; processes left {len(ch['processes_left'])}, temp files "
+          f"left {len(ch['temp_files_left'])}")
+    if "undisturbed" in out:
+        print(f"final validation cost: chaos {ch['val_cost']}, undisturbed {out['undisturbed']['val_cost']} "
+              f"({out['undisturbed']['epochs']} epochs)")
+    broken = [what for what, bad in (("the run did not finish", not all(r["finished"] for r in out.values())),
+                                     ("processes left behind", any(r["processes_left"] for r in out.values())),
+                                     ("temp files left behind", any(r["temp_files_left"] for r in out.values())),
+                                     ("an update without its batch in the rows",
+                                      any(r["accepted_in_rows"] != r["version"] for r in out.values())))
+              if bad]
+    if broken:
+        print(f"chaos.py: {'; '.join(broken)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
