@@ -85,7 +85,6 @@ class Actor:
         self.recorder = recorder or Recorder(None, f"actor-{opts.actor_id}")
         self.core = ActorCore(opts.actor_id, opts.incarnation, cfg, gateway_for, self.recorder, self.stop)
         self._learner_gone: float | None = None  # when the learner's token went away (unconfirmed)
-        self._learner_done = False  # the learner's final word came
         self.unacked = Unacked(opts.max_inflight)  # what the learner has not acknowledged: credit and resends
         self.sent = 0
         self.timing = {"wait_s": 0.0, "load_s": 0.0, "rollout_s": 0.0, "send_s": 0.0}
@@ -141,7 +140,6 @@ class Actor:
             self.unacked.ack(seq)
         if current and msg.final:
             log.info("the learner's final word: the run is over")
-            self._learner_done = True
             self.stop.set()
 
     def _on_learner(self, sample: zenoh.Sample) -> None:

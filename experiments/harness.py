@@ -166,7 +166,7 @@ def interrupt_on_sigterm(worker: bool = False) -> None:
     def stop(signum: int, frame: Any) -> None:
         global _STOPPING
         _STOPPING = _STOPPING or worker
-        if worker and _PARENT is not None and os.getppid() != _PARENT and not _STOPPING_ORPHAN:
+        if worker and _PARENT is not None and os.getppid() != _PARENT and not _EXIT_ARMED:
             _exit_later()  # an orphan: whatever the signal interrupts (a run, the pool's loop, the exit), it ends
         raise KeyboardInterrupt
 
@@ -174,16 +174,17 @@ def interrupt_on_sigterm(worker: bool = False) -> None:
 
 
 ORPHAN_GRACE_S = 30.0  # an orphaned worker's time to checkpoint its run before it exits regardless
-_STOPPING_ORPHAN: list[threading.Timer] = []
+_EXIT_ARMED = False  # an orphan's exit timer is running
 
 
 def _exit_later() -> None:
     """os._exit(0) in ORPHAN_GRACE_S seconds: the run's checkpoint is written by then (the trainer's
     `finally`), and a worker interrupted outside a run (between two, or in the interpreter's exit
     with its parent's pipes gone) does not hang on as an orphan."""
+    global _EXIT_ARMED
+    _EXIT_ARMED = True
     timer = threading.Timer(ORPHAN_GRACE_S, os._exit, args=(0,))
     timer.daemon = True
-    _STOPPING_ORPHAN.append(timer)
     timer.start()
 
 
