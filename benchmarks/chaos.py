@@ -7,27 +7,31 @@ The roles are the launcher's own plan (supervision/fleet.py `plan_run`: the run 
 learner alone, each actor its own key, the gateway its service's secret; a router that every role
 joins in client mode), but each role reaches the router through its own fault relay
 (supervision/link_faults.py), so a partition or a delay hits one role. The harness tends the
-children as launch.local does (a child that exits is started again; an actor as a new
-incarnation) and resumes a killed learner from its newest checkpoint (`--resume`).
+children as launch.local does (a child that exits is started again; an actor as a new incarnation)
+and resumes a killed learner from its newest checkpoint (`--resume`).
 
 Faults, one every `--every` seconds (drawn with `--seed`): kill -9 of a role (the learner, an
 actor, the gateway, the router), SIGSTOP of a role for 20 s, a partition of one role's link for
-20 s, or the learner's link delayed by 2 s for 30 s. The run is a small `paper` model (quantum
-heads on the gateway's exact backend).
+20 s, the learner's link delayed by 2 s for 30 s, or a full disk for the learner's next write of a
+checkpoint, its digest, metrics.csv or its stats (tests/faults/sitecustomize.py on the learner's
+path: that write finds ENOSPC, as `write_atomic` does when the disk fills; the learner keeps
+training and its next epoch end writes again). The run is a small `paper` model (quantum heads on
+the gateway's exact backend); `--train-seed` sets its seed (the same for the undisturbed run).
 
-Faults come for `--minutes`; then the run goes on undisturbed to its end (at most 15 minutes more),
+Faults come for `--minutes`; then the run goes on undisturbed to its end (at most `--tail-minutes`, 15 by default),
 so that its final validation cost compares with the undisturbed run's at the same budget. It prints
 the faults, the learner's lives and resumes, the last life's counters (accepted, rejected by
 reason, duplicates refused, stale), the batches in the metrics rows against the checkpoint's
 version (one batch per update, across the learner's lives), the processes and temp files left
-behind, each role's memory over time (first, peak, last RSS; "after 1/4 of the run" as the settled
-figure), and the final validation cost against the same run undisturbed (same seed and budget,
-through the same harness without faults). A batch lost in a partition and resent is counted once (a
-replay the learner had is refused as a duplicate); the updates a learner killed after its last
-checkpoint had made are lost with it and made again from newer batches after the resume (the
-learner's history is its checkpoint's). Whether a batch was trained on twice across two learner
-lives is not in the learner's records beyond its seen-set (persisted in the checkpoint since
-2026-12-22), so it is not counted here. """
+behind, each role's memory over time (first, peak, last RSS, each minute's; the settled figure at
+ten minutes, or at a quarter of a shorter run, and the peak after it), and the final validation
+cost against the same run undisturbed (same seed and budget, through the same harness without
+faults). A batch lost in a partition and resent is counted once (a replay the learner had is
+refused as a duplicate); the updates a learner killed after its last checkpoint had made are lost
+with it and made again from newer batches after the resume (the learner's history is its
+checkpoint's). Whether a batch was trained on twice across two learner lives is not in the
+learner's records beyond its seen-set (persisted in the checkpoint since 2026-12-22), so it is not
+counted here. """
 
 from __future__ import annotations
 
@@ -53,7 +57,9 @@ from supervision.watch import Plan
 QUANTUM = ["model.embed_dim=16", "model.ff_hidden=32", "model.encoder_layers=1", "model.classical_heads=0",
            "model.quantum_heads=2", "model.decoder_heads=2", "train.val_size=128", "train.ttest_size=128",
            "train.batch_size=16"]
-FAULTS = ("kill", "stop", "partition", "delay")
+FAULTS = ("kill", "stop", "partition", "delay", "disk")
+SETTLED_S = 600.0  # memory is judged flat from ten minutes on (or a quarter of a shorter run)
+FAULT_HOOK = Path(__file__).resolve().parent.parent / "tests" / "faults"
 
 
 def rss_mb(pid: int) -> float | None:
@@ -67,9 +73,10 @@ def rss_mb(pid: int) -> float | None:
 
 
 class Chaos:
-    def __init__(self, runs: Path, run_id: str, epochs: int, batches: int) -> None:
+    def __init__(self, runs: Path, run_id: str, epochs: int, batches: int, train_seed: int = 1234) -> None:
         self.run_id, self.run_dir = run_id, runs / run_id
-        overrides = (*QUANTUM, f"train.epochs={epochs}", f"train.batches_per_epoch={batches}")
+        overrides = (*QUANTUM, f"train.epochs={epochs}", f"train.batches_per_epoch={batches}",
+                     f"train.seed={train_seed}")
         self.req = RunRequest(runs, run_id, preset="paper", overrides=overrides)
         port = free_port()
         self.fleet = FleetOptions(2, threads=1, port=port, gateway=True, router=True,
@@ -81,7 +88,13 @@ class Chaos:
                 continue
             link = self.links[c.name] = FaultyLink(port).start()
             c.argv = [link.endpoint if a == self.plan.endpoint else a for a in c.argv]
-        self.lives = 1
+        # the full-disk hook on the learner's path: a flag file the harness creates, the learner's
+        # next write consumes; each write it failed is logged as "full:NAME#K"
+        self.full_flag, self.write_log = runs / f"{run_id}.full", runs / f"{run_id}.writes"
+        hook_path = os.pathsep.join(filter(None, (str(FAULT_HOOK), os.environ.get("PYTHONPATH"))))
+        self.plan.learner.env.update({"PYTHONPATH": hook_path, "QROUTE_FULL_FLAG": str(self.full_flag),
+                                      "QROUTE_WRITE_LOG": str(self.write_log)})
+        self.lives, self.resumes = 1, 0
         self.fresh_argv = list(self.plan.learner.argv)
         self.deck: list[str] = []
         self.script: list[str] = []  # KIND:ROLE faults to apply first, in order
@@ -117,6 +130,7 @@ class Chaos:
 
             self.lives += 1
             if checkpoint_files(self.run_dir / "checkpoints"):
+                self.resumes += 1
                 self.say(f"the learner exited with {code}: resumed from its checkpoint (life {self.lives})")
                 learner.argv = self._resume_argv(self.fresh_argv)
             else:  # killed before its first checkpoint: nothing to resume, a fresh start
@@ -165,6 +179,10 @@ class Chaos:
             self.links["learner"].delay(2.0)
             self.say("the learner's link delayed by 2 s for 30 s")
             self.later.append((time.monotonic() + 30, lambda: self.links["learner"].heal()))
+            return
+        if kind == "disk":
+            self.full_flag.touch()
+            self.say("the disk full for the learner's next write")
             return
         fit = [c for c in self.roles() if c.running and (kind != "partition" or c.name in self.links)]
         victim = next((c for c in fit if c.name == target), None) if target else rng.choice(fit)
@@ -244,16 +262,24 @@ class Chaos:
         time.sleep(1.0)
         left = [p for p in pids_matching(f"--run-id {self.run_id}") if p != os.getpid()]
         temps = [str(p) for p in self.run_dir.rglob("*.tmp")]
+        writes = self.write_log.read_text().split() if self.write_log.exists() else []
+        self.full_flag.unlink(missing_ok=True)  # a disk fault the learner never met (it had no write left)
         memory = {}
         for name, series in self.memory.items():
-            settled = [mb for t, mb in series if t >= series[-1][0] / 4]
-            memory[name] = {"first_mb": series[0][1], "settled_mb": settled[0] if settled else None,
-                            "peak_mb": max(mb for _, mb in series), "last_mb": series[-1][1]}
+            # settled: at ten minutes, or at a quarter of a shorter run; each minute's last sample
+            at = min(SETTLED_S, series[-1][0] / 4)
+            settled = [mb for t, mb in series if t >= at]
+            minutes = {int(t // 60): mb for t, mb in series}
+            memory[name] = {"first_mb": series[0][1], "settled_at_s": round(at), "settled_mb": settled[0],
+                            "peak_after_settled_mb": max(settled), "peak_mb": max(mb for _, mb in series),
+                            "last_mb": series[-1][1], "per_minute_mb": [round(minutes[m]) for m in sorted(minutes)]}
         return {"finished": self.finished, "faults": self.events, "epochs": len(rows),
                 "version": int(state["version"]), "accepted_in_rows": accepted_rows,
                 "last_life": {k: stats.get(k) for k in ("accepted", "duplicates", "dropped_stale", "rejected",
                                                         "skipped_steps", "overflow")},
-                "lives": self.lives, "val_cost": float(rows[-1]["val_cost"]) if rows else None,
+                "lives": self.lives, "resumes": self.resumes,
+                "disk_full_writes": [w[5:] for w in writes if w.startswith("full:")],
+                "val_cost": float(rows[-1]["val_cost"]) if rows else None,
                 "processes_left": left, "temp_files_left": temps, "memory": memory}
 
 
@@ -261,10 +287,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=3.0)
     ap.add_argument("--every", type=float, default=30.0, help="seconds between faults")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the faults' draw")
+    ap.add_argument("--train-seed", type=int, default=1234, help="the run's seed (train.seed), both runs")
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--batches", type=int, default=40)
     ap.add_argument("--no-baseline", action="store_true", help="skip the undisturbed run")
+    ap.add_argument("--tail-minutes", type=float, default=15.0,
+                    help="how long the run may go on undisturbed after the faults end before it is stopped")
+    ap.add_argument("--out", default="", help="also write the report (both runs) to this JSON file")
     ap.add_argument("--script", default="", metavar="KIND:ROLE,...",
                     help="faults to apply first, in order (e.g. kill:learner,partition:a0,stop:gateway)")
     args = ap.parse_args(argv)
@@ -278,13 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         for name, faults in (("chaos", True), *((("undisturbed", False),) if not args.no_baseline else ())):
             print(f"== {name}", flush=True)
-            c = Chaos(Path(d), name, args.epochs, args.batches)
+            c = Chaos(Path(d), name, args.epochs, args.batches, args.train_seed)
             c.script = [f for f in args.script.split(",") if f] if faults else []
-            c.run(args.minutes, args.every, args.seed, faults, cap_minutes=args.minutes + 15)
+            c.run(args.minutes, args.every, args.seed, faults, cap_minutes=args.minutes + args.tail_minutes)
             out[name] = c.report()
             print(json.dumps(out[name], indent=1), flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"machine": describe(), "args": vars(args), **out}, indent=1))
     ch = out["chaos"]
-    print(f"chaos: {ch['epochs']} epochs, version {ch['version']}, {ch['lives']} learner lives; batches in the "
+    print(f"chaos: {ch['epochs']} epochs, version {ch['version']}, {ch['lives']} learner lives ({ch['resumes']} "
+          f"resumed from a checkpoint), {len(ch['disk_full_writes'])} writes on a full disk; batches in the "
           f"metrics rows {ch['accepted_in_rows']} (one per update: the version); replays refused as duplicates in "
           f"the last life {ch['last_life']['duplicates']}; processes left {len(ch['processes_left'])}, temp files "
           f"left {len(ch['temp_files_left'])}")

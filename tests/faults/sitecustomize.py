@@ -13,7 +13,11 @@ QROUTE_KILL_AT_UNLINK=NAME#K kills the process at the K-th deletion of the check
 (the rotation's, `learner.checkpoint.rotate`), before it happens. Each write that finished is
 appended (fsynced) to QROUTE_WRITE_LOG as "NAME#K", each that found the disk full as
 "full:NAME#K", each checkpoint file deleted as "unlink:NAME#K". An empty spec: no fault, only the log.
-tests/system/test_epoch_end_faults.py uses it; nothing else puts this folder on a path.
+QROUTE_FULL_FLAG=PATH: whenever the file PATH exists, the next write of a learner file other than
+progress.json (a courtesy whose failure is ignored) finds the disk full as above, and PATH is
+removed: a full disk for one write, at a moment another process chooses (benchmarks/chaos.py).
+tests/system/test_epoch_end_faults.py and benchmarks/chaos.py use it; nothing else puts this
+folder on a path.
 """
 
 import errno
@@ -24,7 +28,8 @@ from pathlib import Path
 _AT = os.environ.get("QROUTE_KILL_AT_WRITE")
 _UNLINK = os.environ.get("QROUTE_KILL_AT_UNLINK")
 _FULL = set(filter(None, os.environ.get("QROUTE_FULL_AT_WRITE", "").split(",")))
-if _AT is not None or _FULL or _UNLINK is not None:
+_FLAG = os.environ.get("QROUTE_FULL_FLAG")
+if _AT is not None or _FULL or _UNLINK is not None or _FLAG:
     import learner.checkpoint as _ck
     import learner.runfiles as _rf
     import learner.trainer as _tr
@@ -46,7 +51,14 @@ if _AT is not None or _FULL or _UNLINK is not None:
         if this == _AT:
             (path.parent / f".{path.name}.killed.tmp").write_bytes(data[: len(data) // 2])
             os.kill(os.getpid(), signal.SIGKILL)
-        if this in _FULL:
+        flagged = False
+        if _FLAG and path.name != "progress.json" and os.path.exists(_FLAG):
+            try:
+                os.unlink(_FLAG)
+                flagged = True
+            except FileNotFoundError:
+                pass
+        if this in _FULL or flagged:
             tmp = path.parent / f".{path.name}.full.tmp"
             tmp.write_bytes(data[: len(data) // 2])
             tmp.unlink()
