@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      on_progress)
         recorder = open_recording(args.run_id, f"actor-{args.actor_id}", args.rerun,
                                   Path(args.runs_dir) / args.run_id, args.rerun_url,
-                                  actors=actor_ids(args.rerun_actors))
+                                  actors=actor_ids(args.rerun_actors), max_mb=args.rerun_max_mb)
         actor = Actor(session, opts, cfg, gateway_for, auth, recorder, learner_key)
         stop_on_signals(actor.stop, f"actor {args.actor_id}")
         try:

@@ -14,6 +14,14 @@ no-op); only entry points choose the sink with :func:`open_recording`:
   connects to it);
 - `none`: log nothing.
 
+A saved recording has a size limit per role (`--rerun-max-mb`, RECORDING_MAX_MB by default: every
+part of the role's recording, earlier lives' included): past it only scalars are logged (routes,
+attention images, the chip and text stop, with one warning), past 1.25 times it nothing more, and
+a restart of a role already past it opens no new part. The limit bounds what is written while the
+role runs; Rerun's index, added when the file is closed, comes on top (a third of a file with one
+chunk per log, tests/common/test_rerun_log.py). The curves stay in metrics.csv whatever the
+recording holds.
+
 Entities: `train/<group>/*` and `train/step/<group>/*` scalars (grouped by scale: costs,
 throughput, signals, ...; `metric_path`) on the `policy_version` timeline (plus wall time),
 `routes/<instance>` (depot, customers sized by demand, each visit's delivery, one strip per trip,
@@ -27,6 +35,7 @@ the share answered while in flight), `attention/<layer>/<head>` images, `qpu/sta
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -56,6 +65,7 @@ GROUPS = {"cost": "costs", "baseline_cost": "costs", "val_cost": "costs", "cost_
           "policy_lag": "shares"}  # the rest (loss, grad norms, advantage sd, baseline updates): signals
 
 
+RECORDING_MAX_MB = 256.0  # a role's saved recording, all its parts: routes stop past it, scalars past 1.25x
 SHOWN_SPLITS = 5  # split customers listed in a route's text; every amount is on hover (labels would pile up)
 
 USE_NONE, USE_LEAST, USE_MOST = [200, 200, 200], [255, 170, 0], [190, 0, 0]  # placements: unused, least, most
@@ -113,16 +123,46 @@ def blueprint(attention: list[str] | None = None, actors: list[str] | None = Non
 
 
 class Recorder:
-    def __init__(self, rec: rr.RecordingStream | None = None, role: str = "learner") -> None:
+    CHECK_S = 2.0  # how often the saved file's size is looked at
+
+    def __init__(self, rec: rr.RecordingStream | None = None, role: str = "learner", path: Path | None = None,
+                 earlier_bytes: int = 0, max_bytes: int | None = None) -> None:
+        """`path`: the file a saved recording goes to; `earlier_bytes`: the role's earlier parts;
+        `max_bytes`: the limit on both together (None: none)."""
         self.rec = rec
         self.role = role
         self.t0 = time.time()
         self.seconds = 0.0  # time spent logging (for the overhead figure)
         self._coords: dict[int, tuple[float, float]] = {}  # the chip's qubit positions, once logged
+        self.path, self.earlier_bytes, self.max_bytes = path, earlier_bytes, max_bytes
+        self.level = "full"  # "scalars" past max_bytes, "off" past 1.25 times it
+        self._checked = -float("inf")
 
     @property
     def enabled(self) -> bool:
         return self.rec is not None
+
+    def size(self) -> int:
+        """The bytes of the role's recording on disk (this part as written so far, and the earlier)."""
+        try:
+            return self.earlier_bytes + (self.path.stat().st_size if self.path is not None else 0)
+        except OSError:
+            return self.earlier_bytes
+
+    def _room(self, heavy: bool) -> bool:
+        """Whether a log goes out: a heavy one (routes, images, text) only below the size limit."""
+        if self.rec is None:
+            return False
+        if self.max_bytes is not None and time.monotonic() - self._checked >= self.CHECK_S:
+            self._checked = time.monotonic()
+            size, limit = self.size(), self.max_bytes
+            level = "off" if size > 1.25 * limit else "scalars" if size > limit else "full"
+            if level != self.level and level != "full":
+                log.warning("rerun: %s's recording holds %.1f MB, past its limit of %.1f MB (--rerun-max-mb): %s",
+                            self.role, size / 2**20, limit / 2**20,
+                            "nothing more is logged" if level == "off" else "only scalars from now on")
+                self.level = level
+        return self.level == "full" or (self.level == "scalars" and not heavy)
 
     def _time(self, version: int | None) -> None:
         assert self.rec is not None
@@ -132,7 +172,7 @@ class Recorder:
 
     def scalars(self, prefix: str, values: dict[str, Any], version: int | None, grouped: bool = False) -> None:
         """Finite values as `prefix/name` (`grouped`: `prefix/<group>/name`, by `metric_path`)."""
-        if self.rec is None:
+        if not self._room(heavy=False) or self.rec is None:
             return
         t = time.perf_counter()
         self._time(version)
@@ -154,7 +194,7 @@ class Recorder:
     def route(self, path: str, locs: torch.Tensor, demand: torch.Tensor, capacity: float, actions: torch.Tensor,
               cost: float, version: int | None, split: bool = True) -> None:
         """One instance's route: depot, customers sized by demand, deliveries per visit, strips per trip."""
-        if self.rec is None:
+        if not self._room(heavy=True) or self.rec is None:
             return
         t = time.perf_counter()
         self._time(version)
@@ -194,7 +234,7 @@ class Recorder:
 
     def attention(self, layer: int, mats: torch.Tensor, kinds: list[str], version: int | None) -> None:
         """mats [M, N, N] attention weights of one instance; one image per head."""
-        if self.rec is None:
+        if not self._room(heavy=True) or self.rec is None:
             return
         t = time.perf_counter()
         self._time(version)
@@ -211,7 +251,7 @@ class Recorder:
 
     def chip(self, qubits: list[int], edges: list[tuple[int, int]], coords: dict[int, tuple[float, float]],
              placements: dict[str, list[tuple[int, ...]]]) -> None:
-        if self.rec is None:
+        if not self._room(heavy=True) or self.rec is None:
             return
         pos = np.array([coords[q] for q in qubits], dtype=np.float32)
         self.rec.log("qpu/chip/qubits", rr.Points2D(pos, radii=0.12, labels=[str(q) for q in qubits],
@@ -225,7 +265,7 @@ class Recorder:
         """Every layout's placements, each coloured by the circuits it has run (grey: none yet;
         orange to dark red: the layout's least- to most-used), its count on hover; once circuits
         run, the layouts that ran none are cleared, so they do not hide the ones in use."""
-        if self.rec is None or not self._coords:
+        if not self._room(heavy=True) or self.rec is None or not self._coords:
             return
         self._time(None)
         coords = self._coords
@@ -245,7 +285,7 @@ class Recorder:
                 labels=[f"{layout} on {'-'.join(map(str, p))}: {n:,} circuits" for p, n in rows]))
 
     def text(self, path: str, body: str) -> None:
-        if self.rec is not None:
+        if self._room(heavy=True) and self.rec is not None:
             self.rec.log(path, rr.TextLog(body))
 
     def close(self) -> None:
@@ -294,28 +334,38 @@ def attention_paths(layers: int, kinds: list[str]) -> list[str]:
 
 def open_recording(run_id: str, role: str, mode: str = "save", run_dir: str | Path | None = None,
                    url: str | None = None, send_blueprint: bool = True,
-                   attention: list[str] | None = None, actors: list[str] | None = None) -> Recorder:
-    """The process's part of the run's recording (see the module doc)."""
+                   attention: list[str] | None = None, actors: list[str] | None = None,
+                   max_mb: float = RECORDING_MAX_MB) -> Recorder:
+    """The process's part of the run's recording (see the module doc); `max_mb`: the size limit of
+    a saved one, all the role's parts together."""
     if mode not in MODES:
         raise ConfigError(f"--rerun must be one of {', '.join(MODES)}, got {mode!r}")
+    if not (math.isfinite(max_mb) and max_mb > 0):
+        raise ConfigError(f"--rerun-max-mb must be a positive number, got {max_mb}")
     if mode == "none":
         return Recorder(None, role)
-    rec = rr.RecordingStream(APP, recording_id=run_id)
     if mode == "save":
         if run_dir is None:
             raise ConfigError("rerun: saving needs the run folder")
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         stem = "recording" if role == "learner" else f"recording-{role}"
-        path = Path(run_dir) / f"{stem}.rrd"
-        k = 1
+        path, earlier, k = Path(run_dir) / f"{stem}.rrd", 0, 1
         while path.exists():  # a resumed run or a restarted actor: never overwrite what was saved
+            earlier += path.stat().st_size
             path = Path(run_dir) / f"{stem}.{k}.rrd"
             k += 1
+        limit = int(max_mb * 2**20)
+        if earlier > limit:  # a role restarted often: no new part once its recording is past the limit
+            log.warning("rerun: %s's recording holds %.1f MB, past its limit of %.1f MB (--rerun-max-mb): this "
+                        "life logs nothing", role, earlier / 2**20, max_mb)
+            return Recorder(None, role)
+        rec = rr.RecordingStream(APP, recording_id=run_id)
         rec.save(str(path), default_blueprint=blueprint(attention, actors) if send_blueprint else None)
-    else:
-        if not url:
-            raise ConfigError("--rerun connect needs --rerun-url (e.g. rerun+http://127.0.0.1:9876/proxy)")
-        rec.connect_grpc(url, default_blueprint=blueprint(attention, actors) if send_blueprint else None)
+        return Recorder(rec, role, path, earlier, limit)
+    if not url:
+        raise ConfigError("--rerun connect needs --rerun-url (e.g. rerun+http://127.0.0.1:9876/proxy)")
+    rec = rr.RecordingStream(APP, recording_id=run_id)
+    rec.connect_grpc(url, default_blueprint=blueprint(attention, actors) if send_blueprint else None)
     return Recorder(rec, role)
 
 
@@ -323,6 +373,9 @@ def add_rerun_args(ap: Any) -> None:
     g = ap.add_argument_group("rerun")
     g.add_argument("--rerun", default="save", choices=MODES, help="save (default) to the run folder, connect, none")
     g.add_argument("--rerun-url", default=None, help="gRPC URL of a viewer/server for --rerun connect")
+    g.add_argument("--rerun-max-mb", type=float, default=RECORDING_MAX_MB,
+                   help="size limit of this role's saved recording, all its parts (default %(default)s MB): past "
+                        "it only scalars, past 1.25 times it nothing")
     g.add_argument("--rerun-actors", default="",
                    help="the run's actor ids, comma-separated: one view each in the layout every process sends")
 

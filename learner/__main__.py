@@ -55,7 +55,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def recorder_for(cfg: Config) -> Recorder:
         return open_recording(run_id, "learner", args.rerun, run_dir, args.rerun_url, send_blueprint=True,
-                              attention=attention_paths(cfg), actors=actor_ids(args.rerun_actors))
+                              attention=attention_paths(cfg), actors=actor_ids(args.rerun_actors),
+                              max_mb=args.rerun_max_mb)
 
     if args.resume:
         extra = {"epochs": args.epochs} if args.epochs is not None else None

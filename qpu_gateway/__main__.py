@@ -110,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from qpu_gateway.service import GatewayServer
 
     gw = make_gateway(args, open_recording(run_id, "gateway", args.rerun, Path(args.runs_dir) / run_id, args.rerun_url,
-                                        actors=actor_ids(args.rerun_actors)))
+                                        actors=actor_ids(args.rerun_actors), max_mb=args.rerun_max_mb))
     log.info("%s; backend %s", gw.chip.describe(), gw.backend.describe())
     gw.log_chip()
     with session_from_args(args) as session:

@@ -126,3 +126,41 @@ def test_the_gateways_panels_hold_one_quantity_each_and_colour_placements_by_use
     tabs = right.contents[1]
     assert [v.origin for v in tabs.contents] == [f"/qpu/stats/{g}" for g, _, _ in GATEWAY_GROUPS]
     assert right.contents[0].contents == ["/actors/a0/gateway/batch_seconds"]
+
+
+def test_a_recording_past_its_size_limit_keeps_scalars_then_stops_and_a_restart_adds_no_part(tmp_path: Path) -> None:
+    """Routes stop once the file passes the limit, scalars go on until 1.25 times it, then nothing;
+    the role restarted with its recording past the limit opens no new part."""
+    n = 40
+    locs, demand = torch.rand(n + 1, 2), torch.randint(1, 10, (n + 1,)).float()
+    actions = torch.tensor([a for c in range(1, n + 1) for a in (c, 0)])
+    limit_mb = 0.25  # the layout sent first is ~100 kB, a route ~14 kB, a scalar ~1 kB
+    r = open_recording("big", "actor-a0", "save", tmp_path, max_mb=limit_mb)
+    r.CHECK_S = 0.0  # look at the size at every log
+    assert r.rec is not None and r.path is not None
+    levels, logged = [], []
+    for v in range(400):
+        r.route("actors/a0/route", locs, demand, 10.0, actions, 1.0, v)
+        r.scalars("train", {"cost": float(v)}, v)
+        r.rec.flush()
+        levels.append(r.level)
+        if r.level == "off":
+            break
+    written = r.size()
+    r.close()
+    assert levels[0] == "full" and "scalars" in levels and levels[-1] == "off"
+    first_scalars_only = levels.index("scalars")
+    rec = read_recording(tmp_path / "recording-actor-a0.rrd")
+    route_versions = sorted(rec["/actors/a0/route/trips"]["policy_version"])
+    cost_versions = sorted(series(rec, "/train/cost"))
+    # every route logged while full, none after; the scalars until the recorder went off
+    assert route_versions == list(range(first_scalars_only))
+    assert cost_versions == list(range(len(levels) - 1))
+    assert limit_mb * 2**20 < written < 1.25 * limit_mb * 2**20 + 64 * 1024  # at most one route's worth past it
+    size = (tmp_path / "recording-actor-a0.rrd").stat().st_size
+    assert size < 2 * limit_mb * 2**20  # Rerun's index, written at the close (one chunk per log here: the most)
+    again = open_recording("big", "actor-a0", "save", tmp_path, max_mb=limit_mb)
+    assert not again.enabled and not (tmp_path / "recording-actor-a0.1.rrd").exists()
+    roomy = open_recording("big", "actor-a0", "save", tmp_path, max_mb=10 * limit_mb)  # a new limit: a new part
+    assert roomy.enabled and roomy.earlier_bytes == size
+    roomy.close()
