@@ -5,6 +5,11 @@ even a `kill -9` of the launcher leaves no orphans -- the Rerun viewer binary in
 also check the launcher's pid (QROUTE_PARENT_PID) at start. Actors also stop by themselves when
 the learner is gone. A child that exits is restarted after a backoff that doubles with each
 consecutive failure (1 s, 2 s, ... at most 30 s).
+
+A child's output (stdout and stderr) goes through a pipe to its log file, which rotates past
+LOG_MAX_BYTES (NAME -> NAME.1 -> NAME.2; LOG_KEEP rotated files kept, older ones deleted): a
+role's log holds at most (LOG_KEEP + 1) x LOG_MAX_BYTES whatever it prints and however long it
+runs or often it restarts (tests/supervision/test_children.py).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +29,57 @@ from common.process import ENV as PARENT_ENV
 from common.process import pdeathsig_preexec
 
 log = logging.getLogger(__name__)
+
+LOG_MAX_BYTES = 16 * 2**20  # a child's log file rotates past this
+LOG_KEEP = 2  # rotated files kept beside it (NAME.1 the newer)
+
+
+class RotatingLog:
+    """Bytes appended to `path`, which moves to `path.1` (`.1` to `.2`, ...; beyond `keep` deleted)
+    once it holds `max_bytes`; every write flushed (a failing child's last line is read from it)."""
+
+    def __init__(self, path: Path, max_bytes: int = LOG_MAX_BYTES, keep: int = LOG_KEEP) -> None:
+        self.path, self.max_bytes, self.keep = path, max_bytes, keep
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = path.open("ab")
+
+    def write(self, data: bytes) -> None:
+        while data:
+            room = self.max_bytes - self._f.tell()
+            if room <= 0:
+                self._rotate()
+                continue
+            self._f.write(data[:room])
+            data = data[room:]
+        self._f.flush()
+
+    def _rotate(self) -> None:
+        self._f.close()
+        for k in range(self.keep, 0, -1):
+            older = self.path.with_name(f"{self.path.name}.{k}")
+            if k == self.keep:
+                older.unlink(missing_ok=True)
+            newer = self.path.with_name(f"{self.path.name}.{k - 1}") if k > 1 else self.path
+            if newer.exists():
+                newer.rename(older)
+        self._f = self.path.open("ab")
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def pump(pipe: int, sink: RotatingLog) -> None:
+    """Copy a child's output from the pipe's read end to its log until the child (and whatever it
+    spawned that shares the pipe) has closed it; a full disk loses output, never blocks the child."""
+    try:
+        while chunk := os.read(pipe, 65536):
+            try:
+                sink.write(chunk)
+            except OSError:
+                pass
+    finally:
+        os.close(pipe)
+        sink.close()
 
 
 @dataclass
@@ -37,18 +94,36 @@ class Child:
     env: dict[str, str] = field(default_factory=dict)  # extra environment (the run secret)
     failures: int = 0  # consecutive failed exits (for the backoff)
     restart_at: float | None = None  # when an exited child is due to start again
+    log_max_bytes: int = LOG_MAX_BYTES  # the log file rotates past this
+    _pump: threading.Thread | None = None
 
     def start(self) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.log_path.open("ab") as out:
-            out.write(f"--- start {self.starts} at {time.strftime('%H:%M:%S')}: {' '.join(self.argv)}\n".encode())
-            out.flush()
-            self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        self._join_pump()  # the previous life's output all in the log first
+        sink = RotatingLog(self.log_path, self.log_max_bytes)
+        sink.write(f"--- start {self.starts} at {time.strftime('%H:%M:%S')}: {' '.join(self.argv)}\n".encode())
+        read, write = os.pipe()
+        try:
+            self.proc = subprocess.Popen(self.argv, stdout=write, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                          env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid()),
                                               **self.env},
                                          preexec_fn=pdeathsig_preexec)
+        except BaseException:
+            os.close(read)
+            sink.close()
+            raise
+        finally:
+            os.close(write)
+        self._pump = threading.Thread(target=pump, args=(read, sink), name=f"log-{self.name}", daemon=True)
+        self._pump.start()
         self.starts += 1
         self.restart_at = None
+
+    def _join_pump(self, timeout: float = 5.0) -> None:
+        """Wait (a while) for the exited child's last output to reach its log."""
+        if self._pump is not None:
+            self._pump.join(timeout)
+            if not self._pump.is_alive():
+                self._pump = None
 
     def exited(self) -> int | None:
         """The exit code when the child has just exited (recorded once), else None."""
@@ -57,6 +132,7 @@ class Child:
             return None
         self.exits.append(code)
         self.proc = None
+        self._join_pump()
         self.failures = self.failures + 1 if code != 0 else 0
         return code
 
@@ -96,11 +172,13 @@ class Child:
         if term:
             self.signal(signal.SIGTERM)
         try:
-            return self.proc.wait(timeout if deadline is None else max(0.0, deadline - time.monotonic()))
+            code = self.proc.wait(timeout if deadline is None else max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop in %.0f s: killing it", self.name, timeout)
             self.proc.kill()
-            return self.proc.wait()
+            code = self.proc.wait()
+        self._join_pump()
+        return code
 
     def last_line(self) -> str:
         try:

@@ -1,11 +1,11 @@
-"""supervision.children: stopping children that do not stop when asked."""
+"""supervision.children: stopping children that do not stop when asked; their logs bounded."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
-from supervision.children import Child, stop_all
+from supervision.children import Child, RotatingLog, stop_all
 from tests.helpers import wait_for
 
 # A child that ignores SIGTERM but appends, each time it gets one, whether its sibling (pid on argv;
@@ -59,3 +59,37 @@ def test_stopping_child_by_child_is_what_the_check_above_tells_apart(tmp_path: P
         c.stop(timeout=1.0)
     wait_for(lambda: (tmp_path / "b").exists(), 60)
     assert (tmp_path / "b").read_text() == "gone\n"
+
+
+# A child that prints numbered lines, as fast as it can, then its last words on stderr
+CHATTY = r"""
+import sys
+for i in range(int(sys.argv[1])):
+    print(f"line {i:07d} " + "x" * 40)
+print("last words", file=sys.stderr)
+"""
+
+
+def test_a_childs_log_rotates_and_holds_the_tail_of_its_output_in_order(tmp_path: Path) -> None:
+    n, limit = 60_000, 512 * 1024  # ~3.2 MB of output, half-megabyte files, two kept beside the current
+    c = Child("chatty", [sys.executable, "-c", CHATTY, str(n)], tmp_path / "chatty.log", log_max_bytes=limit)
+    c.start()
+    wait_for(lambda: c.exited() is not None, 120)
+    files = sorted(tmp_path.glob("chatty.log*"))
+    assert [f.name for f in files] == ["chatty.log", "chatty.log.1", "chatty.log.2"]
+    assert all(f.stat().st_size <= limit for f in files)
+    kept = b"".join((tmp_path / name).read_bytes() for name in ("chatty.log.2", "chatty.log.1", "chatty.log"))
+    lines = kept.decode().splitlines()
+    assert lines[-1] == "last words" and c.last_line() == "last words"
+    numbered = [int(x.split()[1]) for x in lines[1:-1]]  # the first may be cut by the rotation
+    assert numbered == list(range(numbered[0], n))  # the tail of the output, nothing lost or reordered in it
+    assert len(kept) > 2 * limit  # the rotated files are full ones
+
+
+def test_a_rotating_log_keeps_the_newest_and_deletes_beyond_keep(tmp_path: Path) -> None:
+    sink = RotatingLog(tmp_path / "r.log", max_bytes=10, keep=1)
+    for k in range(5):
+        sink.write((f"{k}" * 10).encode())
+    sink.close()
+    assert (tmp_path / "r.log.1").read_text() == "3" * 10 and (tmp_path / "r.log").read_text() == "4" * 10
+    assert not (tmp_path / "r.log.2").exists()
