@@ -75,6 +75,31 @@ class IntakeCounters:
             self.received_earlier += self.received.pop(next(iter(self.received)))
 
 
+MAX_ALIVE = 4096
+"""Actor ids whose liveliness tokens the learner tracks at once (for its log lines); a token beyond
+is counted in `AliveActors.untracked`, not kept (a flood of tokens from a holder of the secret)."""
+
+
+@dataclass
+class AliveActors:
+    ids: set[str] = field(default_factory=set)
+    untracked: int = 0  # tokens that came while MAX_ALIVE ids were tracked
+
+    def joined(self, actor: str) -> bool:
+        """Track `actor`; False (counted) when MAX_ALIVE others are tracked already."""
+        if actor not in self.ids and len(self.ids) >= MAX_ALIVE:
+            self.untracked += 1
+            return False
+        self.ids.add(actor)
+        return True
+
+    def left(self, actor: str) -> None:
+        self.ids.discard(actor)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
 CREDIT = 4
 """Batches each actor id may have waiting at the learner (an actor keeps `max_inflight`, default 1,
 unacknowledged): more are refused as `over_credit`."""
@@ -171,7 +196,7 @@ class ZenohSource:
         self.publish_every = max(1, opts.publish_every)
         self.counters = IntakeCounters()
         self.acks: dict[str, int] = {}
-        self.actors_alive: set[str] = set()
+        self.actors_alive = AliveActors()
         self.stop = threading.Event()
         self.timing: dict[str, float] = defaultdict(float)  # update_s, publish_s, epoch_end_s, wall_s
         self.credit = max(1, opts.credit)
@@ -399,10 +424,13 @@ class ZenohSource:
         try:
             actor = keys.last_chunk(str(sample.key_expr))
             if sample.kind == zenoh.SampleKind.PUT:
-                self.actors_alive.add(actor)
-                log.info("actor %s joined (%d alive)", actor, len(self.actors_alive))
+                if self.actors_alive.joined(actor):
+                    log.info("actor %s joined (%d alive)", actor, len(self.actors_alive))
+                elif self.actors_alive.untracked == 1:
+                    log.warning("actor %s joined beyond the %d tracked: not tracked (nor any more beyond)", actor,
+                                MAX_ALIVE)
             else:
-                self.actors_alive.discard(actor)
+                self.actors_alive.left(actor)
                 log.info("actor %s left (%d alive)", actor, len(self.actors_alive))
         except Exception:
             log.exception("liveliness callback failed")

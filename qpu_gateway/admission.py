@@ -30,6 +30,7 @@ program. 1,000 makes the circuits the larger part of a job's price without makin
 MAX_JOB_WORK = 60_000_000
 REMEMBERED_PER_CLIENT = 65536  # job ids a client may have in its replay span at once (more: "busy")
 MAX_CLIENTS = 4096  # client ids with jobs in their replay span at once (without a secret ids are free)
+MAX_REMEMBERED = 262_144  # job ids remembered in all (~30 MB), whatever the clients: more are "busy"
 CLOCK_SKEW_S = 30.0  # how far a client's clock may be from the gateway's
 
 
@@ -49,6 +50,8 @@ class Admission:
         self.pending_work = 0
         self.client_work: dict[str, int] = {}
         self._asked: dict[str, dict[str, float]] = {}  # per client: job id -> when a replay of it turns stale
+        self._remembered = 0  # job ids in `_asked`, all clients together
+        self._purged_at = -float("inf")
 
     def admit(self, job: QpuJob, circuits: int, now: float) -> tuple[int, str | None, str | None]:
         """(work, refusal, counter): the job's work, counted against the budgets when admitted
@@ -85,19 +88,34 @@ class Admission:
         if age > span or age < -CLOCK_SKEW_S:
             return (f"stale: job {job.job_id} of client {job.client} was sent {age:.0f} s ago (a replay, or a "
                     f"clock more than {CLOCK_SKEW_S:.0f} s off); its deadline allows {span:.0f} s")
-        if job.client not in self._asked and len(self._asked) >= MAX_CLIENTS:  # forget clients whose span passed
-            self._asked = {c: ids for c, ids in self._asked.items() if max(ids.values(), default=0.0) >= now}
-            if len(self._asked) >= MAX_CLIENTS:
+        full = job.client not in self._asked and len(self._asked) >= MAX_CLIENTS
+        if full or self._remembered >= MAX_REMEMBERED:
+            self._purge(now)  # forget the ids whose span passed, and the clients left with none
+            if job.client not in self._asked and len(self._asked) >= MAX_CLIENTS:
                 return f"busy: {len(self._asked)} clients have jobs in their replay span, retry later"
+            if self._remembered >= MAX_REMEMBERED:
+                return f"busy: the gateway remembers {self._remembered} jobs in their replay span, retry later"
         asked = self._asked.setdefault(job.client, {})
         if job.job_id in asked:
             return f"replay: job {job.job_id} of client {job.client} was asked before"
         while asked and next(iter(asked.values())) < now:  # forgotten once no replay can pass the age check
             del asked[next(iter(asked))]
+            self._remembered -= 1
         if len(asked) >= REMEMBERED_PER_CLIENT:
             return f"busy: client {job.client} has {len(asked)} jobs in their replay span, retry later"
         asked[job.job_id] = job.sent_at + span
+        self._remembered += 1
         return None
+
+    def _purge(self, now: float) -> None:
+        """Every id whose replay span passed forgotten, at most once a second (a full memory under
+        a flood would otherwise cost a pass over it per job)."""
+        if now - self._purged_at < 1.0:
+            return
+        self._purged_at = now
+        kept = {c: {j: t for j, t in ids.items() if t >= now} for c, ids in self._asked.items()}
+        self._asked = {c: ids for c, ids in kept.items() if ids}
+        self._remembered = sum(len(ids) for ids in self._asked.values())
 
     def remembered(self, client: str) -> int:
         """Job ids of `client` in their replay span."""

@@ -138,7 +138,7 @@ def test_a_recording_past_its_size_limit_keeps_scalars_then_stops_and_a_restart_
     r = open_recording("big", "actor-a0", "save", tmp_path, max_mb=limit_mb)
     r.CHECK_S = 0.0  # look at the size at every log
     assert r.rec is not None and r.path is not None
-    levels, logged = [], []
+    levels: list[str] = []
     for v in range(400):
         r.route("actors/a0/route", locs, demand, 10.0, actions, 1.0, v)
         r.scalars("train", {"cost": float(v)}, v)

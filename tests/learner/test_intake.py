@@ -589,6 +589,33 @@ def test_no_replay_outlives_the_gateways_memory(monkeypatch: pytest.MonkeyPatch)
     assert not rep.ok and rep.error.startswith("stale: job w") and gw.admission.pending_work == 0
 
 
+def test_the_gateways_replay_memory_is_bounded_in_clients_and_in_all(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Thousands of clients and jobs: at most MAX_CLIENTS clients and MAX_REMEMBERED job ids in
+    their replay span; beyond, "busy" (nothing remembered); once their spans pass, all forgotten
+    and new jobs admitted."""
+    import qpu_gateway.admission as admission
+
+    now, deadline = 1_000_000.0, 10_000.0
+    span = deadline / 1000 + admission.CLOCK_SKEW_S
+    base = replace(_job(1, 3, 100), deadline_ms=deadline, sent_at=now)
+    adm = Admission(max_job_work=10**12, max_pending_work=10**15, client_share=1.0)
+
+    def refusal(client: str, job_id: str, t: float) -> str | None:
+        return adm._replay_refusal(replace(base, client=client, job_id=job_id, sent_at=t), t)
+
+    got = [refusal(f"c{i}", "j", now) for i in range(admission.MAX_CLIENTS + 500)]  # the real bound: 4,096
+    assert got.count(None) == admission.MAX_CLIENTS and all(r.startswith("busy: 4096 clients") for r in got[-500:])
+    assert refusal("c0", "j2", now + 1) is None  # a client already remembered is not refused for the count
+    later = now + span + 2  # every span passed: every client forgotten at the next one's arrival
+    assert refusal("new", "j", later) is None and len(adm._asked) == 1 and adm._remembered == 1
+    monkeypatch.setattr(admission, "MAX_REMEMBERED", 5000)
+    got = [refusal(f"d{i}", f"j{k}", later) for i in range(3000) for k in range(2)]  # 6,000 ids asked
+    assert got.count(None) == 4999 and adm._remembered == 5000  # with "new"'s
+    assert got[-1].startswith("busy: the gateway remembers 5000 jobs")  # type: ignore[union-attr]
+    assert sum(adm.remembered(f"d{i}") for i in range(3000)) == 4999
+    assert refusal("late", "j", later + span + 2) is None and adm._remembered == 1
+
+
 def test_a_simulated_batch_runs_in_chunks_with_deadlines_between(monkeypatch: pytest.MonkeyPatch) -> None:
     """A simulating backend runs a batch in chunks of CHUNK_CIRCUITS: a job whose deadline passes
     during the first chunk is answered 'timeout' and none of its circuits are in a later chunk."""
@@ -926,3 +953,20 @@ def test_the_per_source_counts_stay_bounded_under_a_flood_of_incarnations(monkey
             c.count_received("a1:1")  # a long-lived source, counted often, stays
     assert len(c.received) == 100 and c.received["a1:1"] == 715 and "a0:0" not in c.received
     assert sum(c.received.values()) + c.received_earlier == 5000 + 715
+
+
+def test_the_alive_actors_stay_bounded_under_a_flood_of_tokens() -> None:
+    """MAX_ALIVE ids tracked at most (the real bound, thousands of keys); ids beyond are counted,
+    one that left frees its place, one already tracked is never refused."""
+    from learner.distributed import MAX_ALIVE, AliveActors
+
+    alive = AliveActors()
+    for i in range(MAX_ALIVE + 3000):
+        alive.joined(f"x{i}")
+    assert len(alive) == MAX_ALIVE and alive.untracked == 3000 and "x0" in alive.ids
+    assert alive.joined("x0") and alive.untracked == 3000  # already tracked: its token again
+    alive.left("x1")
+    assert alive.joined("late") and not alive.joined("later") and len(alive) == MAX_ALIVE
+    for i in range(MAX_ALIVE + 3000):
+        alive.left(f"x{i}")
+    assert alive.ids == {"late"}
