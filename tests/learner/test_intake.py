@@ -748,6 +748,23 @@ def test_each_actor_id_gets_its_credit_and_its_turn() -> None:
     assert src.intake.duplicates == 1
 
 
+def test_the_learners_queues_hold_at_most_max_sources_actor_ids() -> None:
+    """1,524 actor ids with a batch each: MAX_SOURCES (1,024) queued, the rest counted as overflow
+    (nothing kept of them); served in turn, the queues empty and their ids forgotten."""
+    from learner.distributed import MAX_SOURCES, SourceOptions, ZenohSource
+
+    src = ZenohSource(CFG, None, RUN, AUTH, lambda what: None, SourceOptions(credit=2))  # type: ignore[arg-type]
+    ids = [f"x{i}" for i in range(MAX_SOURCES + 500)]
+    for actor in ids:
+        k = keys.rollouts(RUN, actor)
+        payload = AUTH.for_identity(actor).seal(k, replace(_GENUINE, actor=actor).encode())
+        src._on_rollout(_Sample(k, payload))  # type: ignore[arg-type]
+    assert len(src._queues) == len(src._turns) == MAX_SOURCES and src.counters.overflow == 500
+    served = [src._take(0.0) for _ in range(MAX_SOURCES + 1)]
+    assert [keys.last_chunk(s[0]) for s in served[:-1] if s] == ids[:MAX_SOURCES] and served[-1] is None
+    assert not src._queues and not src._turns
+
+
 def test_an_identity_key_speaks_for_its_identity_alone() -> None:
     """An actor given its own key (launch.local's) seals and asks as itself; it cannot derive or use
     another identity's key, and a holder of the run secret checks what it says."""
@@ -970,3 +987,22 @@ def test_the_alive_actors_stay_bounded_under_a_flood_of_tokens() -> None:
     for i in range(MAX_ALIVE + 3000):
         alive.left(f"x{i}")
     assert alive.ids == {"late"}
+
+
+def test_the_screens_memory_of_payloads_and_the_published_versions_stay_bounded() -> None:
+    """RECENT payload tags at the screen (5,096 distinct batches: the oldest forgotten, so a replay
+    of it reaches the seen-set, the second line); the published policies at max_lag + 1 versions."""
+    from learner.core import LearnerCore
+    from learner.distributed import PublishedPolicies
+    from learner.intake import RECENT, Intake
+
+    intake, k0 = Intake(CFG, AUTH), keys.rollouts(RUN, "a0")
+    payloads = [A0.seal(k0, replace(_GENUINE, seq=i).encode()) for i in range(RECENT + 1000)]
+    assert all(intake.screen(k0, p) is not None for p in payloads)
+    assert len(intake._recent) == RECENT and intake.duplicates == 0
+    assert intake.screen(k0, payloads[-1]) is None and intake.duplicates == 1  # remembered: a duplicate
+    assert intake.screen(k0, payloads[0]) is not None  # forgotten here; the seen-set refuses it
+    published, policy = PublishedPolicies(max_lag=4), LearnerCore(CFG).policy
+    for v in range(21):
+        published.record(v, policy)
+    assert published.versions() == [16, 17, 18, 19, 20]
