@@ -58,6 +58,13 @@ QUANTUM = ["model.embed_dim=16", "model.ff_hidden=32", "model.encoder_layers=1",
            "model.quantum_heads=2", "model.decoder_heads=2", "train.val_size=128", "train.ttest_size=128",
            "train.batch_size=16"]
 FAULTS = ("kill", "stop", "partition", "delay", "disk")
+INTERRUPTED: list[int] = []  # the signal that asked the harness to stop (SIGINT, SIGTERM)
+
+
+def on_stop_signal(signum: int, _frame: Any) -> None:
+    INTERRUPTED.append(signum)
+
+
 SETTLED_S = 600.0  # memory is judged flat from ten minutes on (or a quarter of a shorter run)
 FAULT_HOOK = Path(__file__).resolve().parent.parent / "tests" / "faults"
 
@@ -212,7 +219,7 @@ class Chaos:
         chaos_end, end = self.t0 + 60 * minutes, self.t0 + 60 * cap_minutes
         next_fault = self.t0 + every
         next_sample = self.t0
-        while time.monotonic() < end:
+        while time.monotonic() < end and not INTERRUPTED:
             now = time.monotonic()
             for due, act in [x for x in self.later if x[0] <= now]:
                 self.later.remove((due, act))
@@ -232,7 +239,7 @@ class Chaos:
                 next_sample = now + 5.0
             time.sleep(0.2)
         else:
-            self.say("time is up: stopping the run")
+            self.say("interrupted: stopping the run" if INTERRUPTED else "time is up: stopping the run")
         for _, act in self.later:  # every fault undone before the stop
             try:
                 act()
@@ -304,9 +311,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{', '.join(FAULTS)}{f' (got {bad_script[0]!r})' if bad_script else ''}", file=sys.stderr)
         return 2
     print(describe(), flush=True)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # a stop request ends the run cleanly, then reports
+        signal.signal(sig, on_stop_signal)
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
         for name, faults in (("chaos", True), *((("undisturbed", False),) if not args.no_baseline else ())):
+            if INTERRUPTED:
+                break
             print(f"== {name}", flush=True)
             c = Chaos(Path(d), name, args.epochs, args.batches, args.train_seed)
             c.script = [f for f in args.script.split(",") if f] if faults else []
