@@ -18,6 +18,9 @@ from common.device import PRECISIONS, valid_device
 from common.errors import ConfigError
 from common.wire.protocol import ORIENTATIONS
 
+DISTANCE_BIASES = ("none", "icam", "linear", "log")
+"""The attention's distance bias (ModelConfig.distance_bias)."""
+
 ROUTE_SIZES = ("x", "uniform", "mixed")
 """How the uchoa source draws its route size (common/vrp/uchoa.py)."""
 
@@ -86,6 +89,11 @@ class ModelConfig:
     quantum_weights: str = "learned"
     """How a quantum head scores: `learned` per-head weights w1, w2 on <S1.S3>, <S2.S4> (ours), or
     `fixed` equal weights (w1 = w2 = 4.5, the learned ones' mean initial size): the ablation."""
+    distance_bias: str = "none"
+    """An additive bias -alpha * g(d_ij) on every attention score from the distance between nodes,
+    alpha learned per head, in the encoder and in the decoder (its glimpse and its logits, from the
+    current node): `icam` g = log(N) * d (Zhou et al.'s ICAM, N the nodes), `linear` g = d, `log`
+    g = log(d + 0.01) (ReLD's -log(distance) term); `none`: Kool's model (common/model/attention.py)."""
 
 
 @dataclass
@@ -197,6 +205,8 @@ class Config:
             (m.orientation in ORIENTATIONS, f"model.orientation: {m.orientation!r}"),
             (0 <= m.ff_dropout < 1, f"model.ff_dropout must be in [0, 1), got {m.ff_dropout}"),
             (m.quantum_weights in ("learned", "fixed"), f"model.quantum_weights: {m.quantum_weights!r}"),
+            (m.distance_bias in DISTANCE_BIASES, f"model.distance_bias: {m.distance_bias!r} (one of "
+                                                   f"{', '.join(DISTANCE_BIASES)})"),
             (t.epochs >= 0 and t.batches_per_epoch >= 1, "train.epochs >= 0 and batches_per_epoch >= 1"),
             (t.batch_size >= 2, "train.batch_size must be >= 2"),
             (t.lr > 0 and math.isfinite(t.lr), f"train.lr must be positive, got {t.lr}"),
@@ -276,6 +286,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     **{f"general-{k}": {**_kool(k, 50), "problem": {"kind": k, "num_customers": 20, "num_customers_max": 100,
                                                      "source": "uchoa"}} for k in ("cvrp", "sdvrp")},
 }
+# issue 41: the general recipe with distance-aware attention (ICAM's bias in encoder and decoder);
+# the shipped presets keep Kool's model, so their checkpoints load and route as before
+for _k in ("cvrp", "sdvrp"):
+    _g = PRESETS[f"general-{_k}"]
+    PRESETS[f"general-{_k}-icam"] = {**_g, "model": {**_g["model"], "distance_bias": "icam"}}
 
 
 def _apply(target: Any, values: dict[str, Any], where: str) -> None:

@@ -49,7 +49,7 @@ def guided_actions(policy: AttentionModel, inst: Instances, routes: list[list[li
     and direction the policy prefers: at the depot, the unserved route whose first or last customer
     has the highest logit, entered there; inside a route, its next customer; at its end, the depot."""
     policy.eval()
-    cache = policy.precompute(policy.encode(inst))
+    cache = policy.precompute(policy.encode(inst), inst)
     state = VRPState.initialize(inst)
     left = [[list(r) for r in rs] for rs in routes]
     plan: list[list[int]] = [[] for _ in routes]

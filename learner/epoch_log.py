@@ -136,10 +136,11 @@ class EpochLog:
         for i in range(self.show.batch_size):
             r.route(f"routes/{i}", self.show.locs[i], self.show.demand[i], float(self.show.capacity[i]),
                     out.actions[i], float(out.cost[i]), version, self.show.split)
-        h = policy.encode_start(self.show.index(slice(0, 1)))
+        first = self.show.index(slice(0, 1))
+        h, g = policy.encode_start(first), policy.distance_terms(first)
         for k, layer in enumerate(policy.encoder_layers()):
-            r.attention(k, torch.softmax(layer.mha.compatibility(h), -1)[0], layer.mha.head_kinds(), version)
-            h = layer(h)
+            r.attention(k, torch.softmax(layer.mha.compatibility(h, g), -1)[0], layer.mha.head_kinds(), version)
+            h = layer(h, g)
         policy.train()
 
     def write_plots(self, policy: AttentionModel, epochs_done: int, version: int) -> None:

@@ -6,6 +6,13 @@ query node i with key node j. The classical head's factors are the projected que
 the quantum head's are the Pauli features of its key/query states (common.quantum.analytic).
 Masking, softmax, values and the output projection are shared, so any mix of head types sits
 in one layer.
+
+Distance-aware attention (ModelConfig.distance_bias, issue 41): each score gets an additive bias
+-alpha_m * g(d_ij) from the distance of nodes i and j (`distance_terms`: g = log(N) d for ICAM's
+form, d, or log(d + 0.01)), alpha learned per head and layer (initialised to 1), for classical and
+quantum heads alike (the quantum heads' expectation values are left as they are: the bias is
+added to the score they give). Off (`none`), no parameter is added: the state_dict and the
+scores are Kool's.
 """
 
 from __future__ import annotations
@@ -76,26 +83,47 @@ class QuantumCompat(nn.Module):
         return (e * self.obs_weights[None, :, None, None, :]).sum(-1)
 
 
+LOG_EPS = 0.01  # the `log` bias: log(d + LOG_EPS), finite on the diagonal
+
+
+def distance_terms(kind: str, locs: Tensor) -> Tensor | None:
+    """g(d) [B, N, N] for the pairwise distances of `locs` [B, N, 2] (the bias is -alpha * g);
+    None for `none`."""
+    if kind == "none":
+        return None
+    x = locs.float() if locs.dtype in (torch.bfloat16, torch.float16) else locs
+    d = torch.cdist(x, x)
+    if kind == "icam":
+        return d * math.log(locs.shape[1])
+    if kind == "linear":
+        return d
+    if kind == "log":
+        return torch.log(d + LOG_EPS)
+    raise ValueError(f"unknown distance bias {kind!r}")
+
+
 def _at_least_fp32(t: Tensor) -> Tensor:
     return t.float() if t.dtype in (torch.bfloat16, torch.float16) else t
 
 
-def _quantum_attention(head: QuantumCompat, h: Tensor, vm: Tensor) -> Tensor:
+def _quantum_attention(head: QuantumCompat, h: Tensor, vm: Tensor, bias: Tensor | None = None) -> Tensor:
     """Softmax attention of the quantum heads, always in fp32 (no autocast): the angles and the
-    Pauli features are trigonometric, and bf16's 8 mantissa bits would blur them."""
+    Pauli features are trigonometric, and bf16's 8 mantissa bits would blur them. `bias`
+    [B, M, N, N]: added to the scores."""
     with torch.autocast(h.device.type, enabled=False):
         h, vm = _at_least_fp32(h), _at_least_fp32(vm)
         if head.expectations is not None:
-            return torch.softmax(head.external_compatibility(h), -1) @ vm
+            u = head.external_compatibility(h)
+            return torch.softmax(u if bias is None else u + bias, -1) @ vm
         q, k, scale = head.factors(h)
-        return F.scaled_dot_product_attention(q, k, vm, scale=scale)
+        return F.scaled_dot_product_attention(q, k, vm, None if bias is None else bias.to(q.dtype), scale=scale)
 
 
 class MultiHeadAttention(nn.Module):
     """MHA over all nodes with `num_classical` dot-product and `num_quantum` circuit heads."""
 
     def __init__(self, embed_dim: int, num_classical: int, num_quantum: int, orientation: str = "QK",
-                 quantum_weights: str = "learned") -> None:
+                 quantum_weights: str = "learned", distance_bias: str = "none") -> None:
         super().__init__()
         m = num_classical + num_quantum
         self.value_dim = embed_dim // m
@@ -107,6 +135,15 @@ class MultiHeadAttention(nn.Module):
         self.num_heads = m
         self.values = nn.Linear(embed_dim, m * self.value_dim, bias=False)
         self.out = nn.Linear(m * self.value_dim, embed_dim, bias=False)
+        self.distance_bias = distance_bias
+        if distance_bias != "none":
+            self.dist_alpha = nn.Parameter(torch.ones(m))  # per head, in `compatibility`'s order
+
+    def bias(self, g: Tensor | None) -> Tensor | None:
+        """The scores' distance bias [B, M, N, N] = -alpha_m * g (g [B, N, N]: `distance_terms`)."""
+        if g is None or self.distance_bias == "none":
+            return None
+        return -self.dist_alpha[None, :, None, None] * g[:, None]
 
     def _values(self, h: Tensor) -> Tensor:
         b, n, _ = h.shape
@@ -120,34 +157,42 @@ class MultiHeadAttention(nn.Module):
         return [("quantum" if isinstance(hd, QuantumCompat) else "classical")
                 for hd in self.head_modules() for _ in range(hd.num_heads)]
 
-    def forward(self, h: Tensor) -> Tensor:
+    def forward(self, h: Tensor, g: Tensor | None = None) -> Tensor:
+        """`g` [B, N, N]: the distance terms of the bias (None: no bias)."""
         v = self._values(h)
+        bias = self.bias(g)
         outs, start = [], 0
         for head in self.head_modules():
             vm = v[:, start:start + head.num_heads]
+            hb = None if bias is None else bias[:, start:start + head.num_heads]
             if isinstance(head, QuantumCompat):
-                outs.append(_quantum_attention(head, h, vm))
+                outs.append(_quantum_attention(head, h, vm, hb))
             else:
                 q, k, scale = head.factors(h)
                 if q.dtype == torch.bfloat16 and q.device.type == "cpu":
                     # bf16 autocast: torch's CPU bf16 attention kernel is ~10x slower than fp32's in
                     # the backward pass (torch 2.13, measured), so this head attends in fp32
                     with torch.autocast("cpu", enabled=False):
-                        outs.append(F.scaled_dot_product_attention(q.float(), k.float(), vm.float(), scale=scale))
+                        outs.append(F.scaled_dot_product_attention(q.float(), k.float(), vm.float(),
+                                                                   None if hb is None else hb.float(), scale=scale))
                 else:
-                    outs.append(F.scaled_dot_product_attention(q, k, vm, scale=scale))
+                    outs.append(F.scaled_dot_product_attention(q, k, vm, None if hb is None else hb.to(q.dtype),
+                                                               scale=scale))
             start += head.num_heads
         o = torch.cat([x.to(v.dtype) for x in outs], 1) if len(outs) > 1 else outs[0].to(v.dtype)
         b, _, n, _ = o.shape
         return self.out(o.transpose(1, 2).reshape(b, n, -1))
 
-    def compatibility(self, h: Tensor) -> Tensor:
-        """[B, M, N, N] compatibilities of every head (classical heads first), for inspection."""
+    def compatibility(self, h: Tensor, g: Tensor | None = None) -> Tensor:
+        """[B, M, N, N] scores of every head (classical heads first), the distance bias included
+        (`g`), for inspection."""
         mats = []
         for head in self.head_modules():
             q, k, scale = head.factors(h)
             mats.append(scale * q @ k.transpose(-1, -2))
-        return torch.cat(mats, 1)
+        u = torch.cat(mats, 1)
+        bias = self.bias(g)
+        return u if bias is None else u + bias
 
 
 class Normalization(nn.Module):
@@ -179,14 +224,15 @@ class EncoderLayer(nn.Module):
         ff_dropout, normalization, the quantum heads' orientation and weights)."""
         super().__init__()
         d = m.embed_dim
-        self.mha = MultiHeadAttention(d, m.classical_heads, m.quantum_heads, m.orientation, m.quantum_weights)
+        self.mha = MultiHeadAttention(d, m.classical_heads, m.quantum_heads, m.orientation, m.quantum_weights,
+                                      m.distance_bias)
         self.norm1 = Normalization(d, m.normalization)
         self.ff = nn.Sequential(nn.Linear(d, m.ff_hidden), nn.ReLU(), nn.Linear(m.ff_hidden, d))
         self.ff_dropout = m.ff_dropout  # applied between ReLU and the second Linear (keeps the ff.* keys)
         self.norm2 = Normalization(d, m.normalization)
 
-    def forward(self, h: Tensor) -> Tensor:
-        h = self.norm1(h + self.mha(h))
+    def forward(self, h: Tensor, g: Tensor | None = None) -> Tensor:
+        h = self.norm1(h + self.mha(h, g))
         ff = self.ff[1](self.ff[0](h))
         if self.ff_dropout > 0:
             ff = F.dropout(ff, self.ff_dropout, self.training)

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from common.config import Config
 from common.device import autocast_dtype
-from common.model.attention import EncoderLayer
+from common.model.attention import EncoderLayer, distance_terms
 from common.vrp.env import Instances, Trajectory, VRPState, as_sets, max_steps, replay
 
 
@@ -74,6 +74,7 @@ class DecoderCache:
     glimpse_k: Tensor  # [B, H, N, dk]
     glimpse_v: Tensor  # [B, H, N, dk]
     logit_k: Tensor  # [B, N, d]
+    dist: Tensor | None = None  # [B, N, N] the distance terms of the decoder's bias (model.distance_bias)
 
 
 class AttentionModel(nn.Module):
@@ -98,6 +99,10 @@ class AttentionModel(nn.Module):
         self.project_nodes = nn.Linear(d, 2 * hk + d, bias=False)  # glimpse keys, values, logit keys
         self.project_dynamic = nn.Linear(1, 2 * hk + d, bias=False) if self.dynamic else None
         self.project_out = nn.Linear(hk, d, bias=False)
+        self.distance_bias = m.distance_bias
+        if m.distance_bias != "none":  # the decoder's distance bias from the current node: per glimpse head, logits
+            self.glimpse_alpha = nn.Parameter(torch.ones(m.decoder_heads))
+            self.logit_alpha = nn.Parameter(torch.ones(()))
         self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
         self.deadline: float | None = None  # time.monotonic() after which decode() raises DecodeTimeout
         self.precision = cfg.train.precision  # fp32, bf16 or auto (resolved for the device the model is on)
@@ -124,12 +129,17 @@ class AttentionModel(nn.Module):
         nodes = self.embed_node(torch.cat([inst.locs[:, 1:], inst.scaled_demand[:, 1:, None]], -1))
         return torch.cat([depot, nodes], 1)
 
+    def distance_terms(self, inst: Instances) -> Tensor | None:
+        """g(d) [B, N, N] of the attention's distance bias (common/model/attention.py), None when off."""
+        return distance_terms(self.distance_bias, inst.locs)
+
     def encode(self, inst: Instances) -> Tensor:
         """h [B, N, d]: embeddings of the depot (node 0) and the customers [x, y, demand/capacity]."""
+        g = self.distance_terms(inst)
         with self._amp():
             h = self.encode_start(inst)
             for layer in self.layers:
-                h = layer(h)
+                h = layer(h, g)
         return h
 
     @torch.no_grad()
@@ -157,9 +167,15 @@ class AttentionModel(nn.Module):
             m.momentum = mom
         self.train(was)
 
-    def precompute(self, h: Tensor) -> DecoderCache:
+    def precompute(self, h: Tensor, inst: Instances | None = None) -> DecoderCache:
+        """The decoder's per-instance inputs; `inst` (the instances of `h`) is needed when the model
+        has a distance bias."""
+        if self.distance_bias != "none" and inst is None:
+            raise ValueError("precompute: a model with a distance bias needs the instances")
         with self._amp():
-            return self._precompute(h)
+            cache = self._precompute(h)
+        cache.dist = None if inst is None else self.distance_terms(inst)
+        return cache
 
     def _precompute(self, h: Tensor) -> DecoderCache:
         b, n, d = h.shape
@@ -208,6 +224,10 @@ class AttentionModel(nn.Module):
             # keys k_j + rem_j * wk: the dynamic part of q . k is (q . wk) * rem_j (linear).
             compat = compat + (qh @ wk.view(nh, dk, 1)) * remaining[:, None]
         compat = compat / math.sqrt(dk)
+        near = None
+        if c.dist is not None:  # the distance bias from each step's current node
+            near = c.dist.gather(1, current[:, :, None].expand(-1, -1, c.dist.shape[-1]))  # [B, T, N]
+            compat = compat - self.glimpse_alpha[None, :, None, None] * near[:, None].to(compat.dtype)
         compat = compat.masked_fill(~feasible[:, None], float("-inf"))
         attn = torch.softmax(compat, -1)
         glimpse = attn @ c.glimpse_v  # [B, H, T, dk]
@@ -219,6 +239,8 @@ class AttentionModel(nn.Module):
             logits = logits + (g @ wl)[:, :, None] * remaining
         logits = logits.float()  # the clip, the mask and the softmax over nodes in fp32 whatever the precision
         logits = self.tanh_clip * torch.tanh(logits / math.sqrt(d))
+        if near is not None:
+            logits = logits - (self.logit_alpha * near).to(logits.dtype)
         return logits.masked_fill(~feasible, float("-inf"))
 
     def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
@@ -232,7 +254,7 @@ class AttentionModel(nn.Module):
             raise ValueError(f"decode mode must be greedy or sample, got {mode!r}")
         if h is None:
             h = self.encode(inst)
-        cache = self.precompute(h)
+        cache = self.precompute(h, inst)
         state = VRPState.initialize(inst)
         actions, logps = [], []
         limit = max_steps(inst)
@@ -280,7 +302,7 @@ class AttentionModel(nn.Module):
         """Log-probabilities [B, T, N] of every node at every step of replayed routes (one pass)."""
         if h is None:
             h = self.encode(inst)
-        cache = self.precompute(h)
+        cache = self.precompute(h, inst)
         cap = inst.capacity[:, None]
         with self._amp():
             logits = self._step_logits(cache, traj.current, traj.load_left / cap,

@@ -64,7 +64,7 @@ def test_guided_order_serves_exactly_the_given_routes_entered_where_the_policy_p
 
     state = VRPState.initialize(inst)
     with torch.no_grad():
-        logits = policy.next_logits(policy.precompute(policy.encode(inst)), state, state.feasible())
+        logits = policy.next_logits(policy.precompute(policy.encode(inst), inst), state, state.feasible())
     for b, rs in enumerate(routes):
         got = actions_to_routes(acts[b].tolist())
         assert canon(got) == canon(rs)  # the same routes, each whole, in some order and direction
