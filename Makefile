@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test setup lint bench clean
+.PHONY: run test setup lint bench chaos clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,6 +29,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.train_throughput
+
+# three minutes of faults on a routed run (a learner kill after its first checkpoint, a full disk,
+# then faults drawn at random), then the same run undisturbed; fails if a batch, a process or a
+# temp file is left over (benchmarks/chaos.py)
+chaos: $(STAMP)
+	$(BIN)/python -m benchmarks.chaos --minutes 3 --every 20 --seed 1 --epochs 16 --batches 40 \
+		--script partition:a0,kill:learner,disk:learner
 
 clean:
 	rm -rf $(VENV) runs
