@@ -94,6 +94,10 @@ class ModelConfig:
     alpha learned per head, in the encoder and in the decoder (its glimpse and its logits, from the
     current node): `icam` g = log(N) * d (Zhou et al.'s ICAM, N the nodes), `linear` g = d, `log`
     g = log(d + 0.01) (ReLD's -log(distance) term); `none`: Kool's model (common/model/attention.py)."""
+    local_k: int = 0
+    """> 0: the decoder's logits plus a local policy's over the current node's `local_k` nearest
+    feasible nodes, seen in relative coordinates rescaled by the farthest of them (ELG's local view:
+    the same at every instance size; common/model/policy.py `LocalView`); 0: off."""
 
 
 @dataclass
@@ -205,6 +209,7 @@ class Config:
             (m.orientation in ORIENTATIONS, f"model.orientation: {m.orientation!r}"),
             (0 <= m.ff_dropout < 1, f"model.ff_dropout must be in [0, 1), got {m.ff_dropout}"),
             (m.quantum_weights in ("learned", "fixed"), f"model.quantum_weights: {m.quantum_weights!r}"),
+            (m.local_k >= 0, f"model.local_k must be >= 0, got {m.local_k}"),
             (m.distance_bias in DISTANCE_BIASES, f"model.distance_bias: {m.distance_bias!r} (one of "
                                                    f"{', '.join(DISTANCE_BIASES)})"),
             (t.epochs >= 0 and t.batches_per_epoch >= 1, "train.epochs >= 0 and batches_per_epoch >= 1"),

@@ -193,7 +193,8 @@ def export(run: Path, name: str, out: Path, command: str | None, eval_num: int,
         "problem": f"{p.kind.upper()}, {sizes}, {shape}, {p.source}",
         "encoder": (f"{m.encoder_layers} layers x ({m.quantum_heads} quantum + {m.classical_heads} classical heads), "
                     f"d = {m.embed_dim}" + (f", distance bias {m.distance_bias} (encoder and decoder)"
-                                            if m.distance_bias != "none" else "")),
+                                            if m.distance_bias != "none" else "")
+                    + (f", a local view of the {m.local_k} nearest feasible nodes" if m.local_k else "")),
         "command": command, "equivalent_command": equivalent_command(cfg),
         "training": training, "init": init_record(cfg), "notes": list(notes),
         "figures": figures(policy, cfg, eval_num) if eval_num > 0 else {},

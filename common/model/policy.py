@@ -75,6 +75,54 @@ class DecoderCache:
     glimpse_v: Tensor  # [B, H, N, dk]
     logit_k: Tensor  # [B, N, d]
     dist: Tensor | None = None  # [B, N, N] the distance terms of the decoder's bias (model.distance_bias)
+    pair_d: Tensor | None = None  # [B, N, N] distances, for the local view (model.local_k)
+    locs: Tensor | None = None  # [B, N, 2] coordinates, for the local view
+
+
+LOCAL_FEATURES = 6  # per neighbour: dx, dy and d over the view's radius, remaining demand, is-depot, load left
+LOCAL_HIDDEN = 64
+
+
+class LocalView(nn.Module):
+    """ELG's local policy (Gao et al. 2024), in our form: at each step, the current node's k nearest
+    feasible nodes, each seen as (dx, dy, d) relative to the current node and divided by the
+    distance of the farthest of them (the view's radius: the same features at any instance size
+    or scale), its remaining demand and whether it is the depot, with the vehicle's load left; an
+    MLP scores each, and the scores are added to the global logits of those nodes (0 elsewhere)."""
+
+    def __init__(self, k: int) -> None:
+        super().__init__()
+        self.k = k
+        self.mlp = nn.Sequential(nn.Linear(LOCAL_FEATURES, LOCAL_HIDDEN), nn.ReLU(),
+                                 nn.Linear(LOCAL_HIDDEN, LOCAL_HIDDEN), nn.ReLU(), nn.Linear(LOCAL_HIDDEN, 1))
+
+    def neighbours(self, pair_d: Tensor, locs: Tensor, current: Tensor, load: Tensor, remaining: Tensor,
+                   feasible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(indices [B, T, k], features [B, T, k, LOCAL_FEATURES], valid [B, T, k]): the k nearest
+        feasible nodes of each step's current node (fewer feasible: the rest invalid, zeros)."""
+        b, t = current.shape
+        n = pair_d.shape[-1]
+        k = min(self.k, n)
+        row = pair_d.gather(1, current[:, :, None].expand(-1, -1, n)).masked_fill(~feasible, float("inf"))
+        dsel, idx = row.topk(k, -1, largest=False)  # [B, T, k], nearest first
+        valid = torch.isfinite(dsel)
+        d = torch.where(valid, dsel, torch.zeros_like(dsel))
+        radius = d.amax(-1, keepdim=True).clamp_min(1e-9)
+        here = locs.gather(1, current[:, :, None].expand(-1, -1, 2))  # [B, T, 2]
+        there = locs.gather(1, idx.reshape(b, t * k, 1).expand(-1, -1, 2)).view(b, t, k, 2)
+        rel = (there - here[:, :, None]) / radius[..., None]
+        feats = torch.cat([rel, (d / radius)[..., None], remaining.gather(2, idx)[..., None],
+                           (idx == 0).to(d.dtype)[..., None], load[:, :, None, None].expand(-1, -1, k, 1).to(d.dtype)],
+                          -1)
+        return idx, feats * valid[..., None], valid
+
+    def forward(self, pair_d: Tensor, locs: Tensor, current: Tensor, load: Tensor, remaining: Tensor,
+                feasible: Tensor) -> Tensor:
+        """The local logits [B, T, N] (0 outside each step's view)."""
+        idx, feats, valid = self.neighbours(pair_d, locs, current, load, remaining, feasible)
+        s = self.mlp(feats).squeeze(-1)
+        s = (s.float() if s.dtype in (torch.bfloat16, torch.float16) else s) * valid
+        return torch.zeros(feasible.shape, dtype=s.dtype, device=s.device).scatter_add(2, idx, s)
 
 
 class AttentionModel(nn.Module):
@@ -103,6 +151,7 @@ class AttentionModel(nn.Module):
         if m.distance_bias != "none":  # the decoder's distance bias from the current node: per glimpse head, logits
             self.glimpse_alpha = nn.Parameter(torch.ones(m.decoder_heads))
             self.logit_alpha = nn.Parameter(torch.ones(()))
+        self.local = LocalView(m.local_k) if m.local_k > 0 else None
         self.compiled_decoder = cfg.train.compile_decoder  # decode() uses the compiled step (see _decoder_step)
         self.deadline: float | None = None  # time.monotonic() after which decode() raises DecodeTimeout
         self.precision = cfg.train.precision  # fp32, bf16 or auto (resolved for the device the model is on)
@@ -170,11 +219,15 @@ class AttentionModel(nn.Module):
     def precompute(self, h: Tensor, inst: Instances | None = None) -> DecoderCache:
         """The decoder's per-instance inputs; `inst` (the instances of `h`) is needed when the model
         has a distance bias."""
-        if self.distance_bias != "none" and inst is None:
-            raise ValueError("precompute: a model with a distance bias needs the instances")
+        if (self.distance_bias != "none" or self.local is not None) and inst is None:
+            raise ValueError("precompute: a model with a distance bias or a local view needs the instances")
         with self._amp():
             cache = self._precompute(h)
-        cache.dist = None if inst is None else self.distance_terms(inst)
+        if inst is not None:
+            cache.dist = self.distance_terms(inst)
+            if self.local is not None:
+                cache.locs = inst.locs
+                cache.pair_d = torch.cdist(inst.locs, inst.locs)
         return cache
 
     def _precompute(self, h: Tensor) -> DecoderCache:
@@ -241,6 +294,8 @@ class AttentionModel(nn.Module):
         logits = self.tanh_clip * torch.tanh(logits / math.sqrt(d))
         if near is not None:
             logits = logits - (self.logit_alpha * near).to(logits.dtype)
+        if self.local is not None and c.pair_d is not None and c.locs is not None:
+            logits = logits + self.local(c.pair_d, c.locs, current, load, remaining, feasible).to(logits.dtype)
         return logits.masked_fill(~feasible, float("-inf"))
 
     def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
