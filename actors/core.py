@@ -22,7 +22,7 @@ from common.errors import ConfigError
 from common.model.policy import AttentionModel
 from common.quantum.remote import GatewayClient, attach_gateway
 from common.rerun_log import Recorder
-from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch
+from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch, training_starts
 from common.wire.messages import RolloutBatch, WeightsMessage, WireError
 
 log = logging.getLogger(__name__)
@@ -225,7 +225,7 @@ class ActorCore:
         seed = actor_data_seed(self.cfg.train.seed, self.actor_id, self.incarnation, seq)
         inst = training_batch(self.cfg, seed)
         policy.train()  # the learner recomputes log-likelihoods in train mode on the same batch
-        roll = policy.decode(inst, "sample", sampler)
+        roll = policy.decode(inst, "sample", sampler, first=training_starts(self.cfg, seed, inst), count_first=False)
         bl, bl_version = None, None
         if self.baseline_needed and baseline is not None and not self.baseline_on_gateway:
             # the baseline policy's episodes as the learner makes them: greedy, or sampled (the

@@ -125,10 +125,16 @@ class TrainConfig:
     `group`: each instance sampled `group_size` times, each time under another of the 8 symmetries
     of the unit square, and each episode's baseline the mean cost of the others of its group
     (Kool et al.'s leave-one-out baseline, "Buy 4 REINFORCE samples, get a baseline for free!",
-    2019, with POMO's augmentation, Kwon et al. 2020): no rollout, no baseline policy, no warm-up."""
+    2019, with POMO's augmentation, Kwon et al. 2020): no rollout, no baseline policy, no warm-up;
+    `multistart`: each instance sampled `group_size` times, each episode from another first
+    customer (drawn from the batch's data seed; all of them when group_size is the instance's
+    size), the first step forced and not counted in the log-likelihood, and each episode's
+    baseline the mean cost of the others of its group (POMO's multi-start training, Kwon et al.
+    2020, with the leave-one-out mean)."""
     group_size: int = 8
-    """`group` baseline: episodes per instance (2..8, the symmetries used); batch_size must be a
-    multiple (batch_size / group_size distinct instances per step)."""
+    """`group` and `multistart` baselines: episodes per instance (`group`: 2..8, the symmetries
+    used; `multistart`: 2..num_customers, the first customers); batch_size must be a multiple
+    (batch_size / group_size distinct instances per step)."""
     baseline_decode: str = "greedy"
     """How the rollout baseline's episodes are made: `greedy` (Kool et al.) or `sample` (the paper:
     each training episode is compared with one sampled from the baseline policy, on its own
@@ -218,10 +224,13 @@ class Config:
             (t.lr_schedule in ("constant", "paper"), f"train.lr_schedule: {t.lr_schedule!r}"),
             (0 < t.lr_decay <= 1, "train.lr_decay must be in (0, 1]"),
             (t.grad_clip > 0, "train.grad_clip must be > 0"),
-            (t.baseline in ("ttest", "paper", "exponential", "group"), f"train.baseline: {t.baseline!r}"),
+            (t.baseline in ("ttest", "paper", "exponential", "group", "multistart"), f"train.baseline: {t.baseline!r}"),
             (t.baseline != "group" or 2 <= t.group_size <= 8,
              f"train.group_size must be in 2..8 for the group baseline, got {t.group_size}"),
-            (t.baseline != "group" or t.batch_size % max(t.group_size, 1) == 0,
+            (t.baseline != "multistart" or 2 <= t.group_size <= p.num_customers,
+             f"train.group_size must be in 2..{p.num_customers} (problem.num_customers) for the multistart "
+             f"baseline, got {t.group_size}"),
+            (t.baseline not in ("group", "multistart") or t.batch_size % max(t.group_size, 1) == 0,
              f"train.batch_size ({t.batch_size}) must be a multiple of train.group_size ({t.group_size})"),
             (t.baseline_decode in ("greedy", "sample"),
              f"train.baseline_decode must be greedy or sample, got {t.baseline_decode!r}"),
@@ -251,8 +260,13 @@ class Config:
 
     @property
     def group(self) -> int:
-        """Episodes per distinct instance in a training batch (`group` baseline; else 1)."""
-        return self.train.group_size if self.train.baseline == "group" else 1
+        """Episodes per distinct instance in a training batch (`group` and `multistart`; else 1)."""
+        return self.train.group_size if self.train.baseline in ("group", "multistart") else 1
+
+    @property
+    def multistart(self) -> bool:
+        """Whether training episodes start from forced first customers (`multistart` baseline)."""
+        return self.train.baseline == "multistart"
 
     @property
     def dynamic_demand(self) -> bool:

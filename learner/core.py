@@ -49,7 +49,7 @@ def build_baseline(cfg: Config, policy: AttentionModel, device: torch.device | N
     t = cfg.train
     if t.baseline == "exponential":
         return ExponentialBaseline(t.exp_beta)
-    if t.baseline == "group":  # no rollout, so no warm-up either
+    if t.baseline in ("group", "multistart"):  # no rollout, so no warm-up either
         return GroupBaseline(cfg.group)
 
     def held(k: int) -> list[Instances]:  # across sizes for a run across sizes (generate_sets)
@@ -97,13 +97,15 @@ class AdmittedBatch:
 
 def update(policy: AttentionModel, optimizer: torch.optim.Optimizer, inst: Instances, actions: Tensor,
            cost: Tensor, baseline_cost: Tensor, grad_clip: float, h: Tensor | None = None,
-           behaviour_ll: Tensor | None = None, traj: Trajectory | None = None) -> StepStats:
+           behaviour_ll: Tensor | None = None, traj: Trajectory | None = None,
+           skip_first: bool = False) -> StepStats:
     """The update: the routes' log-likelihood under the current weights (teacher forcing, all steps
     at once), REINFORCE against the baseline costs, truncated importance weights when the routes
     came from an older policy version (`behaviour_ll`), gradient clipping, one Adam step. A
-    non-finite loss or gradient norm skips the step (no Adam update; `skipped` says why)."""
+    non-finite loss or gradient norm skips the step (no Adam update; `skipped` says why). `skip_first`:
+    the routes' first step was forced (multi-start), not counted."""
     policy.train()
-    ll = policy.evaluate(inst, actions, h=h, traj=traj)
+    ll = policy.evaluate(inst, actions, h=h, traj=traj, skip_first=skip_first)
     weight = None if behaviour_ll is None else importance_weights(ll, behaviour_ll)
     loss = reinforce_loss(cost, baseline_cost, ll, weight)
     optimizer.zero_grad(set_to_none=True)
@@ -163,7 +165,7 @@ class LearnerCore:
         bl = self.baseline.from_rollout(batch.inst, batch.cost, use, batch.data_seed)
         s = update(self.policy, self.optimizer, batch.inst, batch.actions, batch.cost, bl, self.cfg.train.grad_clip,
                    h=r.h, behaviour_ll=None if r.behaviour_ll is None else r.behaviour_ll.to(self.device),
-                   traj=admitted.traj)
+                   traj=admitted.traj, skip_first=self.cfg.multistart)
         s.lag = self.version - batch.policy_version
         if s.skipped:
             self.count(s.skipped)

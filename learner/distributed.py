@@ -129,8 +129,9 @@ class PublishedPolicies:
     lagged batch of a version not published by this learner life has no behaviour policy here
     (`log_likelihood` returns None; the source drops it as stale)."""
 
-    def __init__(self, max_lag: int) -> None:
-        self.max_lag = max_lag
+    def __init__(self, max_lag: int, skip_first: bool = False) -> None:
+        """`skip_first`: the routes' first step is forced (multi-start training), not counted."""
+        self.max_lag, self.skip_first = max_lag, skip_first
         self._states: dict[int, dict[str, Tensor]] = {}
         self._scratch: AttentionModel | None = None
         self.recomputed = 0
@@ -159,7 +160,7 @@ class PublishedPolicies:
         model.load_state_dict(state)
         model.train()
         dev = next(model.parameters()).device
-        ll = model.evaluate(inst.to(dev), actions.to(dev), traj=traj.to(dev))
+        ll = model.evaluate(inst.to(dev), actions.to(dev), traj=traj.to(dev), skip_first=self.skip_first)
         self.recomputed += 1
         self.time_s += time.perf_counter() - t0
         return ll
@@ -192,7 +193,7 @@ class ZenohSource:
         self.auth = auth
         self.refuse_nonfinite = refuse_nonfinite
         self.intake = Intake(cfg, auth, max_lag=cfg.train.max_policy_lag)
-        self.published = PublishedPolicies(cfg.train.max_policy_lag)
+        self.published = PublishedPolicies(cfg.train.max_policy_lag, cfg.multistart)
         self.publish_every = max(1, opts.publish_every)
         self.counters = IntakeCounters()
         self.acks: dict[str, int] = {}

@@ -22,6 +22,8 @@ is queued):
                      actor can neither choose nor repeat its data, nor bias the groups
     too_long         more steps than any feasible route of these instances can take
     infeasible       a route breaks the env's rules or does not finish (replayed through the env)
+    wrong_start      multistart: a route's first customer is not the one the learner derives from
+                     the batch's data seed (`training_starts`)
     cost_mismatch    the claimed cost differs from the replayed one
     baseline_mismatch the batch's baseline episodes (routes and costs, at the learner's current
                      baseline version) are not the baseline policy's own: a route breaks the rules,
@@ -69,7 +71,7 @@ import torch
 from common.config import Config
 from common.model.policy import AttentionModel, max_steps
 from common.vrp.env import Instances, Trajectory, replay
-from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch
+from common.vrp.generate import actor_data_seed, baseline_uniforms, training_batch, training_starts
 from common.wire import keys
 from common.wire.auth import TAG_BYTES, RunAuth
 from common.wire.messages import RolloutBatch, WireError
@@ -78,7 +80,8 @@ from common.wire.protocol import ack_key
 log = logging.getLogger(__name__)
 
 REASONS = ("oversized", "unauthenticated", "over_credit", "garbled", "wrong_actor", "wrong_problem", "wrong_data",
-           "too_long", "infeasible", "cost_mismatch", "baseline_mismatch", "likelihood_range", "internal")
+           "too_long", "infeasible", "wrong_start", "cost_mismatch", "baseline_mismatch", "likelihood_range",
+           "internal")
 COST_RTOL = 1e-4  # the wire carries costs as float32
 RECENT = 4096  # payloads remembered by tag at the screen, so that a burst of replays takes no queue place
 
@@ -320,6 +323,11 @@ class Intake:
             first = int(torch.nonzero(~traj.valid)[0, 0])
             raise Rejected("infeasible", f"{bad} of {inst.batch_size} routes break the rules or do not finish "
                                          f"(first: instance {first})")
+        starts = training_starts(self.cfg, batch.data_seed, inst)
+        if starts is not None and not torch.equal(batch.actions[:, 0], starts.to(batch.actions.device)):
+            wrong = int((batch.actions[:, 0] != starts.to(batch.actions.device)).sum())
+            raise Rejected("wrong_start", f"{wrong} of {inst.batch_size} routes do not start at the customer their "
+                                          f"data seed gives (multistart)")
         cost = replayed_cost(batch.cost, traj.cost, "cost_mismatch", "cost")
         self._check_likelihood(batch)
         return Admitted(replace(batch, cost=cost, **self._check_baseline(batch, bound)), traj)
@@ -416,7 +424,11 @@ def replayed_cost(claimed: torch.Tensor, replayed: torch.Tensor, reason: str, wh
 
 def likelihood_floor(cfg: Config, inst: Instances, steps: int) -> float:
     """The least log-likelihood any route of `steps` steps has under any weights: each step's logits
-    are clipped to [-tanh_clip, tanh_clip] over at most N nodes, so log p >= -(2 tanh_clip + log N)."""
+    are clipped to [-tanh_clip, tanh_clip] over at most N nodes, so log p >= -(2 tanh_clip + log N).
+    A model with a distance bias or a local view adds unclipped terms after the clip (learned
+    weights times distances, an MLP's scores): no floor then but -inf (only > 0 is refused)."""
+    if cfg.model.distance_bias != "none" or cfg.model.local_k > 0:
+        return -math.inf
     return -steps * (2 * cfg.model.tanh_clip + math.log(inst.num_nodes))
 
 

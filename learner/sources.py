@@ -28,7 +28,7 @@ from common.config import Config
 from common.device import resolve_device
 from common.vrp import stream_seed
 from common.vrp.env import Instances
-from common.vrp.generate import training_batch
+from common.vrp.generate import training_batch, training_starts
 from common.wire.messages import RolloutBatch
 from common.wire.protocol import Stream
 from learner.core import AdmittedBatch, LearnerCore, StepStats
@@ -122,7 +122,8 @@ class InProcessActor:
         policy.train()
         h = policy.encode(inst) if self.fused else None
         with torch.no_grad():
-            roll = policy.decode(inst, "sample", self.sampler, h=None if h is None else h.detach())
+            roll = policy.decode(inst, "sample", self.sampler, h=None if h is None else h.detach(),
+                                 first=training_starts(core.cfg, data_seed, inst), count_first=False)
         batch = RolloutBatch(actor="serial", incarnation=0, seq=0, policy_version=core.version, baseline_version=None,
                              inst=inst, actions=roll.actions, cost=roll.cost, log_likelihood=roll.log_likelihood,
                              baseline_cost=None, data_seed=data_seed)

@@ -152,7 +152,7 @@ class Trainer:
         core = self.core
         t = self.cfg.train
         rule = ("no rollout" if t.baseline == "exponential" else f"groups of {t.group_size}, no rollout"
-                if t.baseline == "group" else f"{t.baseline} rule, {t.ttest_size:,} held instances")
+                if t.baseline in ("group", "multistart") else f"{t.baseline} rule, {t.ttest_size:,} held instances")
         n_val = sum(b.batch_size for b in self.val_set)
         log.info("epoch %d: %d steps done; epoch end: the baseline (%s), validation on %d instances, a checkpoint%s",
                  core.epoch, core.epoch_steps, rule, n_val, self.beat.epoch_end_estimate())

@@ -299,9 +299,11 @@ class AttentionModel(nn.Module):
         return logits.masked_fill(~feasible, float("-inf"))
 
     def decode(self, inst: Instances, mode: str = "greedy", generator: torch.Generator | None = None,
-               h: Tensor | None = None, first: Tensor | None = None, uniforms: Tensor | None = None) -> Rollout:
+               h: Tensor | None = None, first: Tensor | None = None, uniforms: Tensor | None = None,
+               count_first: bool = True) -> Rollout:
         """Construct routes step by step. mode: `greedy` or `sample`. `first` [B]: the first node
-        to visit, forced (its log-probability counted) where the mask allows it, else the mode's.
+        to visit, forced where the mask allows it, else the mode's; its log-probability counted
+        unless `count_first` is False (multi-start training: the start is not the policy's choice).
         `uniforms` [B, T >= max_steps] (sample): step t draws by inverse CDF from uniforms[:, t]
         instead of `generator`, so that a route can be checked to be the policy's own draw from
         those numbers (`own_choices`)."""
@@ -331,7 +333,9 @@ class AttentionModel(nn.Module):
             if first is not None and state.steps == 0:
                 a = torch.where(feas.gather(1, first[:, None]).squeeze(1), first, a)
             actions.append(a)
-            logps.append(logp.gather(1, a[:, None]).squeeze(1))
+            chosen = logp.gather(1, a[:, None]).squeeze(1)
+            logps.append(torch.zeros_like(chosen) if first is not None and not count_first and state.steps == 0
+                         else chosen)
             state = state.update(a)
         if not actions:  # nothing to deliver anywhere (e.g. every customer on a dedicated trip)
             actions.append(state.current.clone())
@@ -341,16 +345,17 @@ class AttentionModel(nn.Module):
         return Rollout(acts, torch.stack(logps, 1).sum(1), state.cost(), beyond)
 
     def evaluate(self, inst: Instances, actions: Tensor, h: Tensor | None = None,
-                 traj: Trajectory | None = None) -> Tensor:
+                 traj: Trajectory | None = None, skip_first: bool = False) -> Tensor:
         """Log-likelihood [B] of given action sequences [B, T] (teacher forcing, all steps at once).
 
         Invalid sequences get -inf. `traj`: the routes' replay when the caller has it already (the
-        learner's intake), else they are replayed here.
+        learner's intake), else they are replayed here. `skip_first`: the first step not counted
+        (a forced start: `decode(count_first=False)`).
         """
         if traj is None:
             traj = replay(inst, actions)
         logp = self._teacher_logp(inst, traj, h).gather(2, actions[:, :, None]).squeeze(2)
-        ll = logp.sum(1)
+        ll = (logp[:, 1:] if skip_first else logp).sum(1)
         return torch.where(traj.valid, ll, torch.full_like(ll, float("-inf")))
 
     def _teacher_logp(self, inst: Instances, traj: Trajectory, h: Tensor | None) -> Tensor:

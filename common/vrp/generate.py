@@ -128,7 +128,23 @@ def training_batch(cfg: Config, seed: int, device: str | torch.device = "cpu") -
     """The training batch of data seed `seed`, as every actor samples it and the intake redraws it:
     `train.batch_size` instances of the run's distribution, or, with the `group` baseline,
     batch_size / group_size instances each under the first group_size symmetries of the unit square
-    (`Instances.augment`, a group's copies in a row)."""
+    (`Instances.augment`, a group's copies in a row); with `multistart`, each group_size times
+    (`Instances.repeat`), the copies told apart by `training_starts`."""
     k = cfg.group
     inst = generate(cfg.problem, cfg.train.batch_size // k, seed)
-    return (inst if k == 1 else inst.augment(k)).to(device)
+    if k == 1:
+        return inst.to(device)
+    return (inst.repeat(k) if cfg.multistart else inst.augment(k)).to(device)
+
+
+def training_starts(cfg: Config, seed: int, inst: Instances) -> torch.Tensor | None:
+    """[B] the forced first customer of each episode of the `multistart` batch of data seed `seed`
+    (`training_batch`'s `inst`): per group, group_size distinct customers of a random permutation
+    drawn from the seed (every customer when group_size is the instance's size); None otherwise."""
+    if not cfg.multistart:
+        return None
+    k, n = cfg.group, inst.num_nodes - 1
+    groups = inst.batch_size // k
+    g = torch.Generator().manual_seed(stream_seed(seed, Stream.STARTS))
+    perms = torch.rand(groups, n, generator=g).argsort(1)[:, :k] + 1  # distinct customers 1..n
+    return perms.reshape(-1).to(inst.locs.device)

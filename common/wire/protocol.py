@@ -34,6 +34,7 @@ class Stream(IntEnum):
     INIT = 3  # model initialisation
     CALIB = 4  # the batch-norm calibration batch
     BASELINE_SAMPLE = 5  # the numbers a batch's sampled baseline episodes are drawn from: (data seed)
+    STARTS = 6  # the multistart baseline's first customers of a batch: (data seed)
     ACTOR_DATA = 10  # an actor's batches: (actor, incarnation, seq)
     ACTOR_SAMPLE = 11  # an actor's sampling generator
     ACTOR_BASELINE_SAMPLE = 12  # retired: actors draw baseline episodes from BASELINE_SAMPLE (checkable)
