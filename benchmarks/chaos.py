@@ -98,7 +98,10 @@ class Chaos:
         # the full-disk hook on the learner's path: a flag file the harness creates, the learner's
         # next write consumes; each write it failed is logged as "full:NAME#K"
         self.full_flag, self.write_log = runs / f"{run_id}.full", runs / f"{run_id}.writes"
-        hook_path = os.pathsep.join(filter(None, (str(FAULT_HOOK), os.environ.get("PYTHONPATH"))))
+        # the repository first: the hook imports the learner's modules before `-m` puts the working
+        # folder on the path, and an installed copy of qroute elsewhere must not answer them
+        hook_path = os.pathsep.join(filter(None, (str(FAULT_HOOK.parent.parent), str(FAULT_HOOK),
+                                                  os.environ.get("PYTHONPATH"))))
         self.plan.learner.env.update({"PYTHONPATH": hook_path, "QROUTE_FULL_FLAG": str(self.full_flag),
                                       "QROUTE_WRITE_LOG": str(self.write_log)})
         self.lives, self.resumes = 1, 0

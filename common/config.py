@@ -18,6 +18,10 @@ from common.device import PRECISIONS, valid_device
 from common.errors import ConfigError
 from common.wire.protocol import ORIENTATIONS
 
+MODEL_FIELDS_OFF: dict[str, Any] = {"distance_bias": "none", "local_k": 0}
+"""Model fields added after the first release, with the value that leaves Kool's model as it was
+(`Config.model_hash` leaves them out at that value)."""
+
 DISTANCE_BIASES = ("none", "icam", "linear", "log")
 """The attention's distance bias (ModelConfig.distance_bias)."""
 
@@ -254,8 +258,14 @@ class Config:
         return dump_toml(self.to_dict())
 
     def model_hash(self) -> str:
-        """A short hash of what fixes the parameter shapes (problem kind and model)."""
-        text = dump_toml({"kind": self.problem.kind, "model": dataclasses.asdict(self.model)})
+        """A short hash of what fixes the parameter shapes (problem kind and model). A model field
+        added later is left out while it has its off value (MODEL_FIELDS_OFF), so a model that does
+        not use it keeps the hash it had before the field existed: a learner and actors of two
+        releases agree on it, and an older release's learner resumed by a newer one still feeds
+        the older actors."""
+        model = {k: v for k, v in dataclasses.asdict(self.model).items()
+                 if not (k in MODEL_FIELDS_OFF and v == MODEL_FIELDS_OFF[k])}
+        text = dump_toml({"kind": self.problem.kind, "model": model})
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     @property

@@ -132,3 +132,14 @@ def test_the_model_hash_follows_the_parameter_shapes_only() -> None:
     assert load_config("kool-cvrp20", overrides=["train.lr=0.5", "train.epochs=1"]).model_hash() == base.model_hash()
     assert load_config("kool-cvrp20", overrides=["model.embed_dim=64"]).model_hash() != base.model_hash()
     assert load_config("kool-sdvrp20").model_hash() != base.model_hash()
+
+
+def test_a_model_without_the_later_fields_keeps_the_hash_it_had_before_them() -> None:
+    """The hashes of 2026-12-23 before distance_bias and local_k existed (b3d6b59): a learner and
+    actors of two releases agree on a model that uses neither; one that uses them hashes apart."""
+    from common.config import load_config
+
+    before = {"paper": "47922b8ddd883fcc", "kool-cvrp20": "db62b652a29fd994", "general-sdvrp": "9f1c02298756b524"}
+    assert {p: load_config(p).model_hash() for p in before} == before
+    assert load_config("general-cvrp-icam").model_hash() != load_config("general-cvrp").model_hash()
+    assert load_config("paper", overrides=["model.local_k=4"]).model_hash() != before["paper"]
