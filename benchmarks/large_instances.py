@@ -46,7 +46,10 @@ def one_size(checkpoint: str, n: int, count: int, decodes: list[str], pyvrp_s: f
     from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
 
     set_threads(threads)
-    policy, cfg, _ = policy_from_checkpoint(latest_checkpoint(checkpoint), compile_decoder=False)
+    path = latest_checkpoint(checkpoint)
+    if path is None:
+        raise SystemExit(f"large_instances.py: no checkpoint in {checkpoint}")
+    policy, cfg, _ = policy_from_checkpoint(path, compile_decoder=False)
     problem = ProblemConfig(kind=cfg.problem.kind, num_customers=n, source="uchoa",
                             route_size=cfg.problem.route_size)
     inst = generate(problem, count + 1, seed=1000 + n)  # the first: a warm-up, not counted
