@@ -74,8 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--target", default="pyqvm")
     ap.add_argument("--chip", default="aspen-8")
     ap.add_argument("--shots", type=int, default=500)
-    ap.add_argument("--noise", default="none", choices=("none", "chip"),
-                    help="sampled: noiseless, or the chip's calibrated noise (readout, gates, reset)")
+    ap.add_argument("--noise", default="none", choices=("none", "chip", "chip-gates"),
+                    help="sampled: noiseless, or the chip's calibrated noise (readout, gates, reset), folded per slot "
+                         "(chip) or each gate's channel where it acts (chip-gates)")
     ap.add_argument("--mitigate-readout", action="store_true",
                     help="symmetrised readout and the correction calibrated on the same noisy backend")
     ap.add_argument("--objective", default="count", choices=("count", "fidelity"),
@@ -98,12 +99,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.shots < 1 and args.backend != "exact":
         raise ConfigError("--shots must be >= 1")
-    if (args.noise == "chip" or args.mitigate_readout) and args.backend != "sampled":
+    if (args.noise != "none" or args.mitigate_readout) and args.backend != "sampled":
         raise ConfigError("--noise chip and --mitigate-readout are for the sampled backend")
     set_threads(2)
     torch.manual_seed(args.seed)
     chip = load_chip(args.chip)
-    if args.noise == "chip" and not chip.calibrated:
+    if args.noise != "none" and not chip.calibrated:
         raise ConfigError(f"--noise chip: {chip.name} carries no calibration")
     policy, origin = get_policy(args, Path(args.runs_dir) / f"hardware-{time.strftime('%Y%m%d-%H%M%S')}")
     policy.eval()
@@ -124,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures: dict[str, dict] = {}
     for layout in args.layout:
         rounds = args.rounds or ROUNDS[layout]
-        backend = make_backend(args.backend, Noise(symmetrize=args.mitigate_readout, chip=args.noise == "chip"),
+        backend = make_backend(args.backend, Noise(symmetrize=args.mitigate_readout, chip=args.noise != "none",
+                                                   gates=args.noise == "chip-gates"),
                                seed=args.seed,
                                target=args.target)
         correction = calibrate_readout(backend, chip, 20000) if args.mitigate_readout else None

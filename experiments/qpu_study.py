@@ -78,6 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--chip-study", action="store_true",
                     help="instead: Aspen-8's calibrated noise, line6 against factorized, with and without readout "
                          "mitigation, packing by count against by fidelity (chip_study.csv)")
+    ap.add_argument("--gate-noise", action="store_true",
+                    help="--chip-study: the gates' channels where they act (qpu_gateway/density.py), not folded "
+                         "per slot (chip_study_gates.csv)")
     args = ap.parse_args(argv)
     set_threads(2)
     torch.manual_seed(args.seed)
@@ -140,7 +143,8 @@ def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, o
                for noise, mitigate, objective in (("none", False, "count"), *(("chip", m, o) for m in (False, True)
                                                                              for o in ("count", "fidelity")))]
     for layout, noise, mitigate, objective in configs:
-        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip"), seed=args.seed)
+        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip",
+                                                gates=noise == "chip" and args.gate_noise), seed=args.seed)
         correction = calibrate_readout(backend, chip, 20000) if mitigate else None
         t0 = time.perf_counter()
         hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, args.noise_shots,
@@ -155,7 +159,7 @@ def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, o
         print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: cost "
               f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} routes as exact, "
               f"{calls} calls, {row['wall_s']:.1f} s", flush=True)
-    with (out / "chip_study.csv").open("w", newline="") as f:
+    with (out / ("chip_study_gates.csv" if args.gate_noise else "chip_study.csv")).open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)

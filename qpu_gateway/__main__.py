@@ -48,9 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--readout-p01", type=float, default=0.0, help="sampled: P(read 1 | 0)")
     ap.add_argument("--readout-p10", type=float, default=0.0, help="sampled: P(read 0 | 1)")
     ap.add_argument("--depolarizing", type=float, default=0.0, help="sampled: depolarising error per 2q gate")
-    ap.add_argument("--noise", default="manual", choices=("manual", "chip"),
+    ap.add_argument("--noise", default="manual", choices=("manual", "chip", "chip-gates"),
                     help="sampled: the --readout-*/--depolarizing values (manual), or the chip's calibration: readout "
-                         "from fRO, gates from fRB/fCZ/fXY, reset from fAR (qpu_gateway/fidelity.py)")
+                         "from fRO, gates from fRB/fCZ/fXY, reset from fAR, folded into one channel per slot (chip: "
+                         "qpu_gateway/fidelity.py) or each gate's channel where it acts (chip-gates: "
+                         "qpu_gateway/density.py)")
     ap.add_argument("--objective", default="count", choices=("count", "fidelity", "threshold"),
                     help="packing: most placements (count), then the best estimated success (fidelity), or only "
                          "placements scoring >= --threshold")
@@ -82,7 +84,7 @@ def make_gateway(args: argparse.Namespace, recorder: Recorder | None = None) -> 
     if not 0.0 <= args.threshold <= 1.0:
         raise ConfigError(f"--threshold must be in [0, 1], got {args.threshold!r}")
     chip = load_chip(args.chip)
-    if args.noise == "chip":
+    if args.noise in ("chip", "chip-gates"):
         if args.backend != "sampled":
             raise ConfigError("--noise chip is for the sampled backend")
         if not chip.calibrated:
@@ -94,7 +96,7 @@ def make_gateway(args: argparse.Namespace, recorder: Recorder | None = None) -> 
         log.warning("--objective %s on %s, which carries no calibration: every placement scores 1", args.objective,
                     chip.name)
     noise = Noise(args.readout_p01, args.readout_p10, args.depolarizing, symmetrize=args.mitigate_readout,
-                  chip=args.noise == "chip")
+                  chip=args.noise in ("chip", "chip-gates"), gates=args.noise == "chip-gates")
     backend = make_backend(args.backend, noise, args.seed, args.target)
     correction = calibrate_readout(backend, chip, args.calibration_shots) if args.mitigate_readout else None
     work = int(args.max_job_work) if args.max_job_work is not None else MAX_JOB_WORK

@@ -10,7 +10,10 @@ separated by an active RESET. Every slot's readout lands in its own `ro` bits.
 - `sampled`: each slot's exact probabilities (pyquil's wavefunction simulator on the native
   program), multinomial shots, optional depolarising noise (per two-qubit gate, folded into a global
   depolarising channel of the slot) and readout error (p(0->1), p(1->0) per qubit), optionally
-  symmetrised (X before readout on half the shots) for readout-error mitigation.
+  symmetrised (X before readout on half the shots) for readout-error mitigation; with
+  `Noise(chip=True, gates=True)` each circuit's native program is simulated as a density matrix
+  with every gate's calibrated channel where it acts (qpu_gateway/density.py; slower: a compile
+  and a density-matrix run per circuit).
 - `pyquil`: pyquil's QuantumComputer path. On a simulator target (`pyqvm`) each slot runs on its
   own small PyQVM (placements are independent, and a PyQVM cannot hold the whole chip); on a QCS
   target (e.g. `Aspen-M-3`, with the user's QCS credentials) the whole call's program runs in one
@@ -41,6 +44,8 @@ from common.quantum.circuits import (
     wavefunction,
 )
 from common.quantum.statevector import Statevector
+from qpu_gateway.density import probabilities as density_probabilities
+from qpu_gateway.density import readout_flips
 from qpu_gateway.fidelity import chip_noise, template_native_ops
 from qpu_gateway.native import NativeProgram, compile_native, qubit_index, xy_matrix
 from qpu_gateway.topology import Chip
@@ -141,6 +146,12 @@ def slot_probabilities_pyquil(slot: Slot) -> np.ndarray:
     return p / p.sum()
 
 
+def gate_probabilities(program: Program, placement: tuple[int, ...], chip: Chip) -> np.ndarray:
+    """A logical circuit's outcome probabilities [2^k] on `placement`, compiled to the chip's
+    native gates and simulated with each gate's channel (qpu_gateway/density.py)."""
+    return density_probabilities([compile_native(program, placement, chip, measure=False).ops], placement, chip)[0]
+
+
 class Backend:
     name = "base"
     runs_circuits = True
@@ -177,12 +188,15 @@ class Noise:
     depolarizing: float = 0.0  # per two-qubit gate
     symmetrize: bool = False  # X before readout on half the shots (readout-error mitigation)
     chip: bool = False  # the chip's calibration instead (qpu_gateway/fidelity.py `chip_noise`)
+    gates: bool = False  # with `chip`: each gate's channel where it acts (qpu_gateway/density.py), not folded
 
     def check(self) -> Noise:
         for name in ("p01", "p10", "depolarizing"):
             v = getattr(self, name)
             if not 0.0 <= v < 0.5:
                 raise ConfigError(f"noise {name} = {v} must be in [0, 0.5)")
+        if self.gates and not self.chip:
+            raise ConfigError("gate-by-gate noise comes from the chip's calibration (--noise chip-gates)")
         return self
 
 
@@ -253,7 +267,8 @@ class SampledBackend(Backend):
     def describe(self) -> str:
         n = self.noise
         if n.chip:
-            return f"sampled (noise from the chip's calibration{', symmetrised readout' if n.symmetrize else ''})"
+            how = "gate by gate" if n.gates else "folded per slot"
+            return f"sampled (noise from the chip's calibration, {how}{', symmetrised readout' * n.symmetrize})"
         return (f"sampled (readout p01={n.p01}, p10={n.p10}, depolarizing {n.depolarizing}/2q gate"
                 f"{', symmetrised' if n.symmetrize else ''})")
 
@@ -272,6 +287,9 @@ class SampledBackend(Backend):
                 raise ConfigError(f"--noise chip: {chip.name} carries no calibration (an ISA or a chip file with "
                                   "fidelities)")
             keep, p01, p10, reset = chip_noise(native, placement, chip)
+            if n.gates:  # the gates' channels act in the simulation itself; readout as the chip gives it
+                keep = 1.0
+                p01, p10 = readout_flips(chip, placement)
             return SlotNoise(keep, p01, p10, reset if round_ > 0 else np.zeros(k))
         g = sum(1 for name, _, _ in native if name in ("CZ", "XY"))
         return SlotNoise((1 - n.depolarizing) ** g, np.full(k, n.p01), np.full(k, n.p10), np.zeros(k))
@@ -304,6 +322,8 @@ class SampledBackend(Backend):
             maps = [tasks[i].angle_map() for i in idx]
             angles = {role: np.stack([m[role] for m in maps]) for role in maps[0]}
             p = batched_probabilities(ops, k, angles)
+            if self.noise.gates:  # each circuit's native program through its gates' channels
+                p = np.stack([gate_probabilities(tasks[i].program, placements[i], chip) for i in idx])
             bits = _bit_table(k)
             if self.noiseless:
                 counts = _multinomial(self.rng, shots, p)
@@ -325,6 +345,8 @@ class SampledBackend(Backend):
         """One slot, shot by shot: the per-shot reference of `run_tasks`' batched noise."""
         k = len(slot.placement)
         p = slot_probabilities(slot)
+        if self.noise.gates:
+            p = density_probabilities([slot.native.ops], slot.placement, self._chip())[0]
         bits = _bit_table(k)
         if self.noiseless:
             return counts_distribution(bits[self.rng.choice(p.size, size=shots, p=p)])

@@ -139,3 +139,26 @@ def test_readout_applies_each_qubits_confusion_matrix() -> None:
     assert np.max(np.abs(got - want)) < 1e-14
     sym01, sym10 = readout_flips(CHIP, placements(CHIP, "4q")[0])
     assert np.array_equal(sym01, sym10)  # the ISA gives one readout fidelity per qubit
+
+
+def test_the_sampled_backend_runs_gate_by_gate_noise_through_the_density_simulation() -> None:
+    """`Noise(chip=True, gates=True)`: a task's pre-readout distribution is its native program's
+    density-matrix simulation (the reference's), the readout the chip's flips, no folded keep."""
+    from qpu_gateway.backends import Noise, SampledBackend
+    from qpu_gateway.jobs import Task
+
+    backend = SampledBackend(Noise(chip=True, gates=True), seed=0)
+    rng = np.random.default_rng(5)
+    found = placements(CHIP, "line6")[:3]
+    tasks = [Task(0, "pair", 0, i, i, "Z", "line6", "QK", rng.uniform(-3, 3, 6)) for i in range(3)]
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    backend._shots = lambda p, k, p01, p10, shots: (seen.append((p, p01, p10)), np.zeros_like(p, dtype=int))[1]
+    backend.run_tasks(tasks, found, CHIP, 100)
+    (p, p01, p10), = seen
+    for row, task, placement in zip(p, tasks, found):
+        ops = compile_native(task.program, placement, CHIP, measure=False).ops
+        assert np.max(np.abs(row - reference(ops, placement))) < 1e-10
+    want01 = np.stack([readout_flips(CHIP, pl)[0] for pl in found])
+    assert np.array_equal(p01, want01) and np.array_equal(p10, want01)
+    with pytest.raises(Exception, match="chip-gates"):
+        Noise(gates=True).check()
