@@ -22,6 +22,7 @@ from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.pki import make_pki
 from common.wire.session import Tls, free_port, open_session
+from supervision.children import wait_port
 from tests.helpers import ROOT, SMALL
 
 ACL = ROOT / "docs" / "zenoh" / "acl.json5"
@@ -87,7 +88,8 @@ def test_acl_lets_each_role_put_only_its_own_keys(pki: Path) -> None:
 
 
 def test_learner_and_actor_train_over_mutual_tls(pki: Path, tmp_path: Path) -> None:
-    ep = f"tls/127.0.0.1:{free_port()}"
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", SECRET_ENV: new_secret()}
 
     def certs(name: str) -> list[str]:
@@ -98,6 +100,9 @@ def test_learner_and_actor_train_over_mutual_tls(pki: Path, tmp_path: Path) -> N
                                 "--listen", ep, "--epochs", "1", "--batches", "6", *SMALL, *certs("learner")],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
+        # the learner listening first (on a loaded machine its start takes seconds: an actor's client
+        # session refuses to open without a router or peer to reach)
+        assert wait_port(port, 120.0), "the learner did not listen"
         # no certificate: the session opens but cannot reach the learner, so no weights come back
         with _plain(ep) as plain:
             time.sleep(2.0)
