@@ -22,6 +22,7 @@ from pathlib import Path
 from common.config import add_config_args, overrides_from_args
 from common.errors import ConfigError, run_main
 from common.process import survive_full_disk
+from common.rerun_log import RECORDING_MAX_MB
 from common.threads import set_threads
 from common.wire.protocol import LAYOUTS
 from supervision.fleet import FleetOptions, run_distributed
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-rerun", action="store_true", help="log nothing to Rerun")
     r.add_argument("--rerun-bind", default="127.0.0.1", help="address the served viewer binds to")
     r.add_argument("--web-port", type=int, default=9090, help="--serve: web viewer port")
+    r.add_argument("--rerun-max-mb", type=float, default=RECORDING_MAX_MB,
+                   help="size limit of each role's saved recording (default %(default)s MB): past it scalars only")
     g = ap.add_argument_group("distributed mode (--actors >= 1)")
     g.add_argument("--port", type=int, default=0, help="the learner's loopback port (0: a free one)")
     g.add_argument("--max-restarts", type=int, default=3,
@@ -83,7 +86,7 @@ def run_request(args: argparse.Namespace) -> RunRequest:
 def viewer_options(args: argparse.Namespace) -> ViewerOptions:
     mode = ("none" if args.no_rerun else "connect" if args.rerun_connect else "serve" if args.serve
             else "spawn" if args.viewer else "save")
-    return ViewerOptions(mode, args.rerun_connect, args.rerun_bind, args.web_port)
+    return ViewerOptions(mode, args.rerun_connect, args.rerun_bind, args.web_port, args.rerun_max_mb)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -175,7 +175,8 @@ def run_distributed(req: RunRequest, fleet: FleetOptions, viewer_opts: ViewerOpt
     if fleet.gateway and cfg is not None:
         print(gateway_cost(cfg, fleet.qpu_layout, fleet.qpu_shots))
     viewer, mode, url = start_viewer(viewer_opts, Path(req.runs_dir))
-    rerun_args = ["--rerun", mode, "--rerun-actors", ",".join(f"a{i}" for i in range(fleet.actors))]
+    rerun_args = ["--rerun", mode, "--rerun-actors", ",".join(f"a{i}" for i in range(fleet.actors)),
+                  "--rerun-max-mb", f"{viewer_opts.max_mb:g}"]
     plan = plan_run(req, fleet, rerun_args + (["--rerun-url", url] if url else []), run_id, run_dir)
     stop = threading.Event()
     handler = stopping_handler(stop)

@@ -101,7 +101,7 @@ def run_serial(req: RunRequest, viewer_opts: ViewerOptions, progress: bool = Tru
 
     def recorder_for(cfg: Config) -> Recorder:
         return open_recording(run_id, "learner", mode, run_dir, url, send_blueprint=True,
-                              attention=attention_paths(cfg))
+                              attention=attention_paths(cfg), max_mb=viewer_opts.max_mb)
 
     if cfg is None:  # resuming
         extra = {"epochs": req.epochs} if req.epochs is not None else None

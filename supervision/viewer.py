@@ -4,10 +4,13 @@ a native viewer spawned here, or the web viewer served here; and how to open a s
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.errors import ConfigError
+from common.rerun_log import RECORDING_MAX_MB
 from common.wire.session import free_port
 from supervision.children import Child, wait_port
 from supervision.watch import RunFailed
@@ -19,14 +22,17 @@ VIEWER_MODES = ("none", "save", "connect", "spawn", "serve")
 class ViewerOptions:
     """`mode`: none (log nothing), save (runs/<run>/recording*.rrd), connect (stream to
     `connect_url`), spawn (a native viewer started here), serve (the web viewer, bound to `bind`,
-    on `web_port`)."""
+    on `web_port`); `max_mb`: the size limit of each role's saved recording (common/rerun_log.py)."""
 
     mode: str = "save"
     connect_url: str | None = None
     bind: str = "127.0.0.1"
     web_port: int = 9090
+    max_mb: float = RECORDING_MAX_MB
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_mb) and self.max_mb > 0):
+            raise ConfigError(f"--rerun-max-mb must be a positive number, got {self.max_mb}")
         if self.mode not in VIEWER_MODES:
             raise ValueError(f"viewer mode {self.mode!r} is not one of {', '.join(VIEWER_MODES)}")
 

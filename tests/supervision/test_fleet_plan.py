@@ -83,3 +83,16 @@ def test_a_viewer_mode_must_be_one_of_the_five() -> None:
     assert ViewerOptions().mode == "save"
     with pytest.raises(ValueError, match="not one of none, save, connect, spawn, serve"):
         ViewerOptions("web")
+
+
+def test_the_recordings_size_limit_reaches_every_role_and_a_bad_one_is_refused() -> None:
+    from launch.local import build_parser, viewer_options
+
+    opts = viewer_options(build_parser().parse_args(["--rerun-max-mb", "64"]))
+    assert opts.max_mb == 64.0
+    for bad in ("0", "-1", "nan", "inf"):
+        with pytest.raises(ConfigError, match="--rerun-max-mb must be a positive number"):
+            viewer_options(build_parser().parse_args(["--rerun-max-mb", bad]))
+    for role in ("learner", "actors", "qpu_gateway"):  # each role's parser takes the limit launch.local forwards
+        mod = __import__(f"{role}.__main__", fromlist=["build_parser"])
+        assert mod.build_parser().parse_args(["--run-id", "r", "--rerun-max-mb", "64"]).rerun_max_mb == 64.0
