@@ -162,3 +162,21 @@ def test_the_sampled_backend_runs_gate_by_gate_noise_through_the_density_simulat
     assert np.array_equal(p01, want01) and np.array_equal(p10, want01)
     with pytest.raises(Exception, match="chip-gates"):
         Noise(gates=True).check()
+
+
+def test_the_readout_calibration_accounts_for_its_preparation_pulses_under_gate_noise() -> None:
+    """Under gate-by-gate noise the |1> preparation's two RX(pi/2) pulses depolarise the state read;
+    the calibration takes them out: its flip rates are the chip's 1 - fRO (to sampling error), where
+    the folded model's plain estimate overstates them (by the slot's whole keep)."""
+    from qpu_gateway.backends import Noise, SampledBackend
+    from qpu_gateway.calibration import calibrate_readout
+
+    shots = 100_000
+    got = calibrate_readout(SampledBackend(Noise(chip=True, gates=True), seed=2), CHIP, shots)
+    folded = calibrate_readout(SampledBackend(Noise(chip=True), seed=2), CHIP, shots)
+    assert got is not None and folded is not None
+    true = {q: 1.0 - (CHIP.qubit_fidelity(q, "fRO") or 1.0) for q in got.eps}
+    err = max(abs(got.eps[q] - true[q]) for q in got.eps)
+    assert err < 0.004  # a few standard errors of 100,000 shots (0.0007 at a 5 % flip rate)
+    over = [folded.eps[q] - true[q] for q in got.eps]  # the folded model's plain estimate
+    assert sum(over) / len(over) > 0.008  # overstated by the preparation's errors (0.016 here)
