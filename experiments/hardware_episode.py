@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,12 +27,12 @@ import torch
 from common.config import load_config
 from common.errors import ConfigError, run_main
 from common.model.policy import AttentionModel
-from common.quantum.remote import GatewayClient, JobOptions, attach_gateway
+from common.quantum.remote import JobOptions
 from common.threads import set_threads
 from common.vrp.env import Instances
 from common.vrp.solution import actions_to_routes
 from common.wire.protocol import LAYOUTS
-from common.wire.session import free_port, open_session
+from experiments.gateway_loop import gateway_attached
 
 log = logging.getLogger("experiments.hardware_episode")
 
@@ -92,8 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from qpu_gateway.backends import Noise, make_backend
     from qpu_gateway.calibration import calibrate_readout
-    from qpu_gateway.core import Gateway, GatewayOptions
-    from qpu_gateway.service import GatewayServer
+    from qpu_gateway.core import GatewayOptions
     from qpu_gateway.topology import load_chip
 
     args = build_parser().parse_args(argv)
@@ -119,8 +117,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     qheads = [m for m in policy.modules() if isinstance(m, QuantumCompat)]
     layers, heads, orientation = len(qheads), qheads[0].num_heads, qheads[0].orientation
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
     shots = 0 if args.backend == "exact" else args.shots
     figures: dict[str, dict] = {}
     for layout in args.layout:
@@ -130,20 +126,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                                seed=args.seed,
                                target=args.target)
         correction = calibrate_readout(backend, chip, 20000) if args.mitigate_readout else None
-        gw = Gateway(chip, backend, GatewayOptions(window_ms=2.0, rounds=rounds, objective=args.objective), correction)
-        with open_session(listen=[endpoint]) as gs, open_session(connect=[endpoint]) as cs:
-            worker = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "hardware"), daemon=True)
-            worker.start()
-            time.sleep(0.3)
-            client = GatewayClient(cs, "hardware", JobOptions(layout, orientation, shots))
-            attach_gateway(policy, client)
+        options = GatewayOptions(window_ms=2.0, rounds=rounds, objective=args.objective)
+        with gateway_attached(policy, chip, backend, options, JobOptions(layout, orientation, shots), correction,
+                              "hardware") as (gw, client):
             t0 = time.perf_counter()
             with torch.no_grad():
                 hw = policy.decode(inst, "greedy")
             wall = time.perf_counter() - t0
-            attach_gateway(policy, None)
-            gw.stop.set()
-            worker.join(timeout=30)
         route = actions_to_routes(hw.actions[0].tolist())
         st = client.history
         runs = sum(s["circuits"] for s in st)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,34 +27,22 @@ import torch
 
 from common.config import load_config
 from common.errors import run_main
-from common.quantum.remote import GatewayClient, JobOptions, attach_gateway
+from common.quantum.remote import JobOptions
 from common.threads import set_threads
 from common.vrp import generate
 from common.wire.protocol import LAYOUTS
-from common.wire.session import free_port, open_session
+from experiments.gateway_loop import gateway_attached
 
 
 def decode_with_gateway(policy, inst, chip, backend, layout: str, shots: int, rounds: int,  # -> Rollout
                         correction=None, objective: str = "count"):
-    from qpu_gateway.core import Gateway, GatewayOptions
-    from qpu_gateway.service import GatewayServer
+    from qpu_gateway.core import GatewayOptions
 
-    port = free_port()
-    gw = Gateway(chip, backend, GatewayOptions(window_ms=5.0, rounds=rounds, objective=objective), correction)
-    with open_session(listen=[f"tcp/127.0.0.1:{port}"]) as gs, open_session(connect=[f"tcp/127.0.0.1:{port}"]) as cs:
-        t = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "study"), daemon=True)
-        t.start()
-        time.sleep(0.2)
-        # the model's own orientation, as actors send it
-        orientation = next((m.orientation for m in policy.modules() if hasattr(m, "orientation")), "QK")
-        attach_gateway(policy, GatewayClient(cs, "study", JobOptions(layout, orientation, shots)))
-        try:
-            with torch.no_grad():
-                out = policy.decode(inst, "greedy")
-        finally:
-            attach_gateway(policy, None)
-            gw.stop.set()
-            t.join(30)
+    # the model's own orientation, as actors send it
+    orientation = next((m.orientation for m in policy.modules() if hasattr(m, "orientation")), "QK")
+    with gateway_attached(policy, chip, backend, GatewayOptions(window_ms=5.0, rounds=rounds, objective=objective),
+                          JobOptions(layout, orientation, shots), correction) as (gw, _), torch.no_grad():
+        out = policy.decode(inst, "greedy")
     return out, gw.counters.calls
 
 
