@@ -9,10 +9,13 @@ expectation values from the gateway instead of the analytic path (inference only
 At most `max_inflight` jobs are outstanding at once (below the gateway's queue limit, 256 by
 default); a `busy` or `timeout` answer, or none at all (a gateway restarting), is retried with
 exponential backoff (50 ms doubling to 2 s; at most `retries` times and `timeout_s` seconds per
-job); any other error reply is a GatewayError. Setting the `cancel` event (an actor's stop)
-ends a batch in flight within a tenth of a second with GatewayCancelled. Jobs and
-replies carry the run's tag (common/wire/auth.py) when the run has a secret; a reply must answer
-the job's id with finite values of the job's shape.
+job); any other error reply is a GatewayError. A gateway that dies with queries in flight may
+leave them unanswered until their timeout; the client watches the gateways' liveliness tokens,
+and when one goes away it gives up on the queries sent before and sends them again (to the
+gateway that restarts, or another), instead of waiting out `timeout_s` on each. Setting the
+`cancel` event (an actor's stop) ends a batch in flight within a tenth of a second with
+GatewayCancelled. Jobs and replies carry the run's tag (common/wire/auth.py) when the run has a
+secret; a reply must answer the job's id with finite values of the job's shape.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ class _Replies:
 
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.gone_at_send = 0  # the client's count of departed gateways when the query went out
 
     @classmethod
     def of(cls, replies: list[Any]) -> _Replies:
@@ -73,11 +77,14 @@ class _Replies:
     def handler(self) -> zenoh.handlers.Callback[Any]:
         return zenoh.handlers.Callback(self._q.put, lambda: self._q.put(self._END))
 
-    def next(self, cancel: threading.Event | None) -> Any:
-        """The next reply, None when the query is over; GatewayCancelled once `cancel` is set."""
+    def next(self, cancel: threading.Event | None, abandoned: Callable[[], bool] | None = None) -> Any:
+        """The next reply, None when the query is over (or `abandoned()`: its gateway went away);
+        GatewayCancelled once `cancel` is set."""
         while True:
             if cancel is not None and cancel.is_set():
                 raise GatewayCancelled(CANCELLED)
+            if abandoned is not None and self._q.empty() and abandoned():
+                return None
             try:
                 item = self._q.get(timeout=0.1)
             except queue.Empty:
@@ -121,6 +128,18 @@ class GatewayClient:
         self.retried = 0
         self.on_progress = on_progress
         self.cancel = cancel
+        self.gateways_gone = 0  # liveliness tokens of the run's gateways that went away
+        if session is not None:
+            self._gateways = session.liveliness().declare_subscriber(
+                wire_keys.alive(run_id, "gateway"), self._on_gateway_liveliness, history=False)
+
+    def _on_gateway_liveliness(self, sample: zenoh.Sample) -> None:
+        try:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.gateways_gone += 1
+                log.info("a QPU gateway of run %s went away: its unanswered jobs are sent again", self.run_id)
+        except Exception:
+            log.exception("gateway liveliness callback failed")
 
     def evaluate(self, key_angles: torch.Tensor, query_angles: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -193,12 +212,16 @@ class GatewayClient:
                      key_angles.detach().double().cpu(), query_angles.detach().double().cpu(), self.client)
         payload = self.auth.seal(self.key, job.encode())
         replies = _Replies()
+        replies.gone_at_send = self.gateways_gone
         self.session.get(self.key, replies.handler(), payload=payload, timeout=self.timeout_s)
         return job_id, replies
 
     def _collect(self, job_id: str, replies: _Replies, shape: tuple[int, ...]) -> tuple[str, Any]:
         """("ok", (values, stderr, stats)) or ("retry", why); GatewayError for a final error."""
-        while (r := replies.next(self.cancel)) is not None:
+        def abandoned() -> bool:  # a gateway went away since the job was sent: send it again
+            return self.gateways_gone != replies.gone_at_send
+
+        while (r := replies.next(self.cancel, abandoned)) is not None:
             if r.ok is None:
                 continue
             try:

@@ -672,6 +672,35 @@ class _Reply:
         self.ok = _Sample(JOBS, data)
 
 
+def test_a_query_to_a_gateway_that_went_away_is_given_up_and_sent_again() -> None:
+    """A gateway's token going away (its DELETE sample) abandons the jobs sent before it: their
+    queries, never answered nor closed, end as "no answer" (a retry) instead of blocking until
+    their timeout; a job sent after it waits for its answer as before."""
+    import threading
+
+    import zenoh
+
+    from common.quantum.remote import NO_ANSWER
+
+    client = GatewayClient(None, RUN, JobOptions("line6", timeout_s=600.0), AUTH, "a0")  # type: ignore[arg-type]
+    before = _Replies()  # a query in flight to the gateway that dies: nothing comes, nor its end
+    before.gone_at_send = client.gateways_gone
+    gone = type("S", (), {"kind": zenoh.SampleKind.DELETE, "key_expr": keys.alive(RUN, "gateway", "0")})()
+    client._on_gateway_liveliness(gone)  # type: ignore[arg-type]
+    client._on_gateway_liveliness(type("S", (), {"kind": zenoh.SampleKind.PUT})())  # type: ignore[arg-type]
+    assert client.gateways_gone == 1
+    got: list[Any] = []
+    worker = threading.Thread(target=lambda: got.append(client._collect("j", before, (2, 5, 3))), daemon=True)
+    worker.start()
+    worker.join(60)  # a hang detector, not a time bound: without the liveliness check it waits 600 s
+    assert got == [("retry", NO_ANSWER)]
+    after = _Replies()
+    after.gone_at_send = client.gateways_gone
+    v = torch.zeros(2, 5, 5, 2, dtype=torch.float64)
+    after._q.put(_Reply(A0.seal(JOBS, QpuReply("j", True, values=v, stderr=v).encode())))
+    assert client._collect("j", after, (2, 5, 3))[0] == "ok"
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.sampled_from(["values_nan", "values_shape", "stats_list", "error_int", "job_id", "busy", "bad", "ok"]))
 def test_fuzzed_replies_are_a_result_a_retry_or_a_gateway_error(how: str) -> None:

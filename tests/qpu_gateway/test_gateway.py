@@ -437,3 +437,67 @@ def test_a_stopping_client_abandons_its_batch_in_flight() -> None:
         assert got.is_set() and len(held) == 1  # the job reached the gateway, and was still unanswered
         held.clear()
         q.undeclare()
+
+
+# A gateway process that takes jobs and never answers them (their queries held open), then is killed
+HANGING_GATEWAY = r"""
+import sys, time
+from common.wire import keys
+from common.wire.session import open_session
+held = []
+with open_session(connect=[sys.argv[1]], mode="client") as s:
+    token = s.liveliness().declare_token(keys.alive("restart", "gateway", "0"))
+    q = s.declare_queryable(keys.qpu_jobs("restart"), lambda query: held.append(query))
+    print("ready", flush=True)
+    while True:
+        time.sleep(0.1)
+"""
+
+
+def test_a_client_resends_its_jobs_when_their_gateway_is_killed_and_another_answers(tmp_path) -> None:
+    """kill -9 of a gateway holding a job, behind a relay and a router as in a fleet: the client
+    sends the job again and the gateway started after it answers. (In the hour's chaos soak of
+    2026-12-23 one actor's job went unanswered for its whole 120 s after the gateway's kill, and
+    the actor exited and was restarted; not reproduced here, where the killed gateway's queries end
+    at once. The client now also gives up on the jobs sent before a gateway's token goes away,
+    tests/learner/test_intake.py.)"""
+    from common.quantum.remote import GatewayClient, JobOptions
+    from qpu_gateway.service import GatewayServer
+    from supervision.link_faults import FaultyLink
+    from tests.helpers import ROOT
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    # through a router, as a fleet runs, the gateway through a relay as in benchmarks/chaos.py
+    with open_session(listen=[ep], mode="router"), open_session(connect=[ep], mode="client") as cs:
+        relay = FaultyLink(port).start()
+        hanging = subprocess.Popen([sys.executable, "-c", HANGING_GATEWAY, relay.endpoint], stdout=subprocess.PIPE,
+                                   text=True, cwd=ROOT)
+        try:
+            assert hanging.stdout is not None and hanging.stdout.readline().strip() == "ready"
+            time.sleep(0.5)
+            client = GatewayClient(cs, "restart", JobOptions("4q", "QK", 0, timeout_s=600.0, retries=600))
+            job = _job("4q", heads=1, nodes=2)
+            result: list[object] = []
+            worker = threading.Thread(target=lambda: result.append(client.evaluate(job.keys, job.queries)),
+                                      daemon=True)
+            worker.start()
+            time.sleep(1.0)  # the job reaches the hanging gateway, which holds it
+            assert not result
+            hanging.kill()
+            hanging.wait(30)
+            gw = Gateway(load_chip("aspen-8"), make_backend("exact"), GatewayOptions(window_ms=5.0))
+            with open_session(connect=[ep], mode="client") as gs:
+                serving = threading.Thread(target=GatewayServer(gw).serve, args=(gs, "restart"), daemon=True)
+                serving.start()
+                worker.join(120)  # a hang detector: without the resend the job waits its 600 s
+                gw.stop.set()
+                serving.join(10)
+        finally:
+            hanging.kill()
+            hanging.wait(30)
+            relay.close()
+    assert result and client.gateways_gone >= 1 and client.retried >= 1
+    values = result[0][0]  # type: ignore[index]
+    want = pair_expectations(job.keys[:, None, :, :], job.queries[:, :, None, :], "QK")
+    assert torch.allclose(values.double(), want.double(), atol=1e-6)
