@@ -146,10 +146,18 @@ def slot_probabilities_pyquil(slot: Slot) -> np.ndarray:
     return p / p.sum()
 
 
-def gate_probabilities(program: Program, placement: tuple[int, ...], chip: Chip) -> np.ndarray:
-    """A logical circuit's outcome probabilities [2^k] on `placement`, compiled to the chip's
-    native gates and simulated with each gate's channel (qpu_gateway/density.py)."""
-    return density_probabilities([compile_native(program, placement, chip, measure=False).ops], placement, chip)[0]
+def gate_probabilities(tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip) -> np.ndarray:
+    """Outcome probabilities [C, 2^k] of tasks' circuits, each compiled to the chip's native gates
+    on its placement and simulated with each gate's channel (qpu_gateway/density.py), the tasks of
+    one placement in one batch."""
+    by_place: dict[tuple[int, ...], list[int]] = {}
+    for i, pl in enumerate(placements):
+        by_place.setdefault(pl, []).append(i)
+    out = np.zeros((len(tasks), 2 ** len(placements[0])))
+    for pl, idx in by_place.items():
+        native = [compile_native(tasks[i].program, pl, chip, measure=False).ops for i in idx]
+        out[idx] = density_probabilities(native, pl, chip)
+    return out
 
 
 class Backend:
@@ -321,9 +329,10 @@ class SampledBackend(Backend):
             k = template_width(key[0])
             maps = [tasks[i].angle_map() for i in idx]
             angles = {role: np.stack([m[role] for m in maps]) for role in maps[0]}
-            p = batched_probabilities(ops, k, angles)
             if self.noise.gates:  # each circuit's native program through its gates' channels
-                p = np.stack([gate_probabilities(tasks[i].program, placements[i], chip) for i in idx])
+                p = gate_probabilities([tasks[i] for i in idx], [placements[i] for i in idx], chip)
+            else:
+                p = batched_probabilities(ops, k, angles)
             bits = _bit_table(k)
             if self.noiseless:
                 counts = _multinomial(self.rng, shots, p)
@@ -344,9 +353,10 @@ class SampledBackend(Backend):
     def _sample(self, slot: Slot, shots: int) -> Distribution:
         """One slot, shot by shot: the per-shot reference of `run_tasks`' batched noise."""
         k = len(slot.placement)
-        p = slot_probabilities(slot)
         if self.noise.gates:
             p = density_probabilities([slot.native.ops], slot.placement, self._chip())[0]
+        else:
+            p = slot_probabilities(slot)
         bits = _bit_table(k)
         if self.noiseless:
             return counts_distribution(bits[self.rng.choice(p.size, size=shots, p=p)])
