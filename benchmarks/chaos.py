@@ -18,6 +18,7 @@ path: that write finds ENOSPC, as `write_atomic` does when the disk fills; the l
 training and its next epoch end writes again). The run is a small `paper` model (quantum heads on
 the gateway's exact backend); `--train-seed` sets its seed (the same for the undisturbed run).
 
+`--undisturbed-only` runs the undisturbed run alone (for a spread of seeds to judge a soak by).
 Faults come for `--minutes`; then the run goes on undisturbed to its end (at most `--tail-minutes`, 15 by default),
 so that its final validation cost compares with the undisturbed run's at the same budget. It prints
 the faults, the learner's lives and resumes, the last life's counters (accepted, rejected by
@@ -302,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--batches", type=int, default=40)
     ap.add_argument("--no-baseline", action="store_true", help="skip the undisturbed run")
+    ap.add_argument("--undisturbed-only", action="store_true",
+                    help="only the undisturbed run (at most --tail-minutes): one seed of a soak's spread")
     ap.add_argument("--tail-minutes", type=float, default=15.0,
                     help="how long the run may go on undisturbed after the faults end before it is stopped")
     ap.add_argument("--out", default="", help="also write the report (both runs) to this JSON file")
@@ -309,35 +312,42 @@ def main(argv: list[str] | None = None) -> int:
                     help="faults to apply first, in order (e.g. kill:learner,partition:a0,stop:gateway)")
     args = ap.parse_args(argv)
     bad_script = [f for f in args.script.split(",") if f and f.partition(":")[0] not in FAULTS]
-    if not (args.minutes > 0 and args.every > 0 and args.epochs >= 1 and args.batches >= 1) or bad_script:
+    if not (args.minutes > 0 and args.every > 0 and args.epochs >= 1 and args.batches >= 1) or bad_script \
+            or (args.undisturbed_only and args.no_baseline):
         print(f"chaos.py: --minutes and --every must be > 0, --epochs and --batches >= 1, --script faults one of "
-              f"{', '.join(FAULTS)}{f' (got {bad_script[0]!r})' if bad_script else ''}", file=sys.stderr)
+              f"{', '.join(FAULTS)}{f' (got {bad_script[0]!r})' if bad_script else ''}"
+              "; not both --undisturbed-only and --no-baseline",
+              file=sys.stderr)
         return 2
     print(describe(), flush=True)
     for sig in (signal.SIGINT, signal.SIGTERM):  # a stop request ends the run cleanly, then reports
         signal.signal(sig, on_stop_signal)
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
-        for name, faults in (("chaos", True), *((("undisturbed", False),) if not args.no_baseline else ())):
+        runs = [("chaos", True)] if not args.undisturbed_only else []
+        runs += [] if args.no_baseline else [("undisturbed", False)]
+        for name, faults in runs:
             if INTERRUPTED:
                 break
             print(f"== {name}", flush=True)
             c = Chaos(Path(d), name, args.epochs, args.batches, args.train_seed)
             c.script = [f for f in args.script.split(",") if f] if faults else []
-            c.run(args.minutes, args.every, args.seed, faults, cap_minutes=args.minutes + args.tail_minutes)
+            cap = args.tail_minutes if args.undisturbed_only else args.minutes + args.tail_minutes
+            c.run(args.minutes, args.every, args.seed, faults, cap_minutes=cap)
             out[name] = c.report()
             print(json.dumps(out[name], indent=1), flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps({"machine": describe(), "args": vars(args), **out}, indent=1))
-    ch = out["chaos"]
-    print(f"chaos: {ch['epochs']} epochs, version {ch['version']}, {ch['lives']} learner lives ({ch['resumes']} "
-          f"resumed from a checkpoint), {len(ch['disk_full_writes'])} writes on a full disk; batches in the "
-          f"metrics rows {ch['accepted_in_rows']} (one per update: the version); replays refused as duplicates in "
-          f"the last life {ch['last_life']['duplicates']}; processes left {len(ch['processes_left'])}, temp files "
-          f"left {len(ch['temp_files_left'])}")
+    ch = out.get("chaos")
+    if ch is not None:
+        print(f"chaos: {ch['epochs']} epochs, version {ch['version']}, {ch['lives']} learner lives ({ch['resumes']} "
+              f"resumed from a checkpoint), {len(ch['disk_full_writes'])} writes on a full disk; batches in the "
+              f"metrics rows {ch['accepted_in_rows']} (one per update: the version); replays refused as duplicates "
+              f"in the last life {ch['last_life']['duplicates']}; processes left {len(ch['processes_left'])}, temp "
+              f"files left {len(ch['temp_files_left'])}")
     if "undisturbed" in out:
-        print(f"final validation cost: chaos {ch['val_cost']}, undisturbed {out['undisturbed']['val_cost']} "
-              f"({out['undisturbed']['epochs']} epochs)")
+        print(f"final validation cost: chaos {ch['val_cost'] if ch else '-'}, undisturbed "
+              f"{out['undisturbed']['val_cost']} ({out['undisturbed']['epochs']} epochs)")
     broken = [what for what, bad in (("the run did not finish", not all(r["finished"] for r in out.values())),
                                      ("processes left behind", any(r["processes_left"] for r in out.values())),
                                      ("temp files left behind", any(r["temp_files_left"] for r in out.values())),
