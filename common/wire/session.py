@@ -62,11 +62,18 @@ MAX_MESSAGE_BYTES = 64 << 20
 and a rollout batch (`RolloutBatch.max_bytes`); Zenoh's default is 1 GiB."""
 MAX_SESSIONS = 256  # open sessions a role accepts (a run's actors, gateway and monitors); Zenoh's: 1,000
 MAX_PENDING = 32  # sessions being opened at once; Zenoh's: 100
+SHARED_MEMORY = False
+"""Zenoh's shared-memory transport, off: with it on (Zenoh 1.x's default), every process makes a
+16 MiB pool in /dev/shm for its large messages and every process that receives from it maps that
+pool, and keeps the mapping after the sender dies, so each restart of a peer cost the router and
+each role that heard from it 19 MB for good (a learner +19.3 MB per actor `kill -9`, the router
+the same, linear over seven kills: docs/results/reliability.md); and a payload in a pool its
+sender can still write is not the bytes the receiver checked. Loopback TCP carries it instead."""
 
 
 def _base_config(config_file: str | None) -> zenoh.Config:
-    """The user's --zenoh-config (its own limits), else Zenoh's defaults with the project's limits
-    (Zenoh's own: 1 GiB messages, 1,000 sessions)."""
+    """The user's --zenoh-config (its own limits and shared memory), else Zenoh's defaults with the
+    project's limits (Zenoh's own: 1 GiB messages, 1,000 sessions) and no shared memory."""
     if config_file:
         path = Path(config_file)
         if not path.is_file():
@@ -79,6 +86,7 @@ def _base_config(config_file: str | None) -> zenoh.Config:
     cfg.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     cfg.insert_json5("transport/unicast/max_sessions", str(MAX_SESSIONS))
     cfg.insert_json5("transport/unicast/accept_pending", str(MAX_PENDING))
+    cfg.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
     return cfg
 
 
