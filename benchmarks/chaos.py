@@ -352,7 +352,9 @@ def main(argv: list[str] | None = None) -> int:
                                      ("processes left behind", any(r["processes_left"] for r in out.values())),
                                      ("temp files left behind", any(r["temp_files_left"] for r in out.values())),
                                      ("an update without its batch in the rows",
-                                      any(r["accepted_in_rows"] != r["version"] for r in out.values())))
+                                      # (a run stopped inside an epoch has updates its rows do not have yet)
+                                      any(r["finished"] and r["accepted_in_rows"] != r["version"]
+                                          for r in out.values())))
               if bad]
     if broken:
         print(f"chaos.py: {'; '.join(broken)}", file=sys.stderr)
