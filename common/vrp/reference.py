@@ -23,11 +23,13 @@ so its cost is an upper bound on the SDVRP optimum, not the optimum itself.
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import pyvrp
+import pyvrp.search
 from pyvrp.stop import MaxRuntime
 
 from common.vrp.solution import actions_to_routes, check_solution, edge_length, routes_to_actions
@@ -94,17 +96,39 @@ def _search(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, ro
             ) -> list[list[Visit]]:
     """PyVRP's best routes over `pieces`, as visits, warm-started from `initial` (routes of piece
     indices) if given; with at most `fleet` vehicles (None: one per piece, unbounded)."""
+    t0 = time.perf_counter()
     m = _model(coords, pieces, capacity, round_distances, fleet)
+    data = m.data()
     if initial is not None and fleet is not None:
         initial = merge_routes(initial, pieces, fleet)
-    start = None if initial is None else pyvrp.Solution(m.data(), initial)
     with warnings.catch_warnings():  # PyVRP warns while its penalties rise on a tight fleet; the answer says
         warnings.simplefilter("ignore")
-        res = m.solve(MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False, initial_solution=start)
+        start = None if initial is None else local_optimum(data, pyvrp.Solution(data, initial), seed)
+        left = max(0.0, time_limit - (time.perf_counter() - t0))
+        res = pyvrp.solve(data, MaxRuntime(left), seed=seed, display=False, collect_stats=False,
+                          initial_solution=start)
     if not res.best.is_feasible():
         what = f" with {fleet} vehicles" if fleet is not None else ""
         raise RuntimeError(f"no feasible solution{what} found in {time_limit:g}s")
     return [r for r in (_route_visits(route, pieces) for route in res.best.routes()) if r]
+
+
+def local_optimum(data: pyvrp.ProblemData, start: pyvrp.Solution, seed: int) -> pyvrp.Solution:
+    """`start` after PyVRP's own exhaustive local search, as PyVRP treats the random start it makes
+    when given none (pyvrp.solve; its iterations then search only around each perturbation, so a
+    warm start they are given as it is keeps whatever they do not reach). On generated X-recipe
+    instances of 200 customers (18, greedy-aug:8 routes of general-cvrp, PyVRP 0.14, equal
+    iterations): the warm start as it was -0.07 / +0.17 / -0.09 % against the cold start at 100 /
+    500 / 3,000 iterations, after this search -0.50 / -0.20 / -0.11 % (docs/results/quality.md)."""
+    params = pyvrp.SolveParams()
+    ls = pyvrp.search.LocalSearch(data, pyvrp.RandomNumberGenerator(seed=seed),
+                                  pyvrp.search.compute_neighbours(data, params.neighbourhood),
+                                  pyvrp.search.PerturbationManager(params.perturbation))
+    for op in params.operators:
+        if op.supports(data):
+            ls.add_operator(op(data))
+    penalties = pyvrp.PenaltyManager(params.penalty.midpoint_penalties(data), params.penalty)
+    return ls(start, penalties.max_cost_evaluator(), exhaustive=True)
 
 
 def merge_routes(routes: list[list[int]], pieces: list[tuple[int, int]], fleet: int) -> list[list[int]]:

@@ -10,7 +10,7 @@ import pytest
 import pyvrp
 
 from common.vrp.files import read_instance
-from common.vrp.reference import _model, _pieces, own_pieces, polish, to_actions, warm_start
+from common.vrp.reference import _model, _pieces, local_optimum, own_pieces, polish, to_actions, warm_start
 from common.vrp.solution import actions_to_routes, check_solution, routes_to_actions
 from tests.helpers import cvrp_optimum, sdvrp_optimum, tiny
 
@@ -174,3 +174,21 @@ def test_split_aware_polish_goes_below_what_unsplit_pieces_can_reach(seed: int) 
     assert pol.improved and "own pieces" in pol.source
     assert opt - 1e-9 <= pol.cost < cvrp - 1e-6
     assert check_solution(c, d, 9, pol.actions, True) == pytest.approx(pol.cost)
+
+
+def test_the_polish_starts_from_pyvrps_local_optimum_of_the_policys_routes() -> None:
+    """PyVRP's iterations search only around each perturbation, so a warm start given as it is
+    keeps what they do not reach; the polish first takes the routes to a local optimum of PyVRP's
+    own exhaustive search (as PyVRP does its random start). With no time left after it, the polish
+    is that local optimum, far below the start, and never above it."""
+    c, d = tiny(7, 60, 20, 9)
+    start = lonely(d, 20)
+    pieces = _pieces(d, 20, False)
+    data = _model(c, pieces, 20, False).data()
+    optimum = local_optimum(data, pyvrp.Solution(data, warm_start(start, d, 20, pieces)), 0)
+    assert optimum.is_feasible()
+    best = check_solution(c, d, 20, routes_to_actions([[pieces[a.idx][0] for a in r if a.is_client()]
+                                                       for r in optimum.routes()]), False)
+    pol = polish(c, d, 20, False, False, start, 1e-9)
+    assert pol.improved and pol.cost <= best + 1e-9
+    assert best < 0.6 * check_solution(c, d, 20, start, False)
