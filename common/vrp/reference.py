@@ -23,7 +23,6 @@ so its cost is an upper bound on the SDVRP optimum, not the optimum itself.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from dataclasses import dataclass
 
@@ -96,16 +95,15 @@ def _search(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, ro
             ) -> list[list[Visit]]:
     """PyVRP's best routes over `pieces`, as visits, warm-started from `initial` (routes of piece
     indices) if given; with at most `fleet` vehicles (None: one per piece, unbounded)."""
-    t0 = time.perf_counter()
     m = _model(coords, pieces, capacity, round_distances, fleet)
     data = m.data()
     if initial is not None and fleet is not None:
         initial = merge_routes(initial, pieces, fleet)
     with warnings.catch_warnings():  # PyVRP warns while its penalties rise on a tight fleet; the answer says
         warnings.simplefilter("ignore")
+        # the start's local search outside `time_limit`, as PyVRP's for the start it makes is
         start = None if initial is None else local_optimum(data, pyvrp.Solution(data, initial), seed)
-        left = max(0.0, time_limit - (time.perf_counter() - t0))
-        res = pyvrp.solve(data, MaxRuntime(left), seed=seed, display=False, collect_stats=False,
+        res = pyvrp.solve(data, MaxRuntime(time_limit), seed=seed, display=False, collect_stats=False,
                           initial_solution=start)
     if not res.best.is_feasible():
         what = f" with {fleet} vehicles" if fleet is not None else ""
