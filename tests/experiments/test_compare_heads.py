@@ -272,3 +272,15 @@ def test_a_killed_study_leaves_no_worker_training(tmp_path: Path) -> None:
                     f"study's last words: {err.read_text()[-1500:]}")
     for f in saved:
         assert load_checkpoint(f)["version"] > 0
+
+
+def test_the_power_monte_carlo_judges_drawn_studies_by_the_verdict_rule() -> None:
+    import numpy as np
+
+    from experiments.power import shares
+
+    rng = np.random.default_rng(0)
+    assert shares(0.0, 0.01, 0.0, 0.01, 5, 1.0, 50, rng)["supported"] == 1.0  # equal, tight: within the margin
+    assert shares(10.0, 0.01, 0.0, 0.01, 5, 1.0, 50, rng)["contradicted"] == 1.0  # far worse than the margin
+    s = shares(1.0, 0.5, 0.0, 0.5, 4, 1.0, 400, rng)  # the truth on the margin: mostly undecided
+    assert s["undecided"] > 0.8 and abs(sum(s.values()) - 1.0) < 1e-12
