@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from common.model.decoding import get_decoding
     from common.threads import set_threads
     from common.vrp import generate
-    from common.vrp.reference import _model, _pieces, local_optimum, warm_start
+    from common.vrp.reference import _pieces, local_optimum, problem_data, warm_start
     from common.vrp.solution import check_solution
     from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
 
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         actions = [int(a) for a in roll.actions[i].tolist()]
         own.append(check_solution(coords, demand, cap, actions, False, False))
         pieces = _pieces(demand, cap, False)
-        data = _model(coords, pieces, cap, False).data()
+        data = problem_data(coords, pieces, cap, False)
         start = pyvrp.Solution(data, warm_start(actions, demand, cap, pieces))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

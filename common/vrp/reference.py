@@ -22,9 +22,9 @@ so its cost is an upper bound on the SDVRP optimum, not the optimum itself.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyvrp
@@ -69,22 +69,24 @@ def _pieces(demand: np.ndarray, capacity: int, split: bool) -> list[tuple[int, i
     return [(i, int(demand[i])) for i in range(1, len(demand)) if demand[i] > 0]
 
 
-def _model(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
-           fleet: int | None = None) -> pyvrp.Model:
-    # PyVRP works on integer distances: use the file's rounded distances, or a fine scale.
+def problem_data(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
+                 fleet: int | None = None) -> pyvrp.ProblemData:
+    """PyVRP's problem over `pieces` (one client per piece, at its customer's location; the depot
+    node 0), with at most `fleet` vehicles (None: one per piece). The distance matrix is built in
+    numpy, the same data as `pyvrp.Model` makes from one edge per pair (tests/common/vrp/
+    test_polish.py), without its (n + 1)^2 Python calls. PyVRP works on integer distances: the
+    file's rounded distances, or a fine scale."""
     scale = 1.0 if round_distances else 1e4 / max(1e-12, float(np.ptp(coords, axis=0).max()))
-    m = pyvrp.Model()
     nodes = [0] + [p[0] for p in pieces]
-    locs = [m.add_location(float(coords[i, 0] * scale), float(coords[i, 1] * scale)) for i in nodes]
-    m.add_depot(locs[0])
-    m.add_vehicle_type(num_available=len(pieces) if fleet is None else int(fleet), capacity=int(capacity))
-    for loc, (_, amount) in zip(locs[1:], pieces):
-        m.add_client(loc, delivery=int(amount))
-    pts = coords[nodes] * scale
-    for a, la in enumerate(locs):
-        for b, lb in enumerate(locs):
-            m.add_edge(la, lb, int(math.floor(math.hypot(*(pts[a] - pts[b])) + 0.5)))
-    return m
+    pts = np.asarray(coords, dtype=np.float64)[nodes] * scale
+    locations = [pyvrp.Location(float(x), float(y)) for x, y in pts]
+    clients = [pyvrp.Client(location=i, delivery=[int(amount)]) for i, (_, amount) in enumerate(pieces, start=1)]
+    vehicles = [pyvrp.VehicleType(num_available=len(pieces) if fleet is None else int(fleet),
+                                  capacity=[int(capacity)])]
+    diff = pts[:, None, :] - pts[None, :, :]
+    distance: Any = np.floor(np.hypot(diff[..., 0], diff[..., 1]) + 0.5).astype(np.int64)  # stubs: ndarray[int]
+    duration: Any = np.zeros_like(distance)
+    return pyvrp.ProblemData(locations, clients, [pyvrp.Depot(location=0)], vehicles, [distance], [duration])
 
 
 Visit = tuple[int, int]  # (customer node, amount delivered there)
@@ -95,8 +97,7 @@ def _search(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, ro
             ) -> list[list[Visit]]:
     """PyVRP's best routes over `pieces`, as visits, warm-started from `initial` (routes of piece
     indices) if given; with at most `fleet` vehicles (None: one per piece, unbounded)."""
-    m = _model(coords, pieces, capacity, round_distances, fleet)
-    data = m.data()
+    data = problem_data(coords, pieces, capacity, round_distances, fleet)
     if initial is not None and fleet is not None:
         initial = merge_routes(initial, pieces, fleet)
     with warnings.catch_warnings():  # PyVRP warns while its penalties rise on a tight fleet; the answer says

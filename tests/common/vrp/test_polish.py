@@ -10,7 +10,16 @@ import pytest
 import pyvrp
 
 from common.vrp.files import read_instance
-from common.vrp.reference import _model, _pieces, local_optimum, own_pieces, polish, to_actions, warm_start
+from common.vrp.reference import (
+    _pieces,
+    local_optimum,
+    own_pieces,
+    polish,
+    problem_data,
+    split_pieces,
+    to_actions,
+    warm_start,
+)
 from common.vrp.solution import actions_to_routes, check_solution, routes_to_actions
 from tests.helpers import cvrp_optimum, sdvrp_optimum, tiny
 
@@ -35,7 +44,7 @@ def test_cvrp_warm_start_is_the_policys_solution(data_dir: Path) -> None:
     routes.append(cur)
     actions = routes_to_actions(routes)
     pieces = _pieces(fi.demand, fi.capacity, False)
-    sol = pyvrp.Solution(_model(fi.coords, pieces, fi.capacity, True).data(),
+    sol = pyvrp.Solution(problem_data(fi.coords, pieces, fi.capacity, True),
                          warm_start(actions, fi.demand, fi.capacity, pieces))
     assert sol.is_feasible() and sol.distance() == fi.cost(actions)
     pol = polish(fi.coords, fi.demand, fi.capacity, False, True, actions, 0.3)
@@ -184,7 +193,7 @@ def test_the_polish_starts_from_pyvrps_local_optimum_of_the_policys_routes() -> 
     c, d = tiny(7, 60, 20, 9)
     start = lonely(d, 20)
     pieces = _pieces(d, 20, False)
-    data = _model(c, pieces, 20, False).data()
+    data = problem_data(c, pieces, 20, False)
     optimum = local_optimum(data, pyvrp.Solution(data, warm_start(start, d, 20, pieces)), 0)
     assert optimum.is_feasible()
     best = check_solution(c, d, 20, routes_to_actions([[pieces[a.idx][0] for a in r if a.is_client()]
@@ -192,3 +201,53 @@ def test_the_polish_starts_from_pyvrps_local_optimum_of_the_policys_routes() -> 
     pol = polish(c, d, 20, False, False, start, 1e-9)
     assert pol.improved and pol.cost <= best + 1e-9
     assert best < 0.6 * check_solution(c, d, 20, start, False)
+
+
+def _model_reference(coords: np.ndarray, pieces: list[tuple[int, int]], capacity: int, round_distances: bool,
+                     fleet: int | None) -> pyvrp.ProblemData:
+    """The problem as `pyvrp.Model` builds it, one location, client and edge at a time."""
+    import math
+
+    scale = 1.0 if round_distances else 1e4 / max(1e-12, float(np.ptp(coords, axis=0).max()))
+    m = pyvrp.Model()
+    nodes = [0] + [p[0] for p in pieces]
+    locs = [m.add_location(float(coords[i, 0] * scale), float(coords[i, 1] * scale)) for i in nodes]
+    m.add_depot(locs[0])
+    m.add_vehicle_type(num_available=len(pieces) if fleet is None else fleet, capacity=capacity)
+    for loc, (_, amount) in zip(locs[1:], pieces):
+        m.add_client(loc, delivery=amount)
+    for la in locs:
+        for lb in locs:
+            m.add_edge(la, lb, int(math.floor(math.hypot(la.x - lb.x, la.y - lb.y) + 0.5)))
+    return m.data()
+
+
+@pytest.mark.parametrize("case", ["A-n32-k5", "tiny-cvrp", "tiny-sdvrp-fleet"])
+def test_problem_data_is_what_pyvrp_model_builds(case: str, data_dir: Path) -> None:
+    """The numpy-built problem equals pyvrp.Model's, field by field, and PyVRP solves both alike."""
+    from pyvrp.stop import MaxIterations
+
+    if case == "A-n32-k5":
+        fi = read_instance(data_dir / "A-n32-k5.vrp")
+        coords, demand, cap, rounded, fleet = fi.coords, fi.demand, fi.capacity, True, None
+        pieces = _pieces(demand, cap, False)
+    else:
+        coords, demand = tiny(11, 25, 20, 30)
+        cap, rounded = 20, False
+        split = case == "tiny-sdvrp-fleet"
+        pieces = split_pieces(demand, cap) if split else _pieces(demand, cap, False)
+        fleet = int(np.ceil(demand.sum() / cap)) + 1 if split else None
+    ours, ref = problem_data(coords, pieces, cap, rounded, fleet), _model_reference(coords, pieces, cap, rounded, fleet)
+    assert ours.num_locations == ref.num_locations == len(pieces) + 1 and ours.num_depots == ref.num_depots == 1
+    assert np.array_equal(ours.distance_matrix(0), ref.distance_matrix(0))
+    assert np.array_equal(ours.duration_matrix(0), ref.duration_matrix(0))
+    assert ours.distance_matrix(0).max() > 0
+    for a, b in zip(ours.clients(), ref.clients()):
+        assert (a.location, list(a.delivery), list(a.pickup), a.required) == (b.location, list(b.delivery),
+                                                                              list(b.pickup), b.required)
+    (va,), (vb,) = ours.vehicle_types(), ref.vehicle_types()
+    assert (va.num_available, list(va.capacity)) == (vb.num_available, list(vb.capacity))
+    got = [pyvrp.solve(d, MaxIterations(150), seed=3, display=False, collect_stats=False).best for d in (ours, ref)]
+    assert [[a.idx for a in r if a.is_client()] for r in got[0].routes()] == \
+        [[a.idx for a in r if a.is_client()] for r in got[1].routes()]
+    assert got[0].distance() == got[1].distance()
