@@ -239,6 +239,7 @@ def test_problem_data_is_what_pyvrp_model_builds(case: str, data_dir: Path) -> N
         fleet = int(np.ceil(demand.sum() / cap)) + 1 if split else None
     ours, ref = problem_data(coords, pieces, cap, rounded, fleet), _model_reference(coords, pieces, cap, rounded, fleet)
     assert ours.num_locations == ref.num_locations == len(pieces) + 1 and ours.num_depots == ref.num_depots == 1
+    assert ours.num_clients == ref.num_clients == len(pieces)
     assert np.array_equal(ours.distance_matrix(0), ref.distance_matrix(0))
     assert np.array_equal(ours.duration_matrix(0), ref.duration_matrix(0))
     assert ours.distance_matrix(0).max() > 0
