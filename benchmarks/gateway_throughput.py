@@ -11,7 +11,9 @@
   `sampled` (batched over circuits from the templates), `sampled per slot` (the former path: native
   programs built and simulated slot by slot, kept for calibration and as the reference) and
   pyquil's PyQVM, which re-runs the program per shot and is timed on one head and one node at
-  100 shots.
+  100 shots; and `sampled chip-gates` (`Noise(chip=True, gates=True)`: each circuit compiled to
+  Aspen-8's native gates and simulated as a density matrix with every gate's calibrated channel,
+  qpu_gateway/density.py), noisy only. `--backends` picks some of them.
 """
 
 from __future__ import annotations
@@ -31,19 +33,26 @@ from qpu_gateway.jobs import expand
 from qpu_gateway.packing import pack
 from qpu_gateway.topology import Chip, load_chip
 
+BACKENDS = ("sampled per slot", "sampled", "pyquil", "sampled chip-gates")
 
-def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tuple[str, str, bool], float]:
+
+def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int,
+                  names: tuple[str, ...] = BACKENDS) -> dict[tuple[str, str, bool], float]:
     """circuits/s of each backend and layout, noiseless and noisy (printed as they come)."""
     print(f"circuits/s per backend (one layer's job, {shots} shots, Aspen-8, in process, median of 5):")
     noisy = Noise(p01=0.02, p10=0.05, depolarizing=0.01, symmetrize=True)
+    gates = Noise(chip=True, gates=True)
     rates: dict[tuple[str, str, bool], float] = {}
-    for name in ("sampled per slot", "sampled", "pyquil"):
+    for name in names:
         for lay in ("line6", "factorized"):
-            for noise in ((False, True) if name != "pyquil" else (False,)):
+            for noise in {"pyquil": (False,), "sampled chip-gates": (True,)}.get(name, (False, True)):
                 job = layer[lay]
                 if name == "pyquil":
                     job = QpuJob("b", lay, "QK", 100, 1e9, job.keys[:1, :1], job.queries[:1, :1])
-                backend = make_backend("sampled" if name != "pyquil" else "pyquil", noisy if noise else None)
+                if name == "sampled chip-gates":
+                    backend = make_backend("sampled", gates)
+                else:
+                    backend = make_backend("sampled" if name != "pyquil" else "pyquil", noisy if noise else None)
                 if name == "sampled per slot":  # the former path: native programs built, slot by slot
                     backend.simulates = False
                 gw = Gateway(chip, backend)
@@ -66,7 +75,12 @@ def backend_rates(chip: Chip, layer: dict[str, QpuJob], shots: int) -> dict[tupl
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shots", type=int, default=500)
+    ap.add_argument("--backends", default=",".join(BACKENDS),
+                    help=f"comma-separated, of: {', '.join(BACKENDS)}")
     args = ap.parse_args(argv)
+    names = tuple(n.strip() for n in args.backends.split(",") if n.strip())
+    if not names or any(n not in BACKENDS for n in names):
+        ap.error(f"--backends: each of {', '.join(BACKENDS)}")
     torch.set_num_threads(1)
     print(describe(), flush=True)
     print("packing:")
@@ -87,9 +101,11 @@ def main(argv: list[str] | None = None) -> None:
         for rounds in (1, 2):
             calls = 3 * -(-runs // (per * rounds))
             print(f"  {lay:10s}: {3 * runs} circuit runs, {per} placements x {rounds} round(s) per call: {calls} calls")
-    rates = backend_rates(chip, layer, args.shots)
+    rates = backend_rates(chip, layer, args.shots, names)
     for lay in ("line6", "factorized"):
         for noise in (False, True):
+            if ("sampled", lay, noise) not in rates or ("sampled per slot", lay, noise) not in rates:
+                continue
             print(f"  batched over per slot, {lay}, {'noisy' if noise else 'noiseless'}: "
                   f"{rates['sampled', lay, noise] / rates['sampled per slot', lay, noise]:.0f}x")
     job = layer["line6"]
