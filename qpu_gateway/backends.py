@@ -39,15 +39,17 @@ from common.quantum.circuits import (
     Distribution,
     batched_probabilities,
     counts_distribution,
+    gate_list,
     template,
     template_width,
     wavefunction,
 )
 from common.quantum.statevector import Statevector
 from qpu_gateway.density import probabilities as density_probabilities
+from qpu_gateway.density import probabilities_on as density_probabilities_on
 from qpu_gateway.density import readout_flips
 from qpu_gateway.fidelity import chip_noise, template_native_ops
-from qpu_gateway.native import NativeProgram, compile_native, qubit_index, xy_matrix
+from qpu_gateway.native import NativeProgram, compile_native, compile_template, qubit_index, xy_matrix
 from qpu_gateway.topology import Chip
 
 
@@ -148,16 +150,11 @@ def slot_probabilities_pyquil(slot: Slot) -> np.ndarray:
 
 def gate_probabilities(tasks: list[Any], placements: list[tuple[int, ...]], chip: Chip) -> np.ndarray:
     """Outcome probabilities [C, 2^k] of tasks' circuits, each compiled to the chip's native gates
-    on its placement and simulated with each gate's channel (qpu_gateway/density.py), the tasks of
-    one placement in one batch."""
-    by_place: dict[tuple[int, ...], list[int]] = {}
-    for i, pl in enumerate(placements):
-        by_place.setdefault(pl, []).append(i)
-    out = np.zeros((len(tasks), 2 ** len(placements[0])))
-    for pl, idx in by_place.items():
-        native = [compile_native(tasks[i].program, pl, chip, measure=False).ops for i in idx]
-        out[idx] = density_probabilities(native, pl, chip)
-    return out
+    on its placement and simulated with each gate's channel (qpu_gateway/density.py), the circuits
+    of one native shape in one batch whatever their placements."""
+    native = [compile_template(gate_list(template(*task.template), task.angle_map(), pl), chip)
+              for task, pl in zip(tasks, placements)]
+    return density_probabilities_on(native, placements, chip)
 
 
 class Backend:

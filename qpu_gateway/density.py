@@ -18,10 +18,10 @@ shrinks only by the gates whose errors reach its support through the rest of the
   ISA (it gives one readout fidelity per qubit), or the two rates a chip file gives.
 
 A depolarising channel of keep p on m qubits maps rho to p rho + (1 - p) (I / 2^m) x Tr_m(rho)
-(`depolarize`). The state is a tensor [C, 2, ..., 2 (k row axes), 2, ..., 2 (k column axes)],
-batched over circuits whose native programs have the same gates on the same qubits (their
-angles may differ): `probabilities`. The independent reference in the tests applies the same
-channels as Pauli-Kraus sums of full 2^k x 2^k matrices.
+(`_simulate`). The state is a tensor [C, 2, ..., 2 (k row axes), 2, ..., 2 (k column axes)],
+batched over circuits whose native programs have the same gates on the same positions of their
+placements (their angles and qubits may differ): `probabilities_on`. The independent reference
+in the tests applies the same channels as Pauli-Kraus sums of full 2^k x 2^k matrices.
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from qpu_gateway.fidelity import depolarising_keep, rx_fidelity
-from qpu_gateway.native import rx, rz, xy_matrix
 from qpu_gateway.topology import Chip
 
 Op = tuple[str, float, tuple[int, ...]]
 _CZ = np.diag([1, 1, 1, -1]).astype(complex)
+_I2 = np.eye(2, dtype=complex)[None]
 
 
 def gate_keep(chip: Chip, name: str, qubits: tuple[int, ...]) -> float:
@@ -59,55 +59,27 @@ def readout_flips(chip: Chip, placement: Sequence[int]) -> tuple[np.ndarray, np.
     return np.array(p01), np.array(p10)
 
 
-def initial_state(c: int, k: int) -> np.ndarray:
-    rho = np.zeros((c,) + (2,) * (2 * k), dtype=complex)
-    rho[(slice(None),) + (0,) * (2 * k)] = 1.0
-    return rho
-
-
-def apply_gate(rho: np.ndarray, u: np.ndarray, axes: Sequence[int], k: int) -> np.ndarray:
-    """rho -> U rho U^dagger for U [C or 1, 2^m, 2^m] on the (0-based) qubit axes `axes`."""
-    m = len(axes)
-    c = rho.shape[0]
-    u = np.broadcast_to(u.reshape(-1, 2**m, 2**m), (c, 2**m, 2**m))
-    rows = [1 + a for a in axes]
-    cols = [1 + k + a for a in axes]
-    t = np.moveaxis(rho, rows, range(1, m + 1))  # the gate's row axes first
-    shape = t.shape
-    t = np.einsum("cij,cj...->ci...", u, t.reshape(c, 2**m, -1)).reshape(shape)
-    t = np.moveaxis(t, range(1, m + 1), rows)
-    t = np.moveaxis(t, cols, range(1, m + 1))  # then its column axes: rho U^dagger
-    shape = t.shape
-    t = np.einsum("cij,cj...->ci...", u.conj(), t.reshape(c, 2**m, -1)).reshape(shape)
-    return np.moveaxis(t, range(1, m + 1), cols)
-
-
-def depolarize(rho: np.ndarray, axes: Sequence[int], keep: float, k: int) -> np.ndarray:
-    """keep rho + (1 - keep) (I / 2^m on `axes`) x (rho traced over `axes`)."""
-    if keep >= 1.0:
-        return rho
-    m = len(axes)
-    rows = [1 + a for a in axes]
-    cols = [1 + k + a for a in axes]
-    t = np.moveaxis(rho, rows + cols, range(1, 2 * m + 1))
-    d = 2**m
-    flat = t.reshape(rho.shape[0], d, d, -1)
-    traced = np.einsum("ciir->cr", flat)  # over the gate's qubits
-    mixed = np.einsum("ij,cr->cijr", np.eye(d) / d, traced).reshape(t.shape)
-    out = keep * t + (1 - keep) * mixed
-    return np.moveaxis(out, range(1, 2 * m + 1), rows + cols)
-
-
 def _unitaries(name: str, angles: np.ndarray) -> np.ndarray:
-    """[C, 2^m, 2^m] of native gate `name` at per-circuit `angles` [C]."""
-    if name == "RZ":
-        return np.stack([rz(float(t)) for t in angles])
-    if name == "RX":
-        return np.stack([rx(float(t)) for t in angles])
-    if name == "XY":
-        return np.stack([xy_matrix(float(t)) for t in angles])
+    """[C, 2^m, 2^m] of native gate `name` at per-circuit `angles` [C] ([1, 4, 4] for CZ)."""
+    c = angles.shape[0]
     if name == "CZ":
         return _CZ[None]
+    cos, sin = np.cos(angles / 2), np.sin(angles / 2)
+    if name == "RZ":
+        u = np.zeros((c, 2, 2), dtype=complex)
+        u[:, 0, 0], u[:, 1, 1] = np.exp(-0.5j * angles), np.exp(0.5j * angles)
+        return u
+    if name == "RX":
+        u = np.empty((c, 2, 2), dtype=complex)
+        u[:, 0, 0] = u[:, 1, 1] = cos
+        u[:, 0, 1] = u[:, 1, 0] = -1j * sin
+        return u
+    if name == "XY":
+        u = np.zeros((c, 4, 4), dtype=complex)
+        u[:, 0, 0] = u[:, 3, 3] = 1.0
+        u[:, 1, 1] = u[:, 2, 2] = cos
+        u[:, 1, 2] = u[:, 2, 1] = 1j * sin
+        return u
     raise ValueError(f"not a native gate: {name}")
 
 
@@ -115,32 +87,88 @@ def probabilities(programs: Sequence[Sequence[Op]], placement: Sequence[int], ch
                   noisy: bool = True) -> np.ndarray:
     """Outcome probabilities [C, 2^k] (bit order: the placement's first qubit the most
     significant, as `slot_probabilities`) of C native programs on `placement`, each gate followed
-    by its channel (`noisy`), before readout. Programs with the same gates on the same qubits
-    (their angles apart) are simulated as one batch; a template's circuits mostly share a few
-    such shapes (a rotation that vanishes drops its RZ)."""
+    by its channel (`noisy`), before readout."""
+    return probabilities_on(programs, [tuple(placement)] * len(programs), chip, noisy)
+
+
+def probabilities_on(programs: Sequence[Sequence[Op]], placements: Sequence[Sequence[int]], chip: Chip,
+                     noisy: bool = True) -> np.ndarray:
+    """`probabilities` of program i on placements[i] (all of one size k). Programs with the same
+    gates on the same positions of their placements (their angles and their qubits' calibrations
+    apart) are simulated as one batch: the circuits of one template on several placements mostly
+    share a few such shapes (a rotation that vanishes drops its RZ)."""
+    k = len(placements[0]) if placements else 0
     groups: dict[tuple[tuple[str, tuple[int, ...]], ...], list[int]] = {}
-    for i, prog in enumerate(programs):
-        groups.setdefault(tuple((name, qs) for name, _, qs in prog), []).append(i)
-    out = np.zeros((len(programs), 2 ** len(placement)))
-    for idx in groups.values():
-        out[idx] = _batch([programs[i] for i in idx], placement, chip, noisy)
+    for i, (prog, pl) in enumerate(zip(programs, placements)):
+        if len(pl) != k:
+            raise ValueError("probabilities_on: placements of different sizes")
+        pos = {q: j for j, q in enumerate(pl)}
+        groups.setdefault(tuple((name, tuple(pos[q] for q in qs)) for name, _, qs in prog), []).append(i)
+    keep_of: dict[tuple[str, tuple[int, ...]], float] = {}
+    out = np.zeros((len(programs), 2**k))
+    for shape, idx in groups.items():
+        angles = np.array([[t for _, t, _ in programs[i]] for i in idx], dtype=float).reshape(len(idx), len(shape))
+        keeps = None
+        if noisy:
+            keeps = np.ones_like(angles)
+            for row, i in enumerate(idx):
+                for j, (name, _, qs) in enumerate(programs[i]):
+                    if (name, qs) not in keep_of:
+                        keep_of[name, qs] = gate_keep(chip, name, qs)
+                    keeps[row, j] = keep_of[name, qs]
+        out[idx] = _simulate(shape, angles, keeps, k)
     return out
 
 
-def _batch(programs: Sequence[Sequence[Op]], placement: Sequence[int], chip: Chip, noisy: bool) -> np.ndarray:
-    """`probabilities` of programs of one shape."""
-    shape = [(name, qs) for name, _, qs in programs[0]]
-    k = len(placement)
-    pos = {q: i for i, q in enumerate(placement)}
-    c = len(programs)
-    rho = initial_state(c, k)
-    for j, (name, qs) in enumerate(shape):
-        axes = [pos[q] for q in qs]
-        rho = apply_gate(rho, _unitaries(name, np.array([prog[j][1] for prog in programs])), axes, k)
-        if noisy:
-            rho = depolarize(rho, axes, gate_keep(chip, name, qs), k)
-    diag = np.einsum("cii->ci", rho.reshape(c, 2**k, 2**k)).real
-    return np.clip(diag, 0.0, None)
+def _simulate(shape: Sequence[tuple[str, tuple[int, ...]]], angles: np.ndarray, keeps: np.ndarray | None,
+              k: int) -> np.ndarray:
+    """The diagonal [C, 2^k] of C circuits of one shape (gate j: `shape[j]` = (name, positions),
+    angle angles[:, j], its channel's keep keeps[:, j]) from |0..0><0..0|.
+
+    RZ is exact (a frame change, no channel) and diagonal: it commutes with every gate and channel
+    on other qubits, so each RZ is multiplied into the next gate on its qubit, and those left at the
+    end are dropped (a diagonal unitary does not change rho's diagonal). The state is the tensor
+    [C, 2 (x 2k)] of rho's row bits then column bits, kept in whatever axis order the last gate left
+    it: before each gate the axes are permuted so that the gate's row bits, then its column bits,
+    come first (one copy), U is applied to the rows and U* to the columns by two batched matrix
+    products, and the channel mixes the gate's block with its partial trace."""
+    c = angles.shape[0]
+    size = 2**k
+    rho = np.zeros((c, size * size), dtype=complex)
+    rho[:, 0] = 1.0
+    order = list(range(2 * k))  # the label of each state axis: row bit q is q, column bit q is k + q
+    pending: dict[int, np.ndarray] = {}  # position -> the product [C, 2, 2] of its RZs not yet applied
+    for j, (name, axes) in enumerate(shape):
+        if name == "RZ":
+            u = _unitaries(name, angles[:, j])
+            pending[axes[0]] = u if axes[0] not in pending else u @ pending[axes[0]]
+            continue
+        u = _unitaries(name, angles[:, j])
+        if any(a in pending for a in axes):  # the RZs before it, on its qubits
+            before = [pending.pop(a, _I2) for a in axes]
+            if len(before) == 2:
+                before = [np.einsum("cij,ckl->cikjl", np.broadcast_to(before[0], (c, 2, 2)),
+                                    np.broadcast_to(before[1], (c, 2, 2))).reshape(c, 4, 4)]
+            u = u @ before[0]
+        m = len(axes)
+        d = 2**m
+        want = [*axes, *(k + a for a in axes)]
+        new = want + [label for label in order if label not in want]
+        if new != order:
+            rho = rho.reshape((c,) + (2,) * (2 * k)).transpose([0, *(1 + order.index(label) for label in new)])
+            order = new
+        x = np.matmul(u, rho.reshape(c, d, -1)).reshape(c, d, d, -1)  # U rho on the gate's row bits
+        x = np.matmul(u.conj()[:, None], x)  # then rho U^dagger on its column bits
+        if keeps is not None and (keeps[:, j] < 1.0).any():  # keep x + (1 - keep) I/d (x) Tr_gate(x)
+            kp = keeps[:, j]
+            traced = np.trace(x, axis1=1, axis2=2)  # [C, rest]
+            x = kp[:, None, None, None] * x
+            diag = np.arange(d)
+            x[:, diag, diag, :] += ((1.0 - kp) / d)[:, None, None] * traced[:, None, :]
+        rho = x
+    rho = rho.reshape((c,) + (2,) * (2 * k))
+    rho = rho.transpose([0, *(1 + order.index(label) for label in range(2 * k))]).reshape(c, size, size)
+    return np.clip(np.einsum("cii->ci", rho).real, 0.0, None)
 
 
 def with_readout(p: np.ndarray, p01: np.ndarray, p10: np.ndarray) -> np.ndarray:

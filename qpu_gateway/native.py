@@ -127,8 +127,9 @@ class _Builder:
     """Accumulates one-qubit rotations per qubit and emits them as native RZ/RX only when a
     two-qubit gate or the end needs them; CZ where the edge offers it, else two XY(pi/2)."""
 
-    def __init__(self, chip: Chip) -> None:
+    def __init__(self, chip: Chip, emit: bool = True) -> None:
         self.chip = chip
+        self.emit = emit  # False: the gates as plain tuples only (`ops`), no pyquil program
         self.pend: dict[int, np.ndarray] = {}
         self.out = Program()
         self.counts: dict[str, int] = {"CZ": 0, "XY": 0}
@@ -142,12 +143,14 @@ class _Builder:
         m = self.pend.pop(q, None)
         if m is not None:
             for name, t in native_1q_ops(m):
-                self.out.inst((RZ if name == "RZ" else RX)(t, q))
+                if self.emit:
+                    self.out.inst((RZ if name == "RZ" else RX)(t, q))
                 self.ops.append((name, t, (q,)))
                 self.n1 += 1
 
-    def _two(self, gate: object, name: str, theta: float, a: int, b: int) -> None:
-        self.out.inst(gate)
+    def _two(self, name: str, theta: float, a: int, b: int) -> None:
+        if self.emit:
+            self.out.inst(CZ(a, b) if name == "CZ" else XY(theta, a, b))
         self.ops.append((name, theta, (a, b)))
 
     def cz(self, a: int, b: int) -> None:
@@ -157,7 +160,7 @@ class _Builder:
         self.flush(a)
         self.flush(b)
         if two_qubit_choice(self.chip, a, b) == "CZ":
-            self._two(CZ(a, b), "CZ", 0.0, a, b)
+            self._two("CZ", 0.0, a, b)
             self.counts["CZ"] += 1
             return
         for q in (a, b):  # no CZ on this edge (or two XY rate better): two XY(pi/2) with rotations around them
@@ -165,29 +168,35 @@ class _Builder:
             self.one(q, _H)
         self.flush(a)
         self.flush(b)
-        self._two(XY(math.pi / 2, a, b), "XY", math.pi / 2, a, b)
+        self._two("XY", math.pi / 2, a, b)
         self.one(b, _X)
         self.flush(b)
-        self._two(XY(math.pi / 2, a, b), "XY", math.pi / 2, a, b)
+        self._two("XY", math.pi / 2, a, b)
         self.one(b, _X)
         self.one(a, _H)
         self.one(b, _H)
         self.counts["XY"] += 2
 
     def gate(self, ins: Gate, qubits: tuple[int, ...]) -> None:
-        qs = [qubits[qubit_index(q)] for q in ins.qubits]
-        params = [float(complex(p).real) for p in ins.params]
-        if ins.name in ONE_QUBIT:
-            self.one(qs[0], ONE_QUBIT[ins.name](params))
-        elif ins.name == "CNOT":
+        self.apply(ins.name, [qubits[qubit_index(q)] for q in ins.qubits], [float(complex(p).real) for p in ins.params])
+
+    def apply(self, name: str, qs: list[int], params: list[float]) -> None:
+        """One logical gate on physical qubits `qs`."""
+        if name in ONE_QUBIT:
+            self.one(qs[0], ONE_QUBIT[name](params))
+        elif name == "CNOT":
             c, t = qs
             self.one(t, _H)
             self.cz(c, t)
             self.one(t, _H)
-        elif ins.name == "CZ":
+        elif name == "CZ":
             self.cz(*qs)
         else:
-            raise ValueError(f"no native rule for {ins.name}")
+            raise ValueError(f"no native rule for {name}")
+
+    def finish(self) -> None:
+        for q in list(self.pend):
+            self.flush(q)
 
 
 def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measure: bool = True,
@@ -200,8 +209,7 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
         if not isinstance(ins, Gate):
             raise ValueError(f"cannot compile {ins}")
         b.gate(ins, qubits)
-    for q in list(b.pend):
-        b.flush(q)
+    b.finish()
     out = b.out
     if measure:
         size = ro_size if ro_size is not None else ro_offset + len(qubits)
@@ -210,6 +218,19 @@ def compile_native(logical: Program, qubits: tuple[int, ...], chip: Chip, measur
         for k, q in enumerate(qubits):
             out.inst(MEASURE(q, ("ro", ro_offset + k)))
     return NativeProgram(out, tuple(qubits), b.counts, b.n1, b.ops)
+
+
+def compile_template(gates: list[tuple[str, list[int], list[float]]],
+                     chip: Chip) -> list[tuple[str, float, tuple[int, ...]]]:
+    """The native gates (`NativeProgram.ops`, unmeasured) of a template's gates on physical qubits
+    (common/quantum/circuits.py `gate_list`), by the same rules as `compile_native` but without
+    building either pyquil program: what a simulating backend needs (tested equal to
+    `compile_native`'s ops on every placement)."""
+    b = _Builder(chip, emit=False)
+    for name, qs, params in gates:
+        b.apply(name, qs, params)
+    b.finish()
+    return b.ops
 
 
 def check_native(program: Program, chip: Chip) -> None:

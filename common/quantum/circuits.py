@@ -114,17 +114,25 @@ def _angle(param: Param, angles: dict[str, Any]) -> float:
 _GATES = {"RX": RX, "RY": RY, "RZ": RZ}
 
 
+def gate_list(ops: tuple[Op, ...], angles: dict[str, Any],
+              qubits: tuple[int, ...] | None = None) -> list[tuple[str, list[int], list[float]]]:
+    """A template's gates with these angles as (name, qubits, parameters), on `qubits` (default
+    0..k-1): what `program_from` writes as pyquil gates, and what qpu_gateway/native.py
+    `compile_template` compiles without building a program."""
+    return [(name, [q if qubits is None else qubits[q] for q in qs],
+             [] if name in ("H", "CNOT") else [_angle(param, angles)]) for name, qs, param in ops]
+
+
 def program_from(ops: tuple[Op, ...], angles: dict[str, Any], qubits: tuple[int, ...] | None = None) -> Program:
     """The pyquil program of a template with these angles, on `qubits` (default 0..k-1)."""
     p = Program()
-    for name, qs, param in ops:
-        on = [q if qubits is None else qubits[q] for q in qs]
+    for name, on, params in gate_list(ops, angles, qubits):
         if name == "H":
             p += H(on[0])
         elif name == "CNOT":
             p += CNOT(on[0], on[1])
         else:
-            p += _GATES[name](_angle(param, angles), on[0])
+            p += _GATES[name](params[0], on[0])
     return p
 
 

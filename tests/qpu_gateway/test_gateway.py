@@ -14,10 +14,30 @@ from pyquil.quilatom import Qubit
 from pyquil.quilbase import Gate
 
 from common.errors import ConfigError
-from common.quantum.circuits import pair_program_4q, pair_program_line6, state_program, wavefunction
+from common.quantum.circuits import (
+    gate_list,
+    pair_program_4q,
+    pair_program_line6,
+    program_from,
+    state_program,
+    template,
+    wavefunction,
+)
 from common.wire.protocol import LAYOUT_WIDTH
 from qpu_gateway.backends import Slot, slot_probabilities, slot_probabilities_pyquil
-from qpu_gateway.native import _H, _X, check_native, compile_native, native_1q, rx, ry, rz, xy_matrix, zyz
+from qpu_gateway.native import (
+    _H,
+    _X,
+    check_native,
+    compile_native,
+    compile_template,
+    native_1q,
+    rx,
+    ry,
+    rz,
+    xy_matrix,
+    zyz,
+)
 from qpu_gateway.packing import pack, placements
 from qpu_gateway.topology import Chip, from_user, line, load_chip, square_lattice
 
@@ -146,6 +166,24 @@ def test_native_programs_equal_the_logical_circuits(chip_name: str) -> None:
         nat = compile_native(pair_program_line6([0.1, 0.2, 0.3], [0.4, 0.5, 0.6]), plc, chip)
         assert nat.two_qubit["XY"] > 0
         check_native(nat.program, chip)
+
+
+@pytest.mark.parametrize("chip_name", ["aspen-8", "square:3x4"])
+def test_compiling_a_template_without_pyquil_gives_the_same_native_gates(chip_name: str) -> None:
+    """`compile_template` (what the density backend compiles) and `compile_native` of the template's
+    pyquil program give the same native gates, angles to the bit, on every placement of every layout."""
+    chip = load_chip(chip_name)
+    rng = np.random.default_rng(11)
+    for layout, roles in (("line6", ("key", "query")), ("4q", ("key", "query")), ("state", ("state",))):
+        for plc in placements(chip, "factorized" if layout == "state" else layout):
+            orient = ["QK", "KK", "KQ", "QQ"][int(rng.integers(4))]
+            setting = ("X", "Y") if layout == "state" else str(rng.choice(["X", "Y", "Z"]))
+            angles = {r: rng.uniform(-3, 3, 3) for r in roles}
+            angles[roles[0]][int(rng.integers(3))] = 0.0  # a vanishing rotation drops its gate in both
+            ops = template(layout, orient, setting)
+            want = compile_native(program_from(ops, angles), plc, chip, measure=False).ops
+            assert compile_template(gate_list(ops, angles, plc), chip) == want, (layout, plc)
+            assert want
 
 
 def test_check_native_rejects_foreign_gates_and_edges() -> None:
