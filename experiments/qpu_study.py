@@ -146,11 +146,12 @@ def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, o
         print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: cost "
               f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} routes as exact, "
               f"{calls} calls, {row['wall_s']:.1f} s", flush=True)
-    with (out / ("chip_study_gates.csv" if args.gate_noise else "chip_study.csv")).open("w", newline="") as f:
+    path = out / ("chip_study_gates.csv" if args.gate_noise else "chip_study.csv")
+    with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    print(f"wrote {out / 'chip_study.csv'}")
+    print(f"wrote {path}")
     return 0
 
 
