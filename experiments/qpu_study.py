@@ -2,7 +2,7 @@
 
     python -m experiments.qpu_study [--instances 6] [--shots 50 100 200 500 1000 2000 5000]
                                [--noise 0 0.005 0.01 0.02 0.05] [--layout factorized] [--out runs/qpu-study]
-    python -m experiments.qpu_study --chip-study [--instances 6] [--noise-shots 500]
+    python -m experiments.qpu_study --chip-study [--gate-noise] [--instances 6] [--noise-shots 500] [--repeats 1]
 
 A fixed set of 5-node SDVRP instances (the paper distribution with 4 suppliers) and one
 `paper`-style model (from --checkpoint, or trained here briefly as in experiments.hardware_episode).
@@ -12,7 +12,9 @@ gateway on Aspen-8 (sampled backend): first with noiseless sampling at each shot
 directions). Writes study.csv (one row per configuration: mean cost, gap to the exact heads, share
 of routes equal to the exact heads' routes) and study.png. `--chip-study`: instead Aspen-8's own
 calibrated noise (qpu_gateway/fidelity.py), `line6` against `factorized`, readout mitigation off
-and on, packing by count against by fidelity (chip_study.csv).
+and on, packing by count against by fidelity (chip_study.csv; with `--gate-noise` each gate's
+channel where it acts, chip_study_gates.csv), each `--repeats` times with other sampling seeds: which
+jobs share a call depends on when they reach the gateway, so two runs of one seed differ too.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from pathlib import Path
 import torch
 
 from common.config import load_config
-from common.errors import run_main
+from common.errors import ConfigError, run_main
 from common.quantum.remote import JobOptions
 from common.threads import set_threads
 from common.vrp import generate
@@ -65,10 +67,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--chip-study", action="store_true",
                     help="instead: Aspen-8's calibrated noise, line6 against factorized, with and without readout "
                          "mitigation, packing by count against by fidelity (chip_study.csv)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="--chip-study: each configuration this many times, sampling seeds --seed, --seed + 1, ...")
     ap.add_argument("--gate-noise", action="store_true",
                     help="--chip-study: the gates' channels where they act (qpu_gateway/density.py), not folded "
                          "per slot (chip_study_gates.csv)")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        raise ConfigError("--repeats must be >= 1")
     set_threads(2)
     torch.manual_seed(args.seed)
     out = Path(args.out)
@@ -130,22 +136,34 @@ def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, o
                for noise, mitigate, objective in (("none", False, "count"), *(("chip", m, o) for m in (False, True)
                                                                              for o in ("count", "fidelity")))]
     for layout, noise, mitigate, objective in configs:
-        backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip",
-                                                gates=noise == "chip" and args.gate_noise), seed=args.seed)
-        correction = calibrate_readout(backend, chip, 20000) if mitigate else None
-        t0 = time.perf_counter()
-        hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, args.noise_shots,
-                                        2 if layout == "factorized" else 1, correction, objective)
-        same = same_routes(hw, exact)
-        row = {"layout": layout, "noise": noise, "mitigated": mitigate, "objective": objective,
-               "shots": args.noise_shots,
-               "mean_cost": float(hw.cost.mean()), "exact_cost": float(exact.cost.mean()),
-               "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / args.instances,
-               "calls": calls, "wall_s": time.perf_counter() - t0}
-        rows.append(row)
-        print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: cost "
-              f"{row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} routes as exact, "
-              f"{calls} calls, {row['wall_s']:.1f} s", flush=True)
+        for rep in range(args.repeats):
+            backend = make_backend("sampled", Noise(symmetrize=mitigate, chip=noise == "chip",
+                                                    gates=noise == "chip" and args.gate_noise), seed=args.seed + rep)
+            correction = calibrate_readout(backend, chip, 20000) if mitigate else None
+            t0 = time.perf_counter()
+            hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, args.noise_shots,
+                                            2 if layout == "factorized" else 1, correction, objective)
+            same = same_routes(hw, exact)
+            row = {"layout": layout, "noise": noise, "mitigated": mitigate, "objective": objective,
+                   "shots": args.noise_shots, "repeat": rep,
+                   "mean_cost": float(hw.cost.mean()), "exact_cost": float(exact.cost.mean()),
+                   "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / args.instances,
+                   "calls": calls, "wall_s": time.perf_counter() - t0}
+            rows.append(row)
+            print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s} "
+                  f"repeat {rep}: cost {row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} "
+                  f"routes as exact, {calls} calls, {row['wall_s']:.1f} s", flush=True)
+    if args.repeats > 1:  # the shots, and which jobs share a call (the gateway's window), differ between repeats
+        print(f"over {args.repeats} repeats (sampling seeds {args.seed}..{args.seed + args.repeats - 1}):")
+        for layout, noise, mitigate, objective in configs:
+            mine = [r for r in rows if (r["layout"], r["noise"], r["mitigated"], r["objective"])
+                    == (layout, noise, mitigate, objective)]
+            same_n = [round(r["same_route"] * args.instances) for r in mine]
+            gaps = [r["gap_pct"] for r in mine]
+            print(f"  {layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: "
+                  f"routes as exact {'/'.join(map(str, same_n))} of {args.instances} "
+                  f"(mean {sum(same_n) / len(same_n):.1f}), "
+                  f"gap {min(gaps):+.2f} .. {max(gaps):+.2f} % (mean {sum(gaps) / len(gaps):+.2f} %)")
     path = out / ("chip_study_gates.csv" if args.gate_noise else "chip_study.csv")
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

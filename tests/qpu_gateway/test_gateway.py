@@ -454,6 +454,45 @@ def test_hardware_episode_call_counts(tmp_path) -> None:
     assert fact["calls"] == -(-fact["circuit_runs"] // (15 * 2))
 
 
+def test_chip_study_repeats_each_configuration_and_recomputes_its_figures(tmp_path) -> None:
+    """`qpu_study --chip-study --repeats 2`: every configuration twice (sampling seeds 0 and 1),
+    one row each; the exact cost is the exact heads' decode of the same instances, the calls are the
+    episode's per instance, and a noiseless run at 500 shots keeps most routes."""
+    import csv
+
+    import torch
+
+    from common.config import load_config
+    from common.vrp import generate
+    from experiments.qpu_study import main
+
+    out = tmp_path / "study"
+    assert main(["--chip-study", "--instances", "2", "--repeats", "2", "--train-epochs", "1",
+                 "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "chip_study.csv").open()))
+    assert len(rows) == 2 * 10 and [int(r["repeat"]) for r in rows[:4]] == [0, 1, 0, 1]
+    configs = {(r["layout"], r["noise"], r["mitigated"], r["objective"]) for r in rows}
+    assert len(configs) == 10
+    from experiments.hardware_episode import get_policy
+
+    class A:
+        checkpoint, train_epochs = None, 1
+
+    policy, _ = get_policy(A(), tmp_path / "again")  # the same seed and budget: the same model
+    policy.eval()
+    inst = generate(load_config("paper", overrides=["problem.num_customers=4"]).problem, 2, 777)
+    with torch.no_grad():
+        exact = float(policy.decode(inst, "greedy").cost.mean())
+    for r in rows:
+        assert abs(float(r["exact_cost"]) - exact) < 1e-6
+        assert int(r["calls"]) == 2 * (180 if r["layout"] == "line6" else 24)  # the episode's calls per instance
+        assert 0.0 <= float(r["same_route"]) <= 1.0
+        if r["noise"] == "none":
+            assert float(r["same_route"]) >= 0.5
+    with pytest.raises(Exception, match="--repeats"):
+        main(["--chip-study", "--repeats", "0", "--out", str(tmp_path / "bad")])
+
+
 def test_a_stopping_client_abandons_its_batch_in_flight() -> None:
     """An actor stopped while the gateway holds its jobs ends its batch at once with
     GatewayCancelled, not after the job timeout (nor, as before, a SIGKILL from its supervisor)."""
