@@ -124,6 +124,12 @@ def same_routes(hw, exact) -> int:  # Rollouts
     return sum(route(hw.actions[i]) == route(exact.actions[i]) for i in range(exact.actions.shape[0]))
 
 
+def same_costs(hw, exact) -> int:  # Rollouts
+    """Instances whose cost equals the exact heads' (to 1e-5 of it): the same tours, perhaps in
+    another order or direction, which `same_routes` counts as different."""
+    return int(((hw.cost - exact.cost).abs() <= 1e-5 * exact.cost.abs()).sum())
+
+
 def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, origin: str) -> int:
     """Route agreement and cost gap under the chip's calibrated noise (qpu_gateway/fidelity.py)."""
     from qpu_gateway.backends import Noise, make_backend
@@ -144,25 +150,27 @@ def chip_study(policy, inst, exact, chip, args: argparse.Namespace, out: Path, o
             hw, calls = decode_with_gateway(policy, inst, chip, backend, layout, args.noise_shots,
                                             2 if layout == "factorized" else 1, correction, objective)
             same = same_routes(hw, exact)
+            tied = same_costs(hw, exact)
             row = {"layout": layout, "noise": noise, "mitigated": mitigate, "objective": objective,
                    "shots": args.noise_shots, "repeat": rep,
                    "mean_cost": float(hw.cost.mean()), "exact_cost": float(exact.cost.mean()),
                    "gap_pct": 100 * float((hw.cost / exact.cost - 1).mean()), "same_route": same / args.instances,
-                   "calls": calls, "wall_s": time.perf_counter() - t0}
+                   "same_cost": tied / args.instances, "calls": calls, "wall_s": time.perf_counter() - t0}
             rows.append(row)
             print(f"{layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s} "
                   f"repeat {rep}: cost {row['mean_cost']:.4f} (gap {row['gap_pct']:+.2f} %), {same}/{args.instances} "
-                  f"routes as exact, {calls} calls, {row['wall_s']:.1f} s", flush=True)
+                  f"routes as exact, {tied} costs as exact, {calls} calls, {row['wall_s']:.1f} s", flush=True)
     if args.repeats > 1:  # the shots, and which jobs share a call (the gateway's window), differ between repeats
         print(f"over {args.repeats} repeats (sampling seeds {args.seed}..{args.seed + args.repeats - 1}):")
         for layout, noise, mitigate, objective in configs:
             mine = [r for r in rows if (r["layout"], r["noise"], r["mitigated"], r["objective"])
                     == (layout, noise, mitigate, objective)]
             same_n = [round(r["same_route"] * args.instances) for r in mine]
+            tied_n = [round(r["same_cost"] * args.instances) for r in mine]
             gaps = [r["gap_pct"] for r in mine]
             print(f"  {layout:10s} noise {noise:4s} mitigation {'on ' if mitigate else 'off'} packing {objective:8s}: "
                   f"routes as exact {'/'.join(map(str, same_n))} of {args.instances} "
-                  f"(mean {sum(same_n) / len(same_n):.1f}), "
+                  f"(mean {sum(same_n) / len(same_n):.1f}), costs as exact {'/'.join(map(str, tied_n))}, "
                   f"gap {min(gaps):+.2f} .. {max(gaps):+.2f} % (mean {sum(gaps) / len(gaps):+.2f} %)")
     path = out / ("chip_study_gates.csv" if args.gate_noise else "chip_study.csv")
     with path.open("w", newline="") as f:

@@ -486,7 +486,7 @@ def test_chip_study_repeats_each_configuration_and_recomputes_its_figures(tmp_pa
     for r in rows:
         assert abs(float(r["exact_cost"]) - exact) < 1e-6
         assert int(r["calls"]) == 2 * (180 if r["layout"] == "line6" else 24)  # the episode's calls per instance
-        assert 0.0 <= float(r["same_route"]) <= 1.0
+        assert 0.0 <= float(r["same_route"]) <= float(r["same_cost"]) <= 1.0  # an equal route has an equal cost
         if r["noise"] == "none":
             assert float(r["same_route"]) >= 0.5
     with pytest.raises(Exception, match="--repeats"):
