@@ -157,6 +157,8 @@ class Executor:
             if not chunk:
                 continue
             plcs = self.placements_for(layout, len(chunk))
+            turn = n_calls % len(plcs) if plcs else 0  # call c starts on placement c mod K, so that
+            plcs = [*plcs[turn:], *plcs[:turn]]  # no kind of circuit (a key node, a setting) is pinned to one
             if self.backend.simulates:
                 simulated += [(t, plcs[n % len(plcs)], n // len(plcs)) for n, t in enumerate(chunk)]
                 if len(simulated) >= CHUNK_CIRCUITS:  # run what is gathered; deadlines checked before the next
@@ -169,7 +171,7 @@ class Executor:
             for t in chunk:
                 calls_of[t.job].add(n_calls)
             n_calls += 1
-            for n in range(len(chunk)):  # circuit n of a call runs on placement n mod K (round n div K)
+            for n in range(len(chunk)):  # circuit n runs on the turned list's placement n mod K (round n div K)
                 used[plcs[n % len(plcs)]] = used.get(plcs[n % len(plcs)], 0) + 1
             tally.calls += 1
             tally.circuits += len(chunk)

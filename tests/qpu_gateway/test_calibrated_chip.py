@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import random
+from typing import Any
 
 import numpy as np
 import pytest
@@ -226,3 +227,32 @@ def test_readout_mitigation_calibrated_against_the_chip_noise() -> None:
         errs[mitigate] = float((p.reply.values - exact_values(job)).abs().mean())
     assert errs[True] < errs[False], errs
     np.testing.assert_array_less(0.0, np.array(list(errs.values())))
+
+
+def test_each_call_starts_on_the_next_placement_so_no_key_node_is_pinned_to_one() -> None:
+    """A `line6` job's circuits come in (head, query, key, setting) order, 10 per query, and a call
+    takes 5 of them; were circuit n of every call on placement n, each (key, setting) would run on
+    one placement for every query and head (the worst one damping that key's column throughout).
+    Call c starts on placement c mod 5: every (key, setting) meets every placement, and each
+    placement runs a fifth of the circuits."""
+    chip = load_chip("aspen-8")
+    backend = SampledBackend(Noise(chip=True), seed=0)
+    gw = Gateway(chip, backend)
+    seen: list[tuple[Any, tuple[int, ...]]] = []
+    run_tasks = backend.run_tasks
+
+    def spy(tasks, placements, *args, **kw):  # type: ignore[no-untyped-def]
+        seen.extend(zip(tasks, placements))
+        return run_tasks(tasks, placements, *args, **kw)
+
+    backend.run_tasks = spy  # type: ignore[method-assign]
+    p = gw.submit(_job("line6", 200, heads=2, nodes=5))
+    gw.process_pending()
+    assert p.reply is not None and p.reply.ok and len(seen) == 2 * 25 * 2
+    five = set(pack(chip, "line6").placements)
+    where: dict[tuple[int, Any], set[tuple[int, ...]]] = {}
+    for t, plc in seen:
+        where.setdefault((t.b, t.setting), set()).add(plc)
+    assert all(w == five for w in where.values()), where
+    count = {plc: sum(1 for _, q in seen if q == plc) for plc in five}
+    assert set(count.values()) == {20}
