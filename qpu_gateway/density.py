@@ -31,6 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from common.quantum.circuits import rotations
 from qpu_gateway.fidelity import depolarising_keep, rx_fidelity
 from qpu_gateway.topology import Chip
 
@@ -61,21 +62,13 @@ def readout_flips(chip: Chip, placement: Sequence[int]) -> tuple[np.ndarray, np.
 
 def _unitaries(name: str, angles: np.ndarray) -> np.ndarray:
     """[C, 2^m, 2^m] of native gate `name` at per-circuit `angles` [C] ([1, 4, 4] for CZ)."""
-    c = angles.shape[0]
+    if name in ("RZ", "RX"):
+        return rotations(name, angles)
     if name == "CZ":
         return _CZ[None]
-    cos, sin = np.cos(angles / 2), np.sin(angles / 2)
-    if name == "RZ":
-        u = np.zeros((c, 2, 2), dtype=complex)
-        u[:, 0, 0], u[:, 1, 1] = np.exp(-0.5j * angles), np.exp(0.5j * angles)
-        return u
-    if name == "RX":
-        u = np.empty((c, 2, 2), dtype=complex)
-        u[:, 0, 0] = u[:, 1, 1] = cos
-        u[:, 0, 1] = u[:, 1, 0] = -1j * sin
-        return u
     if name == "XY":
-        u = np.zeros((c, 4, 4), dtype=complex)
+        cos, sin = np.cos(angles / 2), np.sin(angles / 2)
+        u = np.zeros((angles.shape[0], 4, 4), dtype=complex)
         u[:, 0, 0] = u[:, 3, 3] = 1.0
         u[:, 1, 1] = u[:, 2, 2] = cos
         u[:, 1, 2] = u[:, 2, 1] = 1j * sin
@@ -139,11 +132,10 @@ def _simulate(shape: Sequence[tuple[str, tuple[int, ...]]], angles: np.ndarray, 
     order = list(range(2 * k))  # the label of each state axis: row bit q is q, column bit q is k + q
     pending: dict[int, np.ndarray] = {}  # position -> the product [C, 2, 2] of its RZs not yet applied
     for j, (name, axes) in enumerate(shape):
+        u = _unitaries(name, angles[:, j])
         if name == "RZ":
-            u = _unitaries(name, angles[:, j])
             pending[axes[0]] = u if axes[0] not in pending else u @ pending[axes[0]]
             continue
-        u = _unitaries(name, angles[:, j])
         if any(a in pending for a in axes):  # the RZs before it, on its qubits
             before = [pending.pop(a, _I2) for a in axes]
             if len(before) == 2:

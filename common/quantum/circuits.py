@@ -158,8 +158,8 @@ def state_program(angles, setting: tuple[str, str] | None = None, qubits: tuple[
 _H_MAT = np.array([[1, 1], [1, -1]], dtype=complex) / np.sqrt(2)
 
 
-def _rotation(name: str, t: np.ndarray) -> np.ndarray:
-    """[C, 2, 2] matrices of RX, RY or RZ at angles t [C]."""
+def rotations(name: str, t: np.ndarray) -> np.ndarray:
+    """[C, 2, 2] matrices of RX, RY or RZ at angles t [C] (here and in qpu_gateway/density.py)."""
     c, s = np.cos(t / 2), np.sin(t / 2)
     m = np.zeros((t.shape[0], 2, 2), dtype=complex)
     if name == "RX":
@@ -202,7 +202,7 @@ def batched_probabilities(ops: tuple[Op, ...], n: int, angles: dict[str, np.ndar
                 t = factor * np.asarray(angles[role][:, i], dtype=float)
             else:
                 t = np.full(count, float(param))  # type: ignore[arg-type]
-            view = np.einsum("cij,cajb->caib", _rotation(name, t), view)
+            view = np.einsum("cij,cajb->caib", rotations(name, t), view)
         psi = view.reshape(count, 2**n)
     p = np.abs(psi) ** 2
     return p / p.sum(1, keepdims=True)
