@@ -388,14 +388,17 @@ class ZenohSource:
                 if q is None and len(self._queues) >= MAX_SOURCES:
                     self.counters.overflow += 1
                     return
-                if q is not None and len(q) >= self.credit:
-                    self.intake.count("over_credit")
-                    return
-                if q is None:
-                    q = self._queues[actor] = deque()
-                    self._turns.append(actor)
-                q.append((key, body))
-                self._waiting.notify()
+                refused = q is not None and len(q) >= self.credit
+                if not refused:
+                    if q is None:
+                        q = self._queues[actor] = deque()
+                        self._turns.append(actor)
+                    q.append((key, body))
+                    self._waiting.notify()
+            if refused:  # counted and logged as every refusal is, outside the queues' lock
+                self.intake.count("over_credit")
+                log.warning("rejected a rollout batch on %s: over_credit (%d of %s's batches waiting already)",
+                            key, self.credit, actor)
         except Exception:  # no exception may leave a Zenoh callback
             log.exception("rollout callback failed")
 

@@ -23,6 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+import zenoh
 
 from common.config import config_from_dict
 from common.model.policy import AttentionModel
@@ -113,7 +114,7 @@ def test_an_insider_actor_changes_nothing_but_its_own_honest_work(tmp_path: Path
         stdout=log_file.open("w"), stderr=subprocess.STDOUT, text=True,
         env={**ENV, SECRET_ENV: auth_hex, KEY_ENV: private, PUB_ENV: public})
 
-    def refusals() -> int:  # the learner's one log line per refusal judged
+    def refusals() -> int:  # the learner's one log line per refusal
         return log_file.read_text().count("rejected a rollout batch")
 
     actor_env = {**ENV, SECRET_ENV: "", IDENTITY_ENV: run.identity_text("a0"), PUB_ENV: public}  # as launch.local
@@ -132,24 +133,26 @@ def test_an_insider_actor_changes_nothing_but_its_own_honest_work(tmp_path: Path
             _wait(weights, 120)
             insider = Insider(a9, got["policy"], got["baseline"])
             attacks = insider.attacks()
-            honest = keys.rollouts(RUN, "a9"), a9.seal(keys.rollouts(RUN, "a9"), insider.batch(0).encode())
-            actor = subprocess.Popen([sys.executable, "-m", "actors", "--run-id", RUN, "--actor-id", "a0",
-                                      "--incarnation", "0", "--connect", endpoint, "--stats", str(stats_file)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=actor_env)
-            _wait(lambda: (w := _weights(s, a9, learner_key, keys.weights(RUN))) is not None and w.version >= 2, 120)
             # without the secret nothing answers: neither the weights nor the configuration
             assert not [r for r in s.get(keys.weights(RUN), timeout=1.0) if r.ok is not None]
             past = (time.time_ns() - 10 ** 12).to_bytes(8, "big")  # a token from the past (captured, replayed)
             token = a9.seal("query:" + keys.weights(RUN), past + b"a9")
             assert not [r for r in s.get(keys.weights(RUN), payload=token, timeout=1.0) if r.ok is not None]
-            s.put(*honest)
+            # the insider first, before the genuine actor starts: the learner, which needs the genuine
+            # actor's batches to finish, is still running when every attack has been refused
+            s.put(keys.rollouts(RUN, "a9"), a9.seal(keys.rollouts(RUN, "a9"), insider.batch(0).encode()))
             for i, (_, key, payload) in enumerate(attacks[:-BURST]):  # one at a time: each judged
                 s.put(key, payload)
                 _wait(lambda i=i: refusals() == i + 1, 60)
-            for _, key, payload in attacks[-BURST:]:  # then all at once
-                s.put(key, payload)
+            for _, key, payload in attacks[-BURST:]:  # then all at once (none dropped on the way)
+                s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            _wait(lambda: refusals() == len(attacks), 60)  # judged in turn or refused over the credit
+            actor = subprocess.Popen([sys.executable, "-m", "actors", "--run-id", RUN, "--actor-id", "a0",
+                                      "--incarnation", "0", "--connect", endpoint, "--stats", str(stats_file)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=actor_env)
+            _wait(lambda: (w := _weights(s, a9, learner_key, keys.weights(RUN))) is not None and w.version >= 3, 120)
             # what only the learner may say, sealed with the run secret itself (as a compromised gateway,
-            # which holds it, could) but not signed by the learner's key
+            # which holds it, could) but not signed by the learner's key, while the genuine actor runs
             forged = WeightsMessage("policy", 1 << 62, insider.cfg.model_hash(), 0, insider.policy.state_dict(),
                                     True, insider.cfg.to_dict())
             s.put(keys.weights(RUN), run.seal(keys.weights(RUN), forged.encode()))
