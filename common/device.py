@@ -88,7 +88,7 @@ def bf16_pays(device_type: str) -> bool:
         return False
     gain = bf16_gemm_gain()
     ok = gain >= PROBE_GAIN
-    log.info("precision auto: %s (a bf16 GEMM runs %.1fx an fp32 one here)", "bf16" if ok else "fp32", gain)
+    log.info("precision auto: %s (a bf16 GEMM runs %.2fx an fp32 one here)", "bf16" if ok else "fp32", gain)
     return ok
 
 
