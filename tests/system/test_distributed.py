@@ -18,7 +18,7 @@ from actors.worker import Actor, ActorOptions
 from common.rerun_log import read_recording
 from common.wire import keys
 from common.wire.auth import RunAuth
-from common.wire.messages import RolloutBatch, WeightsMessage
+from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import latest_checkpoint, load_checkpoint
 from tests.helpers import ENV, SMALL, check_curves
@@ -114,22 +114,32 @@ def test_late_joiner_gets_current_weights_at_once_across_ports(tmp_path: Path) -
 
 def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path) -> None:
     port = free_port()
-    # a budget long enough that the restarted incarnation (1 s backoff, a few s to start) still sends
-    # batches before the end on a fast machine (at 20 batches/s, 60 versions were over before it joined)
     p = _launch(tmp_path, "kill", "--actors", "2", "--epochs", "3", "--batches", "60", "--port", str(port), *SMALL)
     versions: list[int] = []
+    acked: set[str] = set()  # the sources (actor:incarnation) the learner has acknowledged a batch of
     with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as s:
         def seen(m: zenoh.Sample) -> None:  # the launcher's secret is not ours: read the version only
             versions.append(WeightsMessage.peek(RunAuth.unverified_body(m.payload.to_bytes()))[1])
 
-        sub = s.declare_subscriber(keys.weights("kill"), seen)
-        _wait(lambda: bool(versions) and max(versions) >= 8, 300)
+        def acks(m: zenoh.Sample) -> None:
+            acked.update(AckMessage.decode(RunAuth.unverified_body(m.payload.to_bytes())).acks)
+
+        subs = [s.declare_subscriber(keys.weights("kill"), seen), s.declare_subscriber(keys.acks("kill"), acks)]
+        _wait(lambda: bool(versions) and max(versions) >= 8 and any(a.startswith("a0:") for a in set(acked)), 300)
+        old = {a for a in set(acked) if a.startswith("a0:")}  # the first incarnation's
         victim = _pids("-m actors", "--run-id kill", "--actor-id a0")
-        assert len(victim) == 1
-        os.kill(victim[0], signal.SIGKILL)
-        _wait(lambda: len(_pids("-m actors", "--run-id kill", "--actor-id a0")) == 1
-              and _pids("-m actors", "--run-id kill", "--actor-id a0") != victim, 60)
-        sub.undeclare()
+        other = _pids("-m actors", "--run-id kill", "--actor-id a1")
+        assert len(victim) == 1 and len(other) == 1
+        # a1 held (SIGSTOP) while a0 is killed and restarted, until the learner has acknowledged a
+        # batch of a0's new incarnation: on a fast machine a1 alone finished the budget before it started
+        os.kill(other[0], signal.SIGSTOP)
+        try:
+            os.kill(victim[0], signal.SIGKILL)
+            _wait(lambda: any(a.startswith("a0:") and a not in old for a in set(acked)), 120)
+        finally:
+            os.kill(other[0], signal.SIGCONT)
+        for sub in subs:
+            sub.undeclare()
     out, _ = p.communicate(timeout=600)
     assert p.returncode == 0, out
     run = tmp_path / "kill"
