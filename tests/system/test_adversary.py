@@ -75,36 +75,49 @@ class Adversary:
                       WeightsMessage("policy", 10 ** 6, other.model_hash(), 0, AttentionModel(other).state_dict(),
                                      True, other.to_dict()),
                       WeightsMessage("policy", 10 ** 6, cfg.model_hash(), 0, nan_state, True, cfg.to_dict())]
-            for f in forged:
-                s.put(wkey, f.encode())
-            s.put(wkey, RunAuth(os.urandom(32)).seal(wkey, forged[0].encode()))  # a tag from a wrong secret
-            self.sent["forged_weights"] = len(forged) + 1
-            s.put(wkey, self.weights[0])  # a genuine, old version: authentic, ignored as older
-            # acknowledgements that would release every actor's credit
-            s.put(keys.acks(run), AckMessage(1 << 62, {f"a{i}:{n}": 10 ** 9 for i in range(2) for n in range(3)})
-                  .encode())
-            self.sent["forged_acks"] = 1
-            # the learner's token, declared and withdrawn by us; and a stranger's learner token
-            for ident in ("0", "evil"):
-                tok = s.liveliness().declare_token(keys.alive(run, "learner", ident))
-                time.sleep(0.5)
-                tok.undeclare()
-                self.sent["tokens"] += 1
-            # spoofed actor ids: a genuine a0 batch moved to a1's key; an unsealed batch on a0's key
             key0, genuine = next((k, p) for k, p in self.rollouts if k.endswith("/a0"))
-            s.put(keys.rollouts(run, "a1"), genuine)
             body = RunAuth.unverified_body(genuine)
-            s.put(key0, body)
             batch = RolloutBatch.decode(body)
             inst = generate(cfg.problem, cfg.train.batch_size, batch.data_seed)
             fake = RolloutBatch("a0", batch.incarnation, batch.seq + 10_000, batch.policy_version, None, inst,
                                 batch.actions, torch.full_like(batch.cost, -1000.0), batch.log_likelihood, None,
                                 batch.data_seed)
-            s.put(key0, fake.encode())
-            self.sent["forged_rollouts"] = 3
-            for k, p in self.rollouts[:5]:  # replays of genuine batches on their own keys
-                s.put(k, p)
-                self.sent["replays"] += 1
+            # the actors held (SIGSTOP) while the attacks go out, so that the run cannot end before the
+            # learner has judged them (on a fast machine it could); they read what came meanwhile on SIGCONT
+            actors = _pids("-m actors", f"--run-id {run}")
+            log = self.run_dir / "logs" / "learner.log"
+            assert len(actors) == 2, actors
+            for pid in actors:
+                os.kill(pid, signal.SIGSTOP)
+            try:
+                for f in forged:
+                    s.put(wkey, f.encode())
+                s.put(wkey, RunAuth(os.urandom(32)).seal(wkey, forged[0].encode()))  # a tag from a wrong secret
+                self.sent["forged_weights"] = len(forged) + 1
+                s.put(wkey, self.weights[0])  # a genuine, old version: authentic, ignored as older
+                # acknowledgements that would release every actor's credit
+                s.put(keys.acks(run), AckMessage(1 << 62, {f"a{i}:{n}": 10 ** 9 for i in range(2) for n in range(3)})
+                      .encode())
+                self.sent["forged_acks"] = 1
+                for k, p in self.rollouts[:5]:  # replays of genuine batches on their own keys
+                    s.put(k, p)
+                    self.sent["replays"] += 1
+                # spoofed actor ids: a genuine a0 batch moved to a1's key; an unsealed batch on a0's key;
+                # after the replays, so that once these three are refused (logged) the replays were screened
+                s.put(keys.rollouts(run, "a1"), genuine)
+                s.put(key0, body)
+                s.put(key0, fake.encode())
+                self.sent["forged_rollouts"] = 3
+                _wait(lambda: log.read_text().count("rejected a rollout batch") >= 3, 60)
+                # the learner's token, declared and withdrawn by us; and a stranger's learner token
+                for ident in ("0", "evil"):
+                    tok = s.liveliness().declare_token(keys.alive(run, "learner", ident))
+                    time.sleep(0.5)
+                    tok.undeclare()
+                    self.sent["tokens"] += 1
+            finally:
+                for pid in actors:
+                    os.kill(pid, signal.SIGCONT)
             time.sleep(1.0)
             for sub in subs:
                 sub.undeclare()
