@@ -11,10 +11,13 @@ batch trained on once, and the actor stops on the learner's final word."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -27,6 +30,16 @@ from tests.helpers import ENV, SMALL, wait_for
 
 BATCHES = 40
 PARTITION_S = 15.0  # beyond Zenoh's 10 s lease: a half-open link is found out too
+
+
+@contextlib.contextmanager
+def held(proc: subprocess.Popen) -> Iterator[None]:
+    """`proc` stopped (SIGSTOP) for the block, continued after it."""
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        proc.send_signal(signal.SIGCONT)
 
 
 def progress(run_dir: Path) -> int:
@@ -53,8 +66,9 @@ def test_an_actor_cut_off_for_fifteen_seconds_waits_resumes_and_nothing_is_lost(
                                       "--connect", link.endpoint, "--stats", str(tmp_path / "a0.json")],
                                      stdout=af, stderr=subprocess.STDOUT, env=env)
         run_dir = tmp_path / "cut"
-        wait_for(lambda: progress(run_dir) >= 5, 300)
-        getattr(link, fault)()
+        wait_for(lambda: progress(run_dir) >= 1, 300)  # the first batch (the heartbeat then waits 2 s)
+        with held(actor):  # so that the run cannot end before the fault, however fast the machine
+            getattr(link, fault)()
         time.sleep(PARTITION_S)
         before = progress(run_dir)
         assert actor.poll() is None, actor_log.read_text()  # it waits for the learner; it did not give up
@@ -98,8 +112,9 @@ def test_an_actor_gives_up_after_its_learner_timeout(tmp_path: Path) -> None:
         actor = subprocess.Popen([sys.executable, "-m", "actors", "--run-id", "gone", "--actor-id", "a0", "--connect",
                                   link.endpoint, "--learner-timeout", "5", "--stats", str(tmp_path / "a0.json")],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        wait_for(lambda: progress(tmp_path / "gone") >= 2, 300)
-        link.cut()
+        wait_for(lambda: progress(tmp_path / "gone") >= 1, 300)
+        with held(actor):
+            link.cut()
         out, _ = actor.communicate(timeout=120)
         assert actor.returncode == 0, out
         assert "the learner is out of reach" in out and "no learner for" in out, out
