@@ -160,9 +160,13 @@ def test_killed_learner_resumes_with_its_counters_and_optimizer(tmp_path: Path) 
         ck = latest_checkpoint(ckdir) if ckdir.exists() else None
         return ck is not None and load_checkpoint(ck)["version"] >= 10
     _wait(checkpointed, 300)
-    victim = _pids("-m learner", "--run-id res")
-    assert len(victim) == 1
-    os.kill(victim[0], signal.SIGKILL)
+    victim, actor = _pids("-m learner", "--run-id res"), _pids("-m actors", "--run-id res")
+    assert len(victim) == 1 and len(actor) == 1
+    os.kill(actor[0], signal.SIGSTOP)  # held, so that the learner cannot finish before it is killed
+    try:
+        os.kill(victim[0], signal.SIGKILL)
+    finally:
+        os.kill(actor[0], signal.SIGCONT)
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 2 and "the learner died" in out and "--resume res" in out, out
     _wait(lambda: not _pids("--run-id res"), 30)  # the actor stopped too
