@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import random
 import signal
@@ -291,7 +292,23 @@ class Chaos:
                 "lives": self.lives, "resumes": self.resumes,
                 "disk_full_writes": [w[5:] for w in writes if w.startswith("full:")],
                 "val_cost": float(rows[-1]["val_cost"]) if rows else None,
+                "curve": [{k: _number(r.get(k, "")) for k in CURVE} for r in rows],
                 "processes_left": left, "temp_files_left": temps, "memory": memory}
+
+
+CURVE = ("epoch", "version", "val_cost", "cost", "baseline_updates", "policy_lag", "importance", "dropped_batches",
+         "grad_norm_max", "epoch_s")
+"""The metrics columns each epoch of a run keeps in the report (the run's folder is removed): where
+a disturbed run's validation cost parts from an undisturbed one's."""
+
+
+def _number(cell: str) -> float | None:
+    """A metrics.csv cell as a float (None for an empty or non-finite one: the report is JSON)."""
+    try:
+        x = float(cell)
+    except ValueError:
+        return None
+    return x if math.isfinite(x) else None
 
 
 def main(argv: list[str] | None = None) -> int:
