@@ -395,10 +395,8 @@ class ZenohSource:
                         self._turns.append(actor)
                     q.append((key, body))
                     self._waiting.notify()
-            if refused:  # counted and logged as every refusal is, outside the queues' lock
-                self.intake.count("over_credit")
-                log.warning("rejected a rollout batch on %s: over_credit (%d of %s's batches waiting already)",
-                            key, self.credit, actor)
+            if refused:  # outside the queues' lock
+                self.intake.refuse(key, "over_credit", f"{self.credit} of {actor}'s batches waiting already")
         except Exception:  # no exception may leave a Zenoh callback
             log.exception("rollout callback failed")
 

@@ -209,6 +209,12 @@ class Intake:
         with self._lock:
             self.rejected[reason] += 1
 
+    def refuse(self, key: str, reason: str, detail: str) -> None:
+        """One refusal of a payload received on `key`: counted by `reason` and logged as one line
+        (every refusal, whether judged here or at the source's queues)."""
+        self.count(reason)
+        log.warning("rejected a rollout batch on %s: %s: %s", key, reason, detail)
+
     def count_stale(self) -> None:
         """One admitted batch dropped as stale by the source (no behaviour policy to weigh it by)."""
         with self._lock:
@@ -238,8 +244,7 @@ class Intake:
         try:
             return judge()
         except Rejected as exc:
-            self.count(exc.reason)
-            log.warning("rejected a rollout batch on %s: %s", key, exc)
+            self.refuse(key, exc.reason, exc.detail)
             return None if screening else Verdict(exc.reason)
         except Exception as exc:  # a bug of ours must not stop the learner either
             self.count("internal")

@@ -11,9 +11,11 @@ import io
 import itertools
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 
@@ -72,6 +74,19 @@ def launch_run(tmp: Path, run: str, *args: str) -> subprocess.Popen[str]:
 
 def pids(*needles: str) -> list[int]:
     return pids_matching(*needles)
+
+
+@contextlib.contextmanager
+def held(*pids: int) -> Iterator[None]:
+    """The processes `pids` stopped (SIGSTOP) for the block and continued after it: what drives a
+    run held while a test's fault goes in, so that the run cannot end first on a fast machine."""
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
 
 
 def wait_for(pred, timeout: float = 120.0) -> None:  # a bound against hangs, not a timing assertion

@@ -28,7 +28,7 @@ from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import load_checkpoint
-from tests.helpers import SMALL
+from tests.helpers import SMALL, held
 from tests.helpers import launch_run as _launch
 from tests.helpers import metrics as _metrics
 from tests.helpers import pids as _pids
@@ -87,9 +87,7 @@ class Adversary:
             actors = _pids("-m actors", f"--run-id {run}")
             log = self.run_dir / "logs" / "learner.log"
             assert len(actors) == 2, actors
-            for pid in actors:
-                os.kill(pid, signal.SIGSTOP)
-            try:
+            with held(*actors):
                 for f in forged:
                     s.put(wkey, f.encode())
                 s.put(wkey, RunAuth(os.urandom(32)).seal(wkey, forged[0].encode()))  # a tag from a wrong secret
@@ -115,9 +113,6 @@ class Adversary:
                     time.sleep(0.5)
                     tok.undeclare()
                     self.sent["tokens"] += 1
-            finally:
-                for pid in actors:
-                    os.kill(pid, signal.SIGCONT)
             time.sleep(1.0)
             for sub in subs:
                 sub.undeclare()

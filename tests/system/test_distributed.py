@@ -21,7 +21,7 @@ from common.wire.auth import RunAuth
 from common.wire.messages import AckMessage, RolloutBatch, WeightsMessage
 from common.wire.session import free_port, open_session
 from learner.checkpoint import latest_checkpoint, load_checkpoint
-from tests.helpers import ENV, SMALL, check_curves
+from tests.helpers import ENV, SMALL, check_curves, held
 from tests.helpers import launch_run as _launch
 from tests.helpers import metrics as _metrics
 from tests.helpers import pids as _pids
@@ -132,12 +132,9 @@ def test_killed_actor_is_restarted_and_nothing_is_double_counted(tmp_path: Path)
         assert len(victim) == 1 and len(other) == 1
         # a1 held (SIGSTOP) while a0 is killed and restarted, until the learner has acknowledged a
         # batch of a0's new incarnation: on a fast machine a1 alone finished the budget before it started
-        os.kill(other[0], signal.SIGSTOP)
-        try:
+        with held(*other):
             os.kill(victim[0], signal.SIGKILL)
             _wait(lambda: any(a.startswith("a0:") and a not in old for a in set(acked)), 120)
-        finally:
-            os.kill(other[0], signal.SIGCONT)
         for sub in subs:
             sub.undeclare()
     out, _ = p.communicate(timeout=600)
@@ -162,11 +159,8 @@ def test_killed_learner_resumes_with_its_counters_and_optimizer(tmp_path: Path) 
     _wait(checkpointed, 300)
     victim, actor = _pids("-m learner", "--run-id res"), _pids("-m actors", "--run-id res")
     assert len(victim) == 1 and len(actor) == 1
-    os.kill(actor[0], signal.SIGSTOP)  # held, so that the learner cannot finish before it is killed
-    try:
+    with held(*actor):  # so that the learner cannot finish before it is killed
         os.kill(victim[0], signal.SIGKILL)
-    finally:
-        os.kill(actor[0], signal.SIGCONT)
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 2 and "the learner died" in out and "--resume res" in out, out
     _wait(lambda: not _pids("--run-id res"), 30)  # the actor stopped too

@@ -11,13 +11,10 @@ batch trained on once, and the actor stops on the learner's final word."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,20 +23,10 @@ from common.wire.auth import ENV as SECRET_ENV
 from common.wire.auth import new_secret
 from common.wire.session import free_port
 from supervision.link_faults import FaultyLink
-from tests.helpers import ENV, SMALL, wait_for
+from tests.helpers import ENV, SMALL, held, wait_for
 
 BATCHES = 40
 PARTITION_S = 15.0  # beyond Zenoh's 10 s lease: a half-open link is found out too
-
-
-@contextlib.contextmanager
-def held(proc: subprocess.Popen) -> Iterator[None]:
-    """`proc` stopped (SIGSTOP) for the block, continued after it."""
-    proc.send_signal(signal.SIGSTOP)
-    try:
-        yield
-    finally:
-        proc.send_signal(signal.SIGCONT)
 
 
 def progress(run_dir: Path) -> int:
@@ -67,7 +54,7 @@ def test_an_actor_cut_off_for_fifteen_seconds_waits_resumes_and_nothing_is_lost(
                                      stdout=af, stderr=subprocess.STDOUT, env=env)
         run_dir = tmp_path / "cut"
         wait_for(lambda: progress(run_dir) >= 1, 300)  # the first batch (the heartbeat then waits 2 s)
-        with held(actor):  # so that the run cannot end before the fault, however fast the machine
+        with held(actor.pid):  # so that the run cannot end before the fault, however fast the machine
             getattr(link, fault)()
         time.sleep(PARTITION_S)
         before = progress(run_dir)
@@ -113,7 +100,7 @@ def test_an_actor_gives_up_after_its_learner_timeout(tmp_path: Path) -> None:
                                   link.endpoint, "--learner-timeout", "5", "--stats", str(tmp_path / "a0.json")],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         wait_for(lambda: progress(tmp_path / "gone") >= 1, 300)
-        with held(actor):
+        with held(actor.pid):
             link.cut()
         out, _ = actor.communicate(timeout=120)
         assert actor.returncode == 0, out
