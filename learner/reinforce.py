@@ -13,8 +13,18 @@ def reinforce_loss(cost: Tensor, baseline_cost: Tensor, log_likelihood: Tensor,
 
     cost is a tour length (lower is better): minimising this loss raises the likelihood of routes
     shorter than the baseline's.
+
+    Weighted (routes of an older policy version), each episode's advantage is taken relative to
+    the mean advantage of the batch's other episodes (leave-one-out, so no episode's baseline
+    depends on its own route). Truncated ratios do not average to one over the routes, so a
+    common offset of the advantages (a policy behind or ahead of its frozen baseline) would
+    otherwise push along sum_i w_i grad log p_i, which is not zero in expectation: it lowers most
+    the routes the last steps already made less likely, a drift that feeds itself once the policy
+    falls behind its baseline (docs/results/reliability.md, "The soaks' collapse").
     """
     adv = (cost - baseline_cost).detach()
+    if weight is not None and adv.numel() > 1:
+        adv = adv - (adv.sum() - adv) / (adv.numel() - 1)
     term = adv * log_likelihood
     if weight is not None:
         term = term * weight.detach()

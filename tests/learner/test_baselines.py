@@ -112,6 +112,26 @@ def test_reinforce_loss_and_schedule() -> None:
     assert learning_rate(cfg, 90) == learning_rate(cfg, 500) == cfg.lr * cfg.lr_decay**90
 
 
+def test_weighted_loss_takes_each_advantage_against_the_batchs_other_episodes() -> None:
+    # three lagged routes, truncated weights 1, 0.5, 0.25; advantages 3, 1, -1
+    cost, bl = torch.tensor([5.0, 3.0, 1.0]), torch.tensor([2.0, 2.0, 2.0])
+    w = torch.tensor([1.0, 0.5, 0.25])
+    ll = torch.tensor([-1.0, -2.0, -4.0], requires_grad=True)
+    reinforce_loss(cost, bl, ll, w).backward()
+    adv = torch.tensor([3 - (1 - 1) / 2, 1 - (3 - 1) / 2, -1 - (3 + 1) / 2])  # leave-one-out means
+    assert torch.allclose(ll.grad, adv * w / 3)
+    # a common offset of the advantages (the policy behind its baseline) moves nothing: without
+    # the centring it would push along sum_i w_i grad log p_i, not zero for truncated weights
+    for shift in (-7.0, 0.5, 30.0):
+        ll2 = ll.detach().clone().requires_grad_(True)
+        reinforce_loss(cost, bl + shift, ll2, w).backward()
+        assert torch.allclose(ll2.grad, ll.grad)
+    # unweighted (on-policy) batches keep the plain estimator, baseline and all
+    ll3 = ll.detach().clone().requires_grad_(True)
+    reinforce_loss(cost, bl + 1.0, ll3).backward()
+    assert torch.allclose(ll3.grad, (cost - bl - 1.0) / 3)
+
+
 def test_sampled_baseline_episodes_come_from_the_baseline_policy_and_the_batchs_numbers() -> None:
     """train.baseline_decode = sample (the paper): each episode's baseline is one route sampled from
     the baseline policy by inverse CDF from the numbers of the batch's data seed
