@@ -34,36 +34,36 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-def one_size(checkpoint: str, n: int, count: int, decodes: list[str], pyvrp_s: float, threads: int) -> dict[str, Any]:
-    """The figures of one size, in this process."""
+def size_instances(kind: str, route_size: str, n: int, count: int) -> Any:
+    """`count` + 1 generated X-recipe instances of n customers from the size's fixed seed (the
+    first a warm-up, not counted): the instances every caller of this benchmark decodes."""
+    from common.config import ProblemConfig
+    from common.vrp import generate
+
+    return generate(ProblemConfig(kind=kind, num_customers=n, source="uchoa", route_size=route_size),
+                    count + 1, seed=1000 + n)
+
+
+def pyvrp_costs(inst: Any, pyvrp_s: float) -> list[float]:
+    """PyVRP's cost from scratch in `pyvrp_s` seconds on each counted instance (all but the first)."""
+    from common.vrp.reference import solve_pyvrp
+
+    return [solve_pyvrp(inst.locs[i].double().numpy(), inst.demand[i].long().numpy(), int(inst.capacity[i]),
+                        inst.split, False, pyvrp_s, 0).cost for i in range(1, inst.batch_size)]
+
+
+def decode_figures(policy: Any, inst: Any, decodes: list[str], refs: list[float]) -> dict[str, Any]:
+    """Per decoding: the median seconds per instance (one at a time, after the warm-up instance),
+    the mean cost and, with `refs`, the mean gap to them in %."""
     import torch
 
-    from common.config import ProblemConfig
     from common.model.decoding import get_decoding
-    from common.threads import set_threads
-    from common.vrp import generate
-    from common.vrp.reference import solve_pyvrp
-    from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
 
-    set_threads(threads)
-    path = latest_checkpoint(checkpoint)
-    if path is None:
-        raise SystemExit(f"large_instances.py: no checkpoint in {checkpoint}")
-    policy, cfg, _ = policy_from_checkpoint(path, compile_decoder=False)
-    problem = ProblemConfig(kind=cfg.problem.kind, num_customers=n, source="uchoa",
-                            route_size=cfg.problem.route_size)
-    inst = generate(problem, count + 1, seed=1000 + n)  # the first: a warm-up, not counted
-    out: dict[str, Any] = {"n": n, "instances": count}
-    refs = []
-    if pyvrp_s > 0:
-        for i in range(1, count + 1):
-            r = solve_pyvrp(inst.locs[i].double().numpy(), inst.demand[i].long().numpy(), int(inst.capacity[i]),
-                            inst.split, False, pyvrp_s, 0)
-            refs.append(r.cost)
+    out: dict[str, Any] = {}
     for text in decodes:
         dec = get_decoding(text)
         times, costs = [], []
-        for i in range(count + 1):
+        for i in range(inst.batch_size):
             one = inst.index(slice(i, i + 1))
             t0 = time.perf_counter()
             with torch.no_grad():
@@ -76,6 +76,22 @@ def one_size(checkpoint: str, n: int, count: int, decodes: list[str], pyvrp_s: f
         if refs:
             row["gap_to_pyvrp_pct"] = statistics.fmean(100 * (c - r) / r for c, r in zip(costs, refs))
         out[text] = row
+    return out
+
+
+def one_size(checkpoint: str, n: int, count: int, decodes: list[str], pyvrp_s: float, threads: int) -> dict[str, Any]:
+    """The figures of one size, in this process."""
+    from common.threads import set_threads
+    from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
+
+    set_threads(threads)
+    path = latest_checkpoint(checkpoint)
+    if path is None:
+        raise SystemExit(f"large_instances.py: no checkpoint in {checkpoint}")
+    policy, cfg, _ = policy_from_checkpoint(path, compile_decoder=False)
+    inst = size_instances(cfg.problem.kind, cfg.problem.route_size, n, count)
+    refs = pyvrp_costs(inst, pyvrp_s) if pyvrp_s > 0 else []
+    out: dict[str, Any] = {"n": n, "instances": count, **decode_figures(policy, inst, decodes, refs)}
     out["peak_rss_mb"] = peak_rss_mb()
     if refs:
         out[f"pyvrp_{pyvrp_s:g}s_mean_cost"] = statistics.fmean(refs)

@@ -13,6 +13,7 @@ import os
 import signal
 import threading
 import tomllib
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,8 @@ COLUMNS = ["kind", "seed", "epoch", "episodes", "val_cost", "train_cost", "basel
 
 
 VAL_TAG = Stream.COMPARE_VAL  # seed-stream tag of the common validation set
+ValSet = Instances | Sequence[Instances]
+"""A run's validation set: one batch, or batches of several sizes (`learner.core.validation_set`)."""
 
 
 def head_configs(preset: str, overrides: list[str]) -> dict[str, Config]:
@@ -60,7 +63,7 @@ def seeded(base: Config, k: int) -> Config:
     return cfg
 
 
-def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = False,
+def train_one(cfg: Config, run_dir: Path, val_set: ValSet, progress: bool = False,
               threads: int | None = None) -> tuple[float, list[dict[str, Any]]]:
     """Train (or continue) one run of a study to `cfg.train.epochs` epochs on its common validation
     set; returns (the untrained weights' validation cost, every epoch's metrics row). A run folder
@@ -76,7 +79,7 @@ def train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool = F
         raise
 
 
-def _train_one(cfg: Config, run_dir: Path, val_set: Instances, progress: bool, threads: int | None
+def _train_one(cfg: Config, run_dir: Path, val_set: ValSet, progress: bool, threads: int | None
                ) -> tuple[float, list[dict[str, Any]]]:
     from learner.checkpoint import load_checkpoint
     from learner.runfiles import write_json
@@ -206,7 +209,7 @@ def _term_with_parent() -> None:
     pdeathsig_preexec()  # PR_SET_PDEATHSIG for this process, as for the launcher's children
 
 
-def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: dict[str, Instances],
+def run_variants(configs: dict[str, Config], seeds: int, out: Path, val_sets: Mapping[str, ValSet],
                  progress: bool = False, csv_name: str = "compare.csv", jobs: int = 1,
                  threads: int = 0) -> list[dict[str, Any]]:
     """Train every variant `seeds` times (run k of each with training seed base + k, so the same
