@@ -67,7 +67,7 @@ def evaluate(run: Path, kind: str, sets: str | None, limit: int, fleet: str, dec
     """One trained variant on the suite (per set and decoding: mean gap %, mean s per instance,
     instances) and on the generated sizes (per size and decoding: `decode_figures`)."""
     from benchmarks.large_instances import decode_figures
-    from experiments.suite import evaluate_decodes, read_rows
+    from experiments.suite import evaluate_decodes, read_rows, set_means
     from learner.checkpoint import latest_checkpoint, policy_from_checkpoint
 
     path = latest_checkpoint(run / "checkpoints")
@@ -75,19 +75,10 @@ def evaluate(run: Path, kind: str, sets: str | None, limit: int, fleet: str, dec
         raise ConfigError(f"{run} has no checkpoint to evaluate")
     suite = SUITE_OF[kind]
     evaluate_decodes(str(path), suite, sets, limit, fleet, decodes, None, 0.0, run / "eval")
-    per_set: dict[str, dict[str, Any]] = {}
-    for decode in decodes:
-        for r in read_rows(run / "eval" / decode.replace(":", ""), suite, decode, None):
-            cell = per_set.setdefault(r["set"], {}).setdefault(decode, {"gaps": [], "times": []})
-            if r["gap_pct"]:
-                cell["gaps"].append(float(r["gap_pct"]))
-                cell["times"].append(float(r["time_s"]))
-    suite_figures = {s: {d: {"gap_pct": statistics.fmean(c["gaps"]), "s_per_instance": statistics.fmean(c["times"]),
-                             "instances": len(c["gaps"])} for d, c in by.items() if c["gaps"]}
-                     for s, by in per_set.items()}
+    rows = [r for d in decodes for r in read_rows(run / "eval" / d.replace(":", ""), suite, d, None)]
     policy, _, _ = policy_from_checkpoint(path, compile_decoder=False)
     generated = {str(n): decode_figures(policy, inst, decodes, refs[n]) for n, inst in sizes.items()}
-    return {"checkpoint": str(path), "suite": suite, "sets": suite_figures, "generated": generated}
+    return {"checkpoint": str(path), "suite": suite, "sets": set_means(rows, decodes), "generated": generated}
 
 
 def table(results: dict[str, dict[str, Any]], decodes: list[str]) -> list[str]:
@@ -111,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks.large_instances import pyvrp_costs, size_instances
     from experiments.harness import run_variants
     from learner.core import validation_set
-    from learner.runfiles import write_json
+    from learner.runfiles import read_metrics, write_json
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--kind", choices=sorted(SUITE_OF), default="cvrp")
@@ -169,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, Any]] = {}
     for name, cfg in configs.items():
         run = args.out / f"{name}-s0"
-        rows = list(_metrics(run))
+        rows = read_metrics(run / "metrics.csv")
         if len(rows) < cfg.train.epochs:
             print(f"ablation.py: {run} has {len(rows)} of {cfg.train.epochs} epochs; train it first", file=sys.stderr)
             return 1
@@ -186,12 +177,6 @@ def main(argv: list[str] | None = None) -> int:
     for line in table(results, decodes):
         print(line)
     return 0
-
-
-def _metrics(run: Path) -> list[dict[str, str]]:
-    from learner.runfiles import read_metrics
-
-    return read_metrics(run / "metrics.csv")
 
 
 if __name__ == "__main__":

@@ -97,8 +97,24 @@ def target_kind(decode: str) -> str | None:
     return "greedy-aug" if name == "greedy-aug" and num.isdigit() and int(num) <= 8 else None
 
 
+def set_means(rows: list[dict[str, str]], decodes: list[str]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per set (in the rows' order) and decoding: the mean gap in % over the instances with a
+    reference (`gap_pct`), the mean seconds per instance over all of them (`s_per_instance`) and
+    how many have a gap (`instances`); a decoding with no gap in a set is left out."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for s in dict.fromkeys(r["set"] for r in rows):
+        for d in decodes:
+            got = [r for r in rows if r["set"] == s and r["decode"] == d]
+            gaps = [float(r["gap_pct"]) for r in got if r["gap_pct"]]
+            if gaps:
+                out.setdefault(s, {})[d] = {"gap_pct": statistics.mean(gaps), "instances": len(gaps),
+                                            "s_per_instance": statistics.mean(float(r["time_s"]) for r in got)}
+    return out
+
+
 def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
     sets = list(dict.fromkeys(r["set"] for r in rows))
+    figures = set_means(rows, decodes)
     lines = ["| set | instances | n | " + " | ".join(decodes) + " |", "| --- " * (3 + len(decodes)) + "|"]
     failed = []
     for s in sets:
@@ -106,12 +122,10 @@ def table(rows: list[dict[str, str]], decodes: list[str]) -> list[str]:
         ns = sorted({int(r["n"]) for r in mine})
         cells = []
         for d in decodes:
-            got = [r for r in mine if r["decode"] == d]
-            gaps = [float(r["gap_pct"]) for r in got if r["gap_pct"]]
-            if not gaps:
+            if d not in figures.get(s, {}):
                 cells.append("")
                 continue
-            gap, t = statistics.mean(gaps), statistics.mean(float(r["time_s"]) for r in got)
+            gap, t = figures[s][d]["gap_pct"], figures[s][d]["s_per_instance"]
             kind = target_kind(d)
             target = TARGETS.get(s, {}).get(kind) if kind else None
             mark = "" if target is None else (" ✓" if gap <= target else f" (target ≤ {target:g} %)")
